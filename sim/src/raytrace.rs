@@ -1,0 +1,311 @@
+//! Exact ray tracing through an ideal (aberration-free) thick lens that turns about a pivot, onto
+//! a tilted sensor.
+//!
+//! The lens is its two principal planes H and H' and its focal length: a ray that meets H at
+//! height h leaves H' at the same height, and its slope changes by `-h / f` in each transverse
+//! direction (the paraxial "ideal lens" surface, which images every point perfectly at any
+//! angle). The aperture stop is given by its image in object space, the entrance pupil: a disc
+//! perpendicular to the axis. Where the exit pupil lies and how large it is are not inputs: they
+//! come out of the trace.
+//!
+//! Frames: {C} (the camera frame, origin at the lens pivot, +z along the light) and the lens
+//! frame {L} (origin at the pivot, z along the lens axis). mm throughout, angles in radians.
+
+use nalgebra::{Matrix3, Rotation3, Vector2, Vector3};
+
+/// Intrinsic rotation about x, then about the new y, built from axis-angle rotations.
+pub fn intrinsic_xy(ax: f64, ay: f64) -> Matrix3<f64> {
+    let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), ax);
+    let ry = Rotation3::from_axis_angle(&Vector3::y_axis(), ay);
+    (rx * ry).into_inner()
+}
+
+/// An ideal thick lens, positions along its own axis from the pivot (mm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ThickLens {
+    pub focal_length: f64,
+    /// Front principal plane H.
+    pub front_principal: f64,
+    /// Rear principal plane H'.
+    pub rear_principal: f64,
+    /// Entrance pupil centre (the stop as seen from the object).
+    pub entrance_pupil: f64,
+    pub entrance_pupil_radius: f64,
+}
+
+impl ThickLens {
+    /// Places the principal planes of a lens specified by its pupils, with Newton's form of the
+    /// imaging equation: an axial point at `x` from the front focal point images at
+    /// `x' = -f^2 / x` from the rear focal point, with lateral magnification `f / x`. The
+    /// entrance and exit pupils are such a conjugate pair with magnification `m_p`, so the front
+    /// focal point is `f / m_p` before the entrance pupil and the rear focal point `m_p f` after
+    /// the exit pupil.
+    pub fn from_pupils(
+        f: f64,
+        m_p: f64,
+        entrance_pupil: f64,
+        exit_pupil: f64,
+        f_number: f64,
+    ) -> ThickLens {
+        let front_focal = entrance_pupil - f / m_p;
+        let rear_focal = exit_pupil + m_p * f;
+        ThickLens {
+            focal_length: f,
+            front_principal: front_focal + f,
+            rear_principal: rear_focal - f,
+            entrance_pupil,
+            entrance_pupil_radius: 0.5 * f / f_number,
+        }
+    }
+}
+
+/// A ray: a point and a unit direction, in {C}.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ray {
+    pub origin: Vector3<f64>,
+    pub dir: Vector3<f64>,
+}
+
+impl Ray {
+    pub fn at(&self, t: f64) -> Vector3<f64> {
+        self.origin + self.dir * t
+    }
+}
+
+/// The rig's optical state: the lens at its tilt and swing about the pivot, the sensor at its
+/// tilt and swing about its own pivot at `(0, 0, sensor_distance)`.
+#[derive(Debug, Clone, Copy)]
+pub struct OpticalRig {
+    pub lens: ThickLens,
+    lens_rotation: Matrix3<f64>,
+    sensor_rotation: Matrix3<f64>,
+    pub sensor_distance: f64,
+}
+
+impl OpticalRig {
+    pub fn new(
+        lens: ThickLens,
+        lens_tilt: f64,
+        lens_swing: f64,
+        sensor_tilt: f64,
+        sensor_swing: f64,
+        sensor_distance: f64,
+    ) -> OpticalRig {
+        OpticalRig {
+            lens,
+            lens_rotation: intrinsic_xy(lens_tilt, lens_swing),
+            sensor_rotation: intrinsic_xy(sensor_tilt, sensor_swing),
+            sensor_distance,
+        }
+    }
+
+    fn camera_to_lens(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        self.lens_rotation.transpose() * v
+    }
+
+    fn lens_to_camera(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        self.lens_rotation * v
+    }
+
+    /// Lens axis in {C}.
+    pub fn lens_axis(&self) -> Vector3<f64> {
+        self.lens_to_camera(&Vector3::z())
+    }
+
+    /// Centre of the entrance pupil in {C}.
+    pub fn entrance_pupil_center(&self) -> Vector3<f64> {
+        self.lens_to_camera(&Vector3::new(0.0, 0.0, self.lens.entrance_pupil))
+    }
+
+    /// A point of the entrance-pupil disc, `(a, b)` in the lens frame's x and y (mm), in {C}.
+    pub fn entrance_pupil_point(&self, a: f64, b: f64) -> Vector3<f64> {
+        self.lens_to_camera(&Vector3::new(a, b, self.lens.entrance_pupil))
+    }
+
+    /// Refracts an object-space ray ({C}) through the lens; the result starts on H'. `None`
+    /// when the ray runs parallel to the principal planes.
+    pub fn through_lens(&self, ray: &Ray) -> Option<Ray> {
+        let o = self.camera_to_lens(&ray.origin);
+        let d = self.camera_to_lens(&ray.dir);
+        if d.z.abs() < 1e-300 {
+            return None;
+        }
+        let t = (self.lens.front_principal - o.z) / d.z;
+        let h = o + d * t;
+        let f = self.lens.focal_length;
+        let slope = Vector2::new(d.x / d.z - h.x / f, d.y / d.z - h.y / f);
+        let out_origin = Vector3::new(h.x, h.y, self.lens.rear_principal);
+        let out_dir = Vector3::new(slope.x, slope.y, 1.0).normalize();
+        Some(Ray {
+            origin: self.lens_to_camera(&out_origin),
+            dir: self.lens_to_camera(&out_dir),
+        })
+    }
+
+    /// The image-space ray from object point `x` ({C}) through the entrance-pupil point (a, b).
+    pub fn trace_through_pupil(&self, x: &Vector3<f64>, a: f64, b: f64) -> Option<Ray> {
+        let target = self.entrance_pupil_point(a, b);
+        let dir = (target - x).normalize();
+        self.through_lens(&Ray { origin: *x, dir })
+    }
+
+    /// The chief ray of `x` in image space (through the centre of the stop).
+    pub fn chief_ray(&self, x: &Vector3<f64>) -> Option<Ray> {
+        self.trace_through_pupil(x, 0.0, 0.0)
+    }
+
+    pub fn sensor_normal(&self) -> Vector3<f64> {
+        self.sensor_rotation * Vector3::z()
+    }
+
+    pub fn sensor_pivot(&self) -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, self.sensor_distance)
+    }
+
+    /// Where an image-space ray meets the sensor plane, in the sensor frame {I} (mm), or `None`
+    /// when it runs parallel to the sensor.
+    pub fn hit_sensor(&self, ray: &Ray) -> Option<Vector2<f64>> {
+        let n = self.sensor_normal();
+        let den = n.dot(&ray.dir);
+        if den.abs() < 1e-300 {
+            return None;
+        }
+        let t = n.dot(&(self.sensor_pivot() - ray.origin)) / den;
+        let p = self.sensor_rotation.transpose() * (ray.at(t) - self.sensor_pivot());
+        Some(Vector2::new(p.x, p.y))
+    }
+
+    /// Where the chief ray of `x` meets the sensor ({I}, mm).
+    pub fn chief_ray_image(&self, x: &Vector3<f64>) -> Option<Vector2<f64>> {
+        self.hit_sensor(&self.chief_ray(x)?)
+    }
+
+    /// The point nearest (least squares) to several image-space rays from `x`: for an ideal lens
+    /// they all pass through it, and it is the sharp image of `x`.
+    pub fn conjugate(&self, x: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let r = self.lens.entrance_pupil_radius;
+        let rays = [
+            self.trace_through_pupil(x, 0.6 * r, 0.0)?,
+            self.trace_through_pupil(x, -0.3 * r, 0.5 * r)?,
+            self.trace_through_pupil(x, -0.3 * r, -0.5 * r)?,
+        ];
+        nearest_point(&rays)
+    }
+
+    /// Hits on the sensor ({I}) of rays from `x` through `rings` concentric rings of `per_ring`
+    /// points of the entrance pupil, its rim included, plus the chief ray.
+    pub fn spot(&self, x: &Vector3<f64>, rings: usize, per_ring: usize) -> Vec<Vector2<f64>> {
+        let mut out = Vec::with_capacity(1 + rings * per_ring);
+        out.extend(self.chief_ray_image(x));
+        let r = self.lens.entrance_pupil_radius;
+        for i in 1..=rings {
+            let rho = r * i as f64 / rings as f64;
+            for k in 0..per_ring {
+                let t = std::f64::consts::TAU * k as f64 / per_ring as f64;
+                if let Some(hit) = self
+                    .trace_through_pupil(x, rho * t.cos(), rho * t.sin())
+                    .and_then(|ray| self.hit_sensor(&ray))
+                {
+                    out.push(hit);
+                }
+            }
+        }
+        out
+    }
+
+    /// Where the exit pupil lies, found by tracing: the image of the entrance-pupil centre
+    /// (in {C}), and the exit pupil's radius, the image of the entrance pupil's rim.
+    pub fn exit_pupil(&self) -> Option<(Vector3<f64>, f64)> {
+        // Rays from the entrance pupil centre (as object) meet again at its image.
+        let e = self.entrance_pupil_center();
+        let mk = |a: f64, b: f64| {
+            let target = self.lens_to_camera(&Vector3::new(a, b, self.lens.front_principal));
+            self.through_lens(&Ray {
+                origin: e,
+                dir: (target - e).normalize(),
+            })
+        };
+        let rays = [mk(1.0, 0.0)?, mk(0.0, 1.0)?, mk(-0.7, -0.7)?];
+        let center = nearest_point(&rays)?;
+        // The rim point (radius, 0) of the entrance pupil images onto the exit pupil's rim.
+        let r = self.lens.entrance_pupil_radius;
+        let rim = self.entrance_pupil_point(r, 0.0);
+        let mk_rim = |a: f64, b: f64| {
+            let target = self.lens_to_camera(&Vector3::new(a, b, self.lens.front_principal));
+            self.through_lens(&Ray {
+                origin: rim,
+                dir: (target - rim).normalize(),
+            })
+        };
+        let rim_rays = [
+            mk_rim(r + 1.0, 0.0)?,
+            mk_rim(r, 1.0)?,
+            mk_rim(r - 0.7, -0.7)?,
+        ];
+        let rim_image = nearest_point(&rim_rays)?;
+        Some((center, (rim_image - center).norm()))
+    }
+}
+
+/// Least-squares point nearest to a set of lines: `sum (I - d d^T) p = sum (I - d d^T) o`.
+pub fn nearest_point(rays: &[Ray]) -> Option<Vector3<f64>> {
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for r in rays {
+        let m = Matrix3::identity() - r.dir * r.dir.transpose();
+        a += m;
+        b += m * r.origin;
+    }
+    a.try_inverse().map(|inv| inv * b)
+}
+
+/// Largest distance between any two points: the diameter of a traced blur spot.
+pub fn spot_diameter(points: &[Vector2<f64>]) -> f64 {
+    let mut d: f64 = 0.0;
+    for (i, p) in points.iter().enumerate() {
+        for q in &points[i + 1..] {
+            d = d.max((p - q).norm());
+        }
+    }
+    d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_order_is_x_then_new_y() {
+        // Rotating e_z about x by 90 deg gives -e_y; a following swing about the new y axis
+        // moves it towards the original -y direction's perpendicular.
+        let r = intrinsic_xy(std::f64::consts::FRAC_PI_2, 0.0);
+        assert!((r * Vector3::z() + Vector3::y()).norm() < 1e-15);
+        let r = intrinsic_xy(0.0, std::f64::consts::FRAC_PI_2);
+        assert!((r * Vector3::z() - Vector3::x()).norm() < 1e-15);
+    }
+
+    #[test]
+    fn ideal_lens_images_a_point_perfectly() {
+        let lens = ThickLens::from_pupils(50.0, 1.6, -6.0, 9.0, 2.0);
+        let rig = OpticalRig::new(lens, 0.2, -0.1, 0.0, 0.0, 80.0);
+        let x = Vector3::new(40.0, -30.0, -800.0);
+        let c = rig.conjugate(&x).unwrap();
+        // Every ray of the bundle passes through the conjugate.
+        for (a, b) in [(0.0, 0.0), (5.0, 5.0), (-10.0, 2.0), (3.0, -12.0)] {
+            let ray = rig.trace_through_pupil(&x, a, b).unwrap();
+            let w = c - ray.origin;
+            let miss = (w - ray.dir * w.dot(&ray.dir)).norm();
+            assert!(miss < 1e-9, "{miss}");
+        }
+    }
+
+    #[test]
+    fn traced_exit_pupil_matches_the_pupil_specification() {
+        let (m_p, d_x) = (2.3, 14.0);
+        let lens = ThickLens::from_pupils(35.0, m_p, -4.0, d_x, 2.8);
+        let rig = OpticalRig::new(lens, 0.3, 0.2, 0.0, 0.0, 60.0);
+        let (center, radius) = rig.exit_pupil().unwrap();
+        assert!((center - rig.lens_axis() * d_x).norm() < 1e-9);
+        assert!((radius / lens.entrance_pupil_radius - m_p).abs() < 1e-9);
+    }
+}

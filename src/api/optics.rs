@@ -1,0 +1,478 @@
+//! `optics project | focus | volume`: bodies and handlers shared by the CLI and the REST API.
+//! Degrees and mm in every field, frames named: `*_mm` vectors are in {C} unless they say
+//! `image` (then {I}, mm) or `px` (pixels).
+
+use super::error::ApiError;
+use crate::optics::dof::depth_of_field;
+use crate::optics::volume::{SweepKind, IRIS_DIAMETER_MM};
+use crate::optics::{
+    plan_volume, solve_focus, Axis, AxisLimits, AxisSet, CaptureVolume, Coverage, FocusProblem,
+    FocusTarget, Imaging, InvalidInput, Lens, Limits, Line, Plane, PlaneSpec, Pose, SensorGrid,
+    SweepPlan, VolumeProblem,
+};
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Most points one `project` request may carry.
+pub const MAX_PROJECT_POINTS: usize = 1_000_000;
+/// Most grid points one `volume` request may ask for.
+pub const MAX_VOLUME_GRID_POINTS: usize = 64_000;
+/// Default grid per side of a volume plan.
+pub const DEFAULT_VOLUME_GRID: [usize; 3] = [9, 9, 9];
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProjectRequest {
+    pub lens: Lens,
+    pub pose: Pose,
+    /// World points in {C} (mm).
+    pub points_mm: Vec<[f64; 3]>,
+    /// With a sensor, pixel coordinates are reported too.
+    #[serde(default)]
+    pub sensor: Option<SensorGrid>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ProjectResponse {
+    /// Chief-ray image points in {I} (mm), seed 000 Eq. 3.27; null where the ray misses.
+    pub image_mm: Vec<Option<[f64; 2]>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_px: Option<Vec<Option<[f64; 2]>>>,
+    /// Sharp (conjugate) image points in {C} (mm); null on the front focal plane.
+    pub conjugate_mm: Vec<Option<[f64; 3]>>,
+    pub transverse_magnification: Vec<f64>,
+    pub effective_f_number: Vec<f64>,
+    /// Blur spot diameter on the sensor (um); null where undefined.
+    pub blur_diameter_um: Vec<Option<f64>>,
+    pub plane_of_sharp_focus: Option<PlaneSpec>,
+    pub hinge_line: Option<Line>,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FocusRequest {
+    pub lens: Lens,
+    /// Where the axes stand now; axes not in `axes` keep these values.
+    pub pose: Pose,
+    pub plane: PlaneSpec,
+    pub axes: Vec<Axis>,
+    /// Soft limits per axis, degrees or mm.
+    #[serde(default)]
+    pub limits: BTreeMap<Axis, AxisLimits>,
+    /// With a sensor, `framing_px` (default: the pivot pixel) is where `plane.point_mm` should
+    /// image, using spare axes.
+    #[serde(default)]
+    pub sensor: Option<SensorGrid>,
+    #[serde(default)]
+    pub framing_px: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FocusResponse {
+    pub pose: Pose,
+    /// Worst distance (mm, object side) of the requested plane's patch from the plane of sharp
+    /// focus of `pose`.
+    pub residual_mm: f64,
+    pub reachable: bool,
+    pub method: String,
+    pub at_limit: Vec<Axis>,
+    pub plane_of_sharp_focus: Option<PlaneSpec>,
+    pub hinge_line: Option<Line>,
+    /// J = f / sin(phi) (mm); null when lens and sensor are parallel.
+    pub hinge_distance_mm: Option<f64>,
+    pub lens_sensor_angle_deg: f64,
+    /// Where `plane.point_mm` images minus the framing target ({I}, mm).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub framing_error_mm: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct VolumeSpec {
+    /// Centre of the box in {C} (mm).
+    pub center_mm: [f64; 3],
+    /// Edge lengths along x, y, z of {C} (mm).
+    pub size_mm: [f64; 3],
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct VolumeRequest {
+    pub lens: Lens,
+    pub sensor: SensorGrid,
+    pub pose: Pose,
+    pub volume: VolumeSpec,
+    /// Circle of confusion on the sensor (um).
+    pub coc_um: f64,
+    pub axes: Vec<Axis>,
+    #[serde(default)]
+    pub limits: BTreeMap<Axis, AxisLimits>,
+    /// Sample points per side (x, y, z); default 9 x 9 x 9.
+    #[serde(default)]
+    pub grid: Option<[usize; 3]>,
+    #[serde(default)]
+    pub framing_px: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SweepFrame {
+    pub pose: Pose,
+    pub plane_of_sharp_focus: Option<PlaneSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SweepResponse {
+    /// "focal" (sensor distance steps) or "tilt" (lens tilt steps, sensor distance following).
+    pub kind: String,
+    pub frame_count: usize,
+    pub frames: Vec<SweepFrame>,
+    /// Fraction of grid points sharp in at least one frame (exact blur, checked again).
+    pub covered_fraction: f64,
+    pub uncoverable_points: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DepthOfFieldResponse {
+    pub near: Option<PlaneSpec>,
+    pub far: Option<PlaneSpec>,
+    /// Wedge half-thickness along z at the volume centre, towards and away from the camera (mm).
+    pub near_extent_mm: Option<f64>,
+    pub far_extent_mm: Option<f64>,
+    pub effective_f_number: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct VolumeResponse {
+    pub pose: Pose,
+    /// The plane through the volume centre that the chosen pose was solved for.
+    pub target_plane: PlaneSpec,
+    pub residual_mm: f64,
+    pub reachable: bool,
+    pub plane_of_sharp_focus: Option<PlaneSpec>,
+    pub hinge_line: Option<Line>,
+    pub depth_of_field: Option<DepthOfFieldResponse>,
+    pub coverage: Coverage,
+    pub iris_diameter_mm: f64,
+    /// Null when the rig has no sensor-distance axis.
+    pub focal_sweep: Option<SweepResponse>,
+    /// Null without both a lens-tilt and a sensor-distance axis.
+    pub tilt_sweep: Option<SweepResponse>,
+    /// "single_pose" when one pose covers every point, else the sweep with fewer frames that
+    /// covers the most: "focal", "tilt", or "equal"; "none" when there is no sweep.
+    pub shorter_sweep: String,
+}
+
+fn limits_of(map: &BTreeMap<Axis, AxisLimits>) -> Result<Limits, InvalidInput> {
+    Limits::from_external(map.iter().map(|(a, l)| (*a, l)), "limits")
+}
+
+fn axes_of(axes: &[Axis]) -> Result<AxisSet, InvalidInput> {
+    let mut set = AxisSet::empty();
+    for (i, a) in axes.iter().enumerate() {
+        if set.contains(*a) {
+            return Err(InvalidInput::new(
+                format!("axes[{i}]"),
+                format!("{a} is listed twice"),
+            ));
+        }
+        set.insert(*a);
+    }
+    Ok(set)
+}
+
+fn check_limits_hold(pose: &Pose, limits: &Limits) -> Result<(), InvalidInput> {
+    for a in Axis::ALL {
+        if !limits.contains(a, pose.get(a)) {
+            return Err(InvalidInput::new(
+                format!("pose.{}_{}", a.name(), a.external_unit()),
+                format!(
+                    "{:.6} {} is outside the soft limits of {a}",
+                    a.to_external(pose.get(a)),
+                    a.external_unit()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The API form of a plane: its point where the z axis of {C} meets it (or the foot of the
+/// perpendicular from the origin when it is parallel to z) and its unit normal.
+pub fn plane_spec(plane: &Plane) -> PlaneSpec {
+    let point = if plane.normal.z.abs() > 1e-9 {
+        Vector3::new(0.0, 0.0, plane.offset_mm / plane.normal.z)
+    } else {
+        plane.normal * plane.offset_mm
+    };
+    PlaneSpec {
+        point_mm: point.into(),
+        normal: plane.normal.into(),
+    }
+}
+
+fn framing_mm(
+    sensor: Option<&SensorGrid>,
+    framing_px: Option<[f64; 2]>,
+) -> Result<Vector2<f64>, InvalidInput> {
+    match (sensor, framing_px) {
+        (_, Some([u, v])) if !(u.is_finite() && v.is_finite()) => Err(InvalidInput::new(
+            "framing_px",
+            "must be two finite numbers",
+        )),
+        (Some(s), Some(px)) => Ok(s.px_to_mm(&Vector2::from(px))),
+        (None, Some(_)) => Err(InvalidInput::new(
+            "framing_px",
+            "needs a sensor to convert pixels",
+        )),
+        (_, None) => Ok(Vector2::zeros()),
+    }
+}
+
+pub fn project(req: &ProjectRequest) -> Result<ProjectResponse, ApiError> {
+    let im = Imaging::new(&req.lens, &req.pose)?;
+    if let Some(s) = &req.sensor {
+        s.validate()?;
+    }
+    if req.points_mm.len() > MAX_PROJECT_POINTS {
+        return Err(InvalidInput::new(
+            "points_mm",
+            format!(
+                "{} points is more than the {MAX_PROJECT_POINTS} allowed",
+                req.points_mm.len()
+            ),
+        )
+        .into());
+    }
+    if let Some(i) = req
+        .points_mm
+        .iter()
+        .position(|p| p.iter().any(|v| !v.is_finite()))
+    {
+        return Err(
+            InvalidInput::new(format!("points_mm[{i}]"), "must be three finite numbers").into(),
+        );
+    }
+    let projector = im.projector();
+    let image: Vec<Option<[f64; 2]>> = req
+        .points_mm
+        .iter()
+        .map(|x| {
+            let p = projector.project(x);
+            p[0].is_finite().then_some(p)
+        })
+        .collect();
+    let image_px = req.sensor.map(|s| {
+        image
+            .iter()
+            .map(|p| p.map(|p| s.mm_to_px(&Vector2::from(p)).into()))
+            .collect()
+    });
+    let mut conjugate_mm = Vec::with_capacity(req.points_mm.len());
+    let mut m_t = Vec::with_capacity(req.points_mm.len());
+    let mut n_w = Vec::with_capacity(req.points_mm.len());
+    let mut blur = Vec::with_capacity(req.points_mm.len());
+    for x in &req.points_mm {
+        let x = Vector3::from(*x);
+        conjugate_mm.push(im.conjugate(&x).map(Into::into));
+        m_t.push(im.transverse_magnification(&x));
+        n_w.push(im.effective_f_number(&x));
+        blur.push(crate::optics::blur_spot(&im, &x).map(|b| b.diameter_mm() * 1e3));
+    }
+    Ok(ProjectResponse {
+        image_mm: image,
+        image_px,
+        conjugate_mm,
+        transverse_magnification: m_t,
+        effective_f_number: n_w,
+        blur_diameter_um: blur,
+        plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
+        hinge_line: im.hinge_line(),
+    })
+}
+
+fn hinge_distance(im: &Imaging) -> Option<f64> {
+    let j = im.hinge_distance_mm();
+    j.is_finite().then_some(j).filter(|j| *j < 1e12)
+}
+
+pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
+    // Validates lens and pose together (the sensor must be behind the exit pupil).
+    Imaging::new(&req.lens, &req.pose)?;
+    let plane = Plane::from_spec(&req.plane, "plane")?;
+    if plane.offset_mm >= 0.0 {
+        return Err(InvalidInput::new(
+            "plane",
+            "must lie in front of the lens (at z < 0 on its normal)",
+        )
+        .into());
+    }
+    let axes = axes_of(&req.axes)?;
+    let limits = limits_of(&req.limits)?;
+    check_limits_hold(&req.pose, &limits)?;
+    if let Some(s) = &req.sensor {
+        s.validate()?;
+    }
+    let framing = (req.sensor.is_some() || req.framing_px.is_some())
+        .then(|| framing_mm(req.sensor.as_ref(), req.framing_px))
+        .transpose()?;
+    let mut target = FocusTarget::on_plane(plane, &Vector3::from(req.plane.point_mm));
+    target.framing_mm = framing;
+    let sol = solve_focus(&FocusProblem {
+        lens: req.lens,
+        current: req.pose,
+        axes,
+        limits,
+        target,
+    });
+    let im = Imaging::new_unchecked(&req.lens, &sol.pose);
+    Ok(FocusResponse {
+        pose: sol.pose,
+        residual_mm: sol.residual_mm,
+        reachable: sol.reachable,
+        method: serde_json::to_value(sol.method)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
+        at_limit: sol.at_limit,
+        plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
+        hinge_line: im.hinge_line(),
+        hinge_distance_mm: hinge_distance(&im),
+        lens_sensor_angle_deg: im.lens_sensor_angle().to_degrees(),
+        framing_error_mm: sol.framing_error_mm.map(Into::into),
+    })
+}
+
+fn sweep_response(lens: &Lens, s: &SweepPlan) -> SweepResponse {
+    SweepResponse {
+        kind: match s.kind {
+            SweepKind::Focal => "focal".into(),
+            SweepKind::Tilt => "tilt".into(),
+        },
+        frame_count: s.frames.len(),
+        frames: s
+            .frames
+            .iter()
+            .map(|p| SweepFrame {
+                pose: *p,
+                plane_of_sharp_focus: Imaging::new_unchecked(lens, p)
+                    .plane_of_sharp_focus()
+                    .as_ref()
+                    .map(plane_spec),
+            })
+            .collect(),
+        covered_fraction: s.covered_fraction,
+        uncoverable_points: s.uncoverable_points,
+    }
+}
+
+/// Which sweep to prefer: full coverage first, then fewer frames.
+fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan>) -> String {
+    if single.sharp == single.points && single.points > 0 {
+        return "single_pose".into();
+    }
+    let key = |s: &SweepPlan| (-(s.covered_fraction * 1e9).round() as i64, s.frames.len());
+    match (focal, tilt) {
+        (Some(f), Some(t)) => match key(f).cmp(&key(t)) {
+            std::cmp::Ordering::Less => "focal".into(),
+            std::cmp::Ordering::Greater => "tilt".into(),
+            std::cmp::Ordering::Equal => "equal".into(),
+        },
+        (Some(_), None) => "focal".into(),
+        (None, Some(_)) => "tilt".into(),
+        (None, None) => "none".into(),
+    }
+}
+
+pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
+    Imaging::new(&req.lens, &req.pose)?;
+    req.sensor.validate()?;
+    let center = Vector3::from(req.volume.center_mm);
+    let size = Vector3::from(req.volume.size_mm);
+    if center.iter().any(|v| !v.is_finite()) {
+        return Err(InvalidInput::new("volume.center_mm", "must be three finite numbers").into());
+    }
+    if center.z >= 0.0 {
+        return Err(
+            InvalidInput::new("volume.center_mm", "must lie in front of the lens (z < 0)").into(),
+        );
+    }
+    if size.iter().any(|v| !v.is_finite() || *v < 0.0) {
+        return Err(
+            InvalidInput::new("volume.size_mm", "must be three finite numbers >= 0").into(),
+        );
+    }
+    if center.z + 0.5 * size.z >= 0.0 {
+        return Err(InvalidInput::new(
+            "volume.size_mm",
+            "the box reaches behind the lens pivot (z >= 0)",
+        )
+        .into());
+    }
+    if !(req.coc_um.is_finite() && req.coc_um > 0.0) {
+        return Err(InvalidInput::new("coc_um", format!("must be > 0, got {}", req.coc_um)).into());
+    }
+    let grid = req.grid.unwrap_or(DEFAULT_VOLUME_GRID);
+    if grid.contains(&0) {
+        return Err(InvalidInput::new("grid", "every side needs at least one point").into());
+    }
+    let total = grid.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n));
+    if total.is_none_or(|t| t > MAX_VOLUME_GRID_POINTS) {
+        return Err(InvalidInput::new(
+            "grid",
+            format!("more than the {MAX_VOLUME_GRID_POINTS} grid points allowed"),
+        )
+        .into());
+    }
+    let axes = axes_of(&req.axes)?;
+    let limits = limits_of(&req.limits)?;
+    check_limits_hold(&req.pose, &limits)?;
+    let framing = framing_mm(Some(&req.sensor), req.framing_px)?;
+    let problem = VolumeProblem {
+        lens: req.lens,
+        sensor: req.sensor,
+        current: req.pose,
+        volume: CaptureVolume { center, size },
+        coc_mm: req.coc_um * 1e-3,
+        axes,
+        limits,
+        grid,
+        framing_mm: framing,
+    };
+    let plan = plan_volume(&problem);
+    let im = Imaging::new_unchecked(&req.lens, &plan.focus.pose);
+    let dof = depth_of_field(&im, problem.coc_mm, &center).map(|d| {
+        let (near, far) = d.extent_along(&center, &Vector3::z());
+        DepthOfFieldResponse {
+            near: Some(plane_spec(&d.near)),
+            far: d.far.as_ref().map(plane_spec),
+            near_extent_mm: near.is_finite().then_some(near),
+            far_extent_mm: far.is_finite().then_some(far),
+            effective_f_number: d.effective_f_number,
+        }
+    });
+    Ok(VolumeResponse {
+        pose: plan.focus.pose,
+        target_plane: plane_spec(&plan.target_plane),
+        residual_mm: plan.focus.residual_mm,
+        reachable: plan.focus.reachable,
+        plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
+        hinge_line: im.hinge_line(),
+        depth_of_field: dof,
+        coverage: plan.coverage,
+        iris_diameter_mm: IRIS_DIAMETER_MM,
+        shorter_sweep: shorter(
+            &plan.coverage,
+            plan.focal_sweep.as_ref(),
+            plan.tilt_sweep.as_ref(),
+        ),
+        focal_sweep: plan
+            .focal_sweep
+            .as_ref()
+            .map(|s| sweep_response(&req.lens, s)),
+        tilt_sweep: plan
+            .tilt_sweep
+            .as_ref()
+            .map(|s| sweep_response(&req.lens, s)),
+    })
+}

@@ -1,0 +1,130 @@
+//! `scheimd`: command-line entry point.
+
+use clap::{Parser, Subcommand};
+use scheimd::api::error::parse_json;
+use scheimd::api::{optics as api_optics, ApiError};
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "scheimd",
+    version,
+    about = "Controller for a motorized Scheimpflug iris camera"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Optics calculations: JSON in (stdin or --input), JSON out.
+    Optics {
+        #[command(subcommand)]
+        command: OpticsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum OpticsCommand {
+    /// Chief-ray image points, conjugates, magnification and blur of world points.
+    Project(InputArgs),
+    /// The pose that puts the plane of sharp focus on a requested plane.
+    Focus(InputArgs),
+    /// Best pose, coverage, iris resolution and sweeps for an iris capture volume.
+    Volume(InputArgs),
+    /// Speed figures of the optics as JSON (single thread).
+    Bench {
+        /// Points in the projection benchmark.
+        #[arg(long, default_value_t = 100_000)]
+        points: usize,
+        /// Seconds spent measuring each figure.
+        #[arg(long, default_value_t = 1.0)]
+        seconds: f64,
+    },
+}
+
+#[derive(clap::Args)]
+struct InputArgs {
+    /// JSON request file; stdin when absent.
+    #[arg(long)]
+    input: Option<PathBuf>,
+    /// Pretty-print the response.
+    #[arg(long)]
+    pretty: bool,
+}
+
+fn read_input(args: &InputArgs) -> Result<String, ApiError> {
+    match &args.input {
+        Some(path) => std::fs::read_to_string(path)
+            .map_err(|e| ApiError::malformed(format!("cannot read {}: {e}", path.display()), None)),
+        None => {
+            let mut s = String::new();
+            std::io::stdin()
+                .read_to_string(&mut s)
+                .map_err(|e| ApiError::malformed(format!("cannot read stdin: {e}"), None))?;
+            Ok(s)
+        }
+    }
+}
+
+fn print_json<T: serde::Serialize>(value: &T, pretty: bool) -> Result<(), ApiError> {
+    let text = if pretty {
+        serde_json::to_string_pretty(value)
+    } else {
+        serde_json::to_string(value)
+    }
+    .map_err(|e| ApiError::malformed(format!("cannot encode the response: {e}"), None))?;
+    println!("{text}");
+    Ok(())
+}
+
+fn run_json<Req, Resp>(
+    args: &InputArgs,
+    handler: fn(&Req) -> Result<Resp, ApiError>,
+) -> Result<(), ApiError>
+where
+    Req: serde::de::DeserializeOwned,
+    Resp: serde::Serialize,
+{
+    let body = read_input(args)?;
+    let req: Req = parse_json(&body)?;
+    let resp = handler(&req)?;
+    print_json(&resp, args.pretty)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Optics { command } => match command {
+            OpticsCommand::Project(a) => run_json(&a, api_optics::project),
+            OpticsCommand::Focus(a) => run_json(&a, api_optics::focus),
+            OpticsCommand::Volume(a) => run_json(&a, api_optics::volume),
+            OpticsCommand::Bench { points, seconds } => {
+                if points == 0 || !(seconds > 0.0 && seconds.is_finite()) {
+                    Err(ApiError::invalid_field(
+                        "points",
+                        "--points and --seconds must be > 0",
+                    ))
+                } else {
+                    let report =
+                        scheimd::bench::run_optics_bench(points, Duration::from_secs_f64(seconds));
+                    print_json(&report, true)
+                }
+            }
+        },
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            if let Ok(json) = serde_json::to_string(&e) {
+                eprintln!("{json}");
+            }
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,159 @@
+//! The exact geometric blur spot of an object point (OPTICS.md "Depth of field"): the cone from
+//! the exit-pupil disc (diameter `m_p f / N`, centred at E', perpendicular to r) through the
+//! conjugate point x', cut by the sensor plane. The cut is a conic; for a real blur it is an
+//! ellipse.
+
+use super::imaging::Imaging;
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use serde::Serialize;
+
+/// A blur ellipse on the sensor, in {I} (mm).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BlurEllipse {
+    pub center_mm: [f64; 2],
+    pub semi_major_mm: f64,
+    pub semi_minor_mm: f64,
+    /// Angle of the major axis from the x axis of {I} (rad).
+    pub angle_rad: f64,
+}
+
+impl BlurEllipse {
+    /// The largest extent of the spot (mm): what a circle-of-confusion criterion compares.
+    pub fn diameter_mm(&self) -> f64 {
+        2.0 * self.semi_major_mm
+    }
+}
+
+/// Sensor-plane-to-pupil-plane central projection through `x_img`, as a homography acting on
+/// `(u, v, 1)` of {I} and giving homogeneous pupil-disc coordinates `(a, b, 1)` in the frame
+/// `E' + a R_l e_x + b R_l e_y`. A sensor point S maps to the point where the line S -> x' meets
+/// the pupil plane `r . (P - E') = 0`:
+/// `P w = S (r.x' - r.E') + x' (r.E' - r.S)`, `w = r.x' - r.S`, affine in S.
+fn sensor_to_pupil(im: &Imaging, x_img: &Vector3<f64>) -> Matrix3<f64> {
+    let r = im.lens_axis();
+    let e = im.exit_pupil();
+    let p1: Vector3<f64> = im.lens_rotation().column(0).into();
+    let p2: Vector3<f64> = im.lens_rotation().column(1).into();
+    let o = im.sensor_pivot();
+    let e1: Vector3<f64> = im.sensor_rotation().column(0).into();
+    let e2: Vector3<f64> = im.sensor_rotation().column(1).into();
+    let gamma = r.dot(x_img) - r.dot(&e);
+    let re = r.dot(&e);
+    // Homogeneous pupil points (3-vector P w) and weights for the basis (1, u, v).
+    let cols = [
+        (
+            o * gamma + x_img * (re - r.dot(&o)),
+            r.dot(x_img) - r.dot(&o),
+        ),
+        (e1 * gamma - x_img * r.dot(&e1), -r.dot(&e1)),
+        (e2 * gamma - x_img * r.dot(&e2), -r.dot(&e2)),
+    ];
+    let mut h = Matrix3::zeros();
+    // Columns ordered (u, v, 1) to act on (u, v, 1).
+    for (j, idx) in [1usize, 2, 0].into_iter().enumerate() {
+        let (ph, w) = cols[idx];
+        let rel = ph - e * w;
+        h[(0, j)] = p1.dot(&rel);
+        h[(1, j)] = p2.dot(&rel);
+        h[(2, j)] = w;
+    }
+    h
+}
+
+/// The exact blur ellipse of object point `x` ({C}) on the sensor. `None` when the point has no
+/// finite image (on the front focal plane) or the cone does not cut the sensor in an ellipse.
+pub fn blur_spot(im: &Imaging, x: &Vector3<f64>) -> Option<BlurEllipse> {
+    let x_img = im.conjugate(x)?;
+    blur_of_image_point(im, &x_img)
+}
+
+/// As [`blur_spot`], from the conjugate image point directly.
+pub fn blur_of_image_point(im: &Imaging, x_img: &Vector3<f64>) -> Option<BlurEllipse> {
+    let defocus = im.sensor_plane().signed_distance(x_img);
+    let scale = x_img.norm().max(1.0);
+    if defocus.abs() <= 1e-13 * scale {
+        let c = im.camera_to_sensor(x_img);
+        return Some(BlurEllipse {
+            center_mm: [c.x, c.y],
+            semi_major_mm: 0.0,
+            semi_minor_mm: 0.0,
+            angle_rad: 0.0,
+        });
+    }
+    let rho = 0.5 * im.lens.exit_pupil_diameter_mm();
+    let h = sensor_to_pupil(im, x_img);
+    // Pupil disc a^2 + b^2 - rho^2 = 0, pulled back to the sensor: Q = H^T C H.
+    let c = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -rho * rho));
+    let q = h.transpose() * c * h;
+    ellipse_from_conic(&q)
+}
+
+/// Centre, semi-axes and orientation of the ellipse `[u v 1] Q [u v 1]^T = 0`.
+fn ellipse_from_conic(q: &Matrix3<f64>) -> Option<BlurEllipse> {
+    let q2 = Matrix2::new(
+        q[(0, 0)],
+        0.5 * (q[(0, 1)] + q[(1, 0)]),
+        0.5 * (q[(0, 1)] + q[(1, 0)]),
+        q[(1, 1)],
+    );
+    let lin = Vector2::new(0.5 * (q[(0, 2)] + q[(2, 0)]), 0.5 * (q[(1, 2)] + q[(2, 1)]));
+    let center = -(q2.try_inverse()? * lin);
+    let k = -(q[(2, 2)] + lin.dot(&center));
+    let eig = q2.symmetric_eigen();
+    let (l0, l1) = (eig.eigenvalues[0], eig.eigenvalues[1]);
+    let (s0, s1) = (k / l0, k / l1);
+    if !(s0 > 0.0 && s1 > 0.0) {
+        return None;
+    }
+    let (a0, a1) = (s0.sqrt(), s1.sqrt());
+    let (major, minor, idx) = if a0 >= a1 { (a0, a1, 0) } else { (a1, a0, 1) };
+    let v = eig.eigenvectors.column(idx);
+    let mut angle = v[1].atan2(v[0]);
+    if angle > std::f64::consts::FRAC_PI_2 {
+        angle -= std::f64::consts::PI;
+    } else if angle <= -std::f64::consts::FRAC_PI_2 {
+        angle += std::f64::consts::PI;
+    }
+    Some(BlurEllipse {
+        center_mm: [center.x, center.y],
+        semi_major_mm: major,
+        semi_minor_mm: minor,
+        angle_rad: angle,
+    })
+}
+
+/// The blur diameter of `x` (mm on the sensor), `f64::INFINITY` where there is no ellipse.
+pub fn blur_diameter_mm(im: &Imaging, x: &Vector3<f64>) -> f64 {
+    blur_spot(im, x).map_or(f64::INFINITY, |b| b.diameter_mm())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optics::{Lens, Pose};
+
+    #[test]
+    fn untilted_blur_is_a_circle_of_the_textbook_size() {
+        // Fronto-parallel, sensor at the image of 1 m; a point at 1.2 m blurs into a circle of
+        // diameter D' |z'_s - z'| / (z' - z'_E') from similar triangles.
+        let lens = Lens {
+            focal_length_mm: 50.0,
+            pupil_magnification: 1.0,
+            entrance_pupil_mm: 0.0,
+            exit_pupil_mm: 0.0,
+            f_number: 2.0,
+        };
+        let z_img = 1.0 / (1.0 / 50.0 - 1.0 / 1000.0);
+        let im = Imaging::new(&lens, &Pose::fronto_parallel(z_img)).unwrap();
+        let x = Vector3::new(0.0, 0.0, -1200.0);
+        let zp = im.conjugate(&x).unwrap().z;
+        let b = blur_spot(&im, &x).unwrap();
+        let expected = 25.0 * (z_img - zp).abs() / zp;
+        assert!((b.diameter_mm() - expected).abs() < 1e-12);
+        assert!((b.semi_major_mm - b.semi_minor_mm).abs() < 1e-12);
+        assert!(b.center_mm[0].abs() < 1e-12 && b.center_mm[1].abs() < 1e-12);
+        // A point on the plane of sharp focus has no blur.
+        let sharp = blur_spot(&im, &Vector3::new(10.0, 5.0, -1000.0)).unwrap();
+        assert!(sharp.diameter_mm() < 1e-9);
+    }
+}
