@@ -88,27 +88,37 @@ pub fn blur_of_image_point(im: &Imaging, x_img: &Vector3<f64>) -> Option<BlurEll
     ellipse_from_conic(&q)
 }
 
-/// Centre, semi-axes and orientation of the ellipse `[u v 1] Q [u v 1]^T = 0`.
+/// Centre, semi-axes and orientation of the ellipse `[u v 1] Q [u v 1]^T = 0` (the 2 x 2
+/// eigenproblem in closed form: this runs for every grid point of a volume plan).
 fn ellipse_from_conic(q: &Matrix3<f64>) -> Option<BlurEllipse> {
-    let q2 = Matrix2::new(
-        q[(0, 0)],
-        0.5 * (q[(0, 1)] + q[(1, 0)]),
-        0.5 * (q[(0, 1)] + q[(1, 0)]),
-        q[(1, 1)],
-    );
+    let a = q[(0, 0)];
+    let b = 0.5 * (q[(0, 1)] + q[(1, 0)]);
+    let c = q[(1, 1)];
+    let q2 = Matrix2::new(a, b, b, c);
     let lin = Vector2::new(0.5 * (q[(0, 2)] + q[(2, 0)]), 0.5 * (q[(1, 2)] + q[(2, 1)]));
     let center = -(q2.try_inverse()? * lin);
     let k = -(q[(2, 2)] + lin.dot(&center));
-    let eig = q2.symmetric_eigen();
-    let (l0, l1) = (eig.eigenvalues[0], eig.eigenvalues[1]);
-    let (s0, s1) = (k / l0, k / l1);
-    if !(s0 > 0.0 && s1 > 0.0) {
+    let mean = 0.5 * (a + c);
+    let half_diff = 0.5 * (a - c);
+    let root = half_diff.hypot(b);
+    // Eigenvalues mean +- root; the axis of eigenvalue `mean + root` is at 0.5 atan2(2b, a - c).
+    let (l_plus, l_minus) = (mean + root, mean - root);
+    let (s_plus, s_minus) = (k / l_plus, k / l_minus);
+    if !(s_plus > 0.0 && s_minus > 0.0) {
         return None;
     }
-    let (a0, a1) = (s0.sqrt(), s1.sqrt());
-    let (major, minor, idx) = if a0 >= a1 { (a0, a1, 0) } else { (a1, a0, 1) };
-    let v = eig.eigenvectors.column(idx);
-    let mut angle = v[1].atan2(v[0]);
+    let theta_plus = 0.5 * (2.0 * b).atan2(a - c);
+    // The larger semi-axis belongs to the eigenvalue of smaller magnitude.
+    let (major, minor, angle) = if s_plus >= s_minus {
+        (s_plus.sqrt(), s_minus.sqrt(), theta_plus)
+    } else {
+        (
+            s_minus.sqrt(),
+            s_plus.sqrt(),
+            theta_plus + std::f64::consts::FRAC_PI_2,
+        )
+    };
+    let mut angle = angle;
     if angle > std::f64::consts::FRAC_PI_2 {
         angle -= std::f64::consts::PI;
     } else if angle <= -std::f64::consts::FRAC_PI_2 {

@@ -74,6 +74,15 @@ impl Imaging {
         }
     }
 
+    /// The same lens and orientations with the sensor pivot moved to `z` (mm): no trigonometry,
+    /// for sweeps that step the sensor distance.
+    pub fn with_sensor_distance(&self, z: f64) -> Imaging {
+        let mut out = *self;
+        out.pose.sensor_distance_mm = z;
+        out.sensor_offset = self.sensor_normal.z * z;
+        out
+    }
+
     pub fn lens_axis(&self) -> Vector3<f64> {
         self.axis
     }
@@ -247,6 +256,30 @@ impl Imaging {
         self.lens.focal_length_mm / self.lens_sensor_angle().sin()
     }
 
+    /// The signed defocus of object points for this pose, as a compact rational map
+    /// ([`DefocusMap`]).
+    pub fn defocus_map(&self) -> DefocusMap {
+        let f = self.lens.focal_length_mm;
+        let m_p = self.lens.pupil_magnification;
+        let u = self.pupil_map * self.sensor_normal;
+        let e = self.entrance_pupil;
+        DefocusMap {
+            c0: self.sensor_normal.dot(&self.exit_pupil) - self.sensor_offset,
+            num: [
+                f * m_p * u.x,
+                f * m_p * u.y,
+                f * m_p * u.z,
+                -f * m_p * u.dot(&e),
+            ],
+            den: [
+                m_p * self.axis.x,
+                m_p * self.axis.y,
+                m_p * self.axis.z,
+                f - m_p * self.axis.dot(&e),
+            ],
+        }
+    }
+
     /// A batched projector for this pose ([`Projector`]).
     pub fn projector(&self) -> Projector {
         Projector::new(self)
@@ -312,6 +345,28 @@ impl Projector {
 
     pub fn project_all(&self, points: &[[f64; 3]]) -> Vec<[f64; 2]> {
         points.iter().map(|x| self.project(x)).collect()
+    }
+}
+
+/// Signed distance of the conjugate of `x` from the sensor plane (mm, image side, along n_i):
+/// with `x' = E' + k A (x - E)` and `k = f m_p / (m_p r.(x - E) + f)`,
+/// `n_i . x' - n_i(3) z'_o = c0 + f m_p (A n_i).(x - E) / (m_p r.(x - E) + f)`. Zero where `x` is
+/// sharp; the sign says on which side of the sensor its image lies. Used to bracket in-focus
+/// settings of sweeps for many points at once.
+#[derive(Debug, Clone, Copy)]
+pub struct DefocusMap {
+    c0: f64,
+    num: [f64; 4],
+    den: [f64; 4],
+}
+
+impl DefocusMap {
+    #[inline]
+    pub fn eval(&self, x: &Vector3<f64>) -> f64 {
+        let n = &self.num;
+        let d = &self.den;
+        let den = d[0] * x.x + d[1] * x.y + d[2] * x.z + d[3];
+        self.c0 + (n[0] * x.x + n[1] * x.y + n[2] * x.z + n[3]) / den
     }
 }
 
@@ -445,6 +500,25 @@ mod tests {
         let w = h - p;
         let dist = (w - d * w.dot(&d)).norm();
         assert!((dist - im.hinge_distance_mm()).abs() < 1e-8, "{dist}");
+    }
+
+    #[test]
+    fn defocus_map_is_the_conjugate_distance_from_the_sensor() {
+        let im = Imaging::new(&lens(), &pose()).unwrap();
+        let map = im.defocus_map();
+        for x in [
+            Vector3::new(30.0, -20.0, -700.0),
+            Vector3::new(-90.0, 40.0, -300.0),
+        ] {
+            let expected = im
+                .sensor_plane()
+                .signed_distance(&im.conjugate(&x).unwrap());
+            assert!(
+                (map.eval(&x) - expected).abs() < 1e-9,
+                "{} vs {expected}",
+                map.eval(&x)
+            );
+        }
     }
 
     #[test]

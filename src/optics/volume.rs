@@ -6,7 +6,7 @@
 //! landing on the active area, never by the wedge approximation.
 
 use super::blur::{blur_of_image_point, blur_spot};
-use super::imaging::Imaging;
+use super::imaging::{DefocusMap, Imaging};
 use super::lens::Lens;
 use super::plane::Plane;
 use super::pose::{Axis, AxisSet, Limits, Pose};
@@ -152,25 +152,6 @@ pub fn coverage(
     c
 }
 
-fn sharp_mask(
-    lens: &Lens,
-    sensor: &SensorGrid,
-    pose: &Pose,
-    coc_mm: f64,
-    points: &[Vector3<f64>],
-) -> Vec<bool> {
-    let im = Imaging::new_unchecked(lens, pose);
-    points
-        .iter()
-        .map(|x| {
-            let in_frame = im
-                .chief_ray_image(x)
-                .is_some_and(|p| sensor.contains_mm(&p));
-            in_frame && blur_spot(&im, x).is_some_and(|b| b.diameter_mm() <= coc_mm)
-        })
-        .collect()
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SweepKind {
@@ -224,7 +205,7 @@ fn candidate_planes(v: &CaptureVolume) -> Vec<Plane> {
 pub fn plan_volume(p: &VolumeProblem) -> VolumePlan {
     let points = p.volume.grid(p.grid);
     let half_extent = 0.5 * p.volume.size.x.max(p.volume.size.y).max(10.0);
-    let mut best: Option<(Plane, FocusSolution, Coverage)> = None;
+    let mut best: Option<(Plane, FocusSolution, usize)> = None;
     for plane in candidate_planes(&p.volume) {
         let problem = FocusProblem {
             lens: p.lens,
@@ -242,19 +223,25 @@ pub fn plan_volume(p: &VolumeProblem) -> VolumePlan {
         if Imaging::new(&p.lens, &sol.pose).is_err() {
             continue;
         }
-        let cov = coverage(&p.lens, &p.sensor, &sol.pose, p.coc_mm, &points);
+        let im = Imaging::new_unchecked(&p.lens, &sol.pose);
+        let sharp = points
+            .iter()
+            .filter(|x| is_sharp(&im, &p.sensor, p.coc_mm, x))
+            .count();
         let better = match &best {
             None => true,
             // More sharp points wins; on a tie, the plane that was reached (then the first tried,
             // which is the least tilted).
-            Some((_, bs, bc)) => {
-                cov.sharp > bc.sharp || (cov.sharp == bc.sharp && sol.reachable && !bs.reachable)
-            }
+            Some((_, bs, bc)) => sharp > *bc || (sharp == *bc && sol.reachable && !bs.reachable),
         };
         if better {
-            best = Some((plane, sol, cov));
+            best = Some((plane, sol, sharp));
         }
     }
+    let best = best.map(|(plane, sol, _)| {
+        let cov = coverage(&p.lens, &p.sensor, &sol.pose, p.coc_mm, &points);
+        (plane, sol, cov)
+    });
     let (target_plane, focus, cov) = best.unwrap_or_else(|| {
         let sol = FocusSolution {
             pose: p.current,
@@ -301,23 +288,25 @@ fn stab(intervals: &mut [(f64, f64)]) -> Vec<f64> {
     out
 }
 
-/// Union coverage of `frames`, and the indices of the points still not sharp.
-fn verify(p: &VolumeProblem, frames: &[Pose], points: &[Vector3<f64>]) -> (usize, Vec<usize>) {
-    let mut covered = vec![false; points.len()];
-    for f in frames {
-        for (c, s) in covered
-            .iter_mut()
-            .zip(sharp_mask(&p.lens, &p.sensor, f, p.coc_mm, points))
-        {
-            *c |= s;
+/// Marks the points that `frame` images sharply; points already marked are not evaluated again.
+fn mark_covered(p: &VolumeProblem, frame: &Pose, points: &[Vector3<f64>], covered: &mut [bool]) {
+    let im = Imaging::new_unchecked(&p.lens, frame);
+    for (x, c) in points.iter().zip(covered.iter_mut()) {
+        if !*c {
+            *c = is_sharp(&im, &p.sensor, p.coc_mm, x);
         }
     }
-    let missing = (0..points.len())
-        .filter(|&i| !covered[i])
-        .collect::<Vec<_>>();
-    (points.len() - missing.len(), missing)
 }
 
+fn is_sharp(im: &Imaging, sensor: &SensorGrid, coc_mm: f64, x: &Vector3<f64>) -> bool {
+    im.chief_ray_image(x)
+        .is_some_and(|q| sensor.contains_mm(&q))
+        && blur_spot(im, x).is_some_and(|b| b.diameter_mm() <= coc_mm)
+}
+
+/// Checks the planned frames with the exact blur, adds a frame at its best setting for any point
+/// whose interval was estimated too generously (skipping points an added frame already covers),
+/// and orders the frames along the swept axis.
 fn finish_sweep(
     p: &VolumeProblem,
     kind: SweepKind,
@@ -326,18 +315,17 @@ fn finish_sweep(
     points: &[Vector3<f64>],
 ) -> SweepPlan {
     let uncoverable = best_for_point.iter().filter(|b| b.is_none()).count();
-    // A point whose interval was estimated too generously gets a frame of its own at its best
-    // setting; two rounds are plenty since each added frame is exact for its point.
-    for _ in 0..2 {
-        let (_, missing) = verify(p, &frames, points);
-        let extra: Vec<Pose> = missing.iter().filter_map(|&i| best_for_point[i]).collect();
-        if extra.is_empty() {
-            break;
+    let mut covered = vec![false; points.len()];
+    for f in &frames {
+        mark_covered(p, f, points, &mut covered);
+    }
+    for i in 0..points.len() {
+        if covered[i] {
+            continue;
         }
-        frames.extend(extra);
-        let (_, missing_after) = verify(p, &frames, points);
-        if missing_after.len() == missing.len() {
-            break;
+        if let Some(extra) = best_for_point[i] {
+            mark_covered(p, &extra, points, &mut covered);
+            frames.push(extra);
         }
     }
     let key = |f: &Pose| match kind {
@@ -345,8 +333,7 @@ fn finish_sweep(
         SweepKind::Tilt => f.lens_tilt,
     };
     frames.sort_by(|a, b| key(a).total_cmp(&key(b)));
-    frames.dedup_by(|a, b| (key(a) - key(b)).abs() < 1e-12);
-    let (covered, _) = verify(p, &frames, points);
+    let covered = covered.iter().filter(|c| **c).count();
     SweepPlan {
         kind,
         frames,
@@ -423,36 +410,38 @@ struct TiltFan<'a> {
 }
 
 impl TiltFan<'_> {
-    /// The pose at lens tilt `alpha`: the pivot's conjugate on the sensor.
-    fn pose(&self, alpha: f64) -> Option<Pose> {
+    /// The imaging at lens tilt `alpha`: the sensor distance puts the pivot's conjugate on the
+    /// sensor.
+    fn imaging(&self, alpha: f64) -> Option<Imaging> {
         let mut pose = self.base;
         pose.lens_tilt = alpha;
         let im = Imaging::new_unchecked(&self.p.lens, &pose);
         let xc = im.conjugate(&self.pivot)?;
         let n = im.sensor_normal();
-        pose.sensor_distance_mm = n.dot(&xc) / n.z;
-        (pose.sensor_distance_mm > 0.0).then_some(pose)
+        let z = n.dot(&xc) / n.z;
+        (z > 0.0).then(|| im.with_sensor_distance(z))
+    }
+
+    fn pose(&self, alpha: f64) -> Option<Pose> {
+        self.imaging(alpha).map(|im| im.pose)
     }
 
     /// Signed image-side defocus of `x` at lens tilt `alpha`.
     fn defocus(&self, alpha: f64, x: &Vector3<f64>) -> f64 {
-        self.pose(alpha)
-            .and_then(|pose| {
-                let im = Imaging::new_unchecked(&self.p.lens, &pose);
-                Some(im.sensor_plane().signed_distance(&im.conjugate(x)?))
-            })
+        self.imaging(alpha)
+            .and_then(|im| Some(im.sensor_plane().signed_distance(&im.conjugate(x)?)))
             .unwrap_or(f64::NAN)
     }
 
     fn blur(&self, alpha: f64, x: &Vector3<f64>) -> f64 {
-        self.pose(alpha)
-            .and_then(|pose| blur_spot(&Imaging::new_unchecked(&self.p.lens, &pose), x))
+        self.imaging(alpha)
+            .and_then(|im| blur_spot(&im, x))
             .map_or(f64::INFINITY, |b| b.diameter_mm())
     }
 }
 
 /// Number of samples of the lens tilt range used to bracket each point's in-focus tilt.
-const TILT_SAMPLES: usize = 61;
+const TILT_SAMPLES: usize = 31;
 
 /// Default half-range of a tilt sweep when the lens tilt has no soft limits (rad).
 const DEFAULT_TILT_RANGE_RAD: f64 = 20.0 * std::f64::consts::PI / 180.0;
@@ -497,25 +486,16 @@ fn fan_sweep(fan: &TiltFan, points: &[Vector3<f64>]) -> SweepPlan {
     let alphas: Vec<f64> = (0..TILT_SAMPLES)
         .map(|k| amin + (amax - amin) * k as f64 / (TILT_SAMPLES - 1) as f64)
         .collect();
-    let sampled: Vec<Option<Imaging>> = alphas
+    let sampled: Vec<Option<DefocusMap>> = alphas
         .iter()
-        .map(|&a| {
-            fan.pose(a)
-                .map(|pose| Imaging::new_unchecked(&p.lens, &pose))
-        })
+        .map(|&a| fan.imaging(a).map(|im| im.defocus_map()))
         .collect();
     let mut intervals = Vec::with_capacity(points.len());
     let mut best_for_point = Vec::with_capacity(points.len());
     let mut g = vec![0.0; TILT_SAMPLES];
     for x in points {
         for (gk, s) in g.iter_mut().zip(&sampled) {
-            *gk = s
-                .as_ref()
-                .and_then(|im| {
-                    im.conjugate(x)
-                        .map(|xi| im.sensor_plane().signed_distance(&xi))
-                })
-                .unwrap_or(f64::NAN);
+            *gk = s.as_ref().map_or(f64::NAN, |map| map.eval(x));
         }
         let root = (0..TILT_SAMPLES - 1)
             .find(|&k| {
@@ -588,6 +568,8 @@ fn fan_sweep(fan: &TiltFan, points: &[Vector3<f64>]) -> SweepPlan {
 /// falsi when they bracket a sign change (guaranteed to converge), the secant method otherwise.
 /// Returns the best point seen when the function stops being finite.
 fn secant_root(f: impl Fn(f64) -> f64, mut a: f64, mut b: f64, mut fa: f64, mut fb: f64) -> f64 {
+    // 1e-10 rad of lens tilt is far below any axis resolution; the plan is verified exactly.
+    const TOL: f64 = 1e-10;
     let bracketed = fa.signum() != fb.signum();
     let mut side = 0i8;
     for _ in 0..60 {
@@ -599,7 +581,7 @@ fn secant_root(f: impl Fn(f64) -> f64, mut a: f64, mut b: f64, mut fa: f64, mut 
         if !fc.is_finite() {
             break;
         }
-        if fc == 0.0 || (c - b).abs() <= 1e-15 * (1.0 + c.abs()) {
+        if fc == 0.0 || (c - b).abs() <= TOL * (1.0 + c.abs()) {
             return c;
         }
         if bracketed {
