@@ -18,8 +18,32 @@ use std::collections::BTreeMap;
 pub const MAX_PROJECT_POINTS: usize = 1_000_000;
 /// Most grid points one `volume` request may ask for.
 pub const MAX_VOLUME_GRID_POINTS: usize = 64_000;
-/// Default grid per side of a volume plan.
+/// Default grid across (x, y) a volume; along z the default follows the depth of field.
 pub const DEFAULT_VOLUME_GRID: [usize; 3] = [9, 9, 9];
+/// Most depth samples the default grid takes.
+pub const MAX_DEFAULT_DEPTH_SAMPLES: usize = 41;
+
+/// The default grid: 9 x 9 across, and along z at least 9 samples and enough that neighbours are
+/// at most half the untilted depth of field apart (`2 N_w c / m_t^2` object side), up to 41, so
+/// that "every grid point sharp in some frame" leaves no unsharp slab between samples.
+fn default_grid(
+    lens: &Lens,
+    center: &Vector3<f64>,
+    size: &Vector3<f64>,
+    coc_mm: f64,
+) -> [usize; 3] {
+    let im = Imaging::new_unchecked(lens, &Pose::fronto_parallel(lens.focal_length_mm));
+    let m_t = im.transverse_magnification(center);
+    let n_w = im.effective_f_number(center);
+    let dof = 2.0 * n_w * coc_mm / (m_t * m_t);
+    let depth = if dof.is_finite() && dof > 0.0 {
+        ((size.z / (0.5 * dof)).ceil() as usize + 1)
+            .clamp(DEFAULT_VOLUME_GRID[2], MAX_DEFAULT_DEPTH_SAMPLES)
+    } else {
+        DEFAULT_VOLUME_GRID[2]
+    };
+    [DEFAULT_VOLUME_GRID[0], DEFAULT_VOLUME_GRID[1], depth]
+}
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -412,7 +436,10 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
     if !(req.coc_um.is_finite() && req.coc_um > 0.0) {
         return Err(InvalidInput::new("coc_um", format!("must be > 0, got {}", req.coc_um)).into());
     }
-    let grid = req.grid.unwrap_or(DEFAULT_VOLUME_GRID);
+    let grid = match req.grid {
+        Some(g) => g,
+        None => default_grid(&req.lens, &center, &size, req.coc_um * 1e-3),
+    };
     if grid.contains(&0) {
         return Err(InvalidInput::new("grid", "every side needs at least one point").into());
     }

@@ -168,7 +168,8 @@ pub struct SweepPlan {
     pub frames: Vec<Pose>,
     /// Fraction of grid points sharp in at least one frame, checked with the exact blur.
     pub covered_fraction: f64,
-    /// Grid points that no setting of the swept axis within its limits images sharply.
+    /// Grid points that no frame of the sweep images sharply: no setting of the swept axis
+    /// within its limits brings them into focus (or onto the sensor).
     pub uncoverable_points: usize,
 }
 
@@ -314,7 +315,6 @@ fn finish_sweep(
     best_for_point: &[Option<Pose>],
     points: &[Vector3<f64>],
 ) -> SweepPlan {
-    let uncoverable = best_for_point.iter().filter(|b| b.is_none()).count();
     let mut covered = vec![false; points.len()];
     for f in &frames {
         mark_covered(p, f, points, &mut covered);
@@ -334,6 +334,7 @@ fn finish_sweep(
     };
     frames.sort_by(|a, b| key(a).total_cmp(&key(b)));
     let covered = covered.iter().filter(|c| **c).count();
+    let uncoverable = points.len() - covered;
     SweepPlan {
         kind,
         frames,
