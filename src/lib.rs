@@ -9,4 +9,5 @@
 
 pub mod api;
 pub mod bench;
+pub mod hardware;
 pub mod optics;

@@ -207,10 +207,18 @@ impl Device {
                 next_event: self.next_event,
                 faults: fw.faults(),
             },
-            Request::GetEvents { from } => {
-                let status = self.replay(from);
-                DeviceMessage::Ack { req: seq, status }
-            }
+            Request::GetEvents { from } => match self.replay(from) {
+                // Answered with a Pong: its event count tells the host at once whether the
+                // replayed frames all arrived.
+                Status::Ok => DeviceMessage::Pong {
+                    req: seq,
+                    device_time_us: now_us,
+                    boot_nonce: self.identity.boot_nonce,
+                    next_event: self.next_event,
+                    faults: fw.faults(),
+                },
+                status => DeviceMessage::Ack { req: seq, status },
+            },
             _ => fw.execute(now_us, seq, req, &mut sink),
         };
         while let Some((kind, axis, move_id, position, code)) = sink.items.pop() {

@@ -17,6 +17,9 @@ pub struct HostConfig {
     pub link_timeout_us: u64,
     /// Retransmission timeout before any round trip was measured.
     pub rto_initial_us: u64,
+    /// Each retransmission of a frame doubles its timeout, up to this many times the current
+    /// estimate (and `rto_max_us`): a serial line has no congestion to back off from.
+    pub backoff_limit: u64,
     pub rto_min_us: u64,
     pub rto_max_us: u64,
 }
@@ -27,6 +30,7 @@ impl Default for HostConfig {
             heartbeat_us: 100_000,
             link_timeout_us: 1_500_000,
             rto_initial_us: 100_000,
+            backoff_limit: 4,
             rto_min_us: 10_000,
             // A serial line has no congestion to back off from; the cap only keeps a dead
             // device from being flooded.
@@ -452,14 +456,20 @@ impl Host {
             }
             Origin::Replay => {
                 self.replay_pending = false;
-                if let DeviceMessage::Ack {
-                    status: Status::EventsLost,
-                    ..
-                } = msg
-                {
-                    self.events.push_overwrite(HostEvent::EventsLost);
-                    // Take the device's count from the next heartbeat.
-                    self.next_event = None;
+                match msg {
+                    DeviceMessage::Ack {
+                        status: Status::EventsLost,
+                        ..
+                    } => {
+                        self.events.push_overwrite(HostEvent::EventsLost);
+                        // Take the device's count from the next heartbeat.
+                        self.next_event = None;
+                    }
+                    // Still behind after the replay (a replayed frame was lost): again at once.
+                    DeviceMessage::Pong { next_event, .. } => {
+                        self.check_events_behind(now_us, next_event)
+                    }
+                    _ => {}
                 }
             }
             Origin::User(id) => self.events.push_overwrite(HostEvent::Response {
@@ -612,7 +622,9 @@ impl Host {
             };
             if now_us >= s.last_sent_us + s.rto_us {
                 s.last_sent_us = now_us;
-                s.rto_us = (s.rto_us * 2).min(self.config.rto_max_us);
+                s.rto_us = (s.rto_us * 2)
+                    .min(self.rto_us * self.config.backoff_limit)
+                    .min(self.config.rto_max_us);
                 s.retransmitted = true;
                 self.window[i] = Some(s);
                 self.stats.retransmits += 1;

@@ -15,7 +15,8 @@ pub enum Request {
     AxisInfo { axis: u8 },
     /// 0x04: one axis's position.
     GetPosition { axis: u8 },
-    /// 0x05: send again every event from sequence number `from` on.
+    /// 0x05: send again every event from sequence number `from` on; answered with a Pong (or an
+    /// Ack with EventsLost when `from` is older than the device's history).
     GetEvents { from: u16 },
     /// 0x10: move an axis to an absolute position.
     Move { move_id: u16, axis: u8, target: i32 },

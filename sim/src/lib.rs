@@ -2,6 +2,10 @@
 //!
 //! It is the independent ground truth of the project: [`raytrace`] follows rays through an ideal
 //! thick lens built from its principal planes and never calls, or copies, the closed forms of
-//! the daemon's `optics` module. Stage firmware and the rendering camera join it (issues 3, 5).
+//! the daemon's `optics` module. [`stage`] is the stage firmware: stepper axes behind the real
+//! protocol (`firmware-protocol`) on a real pty, with fault injection. The camera joins it with
+//! issue 3.
 
+pub mod cli;
 pub mod raytrace;
+pub mod stage;

@@ -1,0 +1,177 @@
+//! The stage: the rig's focus axes as the controller sees them, in degrees and mm. Steps exist
+//! only on the wire (firmware-protocol); the conversion is here, through each axis's
+//! `steps_per_unit` and `home_position` from the config.
+
+use crate::optics::Axis;
+use serde::{Deserialize, Serialize};
+use std::future::Future;
+use thiserror::Error;
+use tokio::sync::watch;
+
+/// One axis of the rig, as the config describes it. Units are degrees for rotations and mm for
+/// the sensor distance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AxisConfig {
+    pub axis: Axis,
+    /// The firmware's axis number.
+    pub firmware_axis: u8,
+    /// Steps per degree or per mm.
+    pub steps_per_unit: f64,
+    /// Position (degrees or mm) at the home switch, where the firmware's step count is 0.
+    #[serde(default)]
+    pub home_position: f64,
+    pub soft_min: f64,
+    pub soft_max: f64,
+    /// Degrees or mm per second.
+    pub max_velocity: f64,
+    /// Degrees or mm per second squared.
+    pub max_accel: f64,
+    /// Extra time after the device reports the axis in position before it counts as settled.
+    #[serde(default)]
+    pub settle_ms: u64,
+}
+
+impl AxisConfig {
+    /// Units -> steps. Callers check the soft limits first.
+    pub fn to_steps(&self, units: f64) -> i32 {
+        ((units - self.home_position) * self.steps_per_unit).round() as i32
+    }
+
+    /// Steps -> units.
+    pub fn to_units(&self, steps: i32) -> f64 {
+        self.home_position + steps as f64 / self.steps_per_unit
+    }
+
+    /// Time (s) of a trapezoidal move of `distance` units.
+    pub fn move_time_s(&self, distance: f64) -> f64 {
+        let d = distance.abs();
+        let (v, a) = (self.max_velocity, self.max_accel);
+        if d <= v * v / a {
+            2.0 * (d / a).sqrt()
+        } else {
+            2.0 * v / a + (d - v * v / a) / v
+        }
+    }
+
+    /// Problems with this axis's numbers, naming the field.
+    pub fn validate(&self, field: &str) -> Result<(), crate::optics::InvalidInput> {
+        use crate::optics::error::{finite, positive};
+        positive(&format!("{field}.steps_per_unit"), self.steps_per_unit)?;
+        finite(&format!("{field}.home_position"), self.home_position)?;
+        finite(&format!("{field}.soft_min"), self.soft_min)?;
+        finite(&format!("{field}.soft_max"), self.soft_max)?;
+        positive(&format!("{field}.max_velocity"), self.max_velocity)?;
+        positive(&format!("{field}.max_accel"), self.max_accel)?;
+        if self.soft_min > self.soft_max {
+            return Err(crate::optics::InvalidInput::new(
+                format!("{field}.soft_min"),
+                format!("{} is above soft_max {}", self.soft_min, self.soft_max),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The per-axis move state machine (SYSTEM.md "Motion").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MoveState {
+    Idle,
+    /// Sent, not yet acknowledged by the device.
+    Accepted,
+    Moving,
+    Homing,
+    /// The device reported the axis in position and the settle time has passed.
+    Settled,
+    Stopped,
+    Faulted,
+}
+
+/// Where an axis is, with the times the values were true.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AxisStatus {
+    pub axis: Axis,
+    /// Degrees or mm.
+    pub setpoint: f64,
+    pub measured: f64,
+    pub homed: bool,
+    /// A reset, a stall, a lost link or a fault means the position is not trusted: moves are
+    /// refused until the axis is homed again.
+    pub needs_home: bool,
+    pub state: MoveState,
+    /// Device clock of the last position report (us since its boot).
+    pub device_time_us: u64,
+    /// Host clock of the last position report (ms since the Unix epoch).
+    pub host_time_ms: u64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageStatus {
+    pub link_up: bool,
+    pub boot_nonce: Option<u32>,
+    pub axes: Vec<AxisStatus>,
+    /// Latched device fault bits (firmware_protocol::message::fault).
+    pub faults: u8,
+    /// How often the port was (re)opened.
+    pub connections: u32,
+    /// Device resets seen.
+    pub resets: u32,
+}
+
+/// Final positions of a completed move or homing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MoveReport {
+    pub axes: Vec<AxisStatus>,
+}
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum StageError {
+    #[error("{axis}: {value} is outside the soft limits [{min}, {max}]")]
+    SoftLimit {
+        axis: Axis,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
+    #[error("{axis}: not a finite position")]
+    NotFinite { axis: Axis },
+    #[error("{axis} needs homing before it can move")]
+    NeedsHome { axis: Axis },
+    #[error("{axis} is not an axis of this rig")]
+    UnknownAxis { axis: Axis },
+    #[error("{axis} is given twice")]
+    DuplicateAxis { axis: Axis },
+    #[error("the stage link is down")]
+    LinkDown,
+    #[error("the device was reset; the operation did not complete")]
+    DeviceReset,
+    #[error("{axis}: the device refused: {reason}")]
+    Rejected { axis: Axis, reason: String },
+    #[error("{axis} did not reach its target by its deadline")]
+    Timeout { axis: Axis },
+    #[error("{axis}: {reason}")]
+    Faulted { axis: Axis, reason: String },
+    #[error("{axis} is busy with another operation")]
+    Busy { axis: Axis },
+    #[error("the stage driver has shut down")]
+    Shutdown,
+}
+
+/// The motor stages. Every call that moves returns when the motion is over: settled, or failed
+/// with the reason.
+pub trait Stage: Send + Sync {
+    /// Homes the axes; afterwards they are trusted again.
+    fn home(&self, axes: &[Axis]) -> impl Future<Output = Result<MoveReport, StageError>> + Send;
+    /// Moves the given axes to absolute positions (degrees or mm), all at once.
+    fn move_to(
+        &self,
+        targets: &[(Axis, f64)],
+    ) -> impl Future<Output = Result<MoveReport, StageError>> + Send;
+    /// Decelerated stop of every axis.
+    fn stop(&self) -> impl Future<Output = Result<(), StageError>> + Send;
+    /// Immediate stop, no handshake; the axes need homing afterwards.
+    fn emergency_stop(&self);
+    fn status(&self) -> StageStatus;
+    fn subscribe(&self) -> watch::Receiver<StageStatus>;
+}
