@@ -54,7 +54,10 @@ impl Header {
     }
 
     fn from_byte(b: u8) -> Option<Header> {
-        if b & 0x90 != SEQ_MARKER {
+        // Bit 7 clear, bit 4 set, and not both flags: so the sync byte 0x7E is never a SEQ.
+        if b & 0x90 != SEQ_MARKER
+            || b & (FLAG_SYNC | FLAG_UNSEQUENCED) == FLAG_SYNC | FLAG_UNSEQUENCED
+        {
             return None;
         }
         Some(Header {

@@ -913,6 +913,15 @@ impl Driver {
         }
         self.dirty = false;
         self.status.axes = self.axes.iter().map(|a| a.status.clone()).collect();
+        let h = self.host.stats;
+        self.status.link = super::stage::LinkCounters {
+            bytes_sent: h.bytes_sent,
+            payload_bytes_sent: h.payload_bytes_sent,
+            bytes_received: h.bytes_received,
+            payload_bytes_received: h.payload_bytes_received,
+            retransmits: h.retransmits,
+            bad_frames: h.bad_frames,
+        };
         let s = self.status.clone();
         self.status_tx.send_replace(s);
     }

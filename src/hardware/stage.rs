@@ -117,6 +117,18 @@ pub struct StageStatus {
     pub connections: u32,
     /// Device resets seen.
     pub resets: u32,
+    /// Link counters (both directions; "payload" is message bytes, the rest framing).
+    pub link: LinkCounters,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LinkCounters {
+    pub bytes_sent: u64,
+    pub payload_bytes_sent: u64,
+    pub bytes_received: u64,
+    pub payload_bytes_received: u64,
+    pub retransmits: u64,
+    pub bad_frames: u64,
 }
 
 /// Final positions of a completed move or homing.

@@ -188,6 +188,20 @@ impl Pty {
         Ok(n as usize)
     }
 
+    /// Blocks until the host has written something or `timeout` passes.
+    pub fn wait_readable(&self, timeout: Duration) {
+        let mut fd = libc::pollfd {
+            fd: self.master.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ms = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+        // SAFETY: one valid pollfd for the duration of the call.
+        unsafe {
+            libc::poll(&mut fd, 1, ms.max(1));
+        }
+    }
+
     /// Non-blocking write; bytes that do not fit (nobody reading) are dropped, as on a UART.
     pub fn write(&self, bytes: &[u8]) {
         if bytes.is_empty() {
@@ -430,7 +444,8 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
         None => None,
     };
     out.flush()?;
-    let mut clients: Vec<BufReader<UnixStream>> = Vec::new();
+    // Each control connection with the part of a line received so far.
+    let mut clients: Vec<(BufReader<UnixStream>, String)> = Vec::new();
     let mut replug_at: Option<Instant> = None;
     let mut last = Instant::now();
     let mut buf = [0u8; 4096];
@@ -456,19 +471,25 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
         if let Some(l) = &listener {
             while let Ok((stream, _)) = l.accept() {
                 let _ = stream.set_nonblocking(true);
-                clients.push(BufReader::new(stream));
+                clients.push((BufReader::new(stream), String::new()));
             }
         }
         let mut unplug = None;
-        clients.retain_mut(|c| {
-            let mut line = String::new();
-            match c.read_line(&mut line) {
+        clients.retain_mut(|(c, partial)| {
+            // read_line appends what it got before WouldBlock, so a line split across reads is
+            // kept until its newline arrives.
+            match c.read_line(partial) {
                 Ok(0) => false,
-                Ok(_) => {
+                Ok(_) if partial.ends_with('\n') => {
+                    let line = std::mem::take(partial);
                     let answer = sim.command(line.trim(), now, &mut unplug);
-                    let _ = writeln!(c.get_mut(), "{answer}");
+                    let stream = c.get_mut();
+                    let _ = stream.set_nonblocking(false);
+                    let _ = writeln!(stream, "{answer}");
+                    let _ = stream.set_nonblocking(true);
                     true
                 }
+                Ok(_) => true,
                 Err(e) => e.kind() == io::ErrorKind::WouldBlock,
             }
         });
@@ -492,7 +513,12 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
             out.flush()?;
             pty = Some(p);
         }
-        std::thread::sleep(Duration::from_micros(500));
+        // Wait for host bytes (or 0.5 ms for the physics), so a request is answered as soon as
+        // it arrives rather than at the next tick.
+        match &pty {
+            Some(p) => p.wait_readable(Duration::from_micros(500)),
+            None => std::thread::sleep(Duration::from_micros(500)),
+        }
     }
     if let Some(link) = &options.link {
         let _ = std::fs::remove_file(link);

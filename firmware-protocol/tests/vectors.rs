@@ -1,0 +1,115 @@
+//! Every test vector in PROTOCOL.md decodes to what the document says, and encodes back to the
+//! same bytes.
+
+use firmware_protocol::frame::{encode_frame, FrameDecoder, Header};
+use firmware_protocol::message::{DeviceMessage, Request};
+
+const SPEC: &str = include_str!("../PROTOCOL.md");
+
+struct Vector {
+    host_to_device: bool,
+    bytes: Vec<u8>,
+    header: String,
+    message: String,
+}
+
+fn vectors() -> Vec<Vector> {
+    let block = SPEC
+        .split("```vectors")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("a vectors block in PROTOCOL.md");
+    block
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|line| {
+            let mut parts = line.split('|').map(str::trim);
+            let hex = parts.next().unwrap();
+            let header = parts.next().unwrap().to_string();
+            let message = parts.next().unwrap().to_string();
+            let mut words = hex.split_whitespace();
+            let dir = words.next().unwrap();
+            Vector {
+                host_to_device: dir == "h2d",
+                bytes: words.map(|w| u8::from_str_radix(w, 16).unwrap()).collect(),
+                header,
+                message,
+            }
+        })
+        .collect()
+}
+
+fn describe(h: &Header, host_to_device: bool) -> String {
+    if host_to_device {
+        let mut s = String::new();
+        if h.sync {
+            s.push_str("sync ");
+        }
+        if h.unsequenced {
+            s.push_str("unsequenced ");
+        }
+        format!("{s}seq={}", h.seq)
+    } else {
+        format!("ack={}", h.seq)
+    }
+}
+
+#[test]
+fn every_vector_in_the_spec_decodes_and_round_trips() {
+    let all = vectors();
+    assert!(all.len() >= 20, "found {} vectors", all.len());
+    let mut kinds = std::collections::HashSet::new();
+    for v in &all {
+        let mut frames = Vec::new();
+        let mut d = FrameDecoder::new();
+        d.feed(&v.bytes, |h, p| frames.push((h, p.to_vec())));
+        assert_eq!(frames.len(), 1, "{:02x?} is not one valid frame", v.bytes);
+        let (header, payload) = &frames[0];
+        assert_eq!(describe(header, v.host_to_device), v.header);
+        let decoded = if v.host_to_device {
+            let r = Request::decode(payload).unwrap();
+            let mut p = [0u8; 64];
+            let n = r.encode(&mut p).unwrap();
+            assert_eq!(&p[..n], &payload[..]);
+            format!("{r:?}")
+        } else {
+            let m = DeviceMessage::decode(payload).unwrap();
+            let mut p = [0u8; 64];
+            let n = m.encode(&mut p).unwrap();
+            assert_eq!(&p[..n], &payload[..]);
+            format!("{m:?}")
+        };
+        assert_eq!(decoded, v.message);
+        kinds.insert(decoded.split([' ', '(']).next().unwrap().to_string());
+        let mut out = [0u8; 64];
+        let n = encode_frame(*header, payload, &mut out).unwrap();
+        assert_eq!(&out[..n], &v.bytes[..]);
+    }
+    // Every message kind has a vector.
+    for k in [
+        "Identify",
+        "Ping",
+        "AxisInfo",
+        "GetPosition",
+        "GetEvents",
+        "Move",
+        "Home",
+        "Stop",
+        "EmergencyStop",
+        "ClearFaults",
+        "IdentifyReply",
+        "Pong",
+        "AxisInfoReply",
+        "PositionReply",
+        "Ack",
+        "Event",
+    ] {
+        assert!(kinds.contains(k), "no vector for {k}");
+    }
+}
+
+#[test]
+fn crc_check_value_matches_the_spec() {
+    assert!(SPEC.contains("0x29B1"));
+    assert_eq!(firmware_protocol::crc::crc16(b"123456789"), 0x29B1);
+}
