@@ -115,6 +115,15 @@ async fn home_move_and_read_positions() {
             axis: Axis::LensTilt
         })
     ));
+    let device = st.identify().await.expect("identify");
+    assert_eq!(device.protocol_version, 1);
+    assert_eq!(device.axis_count, 5);
+    assert_eq!(device.axes.len(), 5);
+    assert!(
+        st.status().config_errors.is_empty(),
+        "{:?}",
+        st.status().config_errors
+    );
     st.home(&ALL).await.expect("homing");
     let report = st
         .move_to(&[(Axis::LensTilt, 5.0), (Axis::SensorDistance, 170.0)])
@@ -284,6 +293,30 @@ async fn a_move_past_a_soft_limit_never_reaches_the_wire() {
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(sim.moves_started(), before);
     assert_eq!(sim.physical(0), where_before);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_config_that_disagrees_with_the_device_refuses_to_move() {
+    let sim = Sim::spawn(&["--time-scale", "10"]);
+    let mut axes = sim_rig_axes();
+    axes[0].steps_per_unit = 200.0;
+    let st = SerialStage::open(SerialOptions::new(sim.link()), axes);
+    st.identify().await.expect("identify");
+    st.home(&[Axis::LensTilt])
+        .await
+        .expect("homing works regardless");
+    let r = st.move_to(&[(Axis::LensTilt, 1.0)]).await;
+    assert!(
+        matches!(
+            r,
+            Err(StageError::ConfigMismatch {
+                axis: Axis::LensTilt,
+                ..
+            })
+        ),
+        "{r:?}"
+    );
+    assert_eq!(sim.moves_started(), 0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -6,4 +6,7 @@ pub mod sim_rig;
 pub mod stage;
 
 pub use serial_stage::SerialStage;
-pub use stage::{AxisConfig, AxisStatus, MoveReport, MoveState, Stage, StageError, StageStatus};
+pub use stage::{
+    AxisConfig, AxisStatus, DeviceAxis, DeviceInfo, MoveReport, MoveState, Stage, StageError,
+    StageStatus,
+};

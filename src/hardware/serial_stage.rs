@@ -9,7 +9,10 @@
 //! * A device reset, a stall, a fault, a lost link or an unplugged port put every affected axis
 //!   in `needs_home`; the port is reopened with back-off, without a restart.
 
-use super::stage::{AxisConfig, AxisStatus, MoveReport, MoveState, Stage, StageError, StageStatus};
+use super::stage::{
+    AxisConfig, AxisStatus, DeviceAxis, DeviceInfo, MoveReport, MoveState, Stage, StageError,
+    StageStatus,
+};
 use crate::optics::Axis;
 use firmware_protocol::host::{FailReason, Host, HostConfig, HostEvent, RequestId};
 use firmware_protocol::message::{flag, DeviceMessage, EventKind, Request, Status, ALL_AXES};
@@ -146,6 +149,22 @@ fn initial_status(axis: Axis) -> AxisStatus {
 }
 
 impl Stage for SerialStage {
+    async fn identify(&self) -> Result<DeviceInfo, StageError> {
+        let want = self.shared.axes.len();
+        let mut rx = self.shared.status.clone();
+        let described =
+            |s: &StageStatus| s.link_up && s.device.as_ref().is_some_and(|d| d.axes.len() >= want);
+        let waited = tokio::time::timeout(Duration::from_secs(5), async {
+            rx.wait_for(described).await.map(|s| s.device.clone())
+        })
+        .await;
+        match waited {
+            Ok(Ok(device)) => device.ok_or(StageError::LinkDown),
+            Ok(Err(_)) => Err(StageError::Shutdown),
+            Err(_) => Err(StageError::LinkDown),
+        }
+    }
+
     async fn home(&self, axes: &[Axis]) -> Result<MoveReport, StageError> {
         let mut idx = Vec::new();
         for &a in axes {
@@ -177,6 +196,17 @@ impl Stage for SerialStage {
                     value,
                     min: c.soft_min,
                     max: c.soft_max,
+                });
+            }
+            let name = axis.to_string();
+            if let Some(detail) = status
+                .config_errors
+                .iter()
+                .find(|e| e.starts_with(&format!("{name}:")))
+            {
+                return Err(StageError::ConfigMismatch {
+                    axis,
+                    detail: detail[name.len() + 1..].trim().to_string(),
                 });
             }
             if status.axes[i].needs_home {
@@ -671,7 +701,31 @@ impl Driver {
 
     fn host_event(&mut self, e: HostEvent, now: Instant) {
         match e {
-            HostEvent::Connected { boot_nonce, .. } => {
+            HostEvent::Connected {
+                boot_nonce,
+                protocol_version,
+                firmware,
+                axis_count,
+            } => {
+                self.status.device = Some(DeviceInfo {
+                    protocol_version,
+                    firmware_version: format!("{}.{}.{}", firmware[0], firmware[1], firmware[2]),
+                    boot_nonce,
+                    axis_count,
+                    axes: Vec::new(),
+                });
+                self.status.config_errors.clear();
+                for i in 0..self.axes.len() {
+                    let axis = self.axes[i].config.firmware_axis;
+                    if axis >= axis_count {
+                        self.status.config_errors.push(format!(
+                            "{}: firmware axis {axis} does not exist (the device has {axis_count})",
+                            self.axes[i].config.axis
+                        ));
+                    } else if let Ok(id) = self.host.send(Request::AxisInfo { axis }) {
+                        self.requests.insert(id, (None, i, Instant::now()));
+                    }
+                }
                 let reset = self.status.boot_nonce.is_some_and(|n| n != boot_nonce);
                 if reset {
                     self.status.resets += 1;
@@ -784,6 +838,67 @@ impl Driver {
                         a.status.needs_home = true;
                     }
                     a.status.homed = device_homed && !a.status.needs_home;
+                }
+                self.dirty = true;
+            }
+            DeviceMessage::AxisInfoReply {
+                axis,
+                kind,
+                steps_per_kilounit,
+                min_steps,
+                max_steps,
+                max_velocity,
+                max_accel,
+                ..
+            } => {
+                use firmware_protocol::message::axis_kind;
+                let c = &self.axes[i].config;
+                let steps_per_unit = steps_per_kilounit as f64 / 1000.0;
+                let mut problems = Vec::new();
+                if (steps_per_unit - c.steps_per_unit).abs() > 1e-3 * c.steps_per_unit {
+                    problems.push(format!(
+                        "steps_per_unit is {} in the config, {steps_per_unit} on the device",
+                        c.steps_per_unit
+                    ));
+                }
+                let want_kind = if c.axis.is_angular() {
+                    axis_kind::ROTARY
+                } else {
+                    axis_kind::LINEAR
+                };
+                if kind != want_kind {
+                    problems.push(
+                        "the device reports the other kind of axis (rotary or linear)".into(),
+                    );
+                }
+                if c.to_steps(c.soft_min) < min_steps || c.to_steps(c.soft_max) > max_steps {
+                    problems.push(format!(
+                        "soft limits [{}, {}] reach outside the device's travel [{}, {}]",
+                        c.soft_min,
+                        c.soft_max,
+                        c.to_units(min_steps),
+                        c.to_units(max_steps)
+                    ));
+                }
+                let name = c.axis;
+                for p in problems {
+                    self.status.config_errors.push(format!("{name}: {p}"));
+                }
+                if let Some(dev) = self.status.device.as_mut() {
+                    dev.axes.push(DeviceAxis {
+                        firmware_axis: axis,
+                        kind: if kind == axis_kind::ROTARY {
+                            "rotary"
+                        } else {
+                            "linear"
+                        }
+                        .into(),
+                        steps_per_unit,
+                        min_steps,
+                        max_steps,
+                        max_velocity_steps: max_velocity,
+                        max_accel_steps: max_accel,
+                    });
                 }
                 self.dirty = true;
             }

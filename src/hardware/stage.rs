@@ -119,6 +119,33 @@ pub struct StageStatus {
     pub resets: u32,
     /// Link counters (both directions; "payload" is message bytes, the rest framing).
     pub link: LinkCounters,
+    /// What the device said of itself at the last handshake.
+    pub device: Option<DeviceInfo>,
+    /// Disagreements between the config and the device (steps per unit, axis kind, travel);
+    /// an axis named here refuses to move.
+    pub config_errors: Vec<String>,
+}
+
+/// The device's identity and its axes, from Identify and AxisInfo.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DeviceInfo {
+    pub protocol_version: u8,
+    pub firmware_version: String,
+    pub boot_nonce: u32,
+    pub axis_count: u8,
+    pub axes: Vec<DeviceAxis>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeviceAxis {
+    pub firmware_axis: u8,
+    /// "rotary" (degrees) or "linear" (mm).
+    pub kind: String,
+    pub steps_per_unit: f64,
+    pub min_steps: i32,
+    pub max_steps: i32,
+    pub max_velocity_steps: u32,
+    pub max_accel_steps: u32,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -168,11 +195,15 @@ pub enum StageError {
     Busy { axis: Axis },
     #[error("the stage driver has shut down")]
     Shutdown,
+    #[error("{axis}: the config disagrees with the device: {detail}")]
+    ConfigMismatch { axis: Axis, detail: String },
 }
 
 /// The motor stages. Every call that moves returns when the motion is over: settled, or failed
 /// with the reason.
 pub trait Stage: Send + Sync {
+    /// The device and its axes, once the link is up and every axis has been described.
+    fn identify(&self) -> impl Future<Output = Result<DeviceInfo, StageError>> + Send;
     /// Homes the axes; afterwards they are trusted again.
     fn home(&self, axes: &[Axis]) -> impl Future<Output = Result<MoveReport, StageError>> + Send;
     /// Moves the given axes to absolute positions (degrees or mm), all at once.
