@@ -19,6 +19,38 @@ struct Cli {
 enum Command {
     /// Serve the simulated stage firmware on a pty (the default).
     Stage(StageArgs),
+    /// Render one frame of a scene through the exact thick-lens ray tracer.
+    Render(RenderArgs),
+    /// Render speed and the fast renderer's error against the exact one, as JSON.
+    BenchRender,
+}
+
+#[derive(clap::Args, Clone)]
+struct RenderArgs {
+    /// Scene JSON (file, or inline when it starts with '{').
+    #[arg(long)]
+    scene: String,
+    /// Lens JSON in scheimd's pupil form (file or inline).
+    #[arg(long)]
+    lens: String,
+    /// Pose JSON in degrees and mm (file or inline).
+    #[arg(long)]
+    pose: String,
+    /// Sensor JSON {pixel_pitch_um, width_px, height_px}; default 3.45 um, 1280 x 1024.
+    #[arg(long)]
+    sensor: Option<String>,
+    /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed}.
+    #[arg(long)]
+    photometry: Option<String>,
+    /// Output image (PNG; 16-bit when bit_depth is 16).
+    #[arg(long)]
+    out: PathBuf,
+    /// Directory for the ground truth: sharp image, depth map, blur map.
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Render exactly with this many pupil samples a pixel instead of the fast renderer.
+    #[arg(long)]
+    exact: Option<usize>,
 }
 
 #[derive(clap::Args, Clone)]
@@ -96,11 +128,24 @@ fn run_stage(a: StageArgs) -> Result<(), String> {
 /// Entry point of the `scheim-sim` binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    let args = match cli.command {
-        Some(Command::Stage(a)) => a,
-        None => cli.stage,
+    let result = match cli.command {
+        Some(Command::Stage(a)) => run_stage(a),
+        None => run_stage(cli.stage),
+        Some(Command::Render(r)) => {
+            crate::camera::cli::render_command(&crate::camera::cli::RenderArgs {
+                scene: &r.scene,
+                lens: &r.lens,
+                pose: &r.pose,
+                sensor: r.sensor.as_deref(),
+                photometry: r.photometry.as_deref(),
+                out: &r.out,
+                truth: r.truth.as_deref(),
+                exact_samples: r.exact,
+            })
+        }
+        Some(Command::BenchRender) => crate::camera::cli::bench_command(),
     };
-    match run_stage(args) {
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("{e}");

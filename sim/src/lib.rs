@@ -6,6 +6,7 @@
 //! protocol (`firmware-protocol`) on a real pty, with fault injection. The camera joins it with
 //! issue 3.
 
+pub mod camera;
 pub mod cli;
 pub mod raytrace;
 pub mod stage;

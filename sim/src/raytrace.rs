@@ -247,6 +247,68 @@ impl OpticalRig {
     }
 }
 
+impl OpticalRig {
+    /// The object-space ray that leaves the scene and, after the lens, travels through the exit
+    /// pupil point `pupil` ({C}) towards the sensor point `sensor` ({C}): the ideal lens rule run
+    /// backwards (the ray crosses H' at height h with slope s'; in object space it crossed H at
+    /// the same height with slope `s' + h / f`). The returned direction points back into the
+    /// scene, away from the lens.
+    pub fn back_project(&self, pupil: &Vector3<f64>, sensor: &Vector3<f64>) -> Option<Ray> {
+        let p = self.camera_to_lens(pupil);
+        let d = self.camera_to_lens(&(sensor - pupil));
+        if d.z.abs() < 1e-300 {
+            return None;
+        }
+        let t = (self.lens.rear_principal - p.z) / d.z;
+        let h = p + d * t;
+        let f = self.lens.focal_length;
+        let slope = Vector2::new(d.x / d.z + h.x / f, d.y / d.z + h.y / f);
+        let origin = Vector3::new(h.x, h.y, self.lens.front_principal);
+        let back = -Vector3::new(slope.x, slope.y, 1.0).normalize();
+        Some(Ray {
+            origin: self.lens_to_camera(&origin),
+            dir: self.lens_to_camera(&back),
+        })
+    }
+
+    /// R_l (lens frame to {C}).
+    pub fn lens_rotation(&self) -> &Matrix3<f64> {
+        &self.lens_rotation
+    }
+
+    /// R_i (sensor frame to {C}).
+    pub fn sensor_rotation(&self) -> &Matrix3<f64> {
+        &self.sensor_rotation
+    }
+
+    /// A point of {I} (mm) in {C}.
+    pub fn sensor_point(&self, x_mm: f64, y_mm: f64) -> Vector3<f64> {
+        self.sensor_pivot() + self.sensor_rotation * Vector3::new(x_mm, y_mm, 0.0)
+    }
+
+    /// A point of the exit-pupil disc, `(a, b)` in the lens frame's x and y, at the traced exit
+    /// pupil position `exit_z` along the axis.
+    pub fn exit_pupil_point(&self, exit_z: f64, a: f64, b: f64) -> Vector3<f64> {
+        self.lens_to_camera(&Vector3::new(a, b, exit_z))
+    }
+
+    /// The sharp image of `x` by Newton's equation, in the simulator's own terms: an object
+    /// `xn` from the front focal point images `-f^2 / xn` from the rear focal point, lateral
+    /// magnification `f / xn`. (The ray-traced [`OpticalRig::conjugate`] gives the same point;
+    /// this one is cheap enough for every pixel.)
+    pub fn newton_conjugate(&self, x: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let f = self.lens.focal_length;
+        let l = self.camera_to_lens(x);
+        let xn = l.z - (self.lens.front_principal - f);
+        if xn.abs() < 1e-300 {
+            return None;
+        }
+        let m = f / xn;
+        let z = self.lens.rear_principal + f - f * f / xn;
+        Some(self.lens_to_camera(&Vector3::new(m * l.x, m * l.y, z)))
+    }
+}
+
 /// Least-squares point nearest to a set of lines: `sum (I - d d^T) p = sum (I - d d^T) o`.
 pub fn nearest_point(rays: &[Ray]) -> Option<Vector3<f64>> {
     let mut a = Matrix3::zeros();

@@ -1,0 +1,276 @@
+//! The simulated camera against the optics: focus the simulated rig on one plane of a
+//! three-plane scene with a pose from scheimd's solver; sharpness must peak on that plane, and
+//! the blur measured on the other planes must match the model's prediction within 10 %.
+
+use nalgebra::Vector3;
+use scheim_sim::camera::render::{
+    render_exact_region, render_fast, render_fast_reference, SensorSpec,
+};
+use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
+use scheim_sim::raytrace::{OpticalRig, ThickLens};
+use scheimd::optics::{
+    blur_spot, solve_focus, Axis, AxisSet, FocusProblem, FocusTarget, Imaging, Lens, Limits, Plane,
+    Pose,
+};
+
+fn lens() -> Lens {
+    Lens {
+        focal_length_mm: 150.0,
+        pupil_magnification: 0.85,
+        entrance_pupil_mm: -5.0,
+        exit_pupil_mm: 20.0,
+        f_number: 4.0,
+    }
+}
+
+const SENSOR: SensorSpec = SensorSpec {
+    pixel_pitch_um: 10.0,
+    width_px: 480,
+    height_px: 384,
+};
+
+/// Three textured planes side by side at 1.96, 2.00 and 2.04 m.
+fn scene() -> Scene {
+    let plane = |x: f64, z: f64, seed| TexturedPlane {
+        center_mm: [x, 0.0, z],
+        normal: [0.0, 0.0, 1.0],
+        width_mm: 17.0,
+        height_mm: 40.0,
+        texture: Texture::Random {
+            feature_mm: 0.3,
+            seed,
+        },
+    };
+    Scene {
+        background: 0.1,
+        planes: vec![
+            plane(-18.0, -1960.0, 1),
+            plane(0.0, -2000.0, 2),
+            plane(18.0, -2040.0, 3),
+        ],
+    }
+}
+
+fn plane_centres() -> [Vector3<f64>; 3] {
+    [
+        Vector3::new(-18.0, 0.0, -1960.0),
+        Vector3::new(0.0, 0.0, -2000.0),
+        Vector3::new(18.0, 0.0, -2040.0),
+    ]
+}
+
+/// The pose (sensor distance only) that focuses the fronto-parallel plane through `point`.
+fn focus_on(point: &Vector3<f64>) -> Pose {
+    let plane = Plane::through(point, &Vector3::z()).unwrap();
+    let sol = solve_focus(&FocusProblem {
+        lens: lens(),
+        current: Pose::fronto_parallel(160.0),
+        axes: AxisSet::of(&[Axis::SensorDistance]),
+        limits: Limits::none(),
+        target: FocusTarget::on_plane(plane, point),
+    });
+    assert!(sol.reachable);
+    sol.pose
+}
+
+fn rig(pose: &Pose) -> OpticalRig {
+    let l = lens();
+    OpticalRig::new(
+        ThickLens::from_pupils(
+            l.focal_length_mm,
+            l.pupil_magnification,
+            l.entrance_pupil_mm,
+            l.exit_pupil_mm,
+            l.f_number,
+        ),
+        pose.lens_tilt,
+        pose.lens_swing,
+        pose.sensor_tilt,
+        pose.sensor_swing,
+        pose.sensor_distance_mm,
+    )
+}
+
+/// Pixel where the model says `x` images.
+fn pixel_of(pose: &Pose, x: &Vector3<f64>) -> (usize, usize) {
+    let p = Imaging::new(&lens(), pose)
+        .unwrap()
+        .chief_ray_image(x)
+        .unwrap();
+    let pitch = SENSOR.pixel_pitch_um * 1e-3;
+    (
+        (p.x / pitch + SENSOR.width_px as f64 / 2.0) as usize,
+        (p.y / pitch + SENSOR.height_px as f64 / 2.0) as usize,
+    )
+}
+
+/// Variance of the 4-neighbour Laplacian over a square window.
+fn laplacian_variance(img: &[f32], w: usize, (cx, cy): (usize, usize), half: usize) -> f64 {
+    let mut vals = Vec::new();
+    for y in cy - half..cy + half {
+        for x in cx - half..cx + half {
+            let c = img[y * w + x] as f64;
+            let l = img[y * w + x - 1] as f64
+                + img[y * w + x + 1] as f64
+                + img[(y - 1) * w + x] as f64
+                + img[(y + 1) * w + x] as f64
+                - 4.0 * c;
+            vals.push(l);
+        }
+    }
+    let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+    vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len() as f64
+}
+
+#[test]
+fn sharpness_peaks_on_the_plane_in_focus() {
+    let centres = plane_centres();
+    for (k, target) in centres.iter().enumerate() {
+        let pose = focus_on(target);
+        let frame = render_fast(&rig(&pose), &SENSOR, &scene());
+        let scores: Vec<f64> = centres
+            .iter()
+            .map(|c| laplacian_variance(&frame.radiance, frame.width, pixel_of(&pose, c), 20))
+            .collect();
+        let best = scores
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap()
+            .0;
+        assert_eq!(best, k, "focused on plane {k}, sharpness {scores:?}");
+    }
+}
+
+/// Disc kernel of diameter `d` px, anti-aliased by 8 x 8 supersampling, normalised.
+fn disc(d: f64) -> (Vec<f64>, isize) {
+    let r = (d / 2.0).ceil() as isize + 1;
+    let n = (2 * r + 1) as usize;
+    let mut k = vec![0.0; n * n];
+    for y in -r..=r {
+        for x in -r..=r {
+            let mut c = 0.0;
+            for sy in 0..8 {
+                for sx in 0..8 {
+                    let px = x as f64 + (sx as f64 + 0.5) / 8.0 - 0.5;
+                    let py = y as f64 + (sy as f64 + 0.5) / 8.0 - 0.5;
+                    if px.hypot(py) <= d / 2.0 {
+                        c += 1.0;
+                    }
+                }
+            }
+            k[((y + r) as usize) * n + (x + r) as usize] = c / 64.0;
+        }
+    }
+    let s: f64 = k.iter().sum();
+    (k.into_iter().map(|v| v / s).collect(), r)
+}
+
+#[test]
+fn blur_on_the_other_planes_matches_the_model() {
+    let centres = plane_centres();
+    let pose = focus_on(&centres[1]);
+    let rig = rig(&pose);
+    let fast = render_fast(&rig, &SENSOR, &scene());
+    let im = Imaging::new(&lens(), &pose).unwrap();
+    for k in [0usize, 2] {
+        let model_px =
+            blur_spot(&im, &centres[k]).unwrap().diameter_mm() / (SENSOR.pixel_pitch_um * 1e-3);
+        assert!(
+            model_px > 3.0,
+            "the test needs visible blur, got {model_px} px"
+        );
+        let (cx, cy) = pixel_of(&pose, &centres[k]);
+        let half = 18usize;
+        let (x0, y0) = (cx - half, cy - half);
+        let exact = render_exact_region(&rig, &SENSOR, &scene(), 96, (x0, y0, 2 * half, 2 * half));
+        // Fit the disc diameter that best turns the all-in-focus image into the exact render.
+        let mut best = (f64::INFINITY, 0.0);
+        for step in 0..60 {
+            let d = model_px * (0.6 + 0.8 * step as f64 / 59.0);
+            let (kern, r) = disc(d);
+            let n = (2 * r + 1) as usize;
+            let mut sse = 0.0;
+            for y in 0..2 * half {
+                for x in 0..2 * half {
+                    let mut acc = 0.0;
+                    for ky in -r..=r {
+                        for kx in -r..=r {
+                            let sx = (x0 + x) as isize + kx;
+                            let sy = (y0 + y) as isize + ky;
+                            acc += kern[((ky + r) as usize) * n + (kx + r) as usize]
+                                * fast.sharp[sy as usize * fast.width + sx as usize] as f64;
+                        }
+                    }
+                    sse += (acc - exact[y * 2 * half + x] as f64).powi(2);
+                }
+            }
+            if sse < best.0 {
+                best = (sse, d);
+            }
+        }
+        let measured = best.1;
+        eprintln!("plane {k}: measured blur {measured:.2} px, model {model_px:.2} px");
+        let err = (measured - model_px).abs() / model_px;
+        assert!(
+            err < 0.10,
+            "plane {k}: measured blur {measured:.2} px, model {model_px:.2} px ({:.1} %)",
+            100.0 * err
+        );
+        // The fast renderer's own blur map agrees with the model too.
+        let map = fast.blur_px[cy * fast.width + cx] as f64;
+        assert!(
+            (map - model_px).abs() / model_px < 0.05,
+            "blur map {map} vs model {model_px}"
+        );
+    }
+}
+
+#[test]
+fn depth_map_and_sharp_image_are_ground_truth() {
+    let centres = plane_centres();
+    let pose = focus_on(&centres[1]);
+    let frame = render_fast(&rig(&pose), &SENSOR, &scene());
+    for c in &centres {
+        let (x, y) = pixel_of(&pose, c);
+        let z = frame.depth_mm[y * frame.width + x] as f64;
+        assert!((z - c.z).abs() < 0.01, "depth {z} vs {}", c.z);
+    }
+    // Background where no plane is.
+    assert!(frame.depth_mm[0].is_nan());
+    assert!((frame.sharp[0] - 0.1).abs() < 1e-6);
+}
+
+#[test]
+fn the_fast_path_computes_what_the_general_methods_do() {
+    let pose = Pose {
+        lens_tilt: 3f64.to_radians(),
+        lens_swing: -2f64.to_radians(),
+        sensor_tilt: 1f64.to_radians(),
+        sensor_swing: 0.5f64.to_radians(),
+        sensor_distance_mm: 161.0,
+    };
+    let r = rig(&pose);
+    let a = render_fast(&r, &SENSOR, &scene());
+    let b = render_fast_reference(&r, &SENSOR, &scene());
+    let max_diff = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .filter(|(p, q)| p.is_finite() && q.is_finite())
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max)
+    };
+    assert!(max_diff(&a.depth_mm, &b.depth_mm) < 1e-3);
+    assert!(max_diff(&a.blur_px, &b.blur_px) < 1e-3);
+    // Texture lookups agree except where rounding puts a pixel on the other side of an edge.
+    let differing = a
+        .sharp
+        .iter()
+        .zip(&b.sharp)
+        .filter(|(p, q)| (*p - *q).abs() > 1e-4)
+        .count();
+    assert!(
+        differing * 1000 < a.sharp.len(),
+        "{differing} pixels differ"
+    );
+}
