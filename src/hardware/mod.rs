@@ -1,11 +1,17 @@
 //! Hardware behind traits (embedded-hal style): the motor stages today, the camera with issue 3.
 //! The simulator is one more implementation, reached through the same serial path as a real rig.
 
+pub mod camera;
 pub mod serial_stage;
+pub mod sim_camera;
 pub mod sim_rig;
 pub mod stage;
 
+pub use camera::{
+    Camera, CameraError, CameraSettings, Frame, FrameImage, PixelFormat, TriggerMode,
+};
 pub use serial_stage::SerialStage;
+pub use sim_camera::SimCamera;
 pub use stage::{
     AxisConfig, AxisStatus, DeviceAxis, DeviceInfo, MoveReport, MoveState, Stage, StageError,
     StageStatus,

@@ -1,0 +1,219 @@
+//! The simulated camera as a [`Camera`]: it renders, with scheim-sim's ray-traced renderer, what
+//! the rig sees at the pose its `PoseSource` reports (the simulated axes' true positions), and
+//! injects dropped frames and disconnection on demand.
+
+use super::camera::{
+    validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
+    PixelFormat, Roi, TriggerMode,
+};
+use crate::optics::{Lens, Pose};
+use scheim_sim::camera::render::{render_fast, to_digital, Photometry, SensorSpec};
+use scheim_sim::camera::scene::Scene;
+use scheim_sim::raytrace::{OpticalRig, ThickLens};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Where the rig's axes truly are when a frame is exposed.
+pub type PoseSource = Arc<dyn Fn() -> Pose + Send + Sync>;
+
+/// Faults to inject.
+#[derive(Debug, Default)]
+pub struct CameraFaults {
+    /// Probability that a frame is lost in transit.
+    pub drop_rate: std::sync::Mutex<f64>,
+    /// The camera is unplugged.
+    pub disconnected: AtomicBool,
+}
+
+pub struct SimCamera {
+    lens: Lens,
+    sensor: SensorSpec,
+    scene: Scene,
+    pose: PoseSource,
+    settings: CameraSettings,
+    running: bool,
+    triggered: u32,
+    sequence: u64,
+    started: Instant,
+    rng: u64,
+    pub faults: Arc<CameraFaults>,
+}
+
+impl SimCamera {
+    pub fn new(lens: Lens, sensor: SensorSpec, scene: Scene, pose: PoseSource) -> SimCamera {
+        SimCamera {
+            lens,
+            sensor,
+            scene,
+            pose,
+            settings: CameraSettings {
+                exposure_us: 10_000.0,
+                gain_db: 0.0,
+                roi: Roi {
+                    x: 0,
+                    y: 0,
+                    width: sensor.width_px,
+                    height: sensor.height_px,
+                },
+                pixel_format: PixelFormat::Mono8,
+                trigger: TriggerMode::FreeRun,
+            },
+            running: false,
+            triggered: 0,
+            sequence: 0,
+            started: Instant::now(),
+            rng: 0x5EED,
+            faults: Arc::new(CameraFaults::default()),
+        }
+    }
+
+    fn chance(&mut self, p: f64) -> bool {
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
+    }
+
+    fn render(&self) -> FrameImage {
+        let pose = (self.pose)();
+        let l = self.lens;
+        let rig = OpticalRig::new(
+            ThickLens::from_pupils(
+                l.focal_length_mm,
+                l.pupil_magnification,
+                l.entrance_pupil_mm,
+                l.exit_pupil_mm,
+                l.f_number,
+            ),
+            pose.lens_tilt,
+            pose.lens_swing,
+            pose.sensor_tilt,
+            pose.sensor_swing,
+            pose.sensor_distance_mm,
+        );
+        let frame = render_fast(&rig, &self.sensor, &self.scene);
+        let bit_depth = match self.settings.pixel_format {
+            PixelFormat::Mono8 => 8,
+            PixelFormat::Mono16 => 16,
+        };
+        let photometry = Photometry {
+            exposure_us: self.settings.exposure_us,
+            gain: 10f64.powf(self.settings.gain_db / 20.0),
+            bit_depth,
+            seed: self.sequence + 1,
+            ..Photometry::default()
+        };
+        let dn = to_digital(&frame.radiance, &photometry);
+        let r = self.settings.roi;
+        let w = frame.width;
+        let crop: Vec<u16> = (r.y..r.y + r.height)
+            .flat_map(|y| (r.x..r.x + r.width).map(move |x| (y as usize, x as usize)))
+            .map(|(y, x)| dn[y * w + x])
+            .collect();
+        match self.settings.pixel_format {
+            PixelFormat::Mono8 => FrameImage::Mono8(
+                image::GrayImage::from_raw(
+                    r.width,
+                    r.height,
+                    crop.iter().map(|&v| v as u8).collect(),
+                )
+                .expect("roi-sized buffer"),
+            ),
+            PixelFormat::Mono16 => FrameImage::Mono16(
+                image::ImageBuffer::from_raw(r.width, r.height, crop).expect("roi-sized buffer"),
+            ),
+        }
+    }
+
+    fn check_connected(&self) -> Result<(), CameraError> {
+        if self.faults.disconnected.load(Ordering::SeqCst) {
+            Err(CameraError::Disconnected(
+                "the simulated camera was unplugged".into(),
+            ))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+impl Camera for SimCamera {
+    fn info(&self) -> CameraInfo {
+        CameraInfo {
+            vendor: "scheimd".into(),
+            model: "scheim-sim camera".into(),
+            serial: "SIM-0001".into(),
+            width_px: self.sensor.width_px,
+            height_px: self.sensor.height_px,
+            pixel_formats: vec![PixelFormat::Mono8, PixelFormat::Mono16],
+        }
+    }
+
+    fn settings(&self) -> CameraSettings {
+        self.settings
+    }
+
+    fn configure(&mut self, settings: &CameraSettings) -> Result<(), CameraError> {
+        self.check_connected()?;
+        validate_settings(settings, self.sensor.width_px, self.sensor.height_px)?;
+        self.settings = *settings;
+        Ok(())
+    }
+
+    fn start(&mut self) -> Result<(), CameraError> {
+        self.check_connected()?;
+        self.running = true;
+        self.triggered = 0;
+        Ok(())
+    }
+
+    fn stop(&mut self) -> Result<(), CameraError> {
+        self.running = false;
+        Ok(())
+    }
+
+    fn trigger(&mut self) -> Result<(), CameraError> {
+        self.check_connected()?;
+        if !self.running {
+            return Err(CameraError::NotStarted);
+        }
+        self.triggered += 1;
+        Ok(())
+    }
+
+    fn next_frame(&mut self, timeout: Duration) -> Result<Frame, CameraError> {
+        self.check_connected()?;
+        if !self.running {
+            return Err(CameraError::NotStarted);
+        }
+        if self.settings.trigger == TriggerMode::Software {
+            if self.triggered == 0 {
+                std::thread::sleep(timeout);
+                return Err(CameraError::Timeout(timeout));
+            }
+            self.triggered -= 1;
+        }
+        // Exposure happens in simulated time: render now.
+        let image = self.render();
+        self.sequence += 1;
+        let sequence = self.sequence;
+        let drop_rate = *self
+            .faults
+            .drop_rate
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        if self.chance(drop_rate) {
+            return Err(CameraError::Dropped { sequence });
+        }
+        Ok(Frame {
+            sequence,
+            camera_timestamp_ns: self.started.elapsed().as_nanos() as u64,
+            host_time_ms: SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map_or(0, |d| d.as_millis() as u64),
+            exposure_us: self.settings.exposure_us,
+            gain_db: self.settings.gain_db,
+            image,
+        })
+    }
+}

@@ -1,0 +1,234 @@
+//! The simulated camera through the `Camera` trait: settings, formats, ROI, triggering, and
+//! faults that must never produce a good-looking frame.
+
+use scheim_sim::camera::render::SensorSpec;
+use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
+use scheimd::hardware::camera::Roi;
+use scheimd::hardware::sim_camera::SimCamera;
+use scheimd::hardware::{
+    Camera, CameraError, CameraSettings, FrameImage, PixelFormat, TriggerMode,
+};
+use scheimd::optics::{Lens, Pose};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+fn camera() -> SimCamera {
+    let lens = Lens {
+        focal_length_mm: 150.0,
+        pupil_magnification: 0.85,
+        entrance_pupil_mm: -5.0,
+        exit_pupil_mm: 20.0,
+        f_number: 4.0,
+    };
+    let scene = Scene {
+        background: 0.1,
+        planes: vec![TexturedPlane {
+            center_mm: [0.0, 0.0, -2000.0],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 500.0,
+            height_mm: 500.0,
+            texture: Texture::Uniform { radiance: 0.3 },
+        }],
+    };
+    let sensor = SensorSpec {
+        pixel_pitch_um: 10.0,
+        width_px: 160,
+        height_px: 128,
+    };
+    SimCamera::new(
+        lens,
+        sensor,
+        scene,
+        Arc::new(|| Pose::fronto_parallel(159.9)),
+    )
+}
+
+const T: Duration = Duration::from_millis(50);
+
+#[test]
+fn exposure_and_gain_scale_the_signal() {
+    let mut cam = camera();
+    let base = cam.settings();
+    let mean = |cam: &mut SimCamera, s: CameraSettings| {
+        cam.configure(&s).unwrap();
+        cam.snap(T).unwrap().image.mean()
+    };
+    let m1 = mean(
+        &mut cam,
+        CameraSettings {
+            exposure_us: 5_000.0,
+            ..base
+        },
+    );
+    let m2 = mean(
+        &mut cam,
+        CameraSettings {
+            exposure_us: 10_000.0,
+            ..base
+        },
+    );
+    assert!((m2 / m1 - 2.0).abs() < 0.05, "{m1} {m2}");
+    let g = mean(
+        &mut cam,
+        CameraSettings {
+            exposure_us: 5_000.0,
+            gain_db: 6.0206,
+            ..base
+        },
+    );
+    assert!((g / m1 - 2.0).abs() < 0.05, "{m1} {g}");
+    // Saturation: a long exposure clips at full scale.
+    let sat = mean(
+        &mut cam,
+        CameraSettings {
+            exposure_us: 1_000_000.0,
+            ..base
+        },
+    );
+    assert_eq!(sat, 255.0);
+}
+
+#[test]
+fn formats_and_roi() {
+    let mut cam = camera();
+    let s = CameraSettings {
+        pixel_format: PixelFormat::Mono16,
+        roi: Roi {
+            x: 10,
+            y: 20,
+            width: 64,
+            height: 32,
+        },
+        ..cam.settings()
+    };
+    cam.configure(&s).unwrap();
+    let f = cam.snap(T).unwrap();
+    assert!(matches!(f.image, FrameImage::Mono16(_)));
+    assert_eq!((f.image.width(), f.image.height()), (64, 32));
+    assert!(f.image.mean() > 255.0, "16-bit values");
+    assert_eq!(f.exposure_us, s.exposure_us);
+}
+
+#[test]
+fn software_trigger_gives_one_frame_per_trigger_with_rising_sequence() {
+    let mut cam = camera();
+    cam.configure(&CameraSettings {
+        trigger: TriggerMode::Software,
+        ..cam.settings()
+    })
+    .unwrap();
+    cam.start().unwrap();
+    assert_eq!(
+        cam.next_frame(Duration::from_millis(5)),
+        Err(CameraError::Timeout(Duration::from_millis(5)))
+    );
+    let mut last = 0;
+    for _ in 0..10 {
+        cam.trigger().unwrap();
+        let f = cam.next_frame(T).unwrap();
+        assert!(f.sequence > last);
+        last = f.sequence;
+    }
+    cam.stop().unwrap();
+}
+
+#[test]
+fn dropped_frames_are_reported_never_passed_on() {
+    let mut cam = camera();
+    *cam.faults.drop_rate.lock().unwrap() = 0.3;
+    cam.start().unwrap();
+    let (mut good, mut dropped) = (0, 0);
+    let mut seen = Vec::new();
+    for _ in 0..50 {
+        match cam.next_frame(T) {
+            Ok(f) => {
+                good += 1;
+                seen.push(f.sequence);
+            }
+            Err(CameraError::Dropped { sequence }) => {
+                dropped += 1;
+                seen.push(sequence);
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(dropped > 5 && good > 20, "{good} good, {dropped} dropped");
+    // Sequence numbers keep counting through the drops: gaps are visible to the consumer.
+    assert!(seen.windows(2).all(|w| w[1] == w[0] + 1));
+}
+
+#[test]
+fn unplugged_camera_errors_and_recovers() {
+    let mut cam = camera();
+    cam.start().unwrap();
+    cam.next_frame(T).unwrap();
+    cam.faults.disconnected.store(true, Ordering::SeqCst);
+    assert!(matches!(
+        cam.next_frame(T),
+        Err(CameraError::Disconnected(_))
+    ));
+    cam.faults.disconnected.store(false, Ordering::SeqCst);
+    cam.start().unwrap();
+    assert!(cam.next_frame(T).is_ok());
+}
+
+#[test]
+fn bad_settings_name_the_field_and_change_nothing() {
+    let mut cam = camera();
+    let before = cam.settings();
+    let cases = [
+        (
+            CameraSettings {
+                exposure_us: -1.0,
+                ..before
+            },
+            "exposure_us",
+        ),
+        (
+            CameraSettings {
+                exposure_us: f64::NAN,
+                ..before
+            },
+            "exposure_us",
+        ),
+        (
+            CameraSettings {
+                gain_db: 100.0,
+                ..before
+            },
+            "gain_db",
+        ),
+        (
+            CameraSettings {
+                roi: Roi {
+                    x: 100,
+                    y: 0,
+                    width: 100,
+                    height: 10,
+                },
+                ..before
+            },
+            "roi",
+        ),
+        (
+            CameraSettings {
+                roi: Roi {
+                    x: 0,
+                    y: 0,
+                    width: 0,
+                    height: 10,
+                },
+                ..before
+            },
+            "roi",
+        ),
+    ];
+    for (s, field) in cases {
+        match cam.configure(&s) {
+            Err(CameraError::InvalidSetting { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(cam.settings(), before);
+    }
+}
