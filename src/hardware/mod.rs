@@ -1,6 +1,8 @@
 //! Hardware behind traits (embedded-hal style): the motor stages today, the camera with issue 3.
 //! The simulator is one more implementation, reached through the same serial path as a real rig.
 
+#[cfg(feature = "aravis")]
+pub mod aravis_camera;
 pub mod camera;
 pub mod serial_stage;
 pub mod sim_camera;

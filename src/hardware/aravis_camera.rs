@@ -1,0 +1,287 @@
+//! GigE Vision and USB3 Vision cameras through Aravis (feature `aravis`; Debian's
+//! libaravis-dev 0.8.26). Exposure and gain go through Aravis's camera API, which picks
+//! ExposureTime or ExposureTimeAbs and Gain or GainRaw by what the device offers; streaming uses a
+//! pool of buffers that are pushed back after every frame. A buffer that did not arrive whole is
+//! reported (dropped or incomplete, with the missing-packet count), never returned as a frame.
+
+use super::camera::{
+    validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
+    PixelFormat, Roi, TriggerMode,
+};
+use aravis::prelude::*;
+use aravis::{AcquisitionMode, Buffer, BufferStatus, Stream};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// Buffers in the streaming pool.
+const POOL: usize = 8;
+
+pub struct AravisCamera {
+    id: Option<String>,
+    camera: aravis::Camera,
+    stream: Option<Stream>,
+    settings: CameraSettings,
+    info: CameraInfo,
+}
+
+fn backend(e: impl std::fmt::Display) -> CameraError {
+    CameraError::Backend(e.to_string())
+}
+
+impl AravisCamera {
+    /// Makes Aravis's in-process fake camera ("Fake_1") discoverable, for tests.
+    pub fn enable_fake_interface() {
+        let name = std::ffi::CString::new("Fake").expect("no NUL");
+        // SAFETY: a NUL-terminated interface name; Aravis copies what it needs.
+        unsafe { aravis_sys::arv_enable_interface(name.as_ptr()) }
+    }
+
+    /// Opens a camera by Aravis device id or by address (GigE Vision: its IP); `None` takes the
+    /// first camera found.
+    pub fn open(id: Option<&str>) -> Result<AravisCamera, CameraError> {
+        let camera = aravis::Camera::new(id)
+            .map_err(|e| CameraError::Disconnected(format!("cannot open {id:?}: {e}")))?;
+        let (w, h) = camera.sensor_size().map_err(backend)?;
+        let formats = camera
+            .dup_available_pixel_formats()
+            .unwrap_or_default()
+            .into_iter()
+            .filter_map(|f| match f as u32 {
+                x if x == aravis::PixelFormat::MONO_8.raw() => Some(PixelFormat::Mono8),
+                x if x == aravis::PixelFormat::MONO_16.raw() => Some(PixelFormat::Mono16),
+                _ => None,
+            })
+            .collect();
+        let info = CameraInfo {
+            vendor: camera
+                .vendor_name()
+                .map(|s| s.to_string())
+                .unwrap_or_default(),
+            model: camera
+                .model_name()
+                .map(|s| s.to_string())
+                .unwrap_or_default(),
+            serial: camera
+                .device_serial_number()
+                .map(|s| s.to_string())
+                .unwrap_or_default(),
+            width_px: w.max(0) as u32,
+            height_px: h.max(0) as u32,
+            pixel_formats: formats,
+        };
+        let (x, y, rw, rh) = camera.region().map_err(backend)?;
+        let format = match camera.pixel_format().map_err(backend)? {
+            f if f == aravis::PixelFormat::MONO_16 => PixelFormat::Mono16,
+            _ => PixelFormat::Mono8,
+        };
+        let settings = CameraSettings {
+            exposure_us: camera.exposure_time().map_err(backend)?,
+            gain_db: camera.gain().unwrap_or(0.0),
+            roi: Roi {
+                x: x.max(0) as u32,
+                y: y.max(0) as u32,
+                width: rw.max(1) as u32,
+                height: rh.max(1) as u32,
+            },
+            pixel_format: format,
+            trigger: TriggerMode::FreeRun,
+        };
+        Ok(AravisCamera {
+            id: id.map(str::to_owned),
+            camera,
+            stream: None,
+            settings,
+            info,
+        })
+    }
+
+    /// Opens the same camera again (after it went away) and restores the settings.
+    pub fn reconnect(&mut self) -> Result<(), CameraError> {
+        let settings = self.settings;
+        let mut fresh = AravisCamera::open(self.id.as_deref())?;
+        fresh.configure(&settings)?;
+        *self = fresh;
+        Ok(())
+    }
+
+    /// (completed buffers, failures, underruns, missing packets) of the current stream.
+    pub fn stream_statistics(&self) -> Option<(u64, u64, u64, u64)> {
+        self.stream.as_ref().map(|s| {
+            let (done, failures, underruns) = s.statistics();
+            (
+                done,
+                failures,
+                underruns,
+                s.info_uint64_by_name("n_missing_packets"),
+            )
+        })
+    }
+
+    /// Whether the device still answers a register read.
+    fn alive(&self) -> bool {
+        self.camera.exposure_time().is_ok()
+    }
+
+    fn to_image(&self, buffer: &Buffer) -> Result<FrameImage, CameraError> {
+        let (w, h) = (
+            buffer.image_width().max(0) as u32,
+            buffer.image_height().max(0) as u32,
+        );
+        let data = buffer.image_data();
+        let format = buffer.image_pixel_format();
+        if format == aravis::PixelFormat::MONO_16 {
+            let px: Vec<u16> = data
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect();
+            image::ImageBuffer::from_raw(w, h, px)
+                .map(FrameImage::Mono16)
+                .ok_or_else(|| backend("a Mono16 buffer of the wrong size"))
+        } else if format == aravis::PixelFormat::MONO_8 {
+            image::GrayImage::from_raw(w, h, data)
+                .map(FrameImage::Mono8)
+                .ok_or_else(|| backend("a Mono8 buffer of the wrong size"))
+        } else {
+            Err(backend(format!(
+                "unsupported pixel format 0x{:08x}",
+                format.raw()
+            )))
+        }
+    }
+}
+
+impl Camera for AravisCamera {
+    fn info(&self) -> CameraInfo {
+        self.info.clone()
+    }
+
+    fn settings(&self) -> CameraSettings {
+        self.settings
+    }
+
+    fn configure(&mut self, s: &CameraSettings) -> Result<(), CameraError> {
+        validate_settings(s, self.info.width_px, self.info.height_px)?;
+        if !self.info.pixel_formats.contains(&s.pixel_format) {
+            return Err(CameraError::InvalidSetting {
+                field: "pixel_format".into(),
+                reason: format!(
+                    "{:?} is not offered by this camera ({:?})",
+                    s.pixel_format, self.info.pixel_formats
+                ),
+            });
+        }
+        let c = &self.camera;
+        let setting = |field: &str| {
+            let field = field.to_string();
+            move |e: aravis::glib::Error| CameraError::InvalidSetting {
+                field: field.clone(),
+                reason: e.to_string(),
+            }
+        };
+        c.set_region(
+            s.roi.x as i32,
+            s.roi.y as i32,
+            s.roi.width as i32,
+            s.roi.height as i32,
+        )
+        .map_err(setting("roi"))?;
+        c.set_pixel_format(match s.pixel_format {
+            PixelFormat::Mono8 => aravis::PixelFormat::MONO_8,
+            PixelFormat::Mono16 => aravis::PixelFormat::MONO_16,
+        })
+        .map_err(setting("pixel_format"))?;
+        c.set_exposure_time(s.exposure_us)
+            .map_err(setting("exposure_us"))?;
+        if c.is_gain_available().unwrap_or(false) {
+            c.set_gain(s.gain_db).map_err(setting("gain_db"))?;
+        }
+        match s.trigger {
+            TriggerMode::FreeRun => {
+                let _ = c.clear_triggers();
+                c.set_acquisition_mode(AcquisitionMode::Continuous)
+                    .map_err(setting("trigger"))?;
+            }
+            TriggerMode::Software => c.set_trigger("Software").map_err(setting("trigger"))?,
+        }
+        self.settings = *s;
+        Ok(())
+    }
+
+    fn start(&mut self) -> Result<(), CameraError> {
+        if self.stream.is_some() {
+            return Ok(());
+        }
+        let payload = self.camera.payload().map_err(backend)? as usize;
+        let stream = self.camera.create_stream().map_err(backend)?;
+        for _ in 0..POOL {
+            stream.push_buffer(Buffer::new_allocate(payload));
+        }
+        self.camera.start_acquisition().map_err(|e| {
+            if self.alive() {
+                backend(e)
+            } else {
+                CameraError::Disconnected(e.to_string())
+            }
+        })?;
+        self.stream = Some(stream);
+        Ok(())
+    }
+
+    fn stop(&mut self) -> Result<(), CameraError> {
+        if let Some(stream) = self.stream.take() {
+            let _ = self.camera.stop_acquisition();
+            drop(stream);
+        }
+        Ok(())
+    }
+
+    fn trigger(&mut self) -> Result<(), CameraError> {
+        if self.stream.is_none() {
+            return Err(CameraError::NotStarted);
+        }
+        self.camera
+            .software_trigger()
+            .map_err(|e| CameraError::Disconnected(e.to_string()))
+    }
+
+    fn next_frame(&mut self, timeout: Duration) -> Result<Frame, CameraError> {
+        let Some(stream) = self.stream.as_ref() else {
+            return Err(CameraError::NotStarted);
+        };
+        let Some(buffer) = stream.timeout_pop_buffer(timeout.as_micros() as u64) else {
+            // Nothing came: a camera that no longer answers is gone, else it is a timeout.
+            return Err(if self.alive() {
+                CameraError::Timeout(timeout)
+            } else {
+                CameraError::Disconnected("the camera stopped answering".into())
+            });
+        };
+        let sequence = buffer.frame_id();
+        let status = buffer.status();
+        let result = match status {
+            BufferStatus::Success => self.to_image(&buffer).map(|image| Frame {
+                sequence,
+                camera_timestamp_ns: buffer.timestamp(),
+                host_time_ms: SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .map_or(0, |d| d.as_millis() as u64),
+                exposure_us: self.settings.exposure_us,
+                gain_db: self.settings.gain_db,
+                image,
+            }),
+            BufferStatus::MissingPackets => Err(CameraError::Incomplete {
+                sequence,
+                missing_packets: stream.info_uint64_by_name("n_missing_packets"),
+            }),
+            _ => Err(CameraError::Dropped { sequence }),
+        };
+        // The buffer goes back to the pool whatever it held.
+        stream.push_buffer(buffer);
+        result
+    }
+}
+
+impl Drop for AravisCamera {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
