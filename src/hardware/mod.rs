@@ -8,6 +8,8 @@ pub mod serial_stage;
 pub mod sim_camera;
 pub mod sim_rig;
 pub mod stage;
+#[cfg(feature = "v4l2")]
+pub mod v4l2_camera;
 
 pub use camera::{
     Camera, CameraError, CameraSettings, Frame, FrameImage, PixelFormat, TriggerMode,

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Runs every test, the hardware backends included (features aravis and v4l2). Installs their
+# Debian packages first when they are missing: libaravis-dev and libusb-1.0-0-dev to build the
+# Aravis backend, aravis-tools for the fake GigE Vision camera the tests run, libclang-dev for
+# nokhwa's V4L2 bindings.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need=()
+command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
+pkg-config --exists aravis-0.8 2>/dev/null || need+=(libaravis-dev)
+dpkg -s libusb-1.0-0-dev >/dev/null 2>&1 || need+=(libusb-1.0-0-dev)
+command -v arv-fake-gv-camera-0.8 >/dev/null 2>&1 || need+=(aravis-tools)
+dpkg -s libclang-dev >/dev/null 2>&1 || need+=(libclang-dev)
+if [ ${#need[@]} -gt 0 ]; then
+  echo "installing ${need[*]}" >&2
+  sudo=""
+  [ "$(id -u)" = 0 ] || sudo="sudo"
+  $sudo apt-get update
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y --no-install-recommends "${need[@]}"
+fi
+
+cargo test --workspace --features aravis,v4l2 "$@"
