@@ -8,6 +8,7 @@ use scheimd::hardware::camera::Roi;
 use scheimd::hardware::{
     Camera, CameraError, CameraSettings, FrameImage, PixelFormat, TriggerMode,
 };
+use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -109,7 +110,12 @@ fn camera_going_away_mid_stream_is_an_error_and_reconnect_recovers() {
     cam.start().unwrap();
     cam.next_frame(T).expect("a frame while it is there");
     drop(fake);
+    let deadline = Instant::now() + Duration::from_secs(10);
     let err = loop {
+        assert!(
+            Instant::now() < deadline,
+            "frames kept coming after the camera went away"
+        );
         match cam.next_frame(Duration::from_millis(500)) {
             Ok(_) => continue, // frames already in flight
             Err(e) => break e,
@@ -126,7 +132,9 @@ fn camera_going_away_mid_stream_is_an_error_and_reconnect_recovers() {
         std::thread::sleep(Duration::from_millis(300));
     }
     cam.start().unwrap();
-    cam.next_frame(T).expect("frames after the reconnect");
+    // The first buffers after a restart can be partial; a good frame must follow at once.
+    let good = (0..5).find_map(|_| cam.next_frame(T).ok());
+    assert!(good.is_some(), "no good frame after the reconnect");
 }
 
 #[test]
@@ -152,5 +160,123 @@ fn in_process_fake_interface() {
     };
     assert!(
         matches!(cam.configure(&bad), Err(CameraError::InvalidSetting { field, .. }) if field == "exposure_us")
+    );
+}
+
+// ---- Frame-rate figures (not a pass/fail test): run with
+// `cargo test --release --features aravis --test aravis_fake -- --ignored --nocapture frame_rate`.
+// The same loop built as a `harness = false` bench binary could not get GigE control access
+// from the fake camera ("Controller privilege required"), while it works from the test harness;
+// until that is understood the figures come from here.
+
+const REQUESTED_HZ: f64 = 1000.0;
+const EXPOSURE_US: f64 = 500.0;
+const SECONDS: f64 = 4.0;
+
+fn ours_fps(size: u32) -> (f64, u64, u64) {
+    let mut cam = AravisCamera::open(Some("127.0.0.1")).expect("fake camera");
+    cam.configure(&CameraSettings {
+        exposure_us: EXPOSURE_US,
+        gain_db: 0.0,
+        roi: Roi {
+            x: 0,
+            y: 0,
+            width: size,
+            height: size,
+        },
+        pixel_format: PixelFormat::Mono8,
+        trigger: TriggerMode::FreeRun,
+    })
+    .unwrap();
+    cam.set_frame_rate(REQUESTED_HZ).expect("frame rate");
+    cam.start().unwrap();
+    // Warm up, then count.
+    for _ in 0..10 {
+        let _ = cam.next_frame(Duration::from_secs(1));
+    }
+    let t0 = Instant::now();
+    let mut frames = 0u64;
+    let mut errors = 0u64;
+    while t0.elapsed().as_secs_f64() < SECONDS {
+        match cam.next_frame(Duration::from_secs(1)) {
+            Ok(_) => frames += 1,
+            Err(_) => errors += 1,
+        }
+    }
+    let fps = frames as f64 / t0.elapsed().as_secs_f64();
+    let missing = cam.stream_statistics().map_or(0, |s| s.3);
+    cam.stop().unwrap();
+    (fps, errors, missing)
+}
+
+fn arv_camera_test(size: u32) -> Option<f64> {
+    let mut child = Command::new("stdbuf")
+        .args(["-oL", "arv-camera-test-0.8", "-n", "127.0.0.1"])
+        .args(["-w", &size.to_string(), "-h", &size.to_string()])
+        .args([
+            "-f",
+            &REQUESTED_HZ.to_string(),
+            "-e",
+            &EXPOSURE_US.to_string(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .ok()?;
+    let out = child.stdout.take()?;
+    let start = Instant::now();
+    let mut rates = Vec::new();
+    for line in BufReader::new(out).lines() {
+        let Ok(line) = line else { break };
+        if let Some(v) = line
+            .split_whitespace()
+            .next()
+            .and_then(|w| w.parse::<f64>().ok())
+        {
+            if line.contains("frames/s") {
+                rates.push(v);
+            }
+        }
+        if start.elapsed().as_secs_f64() > SECONDS + 1.0 {
+            break;
+        }
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    // Drop the first second (start-up), take the median.
+    let mut r: Vec<f64> = rates.into_iter().skip(1).collect();
+    r.sort_by(f64::total_cmp);
+    r.get(r.len() / 2).copied()
+}
+
+#[test]
+#[ignore = "prints frame-rate figures; run explicitly"]
+fn frame_rate_figures_next_to_arv_camera_test() {
+    let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+    let _fake = FakeGv::start();
+    let mut rows = Vec::new();
+    for size in [512u32, 1024] {
+        // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
+        std::thread::sleep(Duration::from_millis(3500));
+        let (fps, errors, missing) = ours_fps(size);
+        std::thread::sleep(Duration::from_millis(3500));
+        let reference = arv_camera_test(size);
+        rows.push(serde_json::json!({
+            "size": format!("{size}x{size} Mono8"),
+            "scheimd_fps": fps,
+            "scheimd_frame_errors": errors,
+            "scheimd_missing_packets": missing,
+            "arv_camera_test_fps": reference,
+            "scheimd_over_arv_camera_test": reference.map(|r| fps / r),
+        }));
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "requested_frame_rate_hz": REQUESTED_HZ,
+            "exposure_us": EXPOSURE_US,
+            "results": rows,
+        }))
+        .unwrap()
     );
 }

@@ -103,6 +103,17 @@ impl AravisCamera {
         Ok(())
     }
 
+    /// Sets the free-run frame rate (AcquisitionFrameRate), for cameras that have it.
+    pub fn set_frame_rate(&self, hz: f64) -> Result<(), CameraError> {
+        if !(hz.is_finite() && hz > 0.0) {
+            return Err(CameraError::InvalidSetting {
+                field: "frame_rate".into(),
+                reason: format!("must be > 0, got {hz}"),
+            });
+        }
+        self.camera.set_frame_rate(hz).map_err(backend)
+    }
+
     /// (completed buffers, failures, underruns, missing packets) of the current stream.
     pub fn stream_statistics(&self) -> Option<(u64, u64, u64, u64)> {
         self.stream.as_ref().map(|s| {
