@@ -9,7 +9,7 @@
 //!   then applied as a box of the same area as that disc, through a summed-area table. Its error
 //!   against the exact render is measured by `scheim-sim bench-render` and the tests.
 
-use super::scene::{PreparedPlane, Scene};
+use super::scene::{PreparedPlane, Scene, TextureCache};
 use crate::raytrace::OpticalRig;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -159,6 +159,7 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
     let mut depth = vec![f32::NAN; w * h];
     let mut blur = vec![0f32; w * h];
     let blur_scale = 2.0 * s.exit_radius / pitch;
+    let mut caches = vec![TextureCache::default(); planes.len()];
     for j in 0..h {
         let row = s00 + dv * j as f64;
         for i in 0..w {
@@ -183,7 +184,7 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
             let idx = j * w + i;
             match best {
                 Some((tt, a, b, k)) => {
-                    sharp[idx] = planes[k].texture.radiance(a, b) as f32;
+                    sharp[idx] = planes[k].texture.radiance_cached(a, b, &mut caches[k]) as f32;
                     let x = origin + dir * tt;
                     depth[idx] = z_row.dot(&x) as f32;
                     // Newton's conjugate in the lens frame, then the pupil cone at the pixel.
@@ -268,7 +269,7 @@ fn box_blur(img: &[f32], diameter_px: &[f32], w: usize, h: usize) -> Vec<f32> {
                 out[j * w + i] = img[j * w + i];
                 continue;
             }
-            let r = r.round() as isize;
+            let r = (r + 0.5) as isize;
             let x0 = (i as isize - r).max(0) as usize;
             let x1 = (i as isize + r + 1).min(w as isize) as usize;
             let y0 = (j as isize - r).max(0) as usize;

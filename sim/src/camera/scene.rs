@@ -119,6 +119,43 @@ fn fast_floor(x: f64) -> f64 {
     }
 }
 
+/// The four lattice values of the last cell a value-noise lookup used: neighbouring pixels
+/// mostly fall in the same cell, so the hashing is done once per cell rather than per pixel.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoiseCell {
+    key: Option<(i64, i64, u64)>,
+    corners: [f64; 4],
+}
+
+/// [`value_noise`] with a one-cell cache.
+#[inline]
+fn value_noise_cached(x: f64, y: f64, seed: u64, cell: &mut NoiseCell) -> f64 {
+    let (ix, iy) = (fast_floor(x), fast_floor(y));
+    let (i, j) = (ix as i64, iy as i64);
+    if cell.key != Some((i, j, seed)) {
+        cell.key = Some((i, j, seed));
+        cell.corners = [
+            hash(i, j, seed),
+            hash(i + 1, j, seed),
+            hash(i, j + 1, seed),
+            hash(i + 1, j + 1, seed),
+        ];
+    }
+    let (fx, fy) = (x - ix, y - iy);
+    let sx = fx * fx * (3.0 - 2.0 * fx);
+    let sy = fy * fy * (3.0 - 2.0 * fy);
+    let [c00, c10, c01, c11] = cell.corners;
+    let a = c00 + (c10 - c00) * sx;
+    let b = c01 + (c11 - c01) * sx;
+    a + (b - a) * sy
+}
+
+/// Per-plane lookup caches for [`Texture::radiance_cached`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TextureCache {
+    cells: [NoiseCell; 2],
+}
+
 /// Value noise in [0, 1], smooth at scale 1.
 #[inline]
 fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
@@ -133,6 +170,27 @@ fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
 }
 
 impl Texture {
+    /// [`Texture::radiance`], reusing lattice values across neighbouring lookups (the renderer's
+    /// hot path; identical results).
+    #[inline]
+    pub fn radiance_cached(&self, u: f64, v: f64, cache: &mut TextureCache) -> f64 {
+        match *self {
+            Texture::Random { feature_mm, seed } => {
+                let [c0, c1] = &mut cache.cells;
+                0.15 + 0.7
+                    * (0.65 * value_noise_cached(u / feature_mm, v / feature_mm, seed, c0)
+                        + 0.35
+                            * value_noise_cached(
+                                2.0 * u / feature_mm,
+                                2.0 * v / feature_mm,
+                                seed ^ 7,
+                                c1,
+                            ))
+            }
+            _ => self.radiance(u, v),
+        }
+    }
+
     /// Radiance (0..1) at plane coordinates (u, v) in mm from the rectangle's centre.
     #[inline]
     pub fn radiance(&self, u: f64, v: f64) -> f64 {
