@@ -7,7 +7,8 @@ use scheim_sim::camera::render::{
     render_exact_region, render_fast, render_fast_reference, SensorSpec,
 };
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
-use scheim_sim::raytrace::{OpticalRig, ThickLens};
+use scheim_sim::raytrace::OpticalRig;
+use scheimd::hardware::sim_camera::optical_rig;
 use scheimd::optics::{
     blur_spot, solve_focus, Axis, AxisSet, FocusProblem, FocusTarget, Imaging, Lens, Limits, Plane,
     Pose,
@@ -74,21 +75,7 @@ fn focus_on(point: &Vector3<f64>) -> Pose {
 }
 
 fn rig(pose: &Pose) -> OpticalRig {
-    let l = lens();
-    OpticalRig::new(
-        ThickLens::from_pupils(
-            l.focal_length_mm,
-            l.pupil_magnification,
-            l.entrance_pupil_mm,
-            l.exit_pupil_mm,
-            l.f_number,
-        ),
-        pose.lens_tilt,
-        pose.lens_swing,
-        pose.sensor_tilt,
-        pose.sensor_swing,
-        pose.sensor_distance_mm,
-    )
+    optical_rig(&lens(), pose)
 }
 
 /// Pixel where the model says `x` images.

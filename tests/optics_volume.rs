@@ -2,7 +2,8 @@
 //! be sharp when its ray bundle is traced, and the sweeps must be minimal.
 
 use nalgebra::{Vector2, Vector3};
-use scheim_sim::raytrace::{spot_diameter, OpticalRig, ThickLens};
+use scheim_sim::raytrace::{spot_diameter, OpticalRig};
+use scheimd::hardware::sim_camera::optical_rig;
 use scheimd::optics::volume::coverage;
 use scheimd::optics::{
     plan_volume, Axis, AxisSet, CaptureVolume, Lens, Limits, Pose, SensorGrid, SweepPlan,
@@ -42,21 +43,7 @@ fn problem(axes: &[Axis]) -> VolumeProblem {
 }
 
 fn rig(pose: &Pose) -> OpticalRig {
-    let l = lens();
-    OpticalRig::new(
-        ThickLens::from_pupils(
-            l.focal_length_mm,
-            l.pupil_magnification,
-            l.entrance_pupil_mm,
-            l.exit_pupil_mm,
-            l.f_number,
-        ),
-        pose.lens_tilt,
-        pose.lens_swing,
-        pose.sensor_tilt,
-        pose.sensor_swing,
-        pose.sensor_distance_mm,
-    )
+    optical_rig(&lens(), pose)
 }
 
 /// Sharp in the ray trace: the traced spot fits in the circle of confusion (with 0.5 % for the

@@ -5,7 +5,8 @@
 use nalgebra::{Vector2, Vector3};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use scheim_sim::raytrace::{spot_diameter, OpticalRig, ThickLens};
+use scheim_sim::raytrace::{spot_diameter, OpticalRig};
+use scheimd::hardware::sim_camera::optical_rig;
 use scheimd::optics::solve::{solve_lens, solve_sensor};
 use scheimd::optics::{
     blur_spot, solve_focus, Axis, AxisSet, FocusProblem, FocusTarget, Imaging, Lens, Limits, Plane,
@@ -15,21 +16,7 @@ use scheimd::optics::{
 const TOL_MM: f64 = 1e-9;
 
 fn sim_rig(lens: &Lens, pose: &Pose) -> OpticalRig {
-    let thick = ThickLens::from_pupils(
-        lens.focal_length_mm,
-        lens.pupil_magnification,
-        lens.entrance_pupil_mm,
-        lens.exit_pupil_mm,
-        lens.f_number,
-    );
-    OpticalRig::new(
-        thick,
-        pose.lens_tilt,
-        pose.lens_swing,
-        pose.sensor_tilt,
-        pose.sensor_swing,
-        pose.sensor_distance_mm,
-    )
+    optical_rig(lens, pose)
 }
 
 fn random_lens(rng: &mut SmallRng) -> Lens {

@@ -14,6 +14,25 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+/// The simulator's ray-traced rig for a lens and a pose given in scheimd's terms. Only plain
+/// numbers cross: the simulator builds its own thick lens from them.
+pub fn optical_rig(lens: &Lens, pose: &Pose) -> OpticalRig {
+    OpticalRig::new(
+        ThickLens::from_pupils(
+            lens.focal_length_mm,
+            lens.pupil_magnification,
+            lens.entrance_pupil_mm,
+            lens.exit_pupil_mm,
+            lens.f_number,
+        ),
+        pose.lens_tilt,
+        pose.lens_swing,
+        pose.sensor_tilt,
+        pose.sensor_swing,
+        pose.sensor_distance_mm,
+    )
+}
+
 /// Where the rig's axes truly are when a frame is exposed.
 pub type PoseSource = Arc<dyn Fn() -> Pose + Send + Sync>;
 
