@@ -169,10 +169,11 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
             if d.z.abs() < 1e-300 {
                 continue;
             }
-            let t = (zh2 - ez) / d.z;
-            let (hx, hy) = (d.x * t, d.y * t);
+            let inv_dz = 1.0 / d.z;
+            let (gx, gy) = (d.x * inv_dz, d.y * inv_dz);
+            let (hx, hy) = (gx * (zh2 - ez), gy * (zh2 - ez));
             let origin = Vector3::new(hx, hy, zh);
-            let dir = -Vector3::new(d.x / d.z + hx / f, d.y / d.z + hy / f, 1.0);
+            let dir = -Vector3::new(gx + hx / f, gy + hy / f, 1.0);
             let mut best: Option<(f64, f64, f64, usize)> = None;
             for (k, p) in planes.iter().enumerate() {
                 if let Some((tt, a, b)) = p.hit(&origin, &dir) {
@@ -190,10 +191,12 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
                     // Newton's conjugate in the lens frame, then the pupil cone at the pixel.
                     let xn = x.z - (zh - f);
                     if xn.abs() > 1e-300 {
-                        let m = f / xn;
-                        let xi = Vector3::new(m * x.x, m * x.y, zh2 + f - f * f / xn);
-                        let to_pupil = Vector3::new(xi.x, xi.y, xi.z - ez).norm();
-                        blur[idx] = (blur_scale * (px - xi).norm() / to_pupil) as f32;
+                        let inv_xn = 1.0 / xn;
+                        let m = f * inv_xn;
+                        let xi = Vector3::new(m * x.x, m * x.y, zh2 + f - f * f * inv_xn);
+                        let to_pupil2 = xi.x * xi.x + xi.y * xi.y + (xi.z - ez) * (xi.z - ez);
+                        blur[idx] =
+                            (blur_scale * ((px - xi).norm_squared() / to_pupil2).sqrt()) as f32;
                     }
                 }
                 None => sharp[idx] = s.background as f32,

@@ -154,6 +154,8 @@ fn value_noise_cached(x: f64, y: f64, seed: u64, cell: &mut NoiseCell) -> f64 {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct TextureCache {
     cells: [NoiseCell; 2],
+    /// 1 / feature size, so the hot path multiplies instead of dividing.
+    inv_feature: Option<f64>,
 }
 
 /// Value noise in [0, 1], smooth at scale 1.
@@ -176,16 +178,11 @@ impl Texture {
     pub fn radiance_cached(&self, u: f64, v: f64, cache: &mut TextureCache) -> f64 {
         match *self {
             Texture::Random { feature_mm, seed } => {
+                let k = *cache.inv_feature.get_or_insert(1.0 / feature_mm);
+                let (x, y) = (u * k, v * k);
                 let [c0, c1] = &mut cache.cells;
-                0.15 + 0.7
-                    * (0.65 * value_noise_cached(u / feature_mm, v / feature_mm, seed, c0)
-                        + 0.35
-                            * value_noise_cached(
-                                2.0 * u / feature_mm,
-                                2.0 * v / feature_mm,
-                                seed ^ 7,
-                                c1,
-                            ))
+                let fine = value_noise_cached(2.0 * x, 2.0 * y, seed ^ 7, c1);
+                0.15 + 0.7 * (0.65 * value_noise_cached(x, y, seed, c0) + 0.35 * fine)
             }
             _ => self.radiance(u, v),
         }
