@@ -9,5 +9,6 @@
 
 pub mod api;
 pub mod bench;
+pub mod config;
 pub mod hardware;
 pub mod optics;

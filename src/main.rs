@@ -21,6 +21,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Validate a TOML config and explain what it configures.
+    CheckConfig {
+        /// The config file (config/sim.toml is the built-in simulated rig).
+        file: PathBuf,
+    },
     /// Optics calculations: JSON in (stdin or --input), JSON out.
     Optics {
         #[command(subcommand)]
@@ -99,6 +104,14 @@ where
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::CheckConfig { file } => match scheimd::config::Config::load(&file) {
+            Ok(c) => {
+                print!("{}", c.explain());
+                println!("{}: ok", file.display());
+                Ok(())
+            }
+            Err(e) => Err(ApiError::from(e)),
+        },
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
             OpticsCommand::Focus(a) => run_json(&a, api_optics::focus),

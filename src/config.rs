@@ -1,0 +1,411 @@
+//! The daemon's configuration: TOML, validated as a whole, every error naming its key
+//! (`axes[2].soft_max`, `http.token`). `scheimd check-config FILE` runs this and explains what it
+//! read.
+
+use crate::hardware::stage::AxisConfig;
+use crate::optics::{InvalidInput, Lens, LensDatasheet, SensorGrid};
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// The lens: inline in either form, or a profile file (JSON or TOML, relative to the config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum LensSpec {
+    Profile { profile: PathBuf },
+    Pupils(Lens),
+    Datasheet(LensDatasheet),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// A serial device path, or "sim" for the built-in simulated rig.
+    pub port: String,
+    #[serde(default = "default_baud")]
+    pub baud: u32,
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraBackend {
+    Sim,
+    Aravis,
+    V4l2,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub backend: CameraBackend,
+    /// Aravis: device id or address; V4L2: /dev/videoN. Unused for the simulator.
+    #[serde(default)]
+    pub device: Option<String>,
+    #[serde(default = "default_exposure")]
+    pub exposure_us: f64,
+    #[serde(default)]
+    pub gain_db: f64,
+    #[serde(default = "default_format")]
+    pub pixel_format: crate::hardware::PixelFormat,
+}
+
+fn default_exposure() -> f64 {
+    10_000.0
+}
+fn default_format() -> crate::hardware::PixelFormat {
+    crate::hardware::PixelFormat::Mono8
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StorageConfig {
+    pub dir: PathBuf,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HttpConfig {
+    #[serde(default = "default_bind")]
+    pub bind: String,
+    /// Bearer token for mutating calls; required when bound off loopback.
+    #[serde(default)]
+    pub token: Option<String>,
+}
+
+fn default_bind() -> String {
+    "127.0.0.1:8080".into()
+}
+
+impl Default for HttpConfig {
+    fn default() -> Self {
+        HttpConfig {
+            bind: default_bind(),
+            token: None,
+        }
+    }
+}
+
+/// The file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    pub lens: LensSpec,
+    pub sensor: SensorGrid,
+    pub axes: Vec<AxisConfig>,
+    pub stage: StageConfig,
+    pub camera: CameraConfig,
+    pub storage: StorageConfig,
+    #[serde(default)]
+    pub http: HttpConfig,
+}
+
+/// A validated configuration, the lens resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub lens: Lens,
+    pub sensor: SensorGrid,
+    pub axes: Vec<AxisConfig>,
+    pub stage: StageConfig,
+    pub camera: CameraConfig,
+    pub storage: StorageConfig,
+    pub bind: SocketAddr,
+    pub token: Option<String>,
+}
+
+/// Shortest bearer token accepted.
+pub const MIN_TOKEN_LEN: usize = 16;
+
+fn load_lens_profile(path: &Path) -> Result<Lens, InvalidInput> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        InvalidInput::new(
+            "lens.profile",
+            format!("cannot read {}: {e}", path.display()),
+        )
+    })?;
+    let spec: LensSpec = if path.extension().is_some_and(|e| e == "toml") {
+        toml::from_str(&text)
+            .map_err(|e| InvalidInput::new("lens.profile", format!("{}: {e}", path.display())))?
+    } else {
+        serde_json::from_str(&text)
+            .map_err(|e| InvalidInput::new("lens.profile", format!("{}: {e}", path.display())))?
+    };
+    match spec {
+        LensSpec::Pupils(l) => l.validate().map(|_| l),
+        LensSpec::Datasheet(d) => Lens::from_datasheet(&d),
+        LensSpec::Profile { .. } => Err(InvalidInput::new(
+            "lens.profile",
+            "a profile cannot point at another profile",
+        )),
+    }
+}
+
+impl Config {
+    /// Parses and validates a config file; relative paths resolve against its directory.
+    pub fn load(path: &Path) -> Result<Config, InvalidInput> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| InvalidInput::new("", format!("cannot read {}: {e}", path.display())))?;
+        Config::parse(&text, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    pub fn parse(text: &str, base: &Path) -> Result<Config, InvalidInput> {
+        let de = toml::Deserializer::new(text);
+        let file: ConfigFile = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            InvalidInput::new(
+                if path == "." { String::new() } else { path },
+                e.into_inner().message().to_string(),
+            )
+        })?;
+        Config::validate(file, base)
+    }
+
+    pub fn validate(file: ConfigFile, base: &Path) -> Result<Config, InvalidInput> {
+        let lens = match &file.lens {
+            LensSpec::Pupils(l) => l.validate().map(|_| *l)?,
+            LensSpec::Datasheet(d) => Lens::from_datasheet(d)?,
+            LensSpec::Profile { profile } => load_lens_profile(&base.join(profile))?,
+        };
+        file.sensor.validate()?;
+        if file.axes.is_empty() {
+            return Err(InvalidInput::new("axes", "a rig needs at least one axis"));
+        }
+        let mut names = HashSet::new();
+        let mut numbers = HashSet::new();
+        for (i, a) in file.axes.iter().enumerate() {
+            let field = format!("axes[{i}]");
+            a.validate(&field)?;
+            if !names.insert(a.axis) {
+                return Err(InvalidInput::new(
+                    format!("{field}.axis"),
+                    format!("{} is configured twice", a.axis),
+                ));
+            }
+            if !numbers.insert(a.firmware_axis) {
+                return Err(InvalidInput::new(
+                    format!("{field}.firmware_axis"),
+                    format!("firmware axis {} is used twice", a.firmware_axis),
+                ));
+            }
+        }
+        if file.stage.port.trim().is_empty() {
+            return Err(InvalidInput::new(
+                "stage.port",
+                "must be a serial device path or \"sim\"",
+            ));
+        }
+        if file.stage.baud == 0 {
+            return Err(InvalidInput::new("stage.baud", "must be > 0"));
+        }
+        let c = &file.camera;
+        if !(c.exposure_us.is_finite() && c.exposure_us > 0.0) {
+            return Err(InvalidInput::new("camera.exposure_us", "must be > 0"));
+        }
+        if !(c.gain_db.is_finite() && (0.0..=48.0).contains(&c.gain_db)) {
+            return Err(InvalidInput::new(
+                "camera.gain_db",
+                "must be within 0..=48 dB",
+            ));
+        }
+        if c.backend != CameraBackend::Sim
+            && c.device.as_deref().is_none_or(|d| d.trim().is_empty())
+        {
+            return Err(InvalidInput::new(
+                "camera.device",
+                "the aravis and v4l2 backends need a device",
+            ));
+        }
+        if file.storage.dir.as_os_str().is_empty() {
+            return Err(InvalidInput::new("storage.dir", "must not be empty"));
+        }
+        let bind: SocketAddr = file.http.bind.parse().map_err(|e| {
+            InvalidInput::new(
+                "http.bind",
+                format!("{:?} is not an address:port ({e})", file.http.bind),
+            )
+        })?;
+        let token = file.http.token.clone();
+        if let Some(t) = &token {
+            if t.len() < MIN_TOKEN_LEN {
+                return Err(InvalidInput::new(
+                    "http.token",
+                    format!("must be at least {MIN_TOKEN_LEN} characters"),
+                ));
+            }
+        }
+        if !bind.ip().is_loopback() && token.is_none() {
+            return Err(InvalidInput::new(
+                "http.token",
+                format!("binding to {bind} (not loopback) needs a token"),
+            ));
+        }
+        let storage = StorageConfig {
+            dir: if file.storage.dir.is_absolute() {
+                file.storage.dir.clone()
+            } else {
+                base.join(&file.storage.dir)
+            },
+        };
+        Ok(Config {
+            lens,
+            sensor: file.sensor,
+            axes: file.axes,
+            stage: file.stage,
+            camera: file.camera,
+            storage,
+            bind,
+            token,
+        })
+    }
+
+    /// What `check-config` prints: the resolved values a person would want to see.
+    pub fn explain(&self) -> String {
+        let l = &self.lens;
+        let mut out = String::new();
+        out.push_str(&format!(
+            "lens: f = {} mm, N = {}, m_p = {:.4}, entrance pupil {} mm and exit pupil {} mm from the pivot\n      principal points H at {:.3} mm, H' at {:.3} mm\n",
+            l.focal_length_mm,
+            l.f_number,
+            l.pupil_magnification,
+            l.entrance_pupil_mm,
+            l.exit_pupil_mm,
+            l.front_principal_mm(),
+            l.rear_principal_mm()
+        ));
+        let s = &self.sensor;
+        out.push_str(&format!(
+            "sensor: {} x {} px at {} um ({:.2} x {:.2} mm)\n",
+            s.width_px,
+            s.height_px,
+            s.pixel_pitch_um,
+            s.width_px as f64 * s.pitch_mm(),
+            s.height_px as f64 * s.pitch_mm()
+        ));
+        for a in &self.axes {
+            let unit = a.axis.external_unit();
+            out.push_str(&format!(
+                "axis {:<15} firmware #{}: {} steps/{unit}, soft limits [{}, {}] {unit}, {} {unit}/s, {} {unit}/s^2, settle {} ms; full-range move {:.2} s\n",
+                a.axis.name(),
+                a.firmware_axis,
+                a.steps_per_unit,
+                a.soft_min,
+                a.soft_max,
+                a.max_velocity,
+                a.max_accel,
+                a.settle_ms,
+                a.move_time_s(a.soft_max - a.soft_min)
+            ));
+        }
+        out.push_str(&format!(
+            "stage: {} at {} baud\n",
+            self.stage.port, self.stage.baud
+        ));
+        out.push_str(&format!(
+            "camera: {:?}{} ({:?}, {} us, {} dB)\n",
+            self.camera.backend,
+            self.camera
+                .device
+                .as_ref()
+                .map_or(String::new(), |d| format!(" {d}")),
+            self.camera.pixel_format,
+            self.camera.exposure_us,
+            self.camera.gain_db
+        ));
+        let compiled = match self.camera.backend {
+            CameraBackend::Aravis => cfg!(feature = "aravis"),
+            CameraBackend::V4l2 => cfg!(feature = "v4l2"),
+            CameraBackend::Sim => true,
+        };
+        if !compiled {
+            out.push_str("warning: this scheimd was built without that camera backend's feature\n");
+        }
+        out.push_str(&format!("storage: {}\n", self.storage.dir.display()));
+        out.push_str(&format!(
+            "http: {}{}\n",
+            self.bind,
+            if self.token.is_some() {
+                " (token required for mutating calls)"
+            } else {
+                " (loopback, no token)"
+            }
+        ));
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sim_toml() -> String {
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap()
+    }
+
+    fn base() -> PathBuf {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config"))
+    }
+
+    #[test]
+    fn shipped_configs_validate() {
+        for name in ["sim.toml", "rig-example.toml"] {
+            let path = base().join(name);
+            let c = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(!c.explain().is_empty());
+        }
+    }
+
+    #[test]
+    fn the_cinegon_profile_loads_from_its_data_sheet() {
+        let l = load_lens_profile(&base().join("lenses/cinegon-1.4-8.2.json")).unwrap();
+        assert!((l.pupil_magnification - 4.83).abs() < 0.01);
+    }
+
+    fn err(text: &str) -> InvalidInput {
+        Config::parse(text, &base()).unwrap_err()
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let good = sim_toml();
+        assert!(Config::parse(&good, &base()).is_ok());
+        let cases = [
+            (
+                good.replace("soft_max = 15.0", "soft_max = \"x\""),
+                "axes[0].soft_max",
+            ),
+            (
+                good.replace("soft_max = 195.0", "soft_max = 100.0"),
+                "axes[4].soft_min",
+            ),
+            (
+                good.replace("firmware_axis = 1", "firmware_axis = 0"),
+                "axes[1].firmware_axis",
+            ),
+            (
+                good.replace("pixel_pitch_um = 3.45", "pixel_pitch_um = -1.0"),
+                "sensor.pixel_pitch_um",
+            ),
+            (
+                good.replace("bind = \"127.0.0.1:8080\"", "bind = \"0.0.0.0:8080\""),
+                "http.token",
+            ),
+            (
+                good.replace("bind = \"127.0.0.1:8080\"", "bind = \"localhost\""),
+                "http.bind",
+            ),
+            (
+                good.replace("[storage]", "[storage]\nextra = 1"),
+                "storage.extra",
+            ),
+            (good.replace("port = \"sim\"", "port = \"\""), "stage.port"),
+        ];
+        for (text, key) in cases {
+            let e = err(&text);
+            assert_eq!(e.field, key, "{e}");
+        }
+    }
+}
