@@ -12,3 +12,4 @@ pub mod bench;
 pub mod config;
 pub mod hardware;
 pub mod optics;
+pub mod rig;

@@ -15,12 +15,19 @@ use std::time::Duration;
     about = "Controller for a motorized Scheimpflug iris camera"
 )]
 struct Cli {
+    /// With no command: `serve` on the built-in simulated rig.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the daemon (today: on the built-in simulated rig).
+    Serve {
+        /// Address to bind the HTTP API to.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        bind: std::net::SocketAddr,
+    },
     /// Validate a TOML config and explain what it configures.
     CheckConfig {
         /// The config file (config/sim.toml is the built-in simulated rig).
@@ -101,9 +108,36 @@ where
     print_json(&resp, args.pretty)
 }
 
+fn serve(bind: std::net::SocketAddr) -> Result<(), ApiError> {
+    if !bind.ip().is_loopback() {
+        return Err(ApiError::invalid_field(
+            "bind",
+            "binding off loopback needs a config with an http.token (not supported by the built-in rig yet)",
+        ));
+    }
+    let runtime = tokio::runtime::Runtime::new()
+        .map_err(|e| ApiError::malformed(format!("cannot start the runtime: {e}"), None))?;
+    runtime.block_on(async {
+        let rig = scheimd::rig::SimRig::start().map_err(|e| ApiError::malformed(format!("cannot start the simulated rig: {e}"), None))?;
+        scheimd::rig::serve(rig.state.clone(), bind, |addr| {
+            println!("scheimd on the built-in simulated rig: http://{addr}/v1/status");
+            println!("try: curl -s http://{addr}/v1/status");
+            println!("     curl -s -X POST http://{addr}/v1/stage/home");
+            println!("     curl -s -X POST -d '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move");
+            println!("     curl -s -o frame.png http://{addr}/v1/camera/frame");
+        })
+        .await
+        .map_err(|e| ApiError::malformed(format!("cannot serve on {bind}: {e}"), None))
+    })
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
+    let command = cli.command.unwrap_or(Command::Serve {
+        bind: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
+    });
+    let result = match command {
+        Command::Serve { bind } => serve(bind),
         Command::CheckConfig { file } => match scheimd::config::Config::load(&file) {
             Ok(c) => {
                 print!("{}", c.explain());

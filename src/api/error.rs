@@ -2,12 +2,12 @@
 //! at fault, and a sentence for people.
 
 use crate::optics::InvalidInput;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Base of the problem `type` URIs.
 pub const PROBLEM_BASE: &str = "https://scheimd.dev/problems/";
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ApiError {
     /// `https://scheimd.dev/problems/<kind>`.
     #[serde(rename = "type")]
@@ -17,7 +17,7 @@ pub struct ApiError {
     pub status: u16,
     pub detail: String,
     /// JSON path of the offending field, when there is one.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub field: Option<String>,
 }
 

@@ -4,5 +4,6 @@
 
 pub mod error;
 pub mod optics;
+pub mod server;
 
 pub use error::ApiError;

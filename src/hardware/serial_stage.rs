@@ -109,6 +109,15 @@ impl SerialStage {
         }
     }
 
+    /// The configured soft limits of an axis (degrees or mm).
+    pub fn soft_limits(&self, axis: Axis) -> Option<(f64, f64)> {
+        self.shared
+            .axes
+            .iter()
+            .find(|c| c.axis == axis)
+            .map(|c| (c.soft_min, c.soft_max))
+    }
+
     fn index_of(&self, axis: Axis) -> Result<usize, StageError> {
         self.shared
             .axes

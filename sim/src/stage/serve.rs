@@ -528,3 +528,73 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
     }
     Ok(())
 }
+
+/// A simulated stage served on a pty from a thread of the calling process: what `scheimd serve`
+/// uses when no real rig is configured. The axes' physical positions are published after every
+/// step, for the simulated camera.
+pub struct InProcessStage {
+    pub path: PathBuf,
+    truth: std::sync::Arc<std::sync::Mutex<Vec<f64>>>,
+    stop: std::sync::Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl InProcessStage {
+    pub fn start(options: SimOptions) -> io::Result<InProcessStage> {
+        let pty = Pty::open()?;
+        let path = pty.path.clone();
+        let truth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (t, s) = (truth.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("scheim-sim-stage".into())
+            .spawn(move || {
+                let mut sim = StageSim::new(options.clone());
+                let mut last = Instant::now();
+                let mut buf = [0u8; 4096];
+                while !s.load(Ordering::SeqCst) {
+                    let now = Instant::now();
+                    let dt = now.duration_since(last).as_secs_f64() * options.time_scale;
+                    last = now;
+                    let mut from_host = Vec::new();
+                    while let Ok(n) = pty.read(&mut buf) {
+                        if n == 0 {
+                            break;
+                        }
+                        from_host.extend_from_slice(&buf[..n]);
+                    }
+                    let out = sim.step(now, &from_host, dt);
+                    pty.write(&out);
+                    if let Ok(mut guard) = t.lock() {
+                        *guard = sim.firmware.axes.iter().map(|a| a.physical()).collect();
+                    }
+                    pty.wait_readable(Duration::from_micros(500));
+                }
+            })?;
+        Ok(InProcessStage {
+            path,
+            truth,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Physical positions of the axes (steps from each home switch).
+    pub fn physical_steps(&self) -> Vec<f64> {
+        self.truth.lock().map(|g| g.clone()).unwrap_or_default()
+    }
+
+    /// A cheap handle to the same positions, for other threads.
+    pub fn truth_handle(&self) -> std::sync::Arc<std::sync::Mutex<Vec<f64>>> {
+        self.truth.clone()
+    }
+}
+
+impl Drop for InProcessStage {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
