@@ -15,15 +15,9 @@ use scheim_sim::stage::serve::{InProcessStage, SimOptions};
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-/// The 150 mm iris lens of config/lenses/iris-150mm.json.
+/// The 150 mm iris lens of config/lenses/iris-150mm.json (the benches' fixture).
 pub fn sim_lens() -> Lens {
-    Lens {
-        focal_length_mm: 150.0,
-        pupil_magnification: 0.85,
-        entrance_pupil_mm: -5.0,
-        exit_pupil_mm: 20.0,
-        f_number: 4.0,
-    }
+    crate::bench::iris_lens()
 }
 
 /// An iris in front of a checkerboard, around 2 m.

@@ -15,13 +15,7 @@ use scheimd::optics::{
 };
 
 fn lens() -> Lens {
-    Lens {
-        focal_length_mm: 150.0,
-        pupil_magnification: 0.85,
-        entrance_pupil_mm: -5.0,
-        exit_pupil_mm: 20.0,
-        f_number: 4.0,
-    }
+    scheimd::bench::iris_lens()
 }
 
 const SENSOR: SensorSpec = SensorSpec {

@@ -10,7 +10,7 @@ use super::camera::{
 };
 use aravis::prelude::*;
 use aravis::{AcquisitionMode, Buffer, BufferStatus, Stream};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 /// Buffers in the streaming pool.
 const POOL: usize = 8;
@@ -272,9 +272,7 @@ impl Camera for AravisCamera {
             BufferStatus::Success => self.to_image(&buffer).map(|image| Frame {
                 sequence,
                 camera_timestamp_ns: buffer.timestamp(),
-                host_time_ms: SystemTime::now()
-                    .duration_since(UNIX_EPOCH)
-                    .map_or(0, |d| d.as_millis() as u64),
+                host_time_ms: super::host_time_ms(),
                 exposure_us: self.settings.exposure_us,
                 gain_db: self.settings.gain_db,
                 image,

@@ -20,3 +20,10 @@ pub use stage::{
     AxisConfig, AxisStatus, DeviceAxis, DeviceInfo, MoveReport, MoveState, Stage, StageError,
     StageStatus,
 };
+
+/// Host clock for the `host_time_ms` of positions and frames: ms since the Unix epoch.
+pub fn host_time_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}

@@ -21,7 +21,7 @@ use std::io::{Read, Write};
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, watch};
 
 /// Options of the serial driver.
@@ -299,12 +299,6 @@ struct Driver {
     /// flag (only right after the first connection).
     trust_homed: Vec<bool>,
     dirty: bool,
-}
-
-fn now_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
 }
 
 fn status_text(s: Status) -> &'static str {
@@ -830,7 +824,7 @@ impl Driver {
                     a.status.setpoint = a.config.to_units(setpoint);
                 }
                 a.status.device_time_us = device_time_us;
-                a.status.host_time_ms = now_ms();
+                a.status.host_time_ms = super::host_time_ms();
                 let device_homed = flags & flag::HOMED != 0;
                 let trust = self
                     .trust_homed
@@ -953,7 +947,7 @@ impl Driver {
         let a = &mut self.axes[i];
         let ours = a.op.is_some() && a.move_id == ev.move_id;
         a.status.measured = a.config.to_units(ev.position);
-        a.status.host_time_ms = now_ms();
+        a.status.host_time_ms = super::host_time_ms();
         self.dirty = true;
         match ev.kind {
             EventKind::MotionDone if ours => {

@@ -12,7 +12,7 @@ use scheim_sim::camera::scene::Scene;
 use scheim_sim::raytrace::{OpticalRig, ThickLens};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// The simulator's ray-traced rig for a lens and a pose given in scheimd's terms. Only plain
 /// numbers cross: the simulator builds its own thick lens from them.
@@ -227,9 +227,7 @@ impl Camera for SimCamera {
         Ok(Frame {
             sequence,
             camera_timestamp_ns: self.started.elapsed().as_nanos() as u64,
-            host_time_ms: SystemTime::now()
-                .duration_since(UNIX_EPOCH)
-                .map_or(0, |d| d.as_millis() as u64),
+            host_time_ms: super::host_time_ms(),
             exposure_us: self.settings.exposure_us,
             gain_db: self.settings.gain_db,
             image,

@@ -12,7 +12,7 @@ use nokhwa::utils::{
     CameraIndex, ControlValueSetter, KnownCameraControl, RequestedFormat, RequestedFormatType,
 };
 use std::path::Path;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// nokhwa's camera is a `Box<dyn CaptureBackendTrait>` without a `Send` bound, because some of
 /// its backends (AVFoundation, Media Foundation) are thread-affine. This crate enables only the
@@ -206,9 +206,7 @@ impl Camera for V4l2Camera {
         Ok(Frame {
             sequence,
             camera_timestamp_ns: self.started.elapsed().as_nanos() as u64,
-            host_time_ms: SystemTime::now()
-                .duration_since(UNIX_EPOCH)
-                .map_or(0, |d| d.as_millis() as u64),
+            host_time_ms: super::host_time_ms(),
             exposure_us: self.settings.exposure_us,
             gain_db: self.settings.gain_db,
             image: FrameImage::Mono8(gray),

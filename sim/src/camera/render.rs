@@ -203,15 +203,7 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
             }
         }
     }
-    let radiance = box_blur(&sharp, &blur, w, h);
-    Rendered {
-        width: w,
-        height: h,
-        radiance,
-        sharp,
-        depth_mm: depth,
-        blur_px: blur,
-    }
+    finish(sharp, depth, blur, w, h)
 }
 
 /// [`render_fast`] through the rig's general methods ({C} throughout), kept as its check.
@@ -241,14 +233,25 @@ pub fn render_fast_reference(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scen
             }
         }
     }
-    let radiance = box_blur(&sharp, &blur, w, h);
+    finish(sharp, depth, blur, w, h)
+}
+
+/// Applies the blur to the sharp image and packs the ground truth with it.
+fn finish(
+    sharp: Vec<f32>,
+    depth_mm: Vec<f32>,
+    blur_px: Vec<f32>,
+    width: usize,
+    height: usize,
+) -> Rendered {
+    let radiance = box_blur(&sharp, &blur_px, width, height);
     Rendered {
-        width: w,
-        height: h,
+        width,
+        height,
         radiance,
         sharp,
-        depth_mm: depth,
-        blur_px: blur,
+        depth_mm,
+        blur_px,
     }
 }
 
