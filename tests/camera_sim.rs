@@ -255,3 +255,34 @@ fn the_fast_path_computes_what_the_general_methods_do() {
         "{differing} pixels differ"
     );
 }
+
+#[test]
+fn a_reused_renderer_leaves_nothing_of_the_previous_frame() {
+    use scheim_sim::camera::render::FastRenderer;
+    let near = focus_on(&plane_centres()[0]);
+    let far = Pose {
+        lens_tilt: 4f64.to_radians(),
+        ..focus_on(&plane_centres()[2])
+    };
+    let mut renderer = FastRenderer::default();
+    // A scene with a different background and fewer planes first, then the real one.
+    let mut other = scene();
+    other.background = 0.9;
+    other.planes.truncate(1);
+    let first = renderer.render(&rig(&near), &SENSOR, &other).clone();
+    let reused = renderer.render(&rig(&far), &SENSOR, &scene()).clone();
+    let fresh = render_fast(&rig(&far), &SENSOR, &scene());
+    let same = |a: &[f32], b: &[f32]| {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()))
+    };
+    assert!(same(&reused.sharp, &fresh.sharp));
+    assert!(same(&reused.radiance, &fresh.radiance));
+    assert!(same(&reused.depth_mm, &fresh.depth_mm));
+    assert!(same(&reused.blur_px, &fresh.blur_px));
+    // The first frame really was different, so stale contents would have shown.
+    assert!(!same(&first.sharp, &fresh.sharp));
+    assert!(!same(&first.blur_px, &fresh.blur_px));
+}

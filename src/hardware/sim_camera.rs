@@ -7,7 +7,7 @@ use super::camera::{
     PixelFormat, Roi, TriggerMode,
 };
 use crate::optics::{Lens, Pose};
-use scheim_sim::camera::render::{render_fast, to_digital, Photometry, SensorSpec};
+use scheim_sim::camera::render::{to_digital, FastRenderer, Photometry, SensorSpec};
 use scheim_sim::camera::scene::Scene;
 use scheim_sim::raytrace::{OpticalRig, ThickLens};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -56,6 +56,8 @@ pub struct SimCamera {
     sequence: u64,
     started: Instant,
     rng: u64,
+    /// Keeps the render buffers from frame to frame.
+    renderer: FastRenderer,
     pub faults: Arc<CameraFaults>,
 }
 
@@ -83,6 +85,7 @@ impl SimCamera {
             sequence: 0,
             started: Instant::now(),
             rng: 0x5EED,
+            renderer: FastRenderer::default(),
             faults: Arc::new(CameraFaults::default()),
         }
     }
@@ -94,7 +97,7 @@ impl SimCamera {
         ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
     }
 
-    fn render(&self) -> FrameImage {
+    fn render(&mut self) -> FrameImage {
         let pose = (self.pose)();
         let l = self.lens;
         let rig = OpticalRig::new(
@@ -111,7 +114,7 @@ impl SimCamera {
             pose.sensor_swing,
             pose.sensor_distance_mm,
         );
-        let frame = render_fast(&rig, &self.sensor, &self.scene);
+        let frame = self.renderer.render(&rig, &self.sensor, &self.scene);
         let bit_depth = match self.settings.pixel_format {
             PixelFormat::Mono8 => 8,
             PixelFormat::Mono16 => 16,

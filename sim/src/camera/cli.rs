@@ -1,7 +1,8 @@
 //! `scheim-sim render` and `scheim-sim bench-render`.
 
 use super::render::{
-    render_exact, render_exact_region, render_fast, to_digital, Photometry, SensorSpec,
+    render_exact, render_exact_region, render_fast, to_digital, FastRenderer, Photometry,
+    SensorSpec,
 };
 use super::scene::{Scene, Texture, TexturedPlane};
 use crate::raytrace::{OpticalRig, ThickLens};
@@ -238,14 +239,22 @@ pub fn bench_command() -> Result<(), String> {
             width_px: w,
             height_px: h,
         };
-        let reps = 3;
-        let t0 = Instant::now();
-        let mut frame = None;
+        // Median of several frames: this machine's other tenants make single timings noisy.
+        let reps = 9;
+        let mut times = Vec::with_capacity(reps);
+        // Steady state, as a camera streams: the renderer keeps its buffers between frames
+        // (the first frame, which faults them in, is the slowest and stays in the sample).
+        let mut renderer = FastRenderer::default();
         for _ in 0..reps {
-            frame = Some(render_fast(&rig, &sensor, &scene));
+            let t0 = Instant::now();
+            renderer.render(&rig, &sensor, &scene);
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
         }
-        let fast_ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
-        let frame = frame.expect("rendered");
+        let first_ms = times[0];
+        times.sort_by(f64::total_cmp);
+        let fast_ms = times[reps / 2];
+        let fast_min_ms = times[0];
+        let frame = renderer.frame();
         // The exact render on a 96 x 96 window near the top edge, where the tilted plane is
         // out of focus, 64 pupil samples a pixel.
         let win = 96usize;
@@ -267,6 +276,8 @@ pub fn bench_command() -> Result<(), String> {
         rows.push(serde_json::json!({
             "width": w, "height": h,
             "fast_ms": fast_ms,
+            "fast_min_ms": fast_min_ms,
+            "fast_first_frame_ms": first_ms,
             "exact_ms_estimated": exact_per_px * (w * h) as f64 * 1e3,
             "exact_over_fast": exact_per_px * (w * h) as f64 * 1e3 / fast_ms,
             "fast_vs_exact_mean_abs_8bit_dn": 255.0 * abs / (win * win) as f64,

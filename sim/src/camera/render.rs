@@ -6,10 +6,13 @@
 //!   reference.
 //! * [`render_fast`]: one chief ray per pixel gives the sharp radiance, the depth and the blur
 //!   diameter (the exit-pupil cone through the point's conjugate, cut by the sensor); the blur is
-//!   then applied as a box of the same area as that disc, through a summed-area table. Its error
-//!   against the exact render is measured by `scheim-sim bench-render` and the tests.
+//!   then applied as a box of the same area as that disc, through a summed-area table. Per
+//!   plane, the chief-ray hit is a ratio of forms affine in the pixel indices
+//!   (`PlaneForms`), so the hot loop is additions and one reciprocal per pixel, in row passes
+//!   that vectorise. [`FastRenderer`] keeps the buffers between frames. Its error against the
+//!   exact render is measured by `scheim-sim bench-render` and the tests.
 
-use super::scene::{PreparedPlane, Scene, TextureCache};
+use super::scene::{random_texture, PreparedPlane, Scene, Texture, TextureCache, FRAC_SCALE};
 use crate::raytrace::OpticalRig;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -62,7 +65,7 @@ impl Default for Photometry {
 }
 
 /// A rendered radiance image (before photometry) and its ground truth.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Rendered {
     pub width: usize,
     pub height: usize,
@@ -122,88 +125,258 @@ fn pixel_center(rig: &OpticalRig, sensor: &SensorSpec, i: usize, j: usize) -> Ve
     rig.sensor_point(x, y)
 }
 
+/// A quantity affine in the pixel indices, `c0 + ci i + cj j`, stepped along a row by adding.
+#[derive(Debug, Clone, Copy)]
+struct Affine {
+    c0: f64,
+    ci: f64,
+    cj: f64,
+}
+
+impl Affine {
+    fn at_row(&self, j: usize) -> f64 {
+        self.c0 + self.cj * j as f64
+    }
+    fn scale(self, k: f64) -> Affine {
+        Affine {
+            c0: self.c0 * k,
+            ci: self.ci * k,
+            cj: self.cj * k,
+        }
+    }
+    fn add(self, o: Affine) -> Affine {
+        Affine {
+            c0: self.c0 + o.c0,
+            ci: self.ci + o.ci,
+            cj: self.cj + o.cj,
+        }
+    }
+}
+
+/// One scene plane seen through the lens, as ratios of forms affine in the pixel indices.
+///
+/// With `D` the image-space chief ray from the exit pupil's centre to the pixel (lens frame,
+/// affine in (i, j)), the ideal-lens rule taken backwards gives the object ray
+/// `O/Dz + t R/Dz` with `O = (c Dx, c Dy, z_H Dz)`, `R = -(k Dx, k Dy, Dz)`,
+/// `c = z_H' - z_E'`, `k = 1 + c/f`. Its hit on the plane `n.X = p0` is at `t = N/M`,
+/// `M = n.R`, `N = p0 Dz - n.O`, and the point is `X = (Q Dx, Q Dy, z_H M - N) / M` with the
+/// constant `Q = k (z_H n_z - p0) - c n_z`: every coordinate of the hit, and so the plane
+/// coordinates and the depth, is an affine form over `M`, itself affine. The hot loop then
+/// costs a few additions and one reciprocal per pixel and plane instead of a ray-plane
+/// intersection; [`render_fast_reference`] checks it against the rig's general methods.
+struct PlaneForms {
+    /// Plane coordinate a (mm) times M.
+    a: Affine,
+    /// Plane coordinate b (mm) times M.
+    b: Affine,
+    /// Ray parameter times M.
+    n: Affine,
+    m: Affine,
+    /// z of the hit in {C} (mm) times M.
+    depth: Affine,
+    /// Hit z in the lens frame times M.
+    z_lens: Affine,
+    half_w: f64,
+    half_h: f64,
+}
+
 /// One chief ray per pixel: sharp radiance, depth, and blur diameter, then the box blur.
 ///
-/// The hot loop works in the lens frame: the pixel centre there is affine in (i, j), the
-/// image-space chief ray runs from it to the exit pupil's centre, the ideal-lens rule taken
-/// backwards gives the object-space ray, and the planes were moved into the lens frame once.
-/// [`render_fast_reference`] is the same computation through the rig's general methods, which
-/// the tests compare it to.
+/// The hot loop works in the lens frame, where the pixel centre is affine in (i, j) and each
+/// plane becomes a `PlaneForms`. [`render_fast_reference`] is the same computation through
+/// the rig's general methods, which the tests compare it to.
 pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rendered {
+    let mut renderer = FastRenderer::default();
+    renderer.render(rig, sensor, scene);
+    renderer.frame
+}
+
+/// [`render_fast`] that keeps its buffers from frame to frame, as a camera's buffer pool does:
+/// a fresh 1280 x 1024 frame and its tables are some 30 MB of new pages, and faulting them
+/// in costs about as much as rendering them.
+#[derive(Debug, Clone, Default)]
+pub struct FastRenderer {
+    frame: Rendered,
+    sat: Vec<u32>,
+}
+
+/// `v` as `n` copies of `x`, reusing its allocation.
+fn refill<T: Copy>(v: &mut Vec<T>, n: usize, x: T) {
+    v.clear();
+    v.resize(n, x);
+}
+
+impl FastRenderer {
+    /// The last frame rendered.
+    pub fn frame(&self) -> &Rendered {
+        &self.frame
+    }
+
+    /// Renders into the kept buffers and returns the frame.
+    pub fn render(&mut self, rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> &Rendered {
+        let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+        let mut sat = SummedArea::reuse(w, h, std::mem::take(&mut self.sat));
+        let f = &mut self.frame;
+        let background = scene.background as f32;
+        refill(&mut f.sharp, w * h, background);
+        refill(&mut f.depth_mm, w * h, f32::NAN);
+        refill(&mut f.blur_px, w * h, 0.0);
+        render_fast_rows(rig, sensor, scene, f, &mut sat);
+        (f.width, f.height) = (w, h);
+        sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
+        self.sat = sat.sat;
+        &self.frame
+    }
+}
+
+/// The per-row work of [`render_fast`]: fills `out.sharp`, `out.depth_mm`, `out.blur_px`
+/// (already sized and cleared) and the summed-area table.
+fn render_fast_rows(
+    rig: &OpticalRig,
+    sensor: &SensorSpec,
+    scene: &Scene,
+    out: &mut Rendered,
+    sat: &mut SummedArea,
+) {
     let s = setup(rig, scene);
     let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
     let pitch = sensor.pixel_pitch_um * 1e-3;
     let rl = *rig.lens_rotation();
     let rlt = rl.transpose();
-    let to_lens = |v: &Vector3<f64>| rlt * v;
-    let s00 = to_lens(&pixel_center(rig, sensor, 0, 0));
-    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
-    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
     let ez = s.exit_z;
     let f = rig.lens.focal_length;
     let zh = rig.lens.front_principal;
     let zh2 = rig.lens.rear_principal;
+    // D(i, j) = pixel - exit pupil centre, lens frame.
+    let d00 = rlt * pixel_center(rig, sensor, 0, 0) - Vector3::new(0.0, 0.0, ez);
+    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
+    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
+    let comp = |k: usize| Affine {
+        c0: d00[k],
+        ci: du[k],
+        cj: dv[k],
+    };
+    let (dx, dy, dz) = (comp(0), comp(1), comp(2));
+    let c = zh2 - ez;
+    let kk = 1.0 + c / f;
     let z_row: Vector3<f64> = rl.row(2).transpose();
-    let planes: Vec<PreparedPlane> = s
+    let forms: Vec<PlaneForms> = s
         .planes
         .iter()
-        .map(|p| PreparedPlane {
-            center: to_lens(&p.center),
-            normal: to_lens(&p.normal),
-            u: to_lens(&p.u),
-            v: to_lens(&p.v),
-            ..p.clone()
+        .map(|p| {
+            let (n, center, u, v) = (rlt * p.normal, rlt * p.center, rlt * p.u, rlt * p.v);
+            let p0 = n.dot(&center);
+            let m = dx
+                .scale(-kk * n.x)
+                .add(dy.scale(-kk * n.y))
+                .add(dz.scale(-n.z));
+            let nn = dz
+                .scale(p0 - zh * n.z)
+                .add(dx.scale(-c * n.x))
+                .add(dy.scale(-c * n.y));
+            let q = kk * (zh * n.z - p0) - c * n.z;
+            // X * M = (Q Dx, Q Dy, zh M - N).
+            let xm = [dx.scale(q), dy.scale(q), m.scale(zh).add(nn.scale(-1.0))];
+            let dot =
+                |e: &Vector3<f64>| xm[0].scale(e.x).add(xm[1].scale(e.y)).add(xm[2].scale(e.z));
+            PlaneForms {
+                a: dot(&u).add(m.scale(-u.dot(&center))),
+                b: dot(&v).add(m.scale(-v.dot(&center))),
+                n: nn,
+                m,
+                depth: dot(&z_row),
+                z_lens: xm[2],
+                half_w: p.half_w,
+                half_h: p.half_h,
+            }
         })
         .collect();
-    let mut sharp = vec![0f32; w * h];
-    let mut depth = vec![f32::NAN; w * h];
-    let mut blur = vec![0f32; w * h];
+    let (sharp, depth, blur) = (&mut out.sharp, &mut out.depth_mm, &mut out.blur_px);
     let blur_scale = 2.0 * s.exit_radius / pitch;
-    let mut caches = vec![TextureCache::default(); planes.len()];
+    let mut caches = vec![TextureCache::default(); forms.len()];
+    // A row at a time, in passes that the compiler can vectorise: every plane's hit for the
+    // whole row (branch-free selection of the nearest), then the texture lookups, which are
+    // scalar, then depth and blur for the pixels that hit something.
+    let index: Vec<f64> = (0..w).map(|i| i as f64).collect();
+    let mut row_t = vec![f64::INFINITY; w];
+    let mut row_a = vec![0f64; w];
+    let mut row_b = vec![0f64; w];
+    let mut row_inv_m = vec![0f64; w];
+    let mut row_plane = vec![u32::MAX; w];
     for j in 0..h {
-        let row = s00 + dv * j as f64;
-        for i in 0..w {
-            let px = row + du * i as f64;
-            // Image-space chief ray: from the exit pupil centre (0, 0, ez) to the pixel.
-            let d = Vector3::new(px.x, px.y, px.z - ez);
-            if d.z.abs() < 1e-300 {
-                continue;
+        row_t.fill(f64::INFINITY);
+        row_plane.fill(u32::MAX);
+        for (k, p) in forms.iter().enumerate() {
+            let (a0, b0, n0, m0) = (p.a.at_row(j), p.b.at_row(j), p.n.at_row(j), p.m.at_row(j));
+            let (ai, bi, ni, mi) = (p.a.ci, p.b.ci, p.n.ci, p.m.ci);
+            let (hw, hh) = (p.half_w, p.half_h);
+            for i in 0..w {
+                let x = index[i];
+                let inv_m = 1.0 / (m0 + mi * x);
+                let t = (n0 + ni * x) * inv_m;
+                let a = (a0 + ai * x) * inv_m;
+                let b = (b0 + bi * x) * inv_m;
+                // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
+                let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
+                row_t[i] = if hit { t } else { row_t[i] };
+                row_a[i] = if hit { a } else { row_a[i] };
+                row_b[i] = if hit { b } else { row_b[i] };
+                row_inv_m[i] = if hit { inv_m } else { row_inv_m[i] };
+                row_plane[i] = if hit { k as u32 } else { row_plane[i] };
             }
-            let inv_dz = 1.0 / d.z;
-            let (gx, gy) = (d.x * inv_dz, d.y * inv_dz);
-            let (hx, hy) = (gx * (zh2 - ez), gy * (zh2 - ez));
-            let origin = Vector3::new(hx, hy, zh);
-            let dir = -Vector3::new(gx + hx / f, gy + hy / f, 1.0);
-            let mut best: Option<(f64, f64, f64, usize)> = None;
-            for (k, p) in planes.iter().enumerate() {
-                if let Some((tt, a, b)) = p.hit(&origin, &dir) {
-                    if best.is_none_or(|(bt, ..)| tt < bt) {
-                        best = Some((tt, a, b, k));
+        }
+        let row = j * w;
+        let sharp_row = &mut sharp[row..row + w];
+        for (k, plane) in s.planes.iter().enumerate() {
+            let cache = &mut caches[k];
+            let mine = |i: &usize| row_plane[*i] == k as u32;
+            match plane.texture {
+                // The common case gets its own loop: no dispatch per pixel.
+                Texture::Random { feature_mm, seed } => {
+                    let scale = FRAC_SCALE / feature_mm;
+                    for i in (0..w).filter(mine) {
+                        let (x, y) = ((row_a[i] * scale) as i64, (row_b[i] * scale) as i64);
+                        sharp_row[i] = random_texture(x, y, seed, &mut cache.cells) as f32;
+                    }
+                }
+                ref texture => {
+                    for i in (0..w).filter(mine) {
+                        sharp_row[i] = texture.radiance_cached(row_a[i], row_b[i], cache) as f32;
                     }
                 }
             }
-            let idx = j * w + i;
-            match best {
-                Some((tt, a, b, k)) => {
-                    sharp[idx] = planes[k].texture.radiance_cached(a, b, &mut caches[k]) as f32;
-                    let x = origin + dir * tt;
-                    depth[idx] = z_row.dot(&x) as f32;
-                    // Newton's conjugate in the lens frame, then the pupil cone at the pixel.
-                    let xn = x.z - (zh - f);
-                    if xn.abs() > 1e-300 {
-                        let inv_xn = 1.0 / xn;
-                        let m = f * inv_xn;
-                        let xi = Vector3::new(m * x.x, m * x.y, zh2 + f - f * f * inv_xn);
-                        let to_pupil2 = xi.x * xi.x + xi.y * xi.y + (xi.z - ez) * (xi.z - ez);
-                        blur[idx] =
-                            (blur_scale * ((px - xi).norm_squared() / to_pupil2).sqrt()) as f32;
-                    }
-                }
-                None => sharp[idx] = s.background as f32,
+        }
+        sat.push_row(sharp_row);
+        let dz0 = dz.at_row(j);
+        let depth_row = &mut depth[row..row + w];
+        let blur_row = &mut blur[row..row + w];
+        for (k, p) in forms.iter().enumerate() {
+            let (d0, di) = (p.depth.at_row(j), p.depth.ci);
+            let (m0, mi) = (p.m.at_row(j), p.m.ci);
+            let (z0, zi) = (p.z_lens.at_row(j), p.z_lens.ci);
+            for i in 0..w {
+                let x = index[i];
+                let mine = row_plane[i] == k as u32;
+                let depth_mm = (d0 + di * x) * row_inv_m[i];
+                // Newton's conjugate of the hit lies on the chief ray, xi = E' + s D, and the
+                // pupil cone through it, cut by the sensor at the pixel, has diameter
+                // 2 r_E' |1/s - 1|. With x_N = L/M (L = z M - (z_H - f) M, affine) the
+                // conjugate's z - z_E' is G/L, G = (z_H' + f - z_E') L - f^2 M, so
+                // 1/s = Dz L / G: one division.
+                let m = m0 + mi * x;
+                let l = z0 + zi * x - (zh - f) * m;
+                let g = (zh2 + f - ez) * l - f * f * m;
+                let blur_px = blur_scale * ((dz0 + dz.ci * x) * l / g - 1.0).abs();
+                depth_row[i] = if mine { depth_mm as f32 } else { depth_row[i] };
+                // A conjugate at infinity (g = 0) has no finite blur; it stays 0 as before.
+                blur_row[i] = if mine && blur_px.is_finite() {
+                    blur_px as f32
+                } else {
+                    blur_row[i]
+                };
             }
         }
     }
-    finish(sharp, depth, blur, w, h)
 }
 
 /// [`render_fast`] through the rig's general methods ({C} throughout), kept as its check.
@@ -244,7 +417,12 @@ fn finish(
     width: usize,
     height: usize,
 ) -> Rendered {
-    let radiance = box_blur(&sharp, &blur_px, width, height);
+    let mut sat = SummedArea::reuse(width, height, Vec::new());
+    for row in sharp.chunks_exact(width) {
+        sat.push_row(row);
+    }
+    let mut radiance = Vec::new();
+    sat.box_blur_into(&sharp, &blur_px, &mut radiance);
     Rendered {
         width,
         height,
@@ -255,37 +433,78 @@ fn finish(
     }
 }
 
-/// Per-pixel box filter whose area equals the blur disc's (side `d sqrt(pi) / 2`), by a
-/// summed-area table.
-fn box_blur(img: &[f32], diameter_px: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let mut sat = vec![0f64; (w + 1) * (h + 1)];
-    for j in 0..h {
-        let mut row = 0f64;
-        for i in 0..w {
-            row += img[j * w + i] as f64;
-            sat[(j + 1) * (w + 1) + i + 1] = sat[j * (w + 1) + i + 1] + row;
+/// Fixed-point scale of the summed-area table: radiance (0..1) times 2^12, summed in u32 with
+/// wrapping arithmetic. A box sum is exact whenever the true sum fits in 32 bits, which holds
+/// for any box of up to 2^20 pixels (the side is capped at [`MAX_BOX_SIDE`]); the quantum,
+/// 2.4e-4 of full scale, is a sixteenth of one 8-bit level and far below the shot noise of a
+/// 16-bit frame. Half the memory of an f64 table, and integer additions.
+const SAT_SCALE: f32 = 4096.0;
+const MAX_BOX_SIDE: usize = 1023;
+
+/// A summed-area table of an image, filled a row at a time.
+struct SummedArea {
+    width: usize,
+    height: usize,
+    rows_done: usize,
+    /// (height + 1) x (width + 1), first row and column zero.
+    sat: Vec<u32>,
+}
+
+impl SummedArea {
+    /// An empty table in `buffer`'s allocation.
+    fn reuse(width: usize, height: usize, mut buffer: Vec<u32>) -> SummedArea {
+        refill(&mut buffer, (width + 1) * (height + 1), 0);
+        SummedArea {
+            width,
+            height,
+            rows_done: 0,
+            sat: buffer,
         }
     }
-    let half_side = (std::f64::consts::PI.sqrt() / 4.0) as f32;
-    let mut out = vec![0f32; w * h];
-    for j in 0..h {
-        for i in 0..w {
-            let r = (diameter_px[j * w + i] * half_side).max(0.0);
-            if r < 0.5 {
-                out[j * w + i] = img[j * w + i];
-                continue;
+
+    fn push_row(&mut self, src: &[f32]) {
+        let stride = self.width + 1;
+        let j = self.rows_done;
+        let (above, below) = self.sat.split_at_mut((j + 1) * stride);
+        let above = &above[j * stride..];
+        let mut row = 0u32;
+        for (i, v) in src.iter().enumerate() {
+            // Through i32: the x86-64 baseline converts floats to signed integers in one step.
+            row = row.wrapping_add((v.clamp(0.0, 1.0) * SAT_SCALE) as i32 as u32);
+            below[i + 1] = above[i + 1].wrapping_add(row);
+        }
+        self.rows_done += 1;
+    }
+
+    /// Per-pixel box filter whose area equals the blur disc's (side `d sqrt(pi) / 2`).
+    fn box_blur_into(&self, img: &[f32], diameter_px: &[f32], out: &mut Vec<f32>) {
+        let (w, h) = (self.width, self.height);
+        let stride = w + 1;
+        let sat = &self.sat;
+        let half_side = (std::f64::consts::PI.sqrt() / 4.0) as f32;
+        let max_r = (MAX_BOX_SIDE / 2) as f32;
+        out.clear();
+        out.extend_from_slice(img);
+        for j in 0..h {
+            for i in 0..w {
+                let r = diameter_px[j * w + i] * half_side;
+                // Below half a pixel (and for NaN) the box is the pixel itself.
+                if r.is_nan() || r < 0.5 {
+                    continue;
+                }
+                let r = (r + 0.5).min(max_r) as usize;
+                let x0 = i.saturating_sub(r);
+                let x1 = (i + r + 1).min(w);
+                let y0 = j.saturating_sub(r);
+                let y1 = (j + r + 1).min(h);
+                let s = sat[y1 * stride + x1]
+                    .wrapping_add(sat[y0 * stride + x0])
+                    .wrapping_sub(sat[y0 * stride + x1])
+                    .wrapping_sub(sat[y1 * stride + x0]);
+                out[j * w + i] = s as f32 / (SAT_SCALE * ((x1 - x0) * (y1 - y0)) as f32);
             }
-            let r = (r + 0.5) as isize;
-            let x0 = (i as isize - r).max(0) as usize;
-            let x1 = (i as isize + r + 1).min(w as isize) as usize;
-            let y0 = (j as isize - r).max(0) as usize;
-            let y1 = (j as isize + r + 1).min(h as isize) as usize;
-            let s = sat[y1 * (w + 1) + x1] - sat[y0 * (w + 1) + x1] - sat[y1 * (w + 1) + x0]
-                + sat[y0 * (w + 1) + x0];
-            out[j * w + i] = (s / ((x1 - x0) * (y1 - y0)) as f64) as f32;
         }
     }
-    out
 }
 
 /// Points of a disc of radius 1 in concentric rings (equal area per sample).

@@ -95,17 +95,109 @@ static PERM: [u8; 256] = {
     p
 };
 
+/// The permutation's entries as radiance-scale values, so a lattice lookup ends in a load.
+static LATTICE: [f64; 256] = {
+    let mut t = [0f64; 256];
+    let mut i = 0;
+    while i < 256 {
+        t[i] = PERM[i] as f64 / 255.0;
+        i += 1;
+    }
+    t
+};
+
 #[inline]
 fn hash(ix: i64, iy: i64, seed: u64) -> f64 {
     let (x, y) = (ix as u64, iy as u64);
     let a = PERM[(x.wrapping_add(seed.wrapping_mul(131)) & 255) as usize] as u64;
     let b = PERM[(a.wrapping_add(y) & 255) as usize] as u64;
-    let c = PERM[(b
+    LATTICE[(b
         .wrapping_add(seed >> 8)
         .wrapping_add(x >> 8)
         .wrapping_add(y >> 8)
-        & 255) as usize];
-    c as f64 / 255.0
+        & 255) as usize]
+}
+
+/// Bits of fraction in the fixed-point lattice coordinate: a value-noise lookup converts each
+/// coordinate to an integer once, and the cell index and the fraction are its two halves
+/// (floor for negative values too, as the shift is arithmetic). The quantum, 2^-20 of a
+/// cell, is far below anything a pixel resolves.
+const FRAC_BITS: u32 = 20;
+const FRAC_MASK: i64 = (1 << FRAC_BITS) - 1;
+pub(crate) const FRAC_SCALE: f64 = (1u64 << FRAC_BITS) as f64;
+
+/// A lattice coordinate in fixed point (see [`FRAC_BITS`]).
+#[inline]
+fn to_fixed(x: f64) -> i64 {
+    (x * FRAC_SCALE) as i64
+}
+
+/// The cell of the last lookup, as its bilinear coefficients: neighbouring pixels mostly fall
+/// in the same cell, so the hashing is done once per cell rather than per pixel.
+#[derive(Debug, Clone, Copy)]
+pub struct NoiseCell {
+    /// Cell indices packed in one word (never a real cell's: see [`cell_key`]).
+    key: i64,
+    /// `c00 + b sx + c sy + d sx sy` with sx, sy the smoothstepped fractions.
+    coef: [f64; 4],
+}
+
+impl Default for NoiseCell {
+    fn default() -> Self {
+        NoiseCell {
+            key: i64::MIN,
+            coef: [0.0; 4],
+        }
+    }
+}
+
+#[inline]
+fn cell_key(i: i64, j: i64) -> i64 {
+    (i << 32) ^ (j & 0xFFFF_FFFF)
+}
+
+/// Value noise at fixed-point lattice coordinates, smooth at scale 1.
+#[inline]
+fn noise_fixed(x: i64, y: i64, seed: u64, cell: &mut NoiseCell) -> f64 {
+    let (i, j) = (x >> FRAC_BITS, y >> FRAC_BITS);
+    let key = cell_key(i, j);
+    if cell.key != key {
+        cell.key = key;
+        let c00 = hash(i, j, seed);
+        let c10 = hash(i + 1, j, seed);
+        let c01 = hash(i, j + 1, seed);
+        let c11 = hash(i + 1, j + 1, seed);
+        cell.coef = [c00, c10 - c00, c01 - c00, c00 - c10 - c01 + c11];
+    }
+    let k = 1.0 / FRAC_SCALE;
+    let (fx, fy) = ((x & FRAC_MASK) as f64 * k, (y & FRAC_MASK) as f64 * k);
+    let sx = fx * fx * (3.0 - 2.0 * fx);
+    let sy = fy * fy * (3.0 - 2.0 * fy);
+    let [a, b, c, d] = cell.coef;
+    a + b * sx + (c + d * sx) * sy
+}
+
+/// Per-plane lookup caches for [`Texture::radiance_cached`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TextureCache {
+    pub(crate) cells: [NoiseCell; 2],
+    /// Fixed-point scale / feature size, so the hot path multiplies instead of dividing.
+    inv_feature: Option<f64>,
+}
+
+/// Value noise in [0, 1], smooth at scale 1.
+#[inline]
+fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
+    noise_fixed(to_fixed(x), to_fixed(y), seed, &mut NoiseCell::default())
+}
+
+/// The two octaves of [`Texture::Random`] from one fixed-point conversion per coordinate.
+#[inline]
+pub(crate) fn random_texture(x: i64, y: i64, seed: u64, cells: &mut [NoiseCell; 2]) -> f64 {
+    let [c0, c1] = cells;
+    let coarse = noise_fixed(x, y, seed, c0);
+    let fine = noise_fixed(x << 1, y << 1, seed ^ 7, c1);
+    0.15 + 0.7 * (0.65 * coarse + 0.35 * fine)
 }
 
 /// floor() without the libm call (the x86-64 baseline has no rounding instruction).
@@ -119,58 +211,6 @@ fn fast_floor(x: f64) -> f64 {
     }
 }
 
-/// The four lattice values of the last cell a value-noise lookup used: neighbouring pixels
-/// mostly fall in the same cell, so the hashing is done once per cell rather than per pixel.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct NoiseCell {
-    key: Option<(i64, i64, u64)>,
-    corners: [f64; 4],
-}
-
-/// [`value_noise`] with a one-cell cache.
-#[inline]
-fn value_noise_cached(x: f64, y: f64, seed: u64, cell: &mut NoiseCell) -> f64 {
-    let (ix, iy) = (fast_floor(x), fast_floor(y));
-    let (i, j) = (ix as i64, iy as i64);
-    if cell.key != Some((i, j, seed)) {
-        cell.key = Some((i, j, seed));
-        cell.corners = [
-            hash(i, j, seed),
-            hash(i + 1, j, seed),
-            hash(i, j + 1, seed),
-            hash(i + 1, j + 1, seed),
-        ];
-    }
-    let (fx, fy) = (x - ix, y - iy);
-    let sx = fx * fx * (3.0 - 2.0 * fx);
-    let sy = fy * fy * (3.0 - 2.0 * fy);
-    let [c00, c10, c01, c11] = cell.corners;
-    let a = c00 + (c10 - c00) * sx;
-    let b = c01 + (c11 - c01) * sx;
-    a + (b - a) * sy
-}
-
-/// Per-plane lookup caches for [`Texture::radiance_cached`].
-#[derive(Debug, Clone, Copy, Default)]
-pub struct TextureCache {
-    cells: [NoiseCell; 2],
-    /// 1 / feature size, so the hot path multiplies instead of dividing.
-    inv_feature: Option<f64>,
-}
-
-/// Value noise in [0, 1], smooth at scale 1.
-#[inline]
-fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
-    let (ix, iy) = (fast_floor(x), fast_floor(y));
-    let (fx, fy) = (x - ix, y - iy);
-    let s = |t: f64| t * t * (3.0 - 2.0 * t);
-    let (sx, sy) = (s(fx), s(fy));
-    let (i, j) = (ix as i64, iy as i64);
-    let a = hash(i, j, seed) * (1.0 - sx) + hash(i + 1, j, seed) * sx;
-    let b = hash(i, j + 1, seed) * (1.0 - sx) + hash(i + 1, j + 1, seed) * sx;
-    a * (1.0 - sy) + b * sy
-}
-
 impl Texture {
     /// [`Texture::radiance`], reusing lattice values across neighbouring lookups (the renderer's
     /// hot path; identical results).
@@ -178,11 +218,8 @@ impl Texture {
     pub fn radiance_cached(&self, u: f64, v: f64, cache: &mut TextureCache) -> f64 {
         match *self {
             Texture::Random { feature_mm, seed } => {
-                let k = *cache.inv_feature.get_or_insert(1.0 / feature_mm);
-                let (x, y) = (u * k, v * k);
-                let [c0, c1] = &mut cache.cells;
-                let fine = value_noise_cached(2.0 * x, 2.0 * y, seed ^ 7, c1);
-                0.15 + 0.7 * (0.65 * value_noise_cached(x, y, seed, c0) + 0.35 * fine)
+                let k = *cache.inv_feature.get_or_insert(FRAC_SCALE / feature_mm);
+                random_texture((u * k) as i64, (v * k) as i64, seed, &mut cache.cells)
             }
             _ => self.radiance(u, v),
         }
@@ -200,11 +237,12 @@ impl Texture {
                     0.2
                 }
             }
-            Texture::Random { feature_mm, seed } => {
-                0.15 + 0.7
-                    * (0.65 * value_noise(u / feature_mm, v / feature_mm, seed)
-                        + 0.35 * value_noise(2.0 * u / feature_mm, 2.0 * v / feature_mm, seed ^ 7))
-            }
+            Texture::Random { feature_mm, seed } => random_texture(
+                to_fixed(u / feature_mm),
+                to_fixed(v / feature_mm),
+                seed,
+                &mut [NoiseCell::default(); 2],
+            ),
             Texture::Bars { line_pairs_per_mm } => {
                 if (u * line_pairs_per_mm).rem_euclid(1.0) < 0.5 {
                     0.8
