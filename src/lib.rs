@@ -1,15 +1,17 @@
 //! scheimd: the controller of a motorized Scheimpflug iris camera.
 //!
-//! See ARCHITECTURE.md for the map. Dependency direction: `api -> optics` today; the hardware
-//! and acquisition layers join as they are built.
+//! See ARCHITECTURE.md for the map. Dependency direction: `api -> acquisition -> hardware,
+//! optics`; `optics` depends on nothing of ours.
 
 // `!(x > 0.0)` is how this code says "not a positive number, NaN included"; the lint's
 // suggested `partial_cmp` form hides exactly that intent.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod acquisition;
 pub mod api;
 pub mod bench;
 pub mod config;
 pub mod hardware;
 pub mod optics;
 pub mod rig;
+pub mod service;

@@ -22,11 +22,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the daemon (today: on the built-in simulated rig).
+    /// Run the daemon: on the rig of a config file, or on the built-in simulated rig.
     Serve {
-        /// Address to bind the HTTP API to.
-        #[arg(long, default_value = "127.0.0.1:8080")]
-        bind: std::net::SocketAddr,
+        /// The rig's config (config/sim.toml is the built-in simulated rig, the default).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Address to bind the HTTP API to (overrides http.bind).
+        #[arg(long)]
+        bind: Option<std::net::SocketAddr>,
+        /// Sweep storage directory (overrides storage.dir).
+        #[arg(long)]
+        storage: Option<PathBuf>,
     },
     /// Validate a TOML config and explain what it configures.
     CheckConfig {
@@ -108,36 +114,89 @@ where
     print_json(&resp, args.pretty)
 }
 
-fn serve(bind: std::net::SocketAddr) -> Result<(), ApiError> {
-    if !bind.ip().is_loopback() {
+/// Where the built-in rig keeps sweeps when no config names a directory.
+fn default_storage() -> PathBuf {
+    std::env::var_os("XDG_RUNTIME_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(std::env::temp_dir)
+        .join("scheimd-sim/sweeps")
+}
+
+fn serve(
+    config: Option<PathBuf>,
+    bind: Option<std::net::SocketAddr>,
+    storage: Option<PathBuf>,
+) -> Result<(), ApiError> {
+    let config = config
+        .map(|f| scheimd::config::Config::load(&f).map_err(ApiError::from))
+        .transpose()?;
+    let bind = bind
+        .or(config.as_ref().map(|c| c.bind))
+        .unwrap_or_else(|| std::net::SocketAddr::from(([127, 0, 0, 1], 8080)));
+    let token = config.as_ref().and_then(|c| c.token.clone());
+    if !bind.ip().is_loopback() && token.is_none() {
         return Err(ApiError::invalid_field(
-            "bind",
-            "binding off loopback needs a config with an http.token (not supported by the built-in rig yet)",
+            "http.token",
+            "binding off loopback needs a config with an http.token",
         ));
     }
+    let storage = storage
+        .or(config.as_ref().map(|c| c.storage.dir.clone()))
+        .unwrap_or_else(default_storage);
     let runtime = tokio::runtime::Runtime::new()
         .map_err(|e| ApiError::malformed(format!("cannot start the runtime: {e}"), None))?;
-    runtime.block_on(async {
-        let rig = scheimd::rig::SimRig::start().map_err(|e| ApiError::malformed(format!("cannot start the simulated rig: {e}"), None))?;
-        scheimd::rig::serve(rig.state.clone(), bind, |addr| {
-            println!("scheimd on the built-in simulated rig: http://{addr}/v1/status");
+    let result = runtime.block_on(async {
+        let state = match &config {
+            Some(c) => scheimd::rig::from_config(c, &storage, token.clone())
+                .map_err(|e| ApiError::problem(503, "rig-unavailable", "The rig cannot be started", e))?,
+            None => {
+                let mut options = scheimd::rig::SimRigOptions::new(&storage);
+                options.token = token.clone();
+                let rig = scheimd::rig::SimRig::start(options).map_err(|e| {
+                    ApiError::malformed(format!("cannot start the simulated rig: {e}"), None)
+                })?;
+                scheimd::rig::Running { state: rig.state.clone(), _sim: Some(rig.stage_sim) }
+            }
+        };
+        let sim = config.as_ref().is_none_or(|c| c.stage.port == "sim");
+        scheimd::rig::serve(state.state.clone(), bind, |addr| {
+            let rig = if sim { "the built-in simulated rig" } else { "the configured rig" };
+            println!("scheimd on {rig}: http://{addr}/v1/status (sweeps in {})", storage.display());
             println!("try: curl -s http://{addr}/v1/status");
             println!("     curl -s -X POST http://{addr}/v1/stage/home");
             println!("     curl -s -X POST -d '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move");
             println!("     curl -s -o frame.png http://{addr}/v1/camera/frame");
+            println!("     curl -s -X POST -d '{{\"scan\": {{\"axis\": \"sensor_distance\", \"start\": 158, \"stop\": 162, \"step\": 1}}}}' http://{addr}/v1/sweeps");
+            println!("     curl -sN http://{addr}/v1/events");
         })
         .await
         .map_err(|e| ApiError::malformed(format!("cannot serve on {bind}: {e}"), None))
-    })
+    });
+    // Blocking tasks (a capture in flight) get a moment; then the process exits.
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    result
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
     let command = cli.command.unwrap_or(Command::Serve {
-        bind: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
+        config: None,
+        bind: None,
+        storage: None,
     });
     let result = match command {
-        Command::Serve { bind } => serve(bind),
+        Command::Serve {
+            config,
+            bind,
+            storage,
+        } => serve(config, bind, storage),
         Command::CheckConfig { file } => match scheimd::config::Config::load(&file) {
             Ok(c) => {
                 print!("{}", c.explain());

@@ -2,18 +2,23 @@
 //! daemon reaches it through the same serial driver as a real rig) and the simulated camera
 //! rendering at the axes' true positions.
 
+use crate::acquisition::storage::SweepStore;
+use crate::acquisition::Acquisition;
 use crate::api::server::{router, AppState};
 use crate::hardware::serial_stage::SerialOptions;
 use crate::hardware::sim_camera::SimCamera;
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
-use crate::optics::{Lens, Pose};
+use crate::optics::{Lens, Pose, SensorGrid};
+use crate::service;
 use scheim_sim::camera::render::SensorSpec;
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
 use scheim_sim::stage::firmware::default_axes;
 use scheim_sim::stage::serve::{InProcessStage, SimOptions};
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// The 150 mm iris lens of config/lenses/iris-150mm.json (the benches' fixture).
 pub fn sim_lens() -> Lens {
@@ -47,6 +52,34 @@ pub fn sim_scene() -> Scene {
     }
 }
 
+/// What the built-in rig is started with.
+#[derive(Debug, Clone)]
+pub struct SimRigOptions {
+    /// Sweep storage root.
+    pub storage: PathBuf,
+    pub scene: Scene,
+    pub sensor: SensorSpec,
+    /// Bearer token for mutating calls (required when bound off loopback).
+    pub token: Option<String>,
+}
+
+impl SimRigOptions {
+    /// The built-in rig: [`sim_scene`], a 640 x 512 sensor of 3.45 um pixels, storing sweeps in
+    /// `storage`.
+    pub fn new(storage: impl Into<PathBuf>) -> SimRigOptions {
+        SimRigOptions {
+            storage: storage.into(),
+            scene: sim_scene(),
+            sensor: SensorSpec {
+                pixel_pitch_um: 3.45,
+                width_px: 640,
+                height_px: 512,
+            },
+            token: None,
+        }
+    }
+}
+
 /// A running simulated rig and the API state over it.
 pub struct SimRig {
     pub stage_sim: InProcessStage,
@@ -54,7 +87,9 @@ pub struct SimRig {
 }
 
 impl SimRig {
-    pub fn start() -> std::io::Result<SimRig> {
+    /// Starts the stage firmware behind its pty, the serial driver on it, the simulated camera
+    /// and the controller. Call inside a tokio runtime.
+    pub fn start(options: SimRigOptions) -> std::io::Result<SimRig> {
         let axes = default_axes();
         let start_positions = axes
             .iter()
@@ -91,29 +126,155 @@ impl SimRig {
             }
             p
         });
-        let sensor = SensorSpec {
-            pixel_pitch_um: 3.45,
-            width_px: 640,
-            height_px: 512,
+        let sensor = options.sensor;
+        let camera = SimCamera::new(sim_lens(), sensor, options.scene, pose);
+        let grid = SensorGrid {
+            pixel_pitch_um: sensor.pixel_pitch_um,
+            width_px: sensor.width_px,
+            height_px: sensor.height_px,
+            pivot_px: None,
         };
-        let camera = SimCamera::new(sim_lens(), sensor, sim_scene(), pose);
-        let state = AppState::new(stage, Box::new(camera), sim_lens());
+        let store = SweepStore::open(&options.storage)?;
+        let acq = Acquisition::new(stage, Box::new(camera), sim_lens(), grid, store)?;
+        let state = AppState::new(acq, options.token);
         Ok(SimRig { stage_sim, state })
     }
 }
 
-/// Serves the API of `state` on `bind` until the listener fails; returns the bound address
-/// through `on_bound` first.
+/// Resolves on SIGTERM or Ctrl-C.
+async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term => {}
+    }
+}
+
+/// How long open streams (events, live view) may hold the exit up after a shutdown signal.
+const DRAIN: Duration = Duration::from_secs(2);
+
+/// Serves the API of `state` on `bind` until SIGTERM or Ctrl-C, reporting the bound address
+/// through `on_bound` and to systemd. On the signal: stop motion, mark the running sweep as
+/// interrupted, let requests in flight finish (streams get [`DRAIN`]), return `Ok`.
 pub async fn serve(
     state: AppState,
     bind: SocketAddr,
     on_bound: impl FnOnce(SocketAddr),
 ) -> std::io::Result<()> {
     let listener = tokio::net::TcpListener::bind(bind).await?;
-    on_bound(listener.local_addr()?);
-    axum::serve(listener, router(state))
-        .with_graceful_shutdown(async {
-            let _ = tokio::signal::ctrl_c().await;
-        })
-        .await
+    let addr = listener.local_addr()?;
+    on_bound(addr);
+    service::notify(&format!("READY=1\nSTATUS=serving on http://{addr}"));
+    tracing::info!(%addr, "serving");
+    if let Some(every) = service::watchdog_interval() {
+        tokio::spawn(async move {
+            loop {
+                service::notify("WATCHDOG=1");
+                tokio::time::sleep(every).await;
+            }
+        });
+    }
+    let acq = state.acq.clone();
+    let stopping = Arc::new(tokio::sync::Notify::new());
+    let told = stopping.clone();
+    let server = axum::serve(listener, router(state)).with_graceful_shutdown(async move {
+        shutdown_signal().await;
+        tracing::info!("stopping: motion stops, a running sweep is marked interrupted");
+        service::notify("STOPPING=1");
+        acq.shutdown().await;
+        told.notify_one();
+    });
+    tokio::select! {
+        r = server => r,
+        _ = async { stopping.notified().await; tokio::time::sleep(DRAIN).await } => Ok(()),
+    }
+}
+
+/// A started rig: the API state, and the in-process simulator when the rig is simulated.
+pub struct Running {
+    pub state: AppState,
+    pub _sim: Option<InProcessStage>,
+}
+
+/// Starts the rig a config describes: the serial stage on `stage.port` (`"sim"`: the built-in
+/// simulator's firmware behind a pty) and the camera backend it names.
+pub fn from_config(
+    config: &crate::config::Config,
+    storage: &std::path::Path,
+    token: Option<String>,
+) -> Result<Running, String> {
+    use crate::config::CameraBackend;
+    let sim_camera_ok = config.camera.backend == CameraBackend::Sim;
+    if config.stage.port == "sim" && sim_camera_ok {
+        let mut options = SimRigOptions::new(storage);
+        options.token = token;
+        options.sensor = SensorSpec {
+            pixel_pitch_um: config.sensor.pixel_pitch_um,
+            width_px: config.sensor.width_px,
+            height_px: config.sensor.height_px,
+        };
+        let rig = SimRig::start(options).map_err(|e| e.to_string())?;
+        return Ok(Running {
+            state: rig.state.clone(),
+            _sim: Some(rig.stage_sim),
+        });
+    }
+    if config.stage.port == "sim" {
+        return Err("stage.port = \"sim\" goes with camera.backend = \"sim\"".into());
+    }
+    let mut serial = SerialOptions::new(&config.stage.port);
+    serial.baud = config.stage.baud;
+    let stage = SerialStage::open(serial, config.axes.clone());
+    let camera: Box<dyn crate::hardware::camera::Camera> = match config.camera.backend {
+        CameraBackend::Sim => {
+            // A real stage with the simulated camera: it renders at the measured positions.
+            let rx = crate::hardware::stage::Stage::subscribe(&stage);
+            let pose = Arc::new(move || {
+                let s = rx.borrow().clone();
+                crate::acquisition::measured_pose(&s).unwrap_or(Pose::fronto_parallel(160.0))
+            });
+            let sensor = SensorSpec {
+                pixel_pitch_um: config.sensor.pixel_pitch_um,
+                width_px: config.sensor.width_px,
+                height_px: config.sensor.height_px,
+            };
+            Box::new(SimCamera::new(config.lens, sensor, sim_scene(), pose))
+        }
+        #[cfg(feature = "aravis")]
+        CameraBackend::Aravis => Box::new(
+            crate::hardware::aravis_camera::AravisCamera::open(config.camera.device.as_deref())
+                .map_err(|e| format!("camera: {e}"))?,
+        ),
+        #[cfg(feature = "v4l2")]
+        CameraBackend::V4l2 => Box::new(
+            crate::hardware::v4l2_camera::V4l2Camera::open(
+                config.camera.device.as_deref().unwrap_or("/dev/video0"),
+            )
+            .map_err(|e| format!("camera: {e}"))?,
+        ),
+        #[allow(unreachable_patterns)]
+        other => return Err(format!("camera.backend {other:?}: this build lacks its feature (build with --features aravis or v4l2)")),
+    };
+    let mut camera = camera;
+    let mut settings = camera.settings();
+    settings.exposure_us = config.camera.exposure_us;
+    settings.gain_db = config.camera.gain_db;
+    settings.pixel_format = config.camera.pixel_format;
+    camera
+        .configure(&settings)
+        .map_err(|e| format!("camera.{e}"))?;
+    let store = SweepStore::open(storage).map_err(|e| format!("storage.dir: {e}"))?;
+    let acq = Acquisition::new(stage, camera, config.lens, config.sensor, store)
+        .map_err(|e| format!("storage.dir: {e}"))?;
+    Ok(Running {
+        state: AppState::new(acq, token),
+        _sim: None,
+    })
 }

@@ -2,7 +2,7 @@
 //! homing and moves as operations, a camera frame, and bad input answered with problem+json that
 //! names the field and leaves the rig unmoved.
 
-use scheimd::rig::{serve, SimRig};
+use scheimd::rig::{serve, SimRig, SimRigOptions};
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -55,7 +55,10 @@ fn wait_op(addr: SocketAddr, url: &str) -> Value {
 #[test]
 fn api_end_to_end_on_the_simulated_rig() {
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let rig = rt.block_on(async { SimRig::start() }).unwrap();
+    let storage = std::env::temp_dir().join(format!("scheimd-serve-e2e-{}", std::process::id()));
+    let rig = rt
+        .block_on(async { SimRig::start(SimRigOptions::new(&storage)) })
+        .unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     let state = rig.state.clone();
     rt.spawn(async move {
@@ -87,10 +90,7 @@ fn api_end_to_end_on_the_simulated_rig() {
     assert_eq!(code, 202);
     let op = wait_op(addr, json(&body)["url"].as_str().unwrap());
     assert_eq!(op["state"], "failed");
-    assert!(op["error"]["type"]
-        .as_str()
-        .unwrap()
-        .ends_with("needs-home"));
+    assert_eq!(op["error_kind"], "needs_home", "{op}");
     assert_eq!(rig.stage_sim.physical_steps(), before);
 
     // Home, move, check the truth.

@@ -32,6 +32,21 @@ impl ApiError {
         }
     }
 
+    /// Any other problem: `kind` is the last segment of the `type` URI.
+    pub fn problem(status: u16, kind: &str, title: &str, detail: impl Into<String>) -> ApiError {
+        ApiError {
+            kind: format!("{PROBLEM_BASE}{kind}"),
+            title: title.into(),
+            status,
+            detail: detail.into(),
+            field: None,
+        }
+    }
+
+    pub fn not_found(detail: impl Into<String>) -> ApiError {
+        ApiError::problem(404, "not-found", "No such resource", detail)
+    }
+
     pub fn malformed(detail: impl Into<String>, field: Option<String>) -> ApiError {
         ApiError {
             kind: format!("{PROBLEM_BASE}malformed-request"),

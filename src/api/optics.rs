@@ -221,18 +221,9 @@ fn check_limits_hold(pose: &Pose, limits: &Limits) -> Result<(), InvalidInput> {
     Ok(())
 }
 
-/// The API form of a plane: its point where the z axis of {C} meets it (or the foot of the
-/// perpendicular from the origin when it is parallel to z) and its unit normal.
+/// The API form of a plane ([`Plane::api_spec`]).
 pub fn plane_spec(plane: &Plane) -> PlaneSpec {
-    let point = if plane.normal.z.abs() > 1e-9 {
-        Vector3::new(0.0, 0.0, plane.offset_mm / plane.normal.z)
-    } else {
-        plane.normal * plane.offset_mm
-    };
-    PlaneSpec {
-        point_mm: point.into(),
-        normal: plane.normal.into(),
-    }
+    plane.api_spec()
 }
 
 fn framing_mm(

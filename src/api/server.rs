@@ -1,26 +1,32 @@
-//! The REST API (first slice): status, the optics endpoints, stage operations, one camera
-//! frame; errors as RFC 9457 problem documents. Conventions: SYSTEM.md "HTTP API conventions".
+//! The REST API: routes, shared state, authentication, the motion lease, idempotent retries,
+//! and errors as RFC 9457 problem documents. Conventions: SYSTEM.md "HTTP API conventions".
+//! The handlers are thin: validation here, the work in `acquisition`.
 
 use super::error::{parse_json, ApiError};
 use super::optics as optics_api;
-use crate::hardware::camera::Camera;
+use super::{camera, events, sweeps};
+use crate::acquisition::lease::MAX_TTL;
+use crate::acquisition::metrics::Metrics;
+use crate::acquisition::{measured_pose, stage_error_kind, Acquisition};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
-use crate::hardware::{FrameImage, SerialStage};
-use crate::optics::{Axis, Imaging, Lens, Pose};
-use axum::body::Bytes;
-use axum::extract::{Path, Query, State};
-use axum::http::{header, StatusCode};
+use crate::optics::{Axis, Imaging};
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Request, State};
+use axum::http::{header, HeaderMap, Method, StatusCode};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// Largest request body accepted (bytes).
 pub const MAX_BODY: usize = 1 << 20;
+
+/// The header that carries the motion lease's id.
+pub const LEASE_HEADER: &str = "motion-lease";
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
@@ -35,91 +41,63 @@ impl IntoResponse for ApiError {
     }
 }
 
-fn stage_problem(e: &StageError) -> ApiError {
-    let (kind, status, field) = match e {
-        StageError::SoftLimit { axis, .. } | StageError::NotFinite { axis } => {
-            ("invalid-field", 422, Some(axis.to_string()))
-        }
-        StageError::UnknownAxis { axis } | StageError::DuplicateAxis { axis } => {
-            ("invalid-field", 422, Some(axis.to_string()))
-        }
-        StageError::NeedsHome { .. } => ("needs-home", 409, None),
-        StageError::Busy { .. } => ("busy", 409, None),
-        StageError::ConfigMismatch { .. } => ("config-mismatch", 409, None),
-        StageError::LinkDown | StageError::DeviceReset | StageError::Shutdown => {
-            ("stage-unavailable", 503, None)
-        }
-        StageError::Rejected { .. } | StageError::Timeout { .. } | StageError::Faulted { .. } => {
-            ("stage-fault", 500, None)
-        }
+/// The problem document for a stage error; the `type` names the error kind.
+pub fn stage_problem(e: &StageError) -> ApiError {
+    let status = match e {
+        StageError::SoftLimit { .. }
+        | StageError::NotFinite { .. }
+        | StageError::UnknownAxis { .. }
+        | StageError::DuplicateAxis { .. } => 422,
+        StageError::NeedsHome { .. }
+        | StageError::Busy { .. }
+        | StageError::ConfigMismatch { .. } => 409,
+        _ => 503,
     };
-    ApiError {
-        kind: format!("{}{kind}", super::error::PROBLEM_BASE),
-        title: "The stage could not do that".into(),
+    let mut p = ApiError::problem(
         status,
-        detail: e.to_string(),
-        field,
+        &stage_error_kind(e).replace('_', "-"),
+        "The stage could not do that",
+        e.to_string(),
+    );
+    if let StageError::SoftLimit { axis, .. }
+    | StageError::NotFinite { axis }
+    | StageError::UnknownAxis { axis }
+    | StageError::DuplicateAxis { axis } = e
+    {
+        p.field = Some(format!("{}_{}", axis.name(), axis.external_unit()));
     }
+    p
 }
 
-/// A long operation's state.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Operation {
-    pub id: u64,
-    pub kind: String,
-    /// "running", "succeeded" or "failed".
-    pub state: String,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<ApiError>,
+/// A response kept for an `Idempotency-Key`: `None` while the first request is in flight.
+#[derive(Clone)]
+struct Kept {
+    fingerprint: u64,
+    response: Option<(StatusCode, Vec<u8>)>,
 }
+
+/// Responses by key, and the keys oldest first.
+type KeptResponses = (HashMap<String, Kept>, std::collections::VecDeque<String>);
+
+/// Idempotency keys remembered (oldest forgotten first).
+const KEYS_KEPT: usize = 10_000;
 
 #[derive(Clone)]
 pub struct AppState {
-    pub stage: SerialStage,
-    pub camera: Arc<Mutex<Box<dyn Camera>>>,
-    pub lens: Lens,
-    ops: Arc<Mutex<HashMap<u64, Operation>>>,
-    next_op: Arc<AtomicU64>,
+    pub acq: Acquisition,
+    /// Bearer token that mutating calls must present; `None` = open (loopback only).
+    pub token: Option<Arc<str>>,
+    idempotency: Arc<Mutex<KeptResponses>>,
+    pub live: camera::LiveView,
 }
 
 impl AppState {
-    pub fn new(stage: SerialStage, camera: Box<dyn Camera>, lens: Lens) -> AppState {
+    pub fn new(acq: Acquisition, token: Option<String>) -> AppState {
         AppState {
-            stage,
-            camera: Arc::new(Mutex::new(camera)),
-            lens,
-            ops: Arc::new(Mutex::new(HashMap::new())),
-            next_op: Arc::new(AtomicU64::new(1)),
-        }
-    }
-
-    fn begin(&self, kind: &str) -> u64 {
-        let id = self.next_op.fetch_add(1, Ordering::SeqCst);
-        if let Ok(mut ops) = self.ops.lock() {
-            ops.insert(
-                id,
-                Operation {
-                    id,
-                    kind: kind.into(),
-                    state: "running".into(),
-                    error: None,
-                },
-            );
-        }
-        id
-    }
-
-    fn finish(&self, id: u64, result: Result<(), ApiError>) {
-        if let Ok(mut ops) = self.ops.lock() {
-            if let Some(op) = ops.get_mut(&id) {
-                match result {
-                    Ok(()) => op.state = "succeeded".into(),
-                    Err(e) => {
-                        op.state = "failed".into();
-                        op.error = Some(e);
-                    }
-                }
-            }
+            live: camera::LiveView::new(acq.clone()),
+            acq,
+            token: token.map(Arc::from),
+            idempotency: Arc::default(),
         }
     }
 }
@@ -135,9 +113,149 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/stage/stop", post(stage_stop))
         .route("/v1/stage/emergency-stop", post(stage_estop))
         .route("/v1/operations/{id}", get(operation))
-        .route("/v1/camera/frame", get(camera_frame))
+        .route("/v1/lease", get(lease_get).post(lease_acquire))
+        .route("/v1/lease/{id}", put(lease_renew).delete(lease_release))
+        .route(
+            "/v1/camera/settings",
+            get(camera::get_settings).put(camera::put_settings),
+        )
+        .route("/v1/camera/frame", get(camera::frame))
+        .route("/v1/camera/live", get(camera::live))
+        .route("/v1/sweeps", get(sweeps_list).post(sweeps_create))
+        .route("/v1/sweeps/{id}", get(sweep_get).delete(sweep_cancel))
+        .route("/v1/sweeps/{id}/frames/{index}", get(sweep_frame))
+        .route("/v1/events", get(events::events))
+        .route("/v1/openapi.json", get(super::openapi::document))
+        .route("/metrics", get(metrics))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), guard))
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY))
         .with_state(state)
+}
+
+/// Counts requests, and asks mutating ones for the bearer token when one is configured.
+async fn guard(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    Metrics::inc(&st.acq.metrics.http_requests);
+    let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if let (Some(token), false) = (&st.token, reads) {
+        let presented = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        if presented != Some(token) {
+            let mut r = ApiError::problem(
+                401,
+                "unauthorized",
+                "A bearer token is needed",
+                "mutating calls need `Authorization: Bearer <http.token>`",
+            )
+            .into_response();
+            r.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                header::HeaderValue::from_static("Bearer"),
+            );
+            return r;
+        }
+    }
+    next.run(req).await
+}
+
+/// Refuses motion while another client holds the lease (anyone may stop).
+fn check_lease(st: &AppState, headers: &HeaderMap) -> Result<(), ApiError> {
+    let presented = headers.get(LEASE_HEADER).and_then(|v| v.to_str().ok());
+    st.acq.lease.check(presented).map_err(|c| {
+        ApiError::problem(
+            409,
+            "lease-held",
+            "Another client holds the motion lease",
+            format!(
+                "{:?} holds the motion lease for {:.0} s more; present its id in the Motion-Lease header, or wait",
+                c.holder, c.expires_in_s
+            ),
+        )
+    })
+}
+
+/// Runs `f` once per `Idempotency-Key`: a retry with the same key and body gets the first
+/// answer again; the same key with another body is refused.
+async fn idempotent<F, Fut>(
+    st: &AppState,
+    headers: &HeaderMap,
+    route: &str,
+    body: &[u8],
+    f: F,
+) -> Response
+where
+    F: FnOnce() -> Fut,
+    Fut: std::future::Future<Output = Response>,
+{
+    let Some(key) = headers.get("idempotency-key").and_then(|v| v.to_str().ok()) else {
+        return f().await;
+    };
+    if key.is_empty() || key.len() > 200 {
+        return ApiError::invalid_field("Idempotency-Key", "1 to 200 characters").into_response();
+    }
+    let fingerprint = {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        (route, body).hash(&mut h);
+        h.finish()
+    };
+    {
+        let mut g = st.idempotency.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(kept) = g.0.get(key) {
+            if kept.fingerprint != fingerprint {
+                return ApiError::invalid_field(
+                    "Idempotency-Key",
+                    "this key was used for a different request",
+                )
+                .into_response();
+            }
+            return match &kept.response {
+                Some((code, bytes)) => (
+                    *code,
+                    [(header::CONTENT_TYPE, "application/json")],
+                    bytes.clone(),
+                )
+                    .into_response(),
+                None => ApiError::problem(
+                    409,
+                    "in-progress",
+                    "The first request with this key is still running",
+                    "retry shortly",
+                )
+                .into_response(),
+            };
+        }
+        if g.1.len() >= KEYS_KEPT {
+            if let Some(old) = g.1.pop_front() {
+                g.0.remove(&old);
+            }
+        }
+        g.0.insert(
+            key.to_string(),
+            Kept {
+                fingerprint,
+                response: None,
+            },
+        );
+        g.1.push_back(key.to_string());
+    }
+    let resp = f().await;
+    let (parts, body) = resp.into_parts();
+    let bytes = axum::body::to_bytes(body, MAX_BODY)
+        .await
+        .unwrap_or_default();
+    let mut g = st.idempotency.lock().unwrap_or_else(|e| e.into_inner());
+    if parts.status.is_success() {
+        if let Some(k) = g.0.get_mut(key) {
+            k.response = Some((parts.status, bytes.to_vec()));
+        }
+    } else {
+        // Refusals are not remembered: the client may fix the cause and retry with the key.
+        g.0.remove(key);
+    }
+    Response::from_parts(parts, Body::from(bytes))
 }
 
 #[derive(Serialize)]
@@ -146,46 +264,36 @@ struct StatusResponse {
     /// The plane of sharp focus at the measured axis positions (when every axis is known).
     plane_of_sharp_focus: Option<crate::optics::PlaneSpec>,
     camera: crate::hardware::camera::CameraInfo,
+    camera_settings: crate::hardware::camera::CameraSettings,
     operations_running: usize,
-}
-
-/// The measured pose, when every configured axis has a position.
-fn measured_pose(s: &StageStatus) -> Option<Pose> {
-    let mut pose = Pose::fronto_parallel(f64::NAN);
-    for a in &s.axes {
-        if !a.measured.is_finite() {
-            return None;
-        }
-        pose.set(a.axis, a.axis.to_internal(a.measured));
-    }
-    pose.sensor_distance_mm.is_finite().then_some(pose)
+    sweeps_running: Vec<String>,
+    lease: Option<crate::acquisition::lease::LeaseInfo>,
+    last_event_id: u64,
 }
 
 async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
-    let stage = st.stage.status();
+    let stage = st.acq.stage.status();
     let plane = measured_pose(&stage)
-        .and_then(|p| Imaging::new(&st.lens, &p).ok())
+        .and_then(|p| Imaging::new(&st.acq.lens, &p).ok())
         .and_then(|im| im.plane_of_sharp_focus())
-        .map(|p| optics_api::plane_spec(&p));
-    let camera = st
-        .camera
-        .lock()
-        .map(|c| c.info())
-        .unwrap_or_else(|e| e.into_inner().info());
-    let running = st
-        .ops
-        .lock()
-        .map(|o| o.values().filter(|o| o.state == "running").count())
-        .unwrap_or(0);
+        .map(|p| p.api_spec());
+    let (camera, camera_settings) = {
+        let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
+        (c.info(), c.settings())
+    };
     Json(StatusResponse {
         stage,
         plane_of_sharp_focus: plane,
         camera,
-        operations_running: running,
+        camera_settings,
+        operations_running: st.acq.running_operations(),
+        sweeps_running: st.acq.running_sweeps(),
+        lease: st.acq.lease.current(),
+        last_event_id: st.acq.events.last_id(),
     })
 }
 
-fn body_str(body: &Bytes) -> Result<&str, ApiError> {
+pub fn body_str(body: &Bytes) -> Result<&str, ApiError> {
     std::str::from_utf8(body).map_err(|_| ApiError::malformed("the body is not UTF-8", None))
 }
 
@@ -194,17 +302,76 @@ async fn optics_project(body: Bytes) -> Result<Json<optics_api::ProjectResponse>
     Ok(Json(optics_api::project(&req)?))
 }
 
-async fn optics_focus(body: Bytes) -> Result<Json<optics_api::FocusResponse>, ApiError> {
-    let req = parse_json(body_str(&body)?)?;
-    Ok(Json(optics_api::focus(&req)?))
+/// Splits `"apply": true` off an optics body (the rest is the CLI's body, unchanged).
+fn take_apply(text: &str) -> Result<(String, bool), ApiError> {
+    let mut v: serde_json::Value = parse_json(text)?;
+    let apply = match v.as_object_mut().and_then(|o| o.remove("apply")) {
+        None => false,
+        Some(serde_json::Value::Bool(b)) => b,
+        Some(_) => return Err(ApiError::invalid_field("apply", "must be true or false")),
+    };
+    Ok((v.to_string(), apply))
 }
 
-async fn optics_volume(body: Bytes) -> Result<Json<optics_api::VolumeResponse>, ApiError> {
-    let req = parse_json(body_str(&body)?)?;
-    let resp = tokio::task::spawn_blocking(move || optics_api::volume(&req))
-        .await
-        .map_err(|e| ApiError::malformed(format!("planner failed: {e}"), None))??;
-    Ok(Json(resp))
+/// Moves the rig to `pose` on this rig's axes (an operation), after the lease and the soft
+/// limits allow it.
+fn apply_pose(
+    st: &AppState,
+    headers: &HeaderMap,
+    pose: &crate::optics::Pose,
+) -> Result<serde_json::Value, ApiError> {
+    check_lease(st, headers)?;
+    let pairs: Vec<(Axis, f64)> = st
+        .acq
+        .axes()
+        .into_iter()
+        .map(|a| (a, a.to_external(pose.get(a))))
+        .collect();
+    let targets = AxisTargets::from_pairs(&pairs).validate(&st.acq, "pose")?;
+    let id = st.acq.start_move(targets.into_inner());
+    Ok(serde_json::json!({ "id": id, "url": format!("/v1/operations/{id}") }))
+}
+
+async fn optics_focus(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
+    let run = || async {
+        let (text, apply) = take_apply(body_str(&body)?)?;
+        let req = parse_json(&text)?;
+        let resp = optics_api::focus(&req)?;
+        let mut v =
+            serde_json::to_value(&resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
+        if apply {
+            v["applied"] = apply_pose(&st, &headers, &resp.pose)?;
+            return Ok::<_, ApiError>((StatusCode::ACCEPTED, Json(v)).into_response());
+        }
+        Ok(Json(v).into_response())
+    };
+    idempotent(&st, &headers, "focus", &body, || async {
+        run().await.unwrap_or_else(|e| e.into_response())
+    })
+    .await
+}
+
+async fn optics_volume(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
+    let run = || async {
+        let (text, apply) = take_apply(body_str(&body)?)?;
+        let req: optics_api::VolumeRequest = parse_json(&text)?;
+        let resp = tokio::task::spawn_blocking(move || optics_api::volume(&req))
+            .await
+            .map_err(|e| {
+                ApiError::problem(500, "internal", "The planner failed", e.to_string())
+            })??;
+        let mut v =
+            serde_json::to_value(&resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
+        if apply {
+            v["applied"] = apply_pose(&st, &headers, &resp.pose)?;
+            return Ok::<_, ApiError>((StatusCode::ACCEPTED, Json(v)).into_response());
+        }
+        Ok(Json(v).into_response())
+    };
+    idempotent(&st, &headers, "volume", &body, || async {
+        run().await.unwrap_or_else(|e| e.into_response())
+    })
+    .await
 }
 
 #[derive(Deserialize)]
@@ -214,15 +381,103 @@ struct HomeRequest {
     axes: Option<Vec<Axis>>,
 }
 
-/// Targets in degrees and mm; absent axes stay where they are.
-#[derive(Deserialize)]
+/// Axis targets in degrees and mm, as moves and sweep frames give them; absent axes stay where
+/// they are.
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
-struct MoveRequest {
-    lens_tilt_deg: Option<f64>,
-    lens_swing_deg: Option<f64>,
-    sensor_tilt_deg: Option<f64>,
-    sensor_swing_deg: Option<f64>,
-    sensor_distance_mm: Option<f64>,
+pub struct AxisTargets {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lens_tilt_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lens_swing_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_tilt_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_swing_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_distance_mm: Option<f64>,
+}
+
+/// Targets that passed [`AxisTargets::validate`]: finite, axes of this rig, inside the soft
+/// limits.
+#[derive(Debug, Clone)]
+pub struct Validated(pub Vec<(Axis, f64)>);
+
+impl AxisTargets {
+    pub fn from_pairs(pairs: &[(Axis, f64)]) -> AxisTargets {
+        let mut t = AxisTargets::default();
+        for &(a, v) in pairs {
+            *t.slot(a) = Some(v);
+        }
+        t
+    }
+
+    fn slot(&mut self, a: Axis) -> &mut Option<f64> {
+        match a {
+            Axis::LensTilt => &mut self.lens_tilt_deg,
+            Axis::LensSwing => &mut self.lens_swing_deg,
+            Axis::SensorTilt => &mut self.sensor_tilt_deg,
+            Axis::SensorSwing => &mut self.sensor_swing_deg,
+            Axis::SensorDistance => &mut self.sensor_distance_mm,
+        }
+    }
+
+    fn pairs(&self) -> Vec<(Axis, f64)> {
+        let mut t = self.clone();
+        Axis::ALL
+            .into_iter()
+            .filter_map(|a| t.slot(a).map(|v| (a, v)))
+            .collect()
+    }
+
+    /// At least one target, each valid for `acq`'s rig; `prefix` leads the field names.
+    pub fn validate(&self, acq: &Acquisition, prefix: &str) -> Result<Validated, ApiError> {
+        let v = self.validate_partial(acq, prefix)?;
+        if v.0.is_empty() {
+            return Err(ApiError::invalid_field(
+                prefix,
+                "name at least one axis target",
+            ));
+        }
+        Ok(v)
+    }
+
+    /// As [`AxisTargets::validate`], none allowed.
+    pub fn validate_partial(&self, acq: &Acquisition, prefix: &str) -> Result<Validated, ApiError> {
+        let axes = acq.axes();
+        let field = |a: Axis| {
+            let name = format!("{}_{}", a.name(), a.external_unit());
+            if prefix.is_empty() {
+                name
+            } else {
+                format!("{prefix}.{name}")
+            }
+        };
+        let pairs = self.pairs();
+        for &(axis, value) in &pairs {
+            if !value.is_finite() {
+                return Err(ApiError::invalid_field(
+                    field(axis),
+                    "must be a finite number",
+                ));
+            }
+            if !axes.contains(&axis) {
+                return Err(ApiError::invalid_field(
+                    field(axis),
+                    format!("{axis} is not an axis of this rig"),
+                ));
+            }
+            if let Some((min, max)) = acq.stage.soft_limits(axis) {
+                if !(value >= min && value <= max) {
+                    return Err(ApiError::invalid_field(
+                        field(axis),
+                        format!("{value} is outside the soft limits [{min}, {max}]"),
+                    ));
+                }
+            }
+        }
+        Ok(Validated(pairs))
+    }
 }
 
 #[derive(Serialize)]
@@ -231,169 +486,410 @@ struct Accepted {
     url: String,
 }
 
-fn accepted(id: u64) -> (StatusCode, Json<Accepted>) {
+fn accepted(id: u64) -> Response {
     (
         StatusCode::ACCEPTED,
+        [(header::LOCATION, format!("/v1/operations/{id}"))],
         Json(Accepted {
             id,
             url: format!("/v1/operations/{id}"),
         }),
     )
+        .into_response()
 }
 
-async fn stage_home(
-    State(st): State<AppState>,
-    body: Bytes,
-) -> Result<(StatusCode, Json<Accepted>), ApiError> {
-    let text = body_str(&body)?;
-    let req: HomeRequest = if text.trim().is_empty() {
-        HomeRequest { axes: None }
-    } else {
-        parse_json(text)?
-    };
-    let axes: Vec<Axis> = req
-        .axes
-        .unwrap_or_else(|| st.stage.status().axes.iter().map(|a| a.axis).collect());
-    let id = st.begin("home");
-    let s = st.clone();
-    tokio::spawn(async move {
-        let r = s
-            .stage
-            .home(&axes)
-            .await
-            .map(|_| ())
-            .map_err(|e| stage_problem(&e));
-        s.finish(id, r);
-    });
-    Ok(accepted(id))
-}
-
-async fn stage_move(
-    State(st): State<AppState>,
-    body: Bytes,
-) -> Result<(StatusCode, Json<Accepted>), ApiError> {
-    let req: MoveRequest = parse_json(body_str(&body)?)?;
-    let targets: Vec<(Axis, f64)> = [
-        (Axis::LensTilt, req.lens_tilt_deg),
-        (Axis::LensSwing, req.lens_swing_deg),
-        (Axis::SensorTilt, req.sensor_tilt_deg),
-        (Axis::SensorSwing, req.sensor_swing_deg),
-        (Axis::SensorDistance, req.sensor_distance_mm),
-    ]
-    .into_iter()
-    .filter_map(|(a, v)| v.map(|v| (a, v)))
-    .collect();
-    if targets.is_empty() {
-        return Err(ApiError::invalid_field("", "name at least one axis target"));
-    }
-    // Everything that can be refused is refused now, before an operation exists.
-    let status = st.stage.status();
-    for &(axis, value) in &targets {
-        let Some(cfg) = status.axes.iter().position(|a| a.axis == axis) else {
-            return Err(ApiError::invalid_field(
-                format!("{}_{}", axis.name(), axis.external_unit()),
-                format!("{axis} is not an axis of this rig"),
-            ));
+async fn stage_home(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
+    let run = || async {
+        check_lease(&st, &headers)?;
+        let text = body_str(&body)?;
+        let req: HomeRequest = if text.trim().is_empty() {
+            HomeRequest { axes: None }
+        } else {
+            parse_json(text)?
         };
-        let _ = cfg;
-        if let Some(limit) = st.stage.soft_limits(axis) {
-            if !(value >= limit.0 && value <= limit.1) {
+        let rig = st.acq.axes();
+        let axes = req.axes.unwrap_or_else(|| rig.clone());
+        for (i, a) in axes.iter().enumerate() {
+            if !rig.contains(a) {
                 return Err(ApiError::invalid_field(
-                    format!("{}_{}", axis.name(), axis.external_unit()),
-                    format!(
-                        "{value} is outside the soft limits [{}, {}]",
-                        limit.0, limit.1
-                    ),
+                    format!("axes[{i}]"),
+                    format!("{a} is not an axis of this rig"),
                 ));
             }
         }
-    }
-    let id = st.begin("move");
-    let s = st.clone();
-    tokio::spawn(async move {
-        let r = s
-            .stage
-            .move_to(&targets)
-            .await
-            .map(|_| ())
-            .map_err(|e| stage_problem(&e));
-        s.finish(id, r);
-    });
-    Ok(accepted(id))
+        Ok::<_, ApiError>(accepted(st.acq.start_home(axes)))
+    };
+    idempotent(&st, &headers, "home", &body, || async {
+        run().await.unwrap_or_else(|e| e.into_response())
+    })
+    .await
+}
+
+async fn stage_move(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
+    let run = || async {
+        check_lease(&st, &headers)?;
+        let req: AxisTargets = parse_json(body_str(&body)?)?;
+        // Everything that can be refused is refused now, before an operation exists.
+        let targets = req.validate(&st.acq, "")?;
+        Ok::<_, ApiError>(accepted(st.acq.start_move(targets.into_inner())))
+    };
+    idempotent(&st, &headers, "move", &body, || async {
+        run().await.unwrap_or_else(|e| e.into_response())
+    })
+    .await
 }
 
 async fn stage_stop(State(st): State<AppState>) -> Result<StatusCode, ApiError> {
-    st.stage.stop().await.map_err(|e| stage_problem(&e))?;
+    st.acq.stage.stop().await.map_err(|e| stage_problem(&e))?;
     Ok(StatusCode::OK)
 }
 
 async fn stage_estop(State(st): State<AppState>) -> StatusCode {
-    st.stage.emergency_stop();
+    st.acq.stage.emergency_stop();
+    st.acq
+        .events
+        .publish("fault", serde_json::json!({ "emergency_stop": true }));
     StatusCode::OK
 }
 
 async fn operation(
     State(st): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Operation>, ApiError> {
+) -> Result<Json<crate::acquisition::Operation>, ApiError> {
     let id: u64 = id
         .parse()
         .map_err(|_| ApiError::invalid_field("id", "operation ids are integers"))?;
-    st.ops
-        .lock()
-        .ok()
-        .and_then(|o| o.get(&id).cloned())
+    st.acq
+        .operation(id)
         .map(Json)
-        .ok_or_else(|| ApiError {
-            kind: format!("{}not-found", super::error::PROBLEM_BASE),
-            title: "No such operation".into(),
-            status: 404,
-            detail: format!("operation {id} does not exist"),
-            field: None,
-        })
+        .ok_or_else(|| ApiError::not_found(format!("operation {id} does not exist")))
 }
 
 #[derive(Deserialize)]
-struct FrameQuery {
-    format: Option<String>,
+#[serde(deny_unknown_fields)]
+struct LeaseRequest {
+    /// Who the lease is for, as people read it ("acquisition-station-2").
+    holder: String,
+    /// Seconds until it lapses unless renewed; default 60.
+    #[serde(default)]
+    ttl_s: Option<f64>,
 }
 
-async fn camera_frame(
-    State(st): State<AppState>,
-    Query(q): Query<FrameQuery>,
-) -> Result<Response, ApiError> {
-    let format = q.format.unwrap_or_else(|| "png".into());
-    if format != "png" && format != "tiff" {
+fn ttl(ttl_s: Option<f64>) -> Result<Duration, ApiError> {
+    let s = ttl_s.unwrap_or(60.0);
+    if !(s > 0.0 && s <= MAX_TTL.as_secs_f64()) {
         return Err(ApiError::invalid_field(
-            "format",
-            format!("{format:?}: use png or tiff"),
+            "ttl_s",
+            format!("must be in (0, {}] seconds", MAX_TTL.as_secs()),
         ));
     }
-    let cam = st.camera.clone();
-    let frame = tokio::task::spawn_blocking(move || {
-        let mut c = cam
-            .lock()
-            .map_err(|_| ApiError::malformed("camera lock poisoned", None))?;
-        c.snap(Duration::from_secs(2)).map_err(|e| ApiError {
-            kind: format!("{}camera-error", super::error::PROBLEM_BASE),
-            title: "The camera gave no frame".into(),
-            status: 503,
-            detail: e.to_string(),
-            field: None,
+    Ok(Duration::from_secs_f64(s))
+}
+
+async fn lease_get(
+    State(st): State<AppState>,
+) -> Json<Option<crate::acquisition::lease::LeaseInfo>> {
+    Json(st.acq.lease.current())
+}
+
+async fn lease_acquire(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
+    let req: LeaseRequest = parse_json(body_str(&body)?)?;
+    if req.holder.trim().is_empty() || req.holder.len() > 200 {
+        return Err(ApiError::invalid_field("holder", "1 to 200 characters"));
+    }
+    let ttl = ttl(req.ttl_s)?;
+    match st.acq.lease.acquire(&req.holder, ttl) {
+        Ok(info) => {
+            st.acq.events.publish(
+                "lease",
+                serde_json::json!({ "holder": info.holder, "state": "held" }),
+            );
+            Ok((StatusCode::CREATED, Json(info)).into_response())
+        }
+        Err(c) => Err(ApiError::problem(
+            409,
+            "lease-held",
+            "Another client holds the motion lease",
+            format!("{:?} holds it for {:.0} s more", c.holder, c.expires_in_s),
+        )),
+    }
+}
+
+async fn lease_renew(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    let text = body_str(&body)?;
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Renew {
+        #[serde(default)]
+        ttl_s: Option<f64>,
+    }
+    let req: Renew = if text.trim().is_empty() {
+        Renew { ttl_s: None }
+    } else {
+        parse_json(text)?
+    };
+    let ttl = ttl(req.ttl_s)?;
+    st.acq
+        .lease
+        .renew(&id, ttl)
+        .map(|i| Json(i).into_response())
+        .ok_or_else(|| {
+            ApiError::problem(
+                409,
+                "lease-lapsed",
+                "That lease is not held",
+                format!("{id} is not the current lease"),
+            )
         })
+}
+
+async fn lease_release(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if st.acq.lease.release(&id) {
+        st.acq
+            .events
+            .publish("lease", serde_json::json!({ "state": "free" }));
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::not_found(format!(
+            "{id} is not the current lease"
+        )))
+    }
+}
+
+async fn sweeps_list(State(st): State<AppState>) -> Json<Vec<serde_json::Value>> {
+    let store = st.acq.store.clone();
+    let list = tokio::task::spawn_blocking(move || store.list())
+        .await
+        .unwrap_or_default();
+    Json(list.iter().map(sweeps::summary).collect())
+}
+
+async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
+    let run = || async {
+        check_lease(&st, &headers)?;
+        let req: sweeps::SweepRequest = parse_json(body_str(&body)?)?;
+        if !st.acq.running_sweeps().is_empty() {
+            return Err(ApiError::problem(
+                409,
+                "busy",
+                "A sweep is running",
+                "one sweep at a time: cancel it or wait",
+            ));
+        }
+        let acq = st.acq.clone();
+        let plan = tokio::task::spawn_blocking(move || sweeps::plan(&acq, req))
+            .await
+            .map_err(|e| {
+                ApiError::problem(500, "internal", "The planner failed", e.to_string())
+            })??;
+        let frames = plan.frames.len();
+        let id = st.acq.start_sweep(plan).map_err(|e| {
+            ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())
+        })?;
+        let url = format!("/v1/sweeps/{id}");
+        Ok::<_, ApiError>(
+            (
+                StatusCode::ACCEPTED,
+                [(header::LOCATION, url.clone())],
+                Json(serde_json::json!({ "id": id, "url": url, "planned_frames": frames })),
+            )
+                .into_response(),
+        )
+    };
+    idempotent(&st, &headers, "sweeps", &body, || async {
+        run().await.unwrap_or_else(|e| e.into_response())
     })
     .await
-    .map_err(|e| ApiError::malformed(format!("camera task failed: {e}"), None))??;
-    let mut bytes = std::io::Cursor::new(Vec::new());
-    let (fmt, mime) = if format == "tiff" {
-        (image::ImageFormat::Tiff, "image/tiff")
+}
+
+fn sweep_manifest(
+    st: &AppState,
+    id: &str,
+) -> Result<crate::acquisition::storage::Manifest, ApiError> {
+    st.acq
+        .store
+        .load(id)
+        .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))
+}
+
+async fn sweep_get(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let m = sweep_manifest(&st, &id)?;
+    Ok(Json(m).into_response())
+}
+
+async fn sweep_cancel(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let m = sweep_manifest(&st, &id)?;
+    if st.acq.cancel_sweep(&id) {
+        Ok((
+            StatusCode::ACCEPTED,
+            Json(serde_json::json!({ "id": id, "state": "cancelling" })),
+        )
+            .into_response())
     } else {
-        (image::ImageFormat::Png, "image/png")
+        Ok(Json(sweeps::summary(&m)).into_response())
+    }
+}
+
+async fn sweep_frame(
+    State(st): State<AppState>,
+    Path((id, index)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let index: usize = index
+        .parse()
+        .map_err(|_| ApiError::invalid_field("index", "frame indices are integers"))?;
+    let store = st.acq.store.clone();
+    let found = tokio::task::spawn_blocking(move || {
+        let (path, rec) = store.frame_path(&id, index)?;
+        std::fs::read(path).ok().map(|b| (b, rec))
+    })
+    .await
+    .ok()
+    .flatten();
+    let (bytes, rec) =
+        found.ok_or_else(|| ApiError::not_found(format!("no stored frame {index}")))?;
+    let mime = if rec.file.ends_with(".png") {
+        "image/png"
+    } else {
+        "image/tiff"
     };
-    let written = match &frame.image {
-        FrameImage::Mono8(i) => i.write_to(&mut bytes, fmt),
-        FrameImage::Mono16(i) => i.write_to(&mut bytes, fmt),
+    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+}
+
+async fn metrics(State(st): State<AppState>) -> Response {
+    let m = &st.acq.metrics;
+    let s = st.acq.stage.status();
+    let mut out = String::new();
+    let mut put = |name: &str, kind: &str, help: &str, value: f64| {
+        out.push_str(&format!(
+            "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n"
+        ));
     };
-    written.map_err(|e| ApiError::malformed(format!("encoding failed: {e}"), None))?;
-    Ok(([(header::CONTENT_TYPE, mime)], bytes.into_inner()).into_response())
+    put(
+        "scheimd_http_requests_total",
+        "counter",
+        "HTTP requests received.",
+        Metrics::get(&m.http_requests) as f64,
+    );
+    put(
+        "scheimd_frames_stored_total",
+        "counter",
+        "Sweep frames written to storage.",
+        Metrics::get(&m.frames_stored) as f64,
+    );
+    put(
+        "scheimd_frames_retried_total",
+        "counter",
+        "Captures retried after a dropped or incomplete frame.",
+        Metrics::get(&m.frames_retried) as f64,
+    );
+    put(
+        "scheimd_sweeps_started_total",
+        "counter",
+        "Sweeps started.",
+        Metrics::get(&m.sweeps_started) as f64,
+    );
+    put(
+        "scheimd_sweeps_completed_total",
+        "counter",
+        "Sweeps completed.",
+        Metrics::get(&m.sweeps_completed) as f64,
+    );
+    put(
+        "scheimd_sweeps_cancelled_total",
+        "counter",
+        "Sweeps cancelled.",
+        Metrics::get(&m.sweeps_cancelled) as f64,
+    );
+    put(
+        "scheimd_sweeps_failed_total",
+        "counter",
+        "Sweeps failed.",
+        Metrics::get(&m.sweeps_failed) as f64,
+    );
+    put(
+        "scheimd_live_frames_total",
+        "counter",
+        "Frames encoded for the live view.",
+        Metrics::get(&m.live_frames) as f64,
+    );
+    put(
+        "scheimd_live_viewers",
+        "gauge",
+        "Clients watching the live view.",
+        Metrics::get(&m.live_viewers) as f64,
+    );
+    put(
+        "scheimd_stage_link_up",
+        "gauge",
+        "1 when the stage link is up.",
+        if s.link_up { 1.0 } else { 0.0 },
+    );
+    put(
+        "scheimd_stage_resets_total",
+        "counter",
+        "Stage device resets seen.",
+        s.resets as f64,
+    );
+    put(
+        "scheimd_stage_connections_total",
+        "counter",
+        "Times the serial port was opened.",
+        s.connections as f64,
+    );
+    put(
+        "scheimd_stage_retransmits_total",
+        "counter",
+        "Protocol frames sent again.",
+        s.link.retransmits as f64,
+    );
+    put(
+        "scheimd_stage_bad_frames_total",
+        "counter",
+        "Protocol frames received damaged.",
+        s.link.bad_frames as f64,
+    );
+    put(
+        "scheimd_stage_bytes_sent_total",
+        "counter",
+        "Bytes sent on the serial link.",
+        s.link.bytes_sent as f64,
+    );
+    put(
+        "scheimd_stage_bytes_received_total",
+        "counter",
+        "Bytes received on the serial link.",
+        s.link.bytes_received as f64,
+    );
+    put(
+        "scheimd_stage_faults",
+        "gauge",
+        "Latched device fault bits.",
+        s.faults as f64,
+    );
+    put(
+        "scheimd_axes_needing_home",
+        "gauge",
+        "Axes that must be homed before they move.",
+        s.axes.iter().filter(|a| a.needs_home).count() as f64,
+    );
+    put(
+        "scheimd_events_last_id",
+        "counter",
+        "Id of the newest event.",
+        st.acq.events.last_id() as f64,
+    );
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

@@ -29,6 +29,20 @@ pub struct Line {
 }
 
 impl Plane {
+    /// The API form: the point where the z axis of {C} meets the plane (or the foot of the
+    /// perpendicular from the origin when the plane is parallel to z) and its unit normal.
+    pub fn api_spec(&self) -> PlaneSpec {
+        let point = if self.normal.z.abs() > 1e-9 {
+            Vector3::new(0.0, 0.0, self.offset_mm / self.normal.z)
+        } else {
+            self.normal * self.offset_mm
+        };
+        PlaneSpec {
+            point_mm: point.into(),
+            normal: self.normal.into(),
+        }
+    }
+
     /// From a normal of any non-zero length and offset; orients `normal.z >= 0`.
     pub fn new(normal: Vector3<f64>, offset_mm: f64) -> Option<Plane> {
         let len = normal.norm();

@@ -1,0 +1,304 @@
+//! Sweeps as jobs: a list of poses, each frame taken as move, settle, expose, read out, record
+//! the measured positions. The frame's encoding and its atomic write run while the next move
+//! is under way (they cannot blur it: the exposure is over); the manifest is rewritten after
+//! every stored frame, so a crash loses at most the frame in flight.
+
+use super::metrics::Metrics;
+use super::storage::{write_atomic, FrameRecord, Manifest, SweepState};
+use super::{measured_pose, Acquisition, StopReason};
+use crate::hardware::camera::{CameraError, Frame};
+use crate::hardware::stage::Stage;
+use crate::hardware::{host_time_ms, FrameImage};
+use crate::optics::blur::blur_diameter_mm;
+use crate::optics::{Axis, Imaging};
+use nalgebra::Vector3;
+use std::collections::BTreeMap;
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// Most frames one sweep may have.
+pub const MAX_FRAMES: usize = 2000;
+
+/// Captures tried per frame before the sweep fails (a dropped or incomplete frame is retried).
+const CAPTURE_TRIES: usize = 3;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameFormat {
+    Tiff,
+    Png,
+}
+
+impl FrameFormat {
+    pub fn extension(self) -> &'static str {
+        match self {
+            FrameFormat::Tiff => "tiff",
+            FrameFormat::Png => "png",
+        }
+    }
+}
+
+/// A validated sweep: setpoints per frame (degrees or mm, axes of this rig, inside the soft
+/// limits), and optionally points whose coverage the manifest should record.
+#[derive(Debug, Clone)]
+pub struct SweepPlan {
+    pub kind: String,
+    pub frames: Vec<Vec<(Axis, f64)>>,
+    pub targets_mm: Vec<[f64; 3]>,
+    pub coc_um: f64,
+    pub format: FrameFormat,
+}
+
+/// Encodes a frame for storage or download.
+pub fn encode(image: &FrameImage, format: FrameFormat) -> Result<Vec<u8>, image::ImageError> {
+    let fmt = match format {
+        FrameFormat::Tiff => image::ImageFormat::Tiff,
+        FrameFormat::Png => image::ImageFormat::Png,
+    };
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    match image {
+        FrameImage::Mono8(i) => i.write_to(&mut bytes, fmt)?,
+        FrameImage::Mono16(i) => i.write_to(&mut bytes, fmt)?,
+    }
+    Ok(bytes.into_inner())
+}
+
+impl Acquisition {
+    /// Creates the sweep's directory and manifest and starts it; returns its id.
+    pub fn start_sweep(&self, plan: SweepPlan) -> std::io::Result<String> {
+        static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let created = host_time_ms();
+        let id = format!("sweep-{created}-{n}");
+        let manifest = Manifest {
+            id: id.clone(),
+            state: SweepState::Running,
+            kind: plan.kind.clone(),
+            created_ms: created,
+            finished_ms: None,
+            planned_frames: plan.frames.len(),
+            format: plan.format.extension().into(),
+            targets_mm: plan.targets_mm.clone(),
+            coc_um: plan.coc_um,
+            plan: plan
+                .frames
+                .iter()
+                .map(|f| f.iter().copied().collect())
+                .collect(),
+            error: None,
+            frames: Vec::new(),
+        };
+        self.store.create(&manifest)?;
+        let (tx, rx) = watch::channel(None);
+        if let Ok(mut s) = self.sweeps.lock() {
+            s.insert(id.clone(), tx);
+        }
+        Metrics::inc(&self.metrics.sweeps_started);
+        self.events.publish(
+            "sweep",
+            serde_json::json!({ "id": id, "state": "running", "planned_frames": plan.frames.len() }),
+        );
+        let acq = self.clone();
+        let task = tokio::spawn(async move { acq.run_sweep(manifest, plan, rx).await });
+        if let Ok(mut t) = self.sweep_tasks.lock() {
+            t.retain(|h| !h.is_finished());
+            t.push(task);
+        }
+        Ok(id)
+    }
+
+    /// Asks a running sweep to stop; false when it is not running.
+    pub fn cancel_sweep(&self, id: &str) -> bool {
+        let tx = self.sweeps.lock().ok().and_then(|s| s.get(id).cloned());
+        tx.is_some_and(|tx| tx.send(Some(StopReason::Cancel)).is_ok())
+    }
+
+    async fn run_sweep(
+        self,
+        mut manifest: Manifest,
+        plan: SweepPlan,
+        mut stop: watch::Receiver<Option<StopReason>>,
+    ) {
+        let mut pending: Option<tokio::task::JoinHandle<Result<FrameRecord, String>>> = None;
+        let mut outcome: Result<(), String> = Ok(());
+        let mut stopped: Option<StopReason> = None;
+        for (index, setpoints) in plan.frames.iter().enumerate() {
+            let asked = *stop.borrow();
+            if asked.is_some() {
+                stopped = asked;
+                break;
+            }
+            let move_started_ms = host_time_ms();
+            let motion = self.stage.move_to(setpoints);
+            tokio::pin!(motion);
+            let asked = tokio::select! {
+                r = &mut motion => Err(r),
+                r = stop.wait_for(|s| s.is_some()) => Ok(r.ok().and_then(|s| *s)),
+            };
+            let moved = match asked {
+                Err(moved) => moved,
+                Ok(reason) => {
+                    stopped = reason.or(Some(StopReason::Shutdown));
+                    let _ = self.stage.stop().await;
+                    let _ = (&mut motion).await;
+                    break;
+                }
+            };
+            // The previous frame's write overlapped this move; record it before going on.
+            if let Some(h) = pending.take() {
+                if let Err(e) = self.record(&mut manifest, h).await {
+                    outcome = Err(e);
+                    break;
+                }
+            }
+            if let Err(e) = moved {
+                outcome = Err(format!("frame {index}: the move failed: {e}"));
+                break;
+            }
+            let settled_ms = host_time_ms();
+            let status = self.stage.status();
+            let measured: BTreeMap<Axis, f64> =
+                status.axes.iter().map(|a| (a.axis, a.measured)).collect();
+            let frame = match self.capture().await {
+                Ok(f) => f,
+                Err(e) => {
+                    outcome = Err(format!("frame {index}: {e}"));
+                    break;
+                }
+            };
+            let pose = measured_pose(&status);
+            let plane = pose.as_ref().and_then(|p| self.plane_of_sharp_focus(p));
+            let covers = pose
+                .and_then(|p| Imaging::new(&self.lens, &p).ok())
+                .map(|im| {
+                    plan.targets_mm
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, t)| {
+                            blur_diameter_mm(&im, &Vector3::from(**t)) * 1e3 <= plan.coc_um
+                        })
+                        .map(|(i, _)| i)
+                        .collect()
+                })
+                .unwrap_or_default();
+            let file = format!("frame-{index:05}.{}", plan.format.extension());
+            let Some(dir) = self.store.dir(&manifest.id) else {
+                outcome = Err("bad sweep id".into());
+                break;
+            };
+            let format = plan.format;
+            let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
+            pending = Some(tokio::task::spawn_blocking(move || {
+                let bytes = encode(&frame.image, format).map_err(|e| e.to_string())?;
+                write_atomic(&dir.join(&file), &bytes).map_err(|e| format!("{file}: {e}"))?;
+                Ok(FrameRecord {
+                    index,
+                    file,
+                    setpoints,
+                    measured,
+                    camera_sequence: frame.sequence,
+                    camera_timestamp_ns: frame.camera_timestamp_ns,
+                    host_time_ms: frame.host_time_ms,
+                    move_started_ms,
+                    settled_ms,
+                    exposure_us: frame.exposure_us,
+                    gain_db: frame.gain_db,
+                    width_px: frame.image.width(),
+                    height_px: frame.image.height(),
+                    bit_depth: match frame.image {
+                        FrameImage::Mono8(_) => 8,
+                        FrameImage::Mono16(_) => 16,
+                    },
+                    plane_of_sharp_focus: plane,
+                    covers_targets: covers,
+                })
+            }));
+        }
+        if let Some(h) = pending.take() {
+            if let Err(e) = self.record(&mut manifest, h).await {
+                outcome = outcome.and(Err(e));
+            }
+        }
+        manifest.state = match (stopped, &outcome) {
+            (_, Err(_)) => SweepState::Failed,
+            (Some(StopReason::Cancel), _) => SweepState::Cancelled,
+            (Some(StopReason::Shutdown), _) => SweepState::Interrupted,
+            (None, Ok(())) => SweepState::Completed,
+        };
+        manifest.error = outcome.err();
+        if stopped == Some(StopReason::Shutdown) {
+            manifest.error = Some("the daemon was stopped (SIGTERM) while the sweep ran".into());
+        }
+        manifest.finished_ms = Some(host_time_ms());
+        let counter = match manifest.state {
+            SweepState::Completed => &self.metrics.sweeps_completed,
+            SweepState::Cancelled => &self.metrics.sweeps_cancelled,
+            SweepState::Interrupted => &self.metrics.sweeps_interrupted,
+            _ => &self.metrics.sweeps_failed,
+        };
+        Metrics::inc(counter);
+        if let Err(e) = self.store.save(&manifest) {
+            tracing::error!(sweep = %manifest.id, "cannot save the manifest: {e}");
+        }
+        if let Ok(mut s) = self.sweeps.lock() {
+            s.remove(&manifest.id);
+        }
+        tracing::info!(sweep = %manifest.id, state = ?manifest.state, frames = manifest.frames.len(), "sweep ended");
+        self.events.publish(
+            "sweep",
+            serde_json::json!({
+                "id": manifest.id, "state": manifest.state, "frames": manifest.frames.len(),
+                "planned_frames": manifest.planned_frames, "error": manifest.error,
+            }),
+        );
+    }
+
+    /// Waits for a frame's write and lists it in the manifest (rewritten atomically).
+    async fn record(
+        &self,
+        manifest: &mut Manifest,
+        write: tokio::task::JoinHandle<Result<FrameRecord, String>>,
+    ) -> Result<(), String> {
+        let rec = write.await.map_err(|e| format!("frame writer: {e}"))??;
+        manifest.frames.push(rec);
+        self.store
+            .save(manifest)
+            .map_err(|e| format!("manifest: {e}"))?;
+        Metrics::inc(&self.metrics.frames_stored);
+        self.events.publish(
+            "sweep",
+            serde_json::json!({
+                "id": manifest.id, "state": "running", "frames": manifest.frames.len(),
+                "planned_frames": manifest.planned_frames,
+            }),
+        );
+        Ok(())
+    }
+
+    /// One frame, retried when the camera drops it or delivers it incomplete.
+    pub async fn capture(&self) -> Result<Frame, CameraError> {
+        let mut last = CameraError::NotStarted;
+        for _ in 0..CAPTURE_TRIES {
+            let cam = self.camera.clone();
+            let r = tokio::task::spawn_blocking(move || {
+                let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
+                let timeout = Duration::from_secs_f64(c.settings().exposure_us * 1e-6 + 2.0);
+                c.snap(timeout)
+            })
+            .await
+            .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())));
+            match r {
+                Ok(f) => {
+                    self.show(&f);
+                    return Ok(f);
+                }
+                Err(e @ (CameraError::Dropped { .. } | CameraError::Incomplete { .. })) => {
+                    Metrics::inc(&self.metrics.frames_retried);
+                    tracing::warn!("capture retried: {e}");
+                    last = e;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Err(last)
+    }
+}
