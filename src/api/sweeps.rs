@@ -219,10 +219,7 @@ pub fn volume_request(
 /// Setpoints per frame.
 type Frames = Vec<Vec<(Axis, f64)>>;
 
-fn plan_from_volume(
-    acq: &Acquisition,
-    vol: VolumeSweepSpec,
-) -> Result<(String, Frames), ApiError> {
+fn plan_from_volume(acq: &Acquisition, vol: VolumeSweepSpec) -> Result<(String, Frames), ApiError> {
     let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid);
     let resp = optics_api::volume(&request).map_err(|mut e| {
         if let Some(f) = &e.field {

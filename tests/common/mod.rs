@@ -1,0 +1,180 @@
+//! HTTP/1.1 over a real loopback socket, and the built-in rig served on an ephemeral port.
+#![allow(dead_code)]
+
+use scheimd::rig::{serve, SimRig, SimRigOptions};
+use serde_json::Value;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::time::{Duration, Instant};
+
+pub struct Reply {
+    pub status: u16,
+    pub content_type: String,
+    pub body: Vec<u8>,
+}
+
+impl Reply {
+    pub fn json(&self) -> Value {
+        serde_json::from_slice(&self.body).unwrap_or(Value::Null)
+    }
+}
+
+/// One request with `Connection: close` and extra headers.
+pub fn request(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> Reply {
+    let mut s = TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(60)))
+        .expect("timeout");
+    let mut head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for (k, v) in headers {
+        head.push_str(&format!("{k}: {v}\r\n"));
+    }
+    head.push_str("\r\n");
+    s.write_all(head.as_bytes()).expect("write");
+    s.write_all(body.as_bytes()).expect("write");
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).expect("read");
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("header end");
+    let head = String::from_utf8_lossy(&raw[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .expect("status");
+    let content_type = head
+        .lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("content-type:")
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_default();
+    let chunked = head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked");
+    let mut body = raw[split + 4..].to_vec();
+    if chunked {
+        body = dechunk(&body);
+    }
+    Reply {
+        status,
+        content_type,
+        body,
+    }
+}
+
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let Some(eol) = b.windows(2).position(|w| w == b"\r\n") else {
+            return out;
+        };
+        let n = usize::from_str_radix(String::from_utf8_lossy(&b[..eol]).trim(), 16).unwrap_or(0);
+        if n == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[eol + 2..eol + 2 + n]);
+        b = &b[eol + 2 + n + 2..];
+    }
+}
+
+pub fn http(addr: SocketAddr, method: &str, path: &str, body: &str) -> Reply {
+    request(addr, method, path, &[], body)
+}
+
+/// Polls an operation until it is no longer running.
+pub fn wait_op(addr: SocketAddr, url: &str) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let v = http(addr, "GET", url, "").json();
+        if v["state"] != "running" {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "operation {url} never finished");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Polls a sweep until it has ended; returns its manifest.
+pub fn wait_sweep(addr: SocketAddr, id: &str, timeout: Duration) -> Value {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let v = http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json();
+        if v["state"] != "running" {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "sweep {id} never finished: {v}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+pub struct Served {
+    pub rt: tokio::runtime::Runtime,
+    pub rig: SimRig,
+    pub addr: SocketAddr,
+}
+
+/// The built-in rig on 127.0.0.1:0, link up, every axis homed.
+pub fn serve_rig(options: SimRigOptions) -> Served {
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let rig = rt.block_on(async { SimRig::start(options) }).expect("rig");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let state = rig.state.clone();
+    rt.spawn(async move {
+        let _ = serve(state, "127.0.0.1:0".parse().expect("addr"), |a| {
+            let _ = tx.send(a);
+        })
+        .await;
+    });
+    let addr = rx.recv_timeout(Duration::from_secs(5)).expect("bound");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
+        assert!(Instant::now() < deadline, "link never came up");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = http(addr, "POST", "/v1/stage/home", "");
+    assert_eq!(r.status, 202);
+    assert_eq!(
+        wait_op(addr, r.json()["url"].as_str().expect("url"))["state"],
+        "succeeded"
+    );
+    Served { rt, rig, addr }
+}
+
+pub fn temp_storage(name: &str) -> std::path::PathBuf {
+    let p = std::env::temp_dir().join(format!("scheimd-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+/// Variance of the 4-neighbour Laplacian over a window (a standard focus measure).
+pub fn laplacian_variance(
+    img: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+    cx: f64,
+    cy: f64,
+    half: i64,
+) -> f64 {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (cx, cy) = (cx.round() as i64, cy.round() as i64);
+    let mut vals = Vec::new();
+    for y in (cy - half).max(1)..(cy + half).min(h - 1) {
+        for x in (cx - half).max(1)..(cx + half).min(w - 1) {
+            let p = |x: i64, y: i64| img.get_pixel(x as u32, y as u32).0[0] as f64;
+            vals.push(4.0 * p(x, y) - p(x - 1, y) - p(x + 1, y) - p(x, y - 1) - p(x, y + 1));
+        }
+    }
+    let n = vals.len().max(1) as f64;
+    let mean = vals.iter().sum::<f64>() / n;
+    vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n
+}

@@ -1,0 +1,465 @@
+//! Sweeps end to end over HTTP against the built-in simulated rig: an iris volume planned,
+//! applied and swept with the planned tilt sweep, every frame downloaded and judged from the
+//! pixels alone; cancelling mid-sweep; bad input refused with the rig unmoved; two clients
+//! competing for the motion lease; the event stream.
+
+mod common;
+
+use common::*;
+use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
+use scheimd::rig::SimRigOptions;
+use serde_json::{json, Value};
+use std::time::Duration;
+
+const LENS: &str = r#"{"focal_length_mm":150.0,"pupil_magnification":0.85,"entrance_pupil_mm":-5.0,"exit_pupil_mm":20.0,"f_number":4.0}"#;
+
+/// Small textured plates spread through the volume, none hiding another.
+fn targets() -> Vec<[f64; 3]> {
+    vec![
+        [-6.0, -3.5, -1925.0],
+        [0.0, 3.5, -1955.0],
+        [6.0, -3.5, -1990.0],
+        [-6.0, 3.5, -2030.0],
+        [0.0, -3.5, -2060.0],
+        [6.0, 3.5, -2090.0],
+    ]
+}
+
+fn scene() -> Scene {
+    Scene {
+        background: 0.2,
+        planes: targets()
+            .iter()
+            .enumerate()
+            .map(|(i, t)| TexturedPlane {
+                center_mm: *t,
+                normal: [0.0, 0.0, 1.0],
+                width_mm: 3.6,
+                height_mm: 3.6,
+                texture: Texture::Random {
+                    feature_mm: 0.12,
+                    seed: i as u64 + 1,
+                },
+            })
+            .collect(),
+    }
+}
+
+fn volume() -> Value {
+    json!({ "center_mm": [0.0, 0.0, -2005.0], "size_mm": [16.0, 10.0, 200.0] })
+}
+
+#[test]
+fn an_iris_volume_is_swept_and_every_target_is_sharpest_where_the_plan_says() {
+    let mut options = SimRigOptions::new(temp_storage("sweep-volume"));
+    options.scene = scene();
+    let s = serve_rig(options);
+    let addr = s.addr;
+
+    // 16-bit frames.
+    let mut settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    settings["pixel_format"] = json!("Mono16");
+    let r = http(addr, "PUT", "/v1/camera/settings", &settings.to_string());
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+
+    // Plan the volume and apply its best single pose.
+    let sensor = json!({ "pixel_pitch_um": 3.45, "width_px": 640, "height_px": 512 });
+    let body = json!({
+        "lens": serde_json::from_str::<Value>(LENS).unwrap(), "sensor": sensor,
+        "pose": { "sensor_distance_mm": 160.0 }, "volume": volume(), "coc_um": 10.0,
+        "axes": ["lens_tilt", "sensor_distance"],
+        "limits": { "lens_tilt": { "min": -15, "max": 15 }, "sensor_distance": { "min": 145, "max": 195 } },
+        "apply": true,
+    });
+    let r = http(addr, "POST", "/v1/optics/volume", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let plan = r.json();
+    assert_eq!(
+        wait_op(addr, plan["applied"]["url"].as_str().unwrap())["state"],
+        "succeeded"
+    );
+    let status = http(addr, "GET", "/v1/status", "").json();
+    let tilt = status["stage"]["axes"][0]["measured"].as_f64().unwrap();
+    assert!(
+        (tilt - plan["pose"]["lens_tilt_deg"].as_f64().unwrap()).abs() < 0.01,
+        "{status}"
+    );
+
+    // The planned tilt sweep, with the targets' coverage recorded per frame.
+    let sweep = json!({
+        "volume": { "volume": volume(), "coc_um": 10.0, "sweep": "tilt" },
+        "targets_mm": targets(), "format": "tiff",
+    });
+    let r = http(addr, "POST", "/v1/sweeps", &sweep.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let m = wait_sweep(addr, &id, Duration::from_secs(120));
+    assert_eq!(m["state"], "completed", "{m}");
+    let frames = m["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), m["planned_frames"].as_u64().unwrap() as usize);
+    assert!(
+        frames.len() >= 3,
+        "a tilt sweep of one frame proves nothing"
+    );
+
+    // Judge every frame from its pixels: where is each target sharpest?
+    let n = targets().len();
+    let mut sharpness = vec![vec![0.0; frames.len()]; n];
+    for (k, f) in frames.iter().enumerate() {
+        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/frames/{k}"), "");
+        assert_eq!((r.status, r.content_type.as_str()), (200, "image/tiff"));
+        let img = image::load_from_memory(&r.body).unwrap().to_luma16();
+        assert_eq!(f["bit_depth"], 16);
+        // Where the targets image at this frame's measured pose (the model places the window;
+        // the pixels judge the focus).
+        let m = &f["measured"];
+        let project = json!({
+            "lens": serde_json::from_str::<Value>(LENS).unwrap(), "sensor": sensor,
+            "pose": {
+                "lens_tilt_deg": m["lens_tilt"], "lens_swing_deg": m["lens_swing"],
+                "sensor_tilt_deg": m["sensor_tilt"], "sensor_swing_deg": m["sensor_swing"],
+                "sensor_distance_mm": m["sensor_distance"],
+            },
+            "points_mm": targets(),
+        });
+        let p = http(addr, "POST", "/v1/optics/project", &project.to_string()).json();
+        for t in 0..n {
+            let px = &p["image_px"][t];
+            let (u, v) = (px[0].as_f64().unwrap(), px[1].as_f64().unwrap());
+            sharpness[t][k] = laplacian_variance(&img, u, v, 20);
+        }
+    }
+    for t in 0..n {
+        let best = (0..frames.len())
+            .max_by(|&a, &b| sharpness[t][a].total_cmp(&sharpness[t][b]))
+            .unwrap();
+        let covering: Vec<usize> = (0..frames.len())
+            .filter(|&k| {
+                frames[k]["covers_targets"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|c| c == t)
+            })
+            .collect();
+        assert!(!covering.is_empty(), "the plan covers target {t} nowhere");
+        assert!(
+            covering.contains(&best),
+            "target {t} is sharpest in frame {best}, the plan says {covering:?}; sharpness {:?}",
+            sharpness[t]
+        );
+        eprintln!("target {t}: best {best}, covered by {covering:?}");
+        // And the focus really varies: the best frame is clearly sharper than the worst.
+        let worst = sharpness[t].iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(sharpness[t][best] > 1.5 * worst, "{:?}", sharpness[t]);
+    }
+}
+
+#[test]
+fn a_cancelled_sweep_stops_the_rig_and_keeps_its_frames() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("sweep-cancel")));
+    let addr = s.addr;
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 190.0, "step": 1.0 }, "format": "png" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
+        .as_array()
+        .map_or(0, |f| f.len())
+        < 3
+    {
+        assert!(std::time::Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // A second sweep meanwhile is refused.
+    assert_eq!(
+        http(addr, "POST", "/v1/sweeps", &body.to_string()).status,
+        409
+    );
+    let r = http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "");
+    assert_eq!(r.status, 202);
+    let m = wait_sweep(addr, &id, Duration::from_secs(20));
+    assert_eq!(m["state"], "cancelled", "{m}");
+    let kept = m["frames"].as_array().unwrap();
+    assert!(kept.len() >= 3 && kept.len() < 41, "{} frames", kept.len());
+    for f in kept {
+        let r = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
+            "",
+        );
+        assert_eq!(r.status, 200);
+        assert_eq!(r.content_type, "image/png");
+        assert!(image::load_from_memory(&r.body).is_ok());
+    }
+    // The rig is at rest, short of the sweep's end.
+    std::thread::sleep(Duration::from_millis(300));
+    let before = s.rig.stage_sim.physical_steps();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(s.rig.stage_sim.physical_steps(), before);
+    let sd = http(addr, "GET", "/v1/status", "").json()["stage"]["axes"][4]["measured"]
+        .as_f64()
+        .unwrap();
+    assert!(sd < 189.0, "{sd}");
+    // Listed, and the frame past the end is a 404.
+    let list = http(addr, "GET", "/v1/sweeps", "").json();
+    assert!(list
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|s| s["id"] == id.as_str()));
+    assert_eq!(
+        http(addr, "GET", &format!("/v1/sweeps/{id}/frames/999"), "").status,
+        404
+    );
+}
+
+#[test]
+fn bad_sweeps_get_a_problem_naming_the_field_and_nothing_moves() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("sweep-bad")));
+    let addr = s.addr;
+    let before = s.rig.stage_sim.physical_steps();
+    let cases: &[(&str, u16, Option<&str>)] = &[
+        (r#"{"poses": [{"lens_tilt_deg": NaN}]}"#, 400, None),
+        (
+            r#"{"poses": [{"lens_tilt_deg": 1.0}, {"lens_tilt_deg": 40.0}]}"#,
+            422,
+            Some("poses[1].lens_tilt_deg"),
+        ),
+        (
+            r#"{"poses": [{"lens_roll_deg": 1.0}]}"#,
+            400,
+            Some("poses[0].lens_roll_deg"),
+        ),
+        (
+            r#"{"scan": {"axis": "sensor_distance", "start": 150, "stop": 190, "step": 0.00001}}"#,
+            422,
+            Some("scan.step"),
+        ),
+        (
+            r#"{"scan": {"axis": "sensor_distance", "start": 150, "stop": 190, "step": -1}}"#,
+            422,
+            Some("scan.step"),
+        ),
+        (
+            r#"{"scan": {"axis": "focus_ring", "start": 1, "stop": 2, "step": 1}}"#,
+            400,
+            Some("scan.axis"),
+        ),
+        (r#"{"poses": []}"#, 422, Some("poses")),
+        (
+            r#"{"poses": [{"sensor_distance_mm": 160}], "format": "bmp"}"#,
+            422,
+            Some("format"),
+        ),
+        (
+            r#"{"poses": [{"sensor_distance_mm": 160}], "scan": {"axis": "lens_tilt", "start": 0, "stop": 1, "step": 1}}"#,
+            422,
+            None,
+        ),
+        (r#"{"poses": [{"sensor_distance_mm": 160}"#, 400, None),
+        (
+            r#"{"volume": {"volume": {"center_mm": [0, 0, -2000], "size_mm": [10, 10, -5]}, "coc_um": 10}}"#,
+            422,
+            None,
+        ),
+    ];
+    for (body, status, field) in cases {
+        let r = http(addr, "POST", "/v1/sweeps", body);
+        assert_eq!(
+            r.status,
+            *status,
+            "{body}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_eq!(r.content_type, "application/problem+json", "{body}");
+        let p = r.json();
+        assert!(p["type"]
+            .as_str()
+            .unwrap()
+            .starts_with("https://scheimd.dev/problems/"));
+        if let Some(f) = field {
+            assert_eq!(p["field"], *f, "{body}: {p}");
+        }
+    }
+    // A body over the limit.
+    let huge = format!(
+        r#"{{"poses": [{}]}}"#,
+        vec![r#"{"sensor_distance_mm": 160}"#; 60_000].join(",")
+    );
+    assert_eq!(http(addr, "POST", "/v1/sweeps", &huge).status, 413);
+    assert_eq!(
+        http(addr, "GET", "/v1/sweeps", "")
+            .json()
+            .as_array()
+            .unwrap()
+            .len(),
+        0
+    );
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(s.rig.stage_sim.physical_steps(), before);
+}
+
+#[test]
+fn two_clients_compete_for_the_motion_lease() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("sweep-lease")));
+    let addr = s.addr;
+    let a = http(
+        addr,
+        "POST",
+        "/v1/lease",
+        r#"{"holder": "station-a", "ttl_s": 30}"#,
+    );
+    assert_eq!(a.status, 201);
+    let lease = a.json()["id"].as_str().unwrap().to_string();
+    let b = http(addr, "POST", "/v1/lease", r#"{"holder": "station-b"}"#);
+    assert_eq!(b.status, 409);
+    assert!(b.json()["detail"].as_str().unwrap().contains("station-a"));
+    let mv = r#"{"sensor_distance_mm": 162}"#;
+    let before = s.rig.stage_sim.physical_steps();
+    assert_eq!(http(addr, "POST", "/v1/stage/move", mv).status, 409);
+    assert_eq!(
+        request(
+            addr,
+            "POST",
+            "/v1/stage/move",
+            &[("Motion-Lease", "lease-forged")],
+            mv
+        )
+        .status,
+        409
+    );
+    assert_eq!(
+        http(
+            addr,
+            "POST",
+            "/v1/sweeps",
+            r#"{"poses": [{"sensor_distance_mm": 161}]}"#
+        )
+        .status,
+        409
+    );
+    assert_eq!(s.rig.stage_sim.physical_steps(), before);
+    // The holder moves; the other may still stop.
+    let r = request(
+        addr,
+        "POST",
+        "/v1/stage/move",
+        &[("Motion-Lease", &lease)],
+        mv,
+    );
+    assert_eq!(r.status, 202);
+    assert_eq!(http(addr, "POST", "/v1/stage/stop", "").status, 200);
+    wait_op(addr, r.json()["url"].as_str().unwrap());
+    // Released, the other client gets it.
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/lease/{lease}"), "").status,
+        204
+    );
+    assert_eq!(
+        http(addr, "POST", "/v1/lease", r#"{"holder": "station-b"}"#).status,
+        201
+    );
+    assert_eq!(
+        http(
+            addr,
+            "POST",
+            "/v1/lease",
+            r#"{"holder": "station-c", "ttl_s": -1}"#
+        )
+        .status,
+        422
+    );
+}
+
+#[test]
+fn a_retried_post_with_the_same_idempotency_key_starts_one_operation() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("sweep-idem")));
+    let addr = s.addr;
+    let key = [("Idempotency-Key", "move-1")];
+    let mv = r#"{"sensor_distance_mm": 163}"#;
+    let first = request(addr, "POST", "/v1/stage/move", &key, mv);
+    let again = request(addr, "POST", "/v1/stage/move", &key, mv);
+    assert_eq!((first.status, again.status), (202, 202));
+    assert_eq!(first.json()["id"], again.json()["id"]);
+    let other = request(
+        addr,
+        "POST",
+        "/v1/stage/move",
+        &key,
+        r#"{"sensor_distance_mm": 150}"#,
+    );
+    assert_eq!(other.status, 422);
+    wait_op(addr, first.json()["url"].as_str().unwrap());
+}
+
+#[test]
+fn events_replay_from_last_event_id_and_metrics_count() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("sweep-events")));
+    let addr = s.addr;
+    let body = json!({ "poses": [{ "sensor_distance_mm": 159.0 }, { "sensor_distance_mm": 160.0 }], "format": "png" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202);
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    assert_eq!(
+        wait_sweep(addr, &id, Duration::from_secs(30))["state"],
+        "completed"
+    );
+    // Read the stream for a moment: every event so far, replayed, ids increasing.
+    let read_events = |last: Option<u64>| -> Vec<(u64, String, Value)> {
+        use std::io::{Read, Write};
+        let mut sock = std::net::TcpStream::connect(addr).unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(700)))
+            .unwrap();
+        let extra = last
+            .map(|l| format!("Last-Event-ID: {l}\r\n"))
+            .unwrap_or_default();
+        write!(sock, "GET /v1/events HTTP/1.1\r\nHost: x\r\n{extra}\r\n").unwrap();
+        let mut raw = Vec::new();
+        let mut buf = [0u8; 65536];
+        while let Ok(n) = sock.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            raw.extend_from_slice(&buf[..n]);
+        }
+        let text = String::from_utf8_lossy(&raw).to_string();
+        let mut out = Vec::new();
+        let (mut cur_id, mut kind) = (None, String::new());
+        for line in text.lines() {
+            if let Some(v) = line.strip_prefix("id: ") {
+                cur_id = v.trim().parse().ok();
+            } else if let Some(v) = line.strip_prefix("event: ") {
+                kind = v.trim().to_string();
+            } else if let Some(v) = line.strip_prefix("data: ") {
+                if let Some(i) = cur_id.take() {
+                    out.push((
+                        i,
+                        kind.clone(),
+                        serde_json::from_str(v).unwrap_or(Value::Null),
+                    ));
+                }
+            }
+        }
+        out
+    };
+    let all = read_events(None);
+    assert!(all.windows(2).all(|w| w[0].0 < w[1].0));
+    let done = all
+        .iter()
+        .find(|(_, k, d)| {
+            k == "sweep" && d["data"]["state"] == "completed" && d["data"]["id"] == id.as_str()
+        })
+        .expect("the sweep's completion is an event");
+    assert!(all.iter().any(|(_, k, _)| k == "stage"));
+    let cut = all[all.len() / 2].0;
+    let resumed = read_events(Some(cut));
+    assert_eq!(resumed.first().map(|e| e.0), Some(cut + 1));
+    assert!(resumed.iter().any(|e| e.0 == done.0));
+    let metrics = http(addr, "GET", "/metrics", "");
+    let text = String::from_utf8_lossy(&metrics.body);
+    assert!(text.contains("scheimd_sweeps_completed_total 1"), "{text}");
+    assert!(text.contains("scheimd_frames_stored_total 2"), "{text}");
+}
