@@ -3,6 +3,9 @@
 //! pixels alone; cancelling mid-sweep; bad input refused with the rig unmoved; two clients
 //! competing for the motion lease; the event stream.
 
+// Targets are indices into several parallel tables here.
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use common::*;
