@@ -160,14 +160,19 @@ fn serve(
         };
         let sim = config.as_ref().is_none_or(|c| c.stage.port == "sim");
         scheimd::rig::serve(state.state.clone(), bind, |addr| {
+            // Written so that a closed stdout cannot take the daemon down.
+            let say = |line: String| {
+                use std::io::Write;
+                let _ = writeln!(std::io::stdout(), "{line}");
+            };
             let rig = if sim { "the built-in simulated rig" } else { "the configured rig" };
-            println!("scheimd on {rig}: http://{addr}/v1/status (sweeps in {})", storage.display());
-            println!("try: curl -s http://{addr}/v1/status");
-            println!("     curl -s -X POST http://{addr}/v1/stage/home");
-            println!("     curl -s -X POST -d '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move");
-            println!("     curl -s -o frame.png http://{addr}/v1/camera/frame");
-            println!("     curl -s -X POST -d '{{\"scan\": {{\"axis\": \"sensor_distance\", \"start\": 158, \"stop\": 162, \"step\": 1}}}}' http://{addr}/v1/sweeps");
-            println!("     curl -sN http://{addr}/v1/events");
+            say(format!("scheimd on {rig}: http://{addr}/v1/status (sweeps in {})", storage.display()));
+            say(format!("try: curl -s http://{addr}/v1/status"));
+            say(format!("     curl -s -X POST http://{addr}/v1/stage/home"));
+            say(format!("     curl -s -X POST -d '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move"));
+            say(format!("     curl -s -o frame.png http://{addr}/v1/camera/frame"));
+            say(format!("     curl -s -X POST -d '{{\"scan\": {{\"axis\": \"sensor_distance\", \"start\": 158, \"stop\": 162, \"step\": 1}}}}' http://{addr}/v1/sweeps"));
+            say(format!("     curl -sN http://{addr}/v1/events"));
         })
         .await
         .map_err(|e| ApiError::malformed(format!("cannot serve on {bind}: {e}"), None))

@@ -15,6 +15,11 @@ pub fn notify(state: &str) -> bool {
     let Ok(sock) = UnixDatagram::unbound() else {
         return false;
     };
+    // Never block the caller: a receiver that is not reading (its queue holds ten datagrams
+    // by default) must not stall the runtime; such a notification is dropped instead.
+    if sock.set_nonblocking(true).is_err() {
+        return false;
+    }
     let path = path.to_string_lossy().to_string();
     let sent = if let Some(name) = path.strip_prefix('@') {
         use std::os::linux::net::SocketAddrExt;

@@ -1,0 +1,154 @@
+//! The daemon as a process: `kill -9` mid-sweep and a restart find the sweep interrupted with
+//! every listed frame whole; under a systemd-style notify socket it reports READY and
+//! WATCHDOG, and SIGTERM stops motion, marks the running sweep and exits 0.
+
+mod common;
+
+use common::*;
+use serde_json::{json, Value};
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::os::unix::net::UnixDatagram;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn spawn_daemon(storage: &Path, notify: Option<&Path>) -> (Child, SocketAddr) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scheimd"));
+    cmd.args(["serve", "--bind", "127.0.0.1:0", "--storage"])
+        .arg(storage)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .env_remove("NOTIFY_SOCKET");
+    if let Some(sock) = notify {
+        cmd.env("NOTIFY_SOCKET", sock).env("WATCHDOG_USEC", "300000");
+    }
+    let mut child = cmd.spawn().expect("spawn scheimd");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut reader = BufReader::new(stdout);
+    let mut line = String::new();
+    reader.read_line(&mut line).expect("first line");
+    // Keep reading, as a terminal or journald would.
+    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
+    let addr = line
+        .split("http://")
+        .nth(1)
+        .and_then(|r| r.split("/v1/status").next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no address in {line:?}"));
+    (child, addr)
+}
+
+fn home(addr: SocketAddr) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
+        assert!(Instant::now() < deadline, "link never came up");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = http(addr, "POST", "/v1/stage/home", "");
+    assert_eq!(wait_op(addr, r.json()["url"].as_str().unwrap())["state"], "succeeded");
+}
+
+/// Starts a long sweep and waits until `frames` are stored; returns its id.
+fn sweep_until(addr: SocketAddr, frames: usize) -> String {
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 190.0, "step": 0.5 }, "format": "tiff" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
+        .as_array()
+        .map_or(0, |f| f.len())
+        < frames
+    {
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    id
+}
+
+fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) {
+    for f in m["frames"].as_array().unwrap() {
+        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/frames/{}", f["index"]), "");
+        assert_eq!(r.status, 200);
+        let img = image::load_from_memory(&r.body).expect("a whole frame");
+        assert_eq!(img.width(), f["width_px"].as_u64().unwrap() as u32);
+    }
+}
+
+#[test]
+fn after_kill_9_and_a_restart_the_sweep_is_interrupted_with_its_frames_intact() {
+    let storage = temp_storage("kill9");
+    let (mut child, addr) = spawn_daemon(&storage, None);
+    home(addr);
+    let id = sweep_until(addr, 3);
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reaped");
+
+    let (mut child, addr) = spawn_daemon(&storage, None);
+    let m = http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json();
+    assert_eq!(m["state"], "interrupted", "{m}");
+    let n = m["frames"].as_array().unwrap().len();
+    assert!(n >= 3 && n < m["planned_frames"].as_u64().unwrap() as usize, "{n}");
+    frames_are_whole(addr, &id, &m);
+    let leftovers: Vec<_> = std::fs::read_dir(storage.join(&id))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+#[test]
+fn under_systemd_it_notifies_and_sigterm_marks_the_sweep_and_exits_0() {
+    let storage = temp_storage("sigterm");
+    std::fs::create_dir_all(&storage).unwrap();
+    let sock_path = storage.join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    // Read notifications as systemd does, all the time.
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let log = seen.clone();
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 4096];
+        while let Ok(n) = sock.recv(&mut buf) {
+            log.lock().unwrap().push(String::from_utf8_lossy(&buf[..n]).to_string());
+        }
+    });
+    let (mut child, addr) = spawn_daemon(&storage.join("sweeps"), Some(&sock_path));
+    let recv_until = |what: &str, within: Duration| {
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if seen.lock().unwrap().iter().any(|m| m.lines().any(|l| l == what)) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        false
+    };
+    assert!(recv_until("READY=1", Duration::from_secs(10)), "{seen:?}");
+    assert!(recv_until("WATCHDOG=1", Duration::from_secs(2)), "{seen:?}");
+    home(addr);
+    let id = sweep_until(addr, 2);
+    let term = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "scheimd did not exit on SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status:?}");
+    assert!(recv_until("STOPPING=1", Duration::from_secs(1)), "{seen:?}");
+    let text = std::fs::read_to_string(storage.join("sweeps").join(&id).join("manifest.json")).unwrap();
+    let m: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(m["state"], "interrupted", "{m}");
+    assert!(m["error"].as_str().unwrap().contains("SIGTERM"));
+    assert!(m["frames"].as_array().unwrap().len() >= 2);
+}
