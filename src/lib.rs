@@ -10,6 +10,7 @@
 pub mod acquisition;
 pub mod api;
 pub mod bench;
+pub mod bench_daemon;
 pub mod config;
 pub mod hardware;
 pub mod optics;

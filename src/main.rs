@@ -34,6 +34,8 @@ enum Command {
         #[arg(long)]
         storage: Option<PathBuf>,
     },
+    /// Speed and memory figures of the daemon on the built-in simulated rig, as JSON.
+    BenchDaemon,
     /// Validate a TOML config and explain what it configures.
     CheckConfig {
         /// The config file (config/sim.toml is the built-in simulated rig).
@@ -202,6 +204,9 @@ fn main() -> ExitCode {
             bind,
             storage,
         } => serve(config, bind, storage),
+        Command::BenchDaemon => scheimd::bench_daemon::run()
+            .map_err(|e| ApiError::problem(500, "bench", "The benchmark failed", e))
+            .and_then(|v| print_json(&v, true)),
         Command::CheckConfig { file } => match scheimd::config::Config::load(&file) {
             Ok(c) => {
                 print!("{}", c.explain());

@@ -21,7 +21,8 @@ fn spawn_daemon(storage: &Path, notify: Option<&Path>) -> (Child, SocketAddr) {
         .stderr(Stdio::null())
         .env_remove("NOTIFY_SOCKET");
     if let Some(sock) = notify {
-        cmd.env("NOTIFY_SOCKET", sock).env("WATCHDOG_USEC", "300000");
+        cmd.env("NOTIFY_SOCKET", sock)
+            .env("WATCHDOG_USEC", "300000");
     }
     let mut child = cmd.spawn().expect("spawn scheimd");
     let stdout = child.stdout.take().expect("stdout");
@@ -46,7 +47,10 @@ fn home(addr: SocketAddr) {
         std::thread::sleep(Duration::from_millis(50));
     }
     let r = http(addr, "POST", "/v1/stage/home", "");
-    assert_eq!(wait_op(addr, r.json()["url"].as_str().unwrap())["state"], "succeeded");
+    assert_eq!(
+        wait_op(addr, r.json()["url"].as_str().unwrap())["state"],
+        "succeeded"
+    );
 }
 
 /// Starts a long sweep and waits until `frames` are stored; returns its id.
@@ -69,7 +73,12 @@ fn sweep_until(addr: SocketAddr, frames: usize) -> String {
 
 fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) {
     for f in m["frames"].as_array().unwrap() {
-        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/frames/{}", f["index"]), "");
+        let r = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
+            "",
+        );
         assert_eq!(r.status, 200);
         let img = image::load_from_memory(&r.body).expect("a whole frame");
         assert_eq!(img.width(), f["width_px"].as_u64().unwrap() as u32);
@@ -89,7 +98,10 @@ fn after_kill_9_and_a_restart_the_sweep_is_interrupted_with_its_frames_intact() 
     let m = http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json();
     assert_eq!(m["state"], "interrupted", "{m}");
     let n = m["frames"].as_array().unwrap().len();
-    assert!(n >= 3 && n < m["planned_frames"].as_u64().unwrap() as usize, "{n}");
+    assert!(
+        n >= 3 && n < m["planned_frames"].as_u64().unwrap() as usize,
+        "{n}"
+    );
     frames_are_whole(addr, &id, &m);
     let leftovers: Vec<_> = std::fs::read_dir(storage.join(&id))
         .unwrap()
@@ -113,14 +125,21 @@ fn under_systemd_it_notifies_and_sigterm_marks_the_sweep_and_exits_0() {
     std::thread::spawn(move || {
         let mut buf = [0u8; 4096];
         while let Ok(n) = sock.recv(&mut buf) {
-            log.lock().unwrap().push(String::from_utf8_lossy(&buf[..n]).to_string());
+            log.lock()
+                .unwrap()
+                .push(String::from_utf8_lossy(&buf[..n]).to_string());
         }
     });
     let (mut child, addr) = spawn_daemon(&storage.join("sweeps"), Some(&sock_path));
     let recv_until = |what: &str, within: Duration| {
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
-            if seen.lock().unwrap().iter().any(|m| m.lines().any(|l| l == what)) {
+            if seen
+                .lock()
+                .unwrap()
+                .iter()
+                .any(|m| m.lines().any(|l| l == what))
+            {
                 return true;
             }
             std::thread::sleep(Duration::from_millis(10));
@@ -146,7 +165,8 @@ fn under_systemd_it_notifies_and_sigterm_marks_the_sweep_and_exits_0() {
     };
     assert!(status.success(), "{status:?}");
     assert!(recv_until("STOPPING=1", Duration::from_secs(1)), "{seen:?}");
-    let text = std::fs::read_to_string(storage.join("sweeps").join(&id).join("manifest.json")).unwrap();
+    let text =
+        std::fs::read_to_string(storage.join("sweeps").join(&id).join("manifest.json")).unwrap();
     let m: Value = serde_json::from_str(&text).unwrap();
     assert_eq!(m["state"], "interrupted", "{m}");
     assert!(m["error"].as_str().unwrap().contains("SIGTERM"));

@@ -215,8 +215,14 @@ impl Camera for SimCamera {
             }
             self.triggered -= 1;
         }
-        // Exposure happens in simulated time: render now.
+        // The render stands in for the exposure; the frame is not delivered before a real
+        // exposure of this length would have ended, so sweeps take their physical time.
+        let exposing = Instant::now();
         let image = self.render();
+        let exposure = Duration::from_secs_f64(self.settings.exposure_us * 1e-6);
+        if let Some(rest) = exposure.checked_sub(exposing.elapsed()) {
+            std::thread::sleep(rest);
+        }
         self.sequence += 1;
         let sequence = self.sequence;
         let drop_rate = *self

@@ -570,20 +570,32 @@ pub fn render_exact_region(
 /// Radiance to digital numbers: shot noise, read noise, gain, saturation, quantisation.
 pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
     let mut rng = crate::stage::serve::Rng::new(ph.seed);
+    let mut spare: Option<f64> = None;
     let mut gauss = move || {
-        // Box-Muller.
+        // Box-Muller, both of its normals used.
+        if let Some(z) = spare.take() {
+            return z;
+        }
         let u1 = ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64).max(1e-300);
         let u2 = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        spare = Some(r * s);
+        r * c
     };
     let max_dn = ((1u32 << ph.bit_depth.clamp(1, 16)) - 1) as f64;
     let dn_per_e = max_dn / ph.full_well_e * ph.gain;
+    let read_var = ph.read_noise_e * ph.read_noise_e;
+    let e_per_radiance = ph.electrons_per_second * ph.exposure_us * 1e-6;
     radiance
         .iter()
         .map(|&r| {
-            let e = (r as f64).max(0.0) * ph.electrons_per_second * ph.exposure_us * 1e-6;
-            let e = (e + e.sqrt() * gauss() + ph.read_noise_e * gauss()).clamp(0.0, ph.full_well_e);
-            (e * dn_per_e).round().clamp(0.0, max_dn) as u16
+            let e = (r as f64).max(0.0) * e_per_radiance;
+            // Shot noise (Poisson, as a normal of variance e) and read noise are independent,
+            // so one normal of their summed variance draws both.
+            let e = (e + (e + read_var).sqrt() * gauss()).clamp(0.0, ph.full_well_e);
+            // Non-negative, so adding a half and truncating rounds.
+            (e * dn_per_e + 0.5).min(max_dn) as u16
         })
         .collect()
 }

@@ -1,0 +1,280 @@
+//! `scheimd bench-daemon`: the daemon's figures on the built-in simulated rig, over loopback
+//! HTTP, printed as JSON. Sweep wall time against its physical bound (the sum over frames of
+//! move + settle + exposure, the moves timed from the axes' trapezoidal profiles), status
+//! requests per second, frame download MB/s, and memory while 20 clients watch the live view
+//! during a sweep.
+
+use crate::hardware::sim_rig::sim_rig_axes;
+use crate::rig::{serve, SimRig, SimRigOptions};
+use serde_json::{json, Value};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::time::{Duration, Instant};
+
+/// One keep-alive HTTP/1.1 connection.
+struct Conn {
+    reader: BufReader<TcpStream>,
+}
+
+impl Conn {
+    fn open(addr: SocketAddr) -> std::io::Result<Conn> {
+        let s = TcpStream::connect(addr)?;
+        s.set_nodelay(true)?;
+        s.set_read_timeout(Some(Duration::from_secs(60)))?;
+        Ok(Conn {
+            reader: BufReader::new(s),
+        })
+    }
+
+    /// Sends a request and reads the whole response; returns status and body.
+    fn call(&mut self, method: &str, path: &str, body: &str) -> std::io::Result<(u16, Vec<u8>)> {
+        write!(
+            self.reader.get_mut(),
+            "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        )?;
+        let mut line = String::new();
+        self.reader.read_line(&mut line)?;
+        let status = line
+            .split_whitespace()
+            .nth(1)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
+        let mut length = 0usize;
+        loop {
+            line.clear();
+            self.reader.read_line(&mut line)?;
+            if line == "\r\n" || line.is_empty() {
+                break;
+            }
+            if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                length = v.trim().parse().unwrap_or(0);
+            }
+        }
+        let mut body = vec![0; length];
+        self.reader.read_exact(&mut body)?;
+        Ok((status, body))
+    }
+
+    fn json(&mut self, method: &str, path: &str, body: &str) -> std::io::Result<Value> {
+        let (_, b) = self.call(method, path, body)?;
+        Ok(serde_json::from_slice(&b).unwrap_or(Value::Null))
+    }
+}
+
+fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+        })
+        .unwrap_or(0)
+}
+
+fn io(e: std::io::Error) -> String {
+    e.to_string()
+}
+
+fn wait(
+    c: &mut Conn,
+    url: &str,
+    key: &str,
+    until: impl Fn(&Value) -> bool,
+) -> Result<Value, String> {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        let v = c.json("GET", url, "").map_err(io)?;
+        if until(&v[key]) {
+            return Ok(v);
+        }
+        if Instant::now() > deadline {
+            return Err(format!("{url} did not finish: {v}"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Runs a sweep and returns (manifest, wall seconds from the POST to the end).
+fn sweep(c: &mut Conn, body: &Value) -> Result<(Value, f64), String> {
+    let t0 = Instant::now();
+    let r = c
+        .json("POST", "/v1/sweeps", &body.to_string())
+        .map_err(io)?;
+    let id = r["id"]
+        .as_str()
+        .ok_or(format!("sweep refused: {r}"))?
+        .to_string();
+    let m = wait(c, &format!("/v1/sweeps/{id}"), "state", |s| s != "running")?;
+    Ok((m, t0.elapsed().as_secs_f64()))
+}
+
+pub fn run() -> Result<Value, String> {
+    let storage = std::env::temp_dir().join(format!("scheimd-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&storage);
+    let rt = tokio::runtime::Runtime::new().map_err(io)?;
+    let rig = rt
+        .block_on(async { SimRig::start(SimRigOptions::new(&storage)) })
+        .map_err(io)?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let state = rig.state.clone();
+    rt.spawn(async move {
+        let _ = serve(state, SocketAddr::from(([127, 0, 0, 1], 0)), |a| {
+            let _ = tx.send(a);
+        })
+        .await;
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(5))
+        .map_err(|e| e.to_string())?;
+    let mut c = Conn::open(addr).map_err(io)?;
+    wait(&mut c, "/v1/status", "stage", |s| s["link_up"] == true)?;
+    let home = c.json("POST", "/v1/stage/home", "").map_err(io)?;
+    let op = home["url"].as_str().ok_or("home refused")?.to_string();
+    wait(&mut c, &op, "state", |s| s != "running")?;
+
+    // 1. A focal sweep: 41 frames, 0.25 mm apart, exposure 10 ms.
+    let settings = c.json("GET", "/v1/camera/settings", "").map_err(io)?;
+    let exposure_s = settings["exposure_us"].as_f64().unwrap_or(0.0) * 1e-6;
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 155.0, "stop": 165.0, "step": 0.25 }, "format": "tiff" });
+    // Start where the sweep starts, so the bound and the sweep make the same moves.
+    let op = c
+        .json("POST", "/v1/stage/move", r#"{"sensor_distance_mm": 155.0}"#)
+        .map_err(io)?;
+    wait(
+        &mut c,
+        op["url"].as_str().ok_or("move refused")?,
+        "state",
+        |s| s != "running",
+    )?;
+    let (m, wall) = sweep(&mut c, &body)?;
+    let axis = sim_rig_axes()
+        .into_iter()
+        .find(|a| a.axis == crate::optics::Axis::SensorDistance)
+        .ok_or("no sensor distance axis")?;
+    let frames = m["frames"].as_array().cloned().unwrap_or_default();
+    let mut bound = 0.0;
+    let mut previous = 155.0;
+    for f in &frames {
+        let target = f["setpoints"]["sensor_distance"]
+            .as_f64()
+            .unwrap_or(previous);
+        let moves = (target - previous).abs() > 1e-9;
+        if moves {
+            bound += axis.move_time_s(target - previous) + axis.settle_ms as f64 * 1e-3;
+        }
+        bound += exposure_s;
+        previous = target;
+    }
+    let id = m["id"].as_str().unwrap_or_default().to_string();
+
+    // 2. Status requests per second, one keep-alive client, then four.
+    let rps = |clients: usize| -> Result<f64, String> {
+        let window = Duration::from_secs(2);
+        let handles: Vec<_> = (0..clients)
+            .map(|_| {
+                std::thread::spawn(move || -> Result<u64, String> {
+                    let mut c = Conn::open(addr).map_err(io)?;
+                    let t0 = Instant::now();
+                    let mut n = 0u64;
+                    while t0.elapsed() < window {
+                        let (s, _) = c.call("GET", "/v1/status", "").map_err(io)?;
+                        if s != 200 {
+                            return Err(format!("status {s}"));
+                        }
+                        n += 1;
+                    }
+                    Ok(n)
+                })
+            })
+            .collect();
+        let mut total = 0;
+        for h in handles {
+            total += h.join().map_err(|_| "client panicked")??;
+        }
+        Ok(total as f64 / window.as_secs_f64())
+    };
+    let rps_1 = rps(1)?;
+    let rps_4 = rps(4)?;
+
+    // 3. Frame download, one client, the sweep's frames over and over.
+    let t0 = Instant::now();
+    let mut bytes = 0usize;
+    let mut k = 0;
+    while t0.elapsed() < Duration::from_secs(2) {
+        let (s, b) = c
+            .call(
+                "GET",
+                &format!("/v1/sweeps/{id}/frames/{}", k % frames.len().max(1)),
+                "",
+            )
+            .map_err(io)?;
+        if s != 200 {
+            return Err(format!("frame download: status {s}"));
+        }
+        bytes += b.len();
+        k += 1;
+    }
+    let mb_s = bytes as f64 / 1e6 / t0.elapsed().as_secs_f64();
+
+    // 4. Memory while 20 clients watch the live view during a sweep.
+    let rss_before = rss_kib();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let viewers: Vec<_> = (0..20)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || -> u64 {
+                let Ok(mut s) = TcpStream::connect(addr) else {
+                    return 0;
+                };
+                let _ = s.set_read_timeout(Some(Duration::from_millis(500)));
+                let _ = write!(s, "GET /v1/camera/live HTTP/1.1\r\nHost: x\r\n\r\n");
+                let mut buf = vec![0u8; 1 << 16];
+                let mut got = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    match s.read(&mut buf) {
+                        Ok(0) => break,
+                        Ok(n) => got += n as u64,
+                        Err(_) => {}
+                    }
+                }
+                got
+            })
+        })
+        .collect();
+    let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(rss_before));
+    let sampling = {
+        let (peak, stop) = (peak.clone(), stop.clone());
+        std::thread::spawn(move || {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                peak.fetch_max(rss_kib(), std::sync::atomic::Ordering::Relaxed);
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        })
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    let (_, wall_watched) = sweep(&mut c, &body)?;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let live_bytes: u64 = viewers.into_iter().map(|v| v.join().unwrap_or(0)).sum();
+    let _ = sampling.join();
+    let _ = std::fs::remove_dir_all(&storage);
+    Ok(json!({
+        "rig": "built-in simulated rig, 640 x 512 Mono8 TIFF frames, in process, loopback HTTP",
+        "sweep": {
+            "frames": frames.len(),
+            "wall_s": wall,
+            "physical_bound_s": bound,
+            "overhead_vs_bound": wall / bound - 1.0,
+            "wall_s_with_20_live_viewers": wall_watched,
+        },
+        "status_requests_per_s": { "one_client": rps_1, "four_clients": rps_4 },
+        "frame_download_mb_per_s": mb_s,
+        "live_view": {
+            "viewers": 20,
+            "rss_before_kib": rss_before,
+            "rss_peak_during_sweep_kib": peak.load(std::sync::atomic::Ordering::Relaxed),
+            "mjpeg_bytes_received_by_all": live_bytes,
+        },
+    }))
+}
