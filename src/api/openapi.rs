@@ -1,7 +1,81 @@
-//! `GET /v1/openapi.json`.
+//! `GET /v1/openapi.json`: an OpenAPI 3.1 document generated from the route table that also
+//! builds the router ([`super::server::routes`]), so every path and method it lists exists and
+//! every route is listed. Errors are RFC 9457 problem documents, described once.
 
+use super::server::routes;
 use axum::Json;
+use serde_json::{json, Map, Value};
 
-pub async fn document() -> Json<serde_json::Value> {
-    Json(serde_json::json!({}))
+pub fn generate() -> Value {
+    let mut paths = Map::new();
+    for r in routes() {
+        let mut op = json!({
+            "summary": r.summary,
+            "operationId": format!("{} {}", r.method, r.path),
+            "responses": {
+                r.ok.0.to_string(): { "description": "success", "content": { r.ok.1: {} } },
+                "4XX": { "description": "refused; the problem names the field", "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } } },
+                "5XX": { "description": "hardware unavailable or failed", "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } } },
+            },
+        });
+        let params: Vec<Value> = r
+            .path
+            .split('/')
+            .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
+            .map(|name| json!({ "name": name, "in": "path", "required": true, "schema": { "type": "string" } }))
+            .chain(r.needs_lease.then(|| json!({
+                "name": "Motion-Lease", "in": "header", "required": false,
+                "description": "The lease's id; needed while a lease is held",
+                "schema": { "type": "string" },
+            })))
+            .chain(r.body.is_some().then(|| json!({
+                "name": "Idempotency-Key", "in": "header", "required": false,
+                "description": "A retry with the same key and body gets the first answer",
+                "schema": { "type": "string" },
+            })))
+            .collect();
+        if !params.is_empty() {
+            op["parameters"] = Value::Array(params);
+        }
+        if let Some(body) = r.body {
+            op["requestBody"] =
+                json!({ "description": body, "content": { "application/json": {} } });
+        }
+        if r.method != axum::http::Method::GET {
+            op["security"] = json!([{}, { "bearer": [] }]);
+        }
+        let entry = paths
+            .entry(r.path.to_string())
+            .or_insert_with(|| Value::Object(Map::new()));
+        entry[r.method.as_str().to_ascii_lowercase()] = op;
+    }
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "scheimd",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Controller of a motorized Scheimpflug iris camera. Degrees and mm at every interface; vectors in the camera frame {C} (OPTICS.md).",
+        },
+        "paths": paths,
+        "components": {
+            "schemas": {
+                "Problem": {
+                    "type": "object",
+                    "required": ["type", "title", "status", "detail"],
+                    "properties": {
+                        "type": { "type": "string", "format": "uri" },
+                        "title": { "type": "string" },
+                        "status": { "type": "integer" },
+                        "detail": { "type": "string" },
+                        "field": { "type": "string", "description": "JSON path of the offending field" },
+                    },
+                },
+            },
+            "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer", "description": "http.token; required for mutating calls when one is configured" } },
+        },
+    })
+}
+
+pub async fn document() -> Json<Value> {
+    Json(generate())
 }

@@ -102,31 +102,80 @@ impl AppState {
     }
 }
 
+/// One operation of the API: the router is built from this table and the OpenAPI document
+/// is generated from it, so the two cannot disagree.
+pub struct Route {
+    pub method: Method,
+    pub path: &'static str,
+    pub summary: &'static str,
+    /// What the body is, in words (the CLI's examples in config/examples/ show them whole).
+    pub body: Option<&'static str>,
+    /// Success status and media type.
+    pub ok: (u16, &'static str),
+    /// Refused while another client holds the motion lease.
+    pub needs_lease: bool,
+    pub handler: fn() -> axum::routing::MethodRouter<AppState>,
+}
+
+const JSON: &str = "application/json";
+
+macro_rules! route {
+    ($m:ident $path:literal $summary:literal, body: $body:expr, ok: $ok:expr, lease: $lease:expr, $h:expr) => {
+        Route {
+            method: Method::$m,
+            path: $path,
+            summary: $summary,
+            body: $body,
+            ok: $ok,
+            needs_lease: $lease,
+            handler: || $h,
+        }
+    };
+}
+
+/// Every route of the API.
+pub fn routes() -> Vec<Route> {
+    vec![
+        route!(GET "/v1/status" "One snapshot: axes, camera, plane of sharp focus, operations, lease", body: None, ok: (200, JSON), lease: false, get(status)),
+        route!(POST "/v1/optics/project" "Image points, conjugates, magnification, blur of world points", body: Some("ProjectRequest (as `scheimd optics project`)"), ok: (200, JSON), lease: false, post(optics_project)),
+        route!(POST "/v1/optics/focus" "The pose that puts the plane of sharp focus on a plane; with \"apply\": true the rig moves there (202)", body: Some("FocusRequest (as `scheimd optics focus`) + apply"), ok: (200, JSON), lease: true, post(optics_focus)),
+        route!(POST "/v1/optics/volume" "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", body: Some("VolumeRequest (as `scheimd optics volume`) + apply"), ok: (200, JSON), lease: true, post(optics_volume)),
+        route!(POST "/v1/stage/home" "Home the given axes (all when the body is empty): an operation", body: Some("{\"axes\": [axis, ...]} or empty"), ok: (202, JSON), lease: true, post(stage_home)),
+        route!(POST "/v1/stage/move" "Move any subset of axes (degrees, mm): an operation", body: Some("AxisTargets: lens_tilt_deg, lens_swing_deg, sensor_tilt_deg, sensor_swing_deg, sensor_distance_mm"), ok: (202, JSON), lease: true, post(stage_move)),
+        route!(POST "/v1/stage/stop" "Decelerated stop of every axis (anyone may stop)", body: None, ok: (200, JSON), lease: false, post(stage_stop)),
+        route!(POST "/v1/stage/emergency-stop" "Immediate stop; the axes need homing afterwards", body: None, ok: (200, JSON), lease: false, post(stage_estop)),
+        route!(GET "/v1/operations/{id}" "A move's or homing's progress and outcome", body: None, ok: (200, JSON), lease: false, get(operation)),
+        route!(GET "/v1/lease" "The current motion lease, or null", body: None, ok: (200, JSON), lease: false, get(lease_get)),
+        route!(POST "/v1/lease" "Take the motion lease (409 while another holder has it)", body: Some("{\"holder\": name, \"ttl_s\": seconds}"), ok: (201, JSON), lease: false, post(lease_acquire)),
+        route!(PUT "/v1/lease/{id}" "Renew the lease", body: Some("{\"ttl_s\": seconds} or empty"), ok: (200, JSON), lease: false, put(lease_renew)),
+        route!(DELETE "/v1/lease/{id}" "Give the lease back", body: None, ok: (204, JSON), lease: false, axum::routing::delete(lease_release)),
+        route!(GET "/v1/camera/settings" "Exposure, gain, ROI, pixel format, trigger", body: None, ok: (200, JSON), lease: false, get(camera::get_settings)),
+        route!(PUT "/v1/camera/settings" "Change the camera settings (409 during a sweep)", body: Some("CameraSettings, every field"), ok: (200, JSON), lease: false, put(camera::put_settings)),
+        route!(GET "/v1/camera/frame" "One frame: image/png, or image/tiff (16-bit) by ?format=tiff or Accept", body: None, ok: (200, "image/png"), lease: false, get(camera::frame)),
+        route!(GET "/v1/camera/live" "The live view, multipart/x-mixed-replace MJPEG shared by every viewer", body: None, ok: (200, "multipart/x-mixed-replace"), lease: false, get(camera::live)),
+        route!(GET "/v1/sweeps" "Every stored sweep, oldest first", body: None, ok: (200, JSON), lease: false, get(sweeps_list)),
+        route!(POST "/v1/sweeps" "Start a sweep: explicit poses, a scan on one axis, or planned from a volume", body: Some("SweepRequest: one of poses | scan | volume; format, targets_mm, coc_um"), ok: (202, JSON), lease: true, post(sweeps_create)),
+        route!(GET "/v1/sweeps/{id}" "A sweep's manifest: state, plan, and every stored frame's metadata", body: None, ok: (200, JSON), lease: false, get(sweep_get)),
+        route!(DELETE "/v1/sweeps/{id}" "Cancel a running sweep: the rig stops, the frames so far are kept", body: None, ok: (202, JSON), lease: false, axum::routing::delete(sweep_cancel)),
+        route!(GET "/v1/sweeps/{id}/frames/{index}" "One stored frame (image/tiff or image/png as stored)", body: None, ok: (200, "image/tiff"), lease: false, get(sweep_frame)),
+        route!(GET "/v1/events" "Server-sent events (state changes, progress, faults), resumable with Last-Event-ID", body: None, ok: (200, "text/event-stream"), lease: false, get(events::events)),
+        route!(GET "/v1/openapi.json" "This document", body: None, ok: (200, JSON), lease: false, get(super::openapi::document)),
+        route!(GET "/metrics" "Prometheus text format", body: None, ok: (200, "text/plain"), lease: false, get(metrics)),
+    ]
+}
+
 pub fn router(state: AppState) -> Router {
-    Router::new()
-        .route("/v1/status", get(status))
-        .route("/v1/optics/project", post(optics_project))
-        .route("/v1/optics/focus", post(optics_focus))
-        .route("/v1/optics/volume", post(optics_volume))
-        .route("/v1/stage/home", post(stage_home))
-        .route("/v1/stage/move", post(stage_move))
-        .route("/v1/stage/stop", post(stage_stop))
-        .route("/v1/stage/emergency-stop", post(stage_estop))
-        .route("/v1/operations/{id}", get(operation))
-        .route("/v1/lease", get(lease_get).post(lease_acquire))
-        .route("/v1/lease/{id}", put(lease_renew).delete(lease_release))
-        .route(
-            "/v1/camera/settings",
-            get(camera::get_settings).put(camera::put_settings),
-        )
-        .route("/v1/camera/frame", get(camera::frame))
-        .route("/v1/camera/live", get(camera::live))
-        .route("/v1/sweeps", get(sweeps_list).post(sweeps_create))
-        .route("/v1/sweeps/{id}", get(sweep_get).delete(sweep_cancel))
-        .route("/v1/sweeps/{id}/frames/{index}", get(sweep_frame))
-        .route("/v1/events", get(events::events))
-        .route("/v1/openapi.json", get(super::openapi::document))
-        .route("/metrics", get(metrics))
+    // Routes sharing a path are merged into one method router.
+    let mut by_path: Vec<(&'static str, axum::routing::MethodRouter<AppState>)> = Vec::new();
+    for r in routes() {
+        match by_path.iter_mut().find(|(p, _)| *p == r.path) {
+            Some((_, mr)) => *mr = std::mem::take(mr).merge((r.handler)()),
+            None => by_path.push((r.path, (r.handler)())),
+        }
+    }
+    by_path
+        .into_iter()
+        .fold(Router::new(), |router, (path, mr)| router.route(path, mr))
         .layer(axum::middleware::from_fn_with_state(state.clone(), guard))
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY))
         .with_state(state)
