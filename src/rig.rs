@@ -6,7 +6,7 @@ use crate::acquisition::storage::SweepStore;
 use crate::acquisition::Acquisition;
 use crate::api::server::{router, AppState};
 use crate::hardware::serial_stage::SerialOptions;
-use crate::hardware::sim_camera::SimCamera;
+use crate::hardware::sim_camera::{CameraFaults, SimCamera};
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
 use crate::optics::{Lens, Pose, SensorGrid};
@@ -84,6 +84,8 @@ impl SimRigOptions {
 pub struct SimRig {
     pub stage_sim: InProcessStage,
     pub state: AppState,
+    /// The simulated camera's fault injection (dropped frames, unplugging).
+    pub camera_faults: Arc<CameraFaults>,
 }
 
 impl SimRig {
@@ -128,6 +130,7 @@ impl SimRig {
         });
         let sensor = options.sensor;
         let camera = SimCamera::new(sim_lens(), sensor, options.scene, pose);
+        let camera_faults = camera.faults.clone();
         let grid = SensorGrid {
             pixel_pitch_um: sensor.pixel_pitch_um,
             width_px: sensor.width_px,
@@ -137,7 +140,11 @@ impl SimRig {
         let store = SweepStore::open(&options.storage)?;
         let acq = Acquisition::new(stage, Box::new(camera), sim_lens(), grid, store)?;
         let state = AppState::new(acq, options.token);
-        Ok(SimRig { stage_sim, state })
+        Ok(SimRig {
+            stage_sim,
+            state,
+            camera_faults,
+        })
     }
 }
 

@@ -20,7 +20,7 @@ use tokio::sync::watch;
 pub const MAX_FRAMES: usize = 2000;
 
 /// Captures tried per frame before the sweep fails (a dropped or incomplete frame is retried).
-const CAPTURE_TRIES: usize = 3;
+const CAPTURE_TRIES: usize = 5;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FrameFormat {

@@ -738,6 +738,17 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
             .map_err(|e| {
                 ApiError::problem(500, "internal", "The planner failed", e.to_string())
             })??;
+        // A sweep whose axes must be homed first would fail at its first move: refuse it now.
+        let status = st.acq.stage.status();
+        let moving: std::collections::BTreeSet<Axis> =
+            plan.frames.iter().flatten().map(|(a, _)| *a).collect();
+        if let Some(a) = status
+            .axes
+            .iter()
+            .find(|a| moving.contains(&a.axis) && a.needs_home)
+        {
+            return Err(stage_problem(&StageError::NeedsHome { axis: a.axis }));
+        }
         let frames = plan.frames.len();
         let id = st.acq.start_sweep(plan).map_err(|e| {
             ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())

@@ -535,6 +535,8 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
 pub struct InProcessStage {
     pub path: PathBuf,
     truth: std::sync::Arc<std::sync::Mutex<Vec<f64>>>,
+    /// Control-socket commands waiting for the simulator's thread (fault injection).
+    commands: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
     stop: std::sync::Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -545,15 +547,24 @@ impl InProcessStage {
         let path = pty.path.clone();
         let truth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
         let stop = std::sync::Arc::new(AtomicBool::new(false));
-        let (t, s) = (truth.clone(), stop.clone());
+        let commands = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+        let (t, s, c) = (truth.clone(), stop.clone(), commands.clone());
         let thread = std::thread::Builder::new()
             .name("scheim-sim-stage".into())
             .spawn(move || {
                 let mut sim = StageSim::new(options.clone());
                 let mut last = Instant::now();
                 let mut buf = [0u8; 4096];
+                let mut unplug = None;
                 while !s.load(Ordering::SeqCst) {
                     let now = Instant::now();
+                    let queued: Vec<String> = c
+                        .lock()
+                        .map(|mut q| q.drain(..).collect())
+                        .unwrap_or_default();
+                    for line in queued {
+                        let _ = sim.command(&line, now, &mut unplug);
+                    }
                     let dt = now.duration_since(last).as_secs_f64() * options.time_scale;
                     last = now;
                     let mut from_host = Vec::new();
@@ -574,6 +585,7 @@ impl InProcessStage {
         Ok(InProcessStage {
             path,
             truth,
+            commands,
             stop,
             thread: Some(thread),
         })
@@ -582,6 +594,15 @@ impl InProcessStage {
     /// Physical positions of the axes (steps from each home switch).
     pub fn physical_steps(&self) -> Vec<f64> {
         self.truth.lock().map(|g| g.clone()).unwrap_or_default()
+    }
+
+    /// Injects a fault as the control socket would (`reset`, `stall N`, `unstall N`,
+    /// `drop-rate P`, `corrupt-rate P`, `latency-ms MS`); carried out at the next step. The
+    /// in-process pty cannot be unplugged.
+    pub fn control(&self, line: &str) {
+        if let Ok(mut q) = self.commands.lock() {
+            q.push(line.to_string());
+        }
     }
 
     /// A cheap handle to the same positions, for other threads.

@@ -1,0 +1,139 @@
+//! Sweeps when the hardware fails, through the simulator's fault injection: dropped frames are
+//! retried and never stored as good; an unplugged camera or a stage reset ends the sweep as
+//! failed with every frame so far kept; the rig recovers for the next sweep.
+
+mod common;
+
+use common::*;
+use scheimd::rig::SimRigOptions;
+use serde_json::json;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+fn start(addr: std::net::SocketAddr, frames: usize) -> String {
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 150.0 + frames as f64 - 1.0, "step": 1.0 }, "format": "png" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    r.json()["id"].as_str().unwrap().to_string()
+}
+
+fn wait_frames(addr: std::net::SocketAddr, id: &str, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
+        .as_array()
+        .map_or(0, |f| f.len())
+        < n
+    {
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn all_frames_whole(addr: std::net::SocketAddr, id: &str, m: &serde_json::Value) {
+    let mut seqs = Vec::new();
+    for f in m["frames"].as_array().unwrap() {
+        let r = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
+            "",
+        );
+        assert_eq!(r.status, 200);
+        assert!(image::load_from_memory(&r.body).is_ok());
+        seqs.push(f["camera_sequence"].as_u64().unwrap());
+    }
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+}
+
+#[test]
+fn dropped_frames_are_retried_and_the_sweep_completes() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("faults-drop")));
+    *s.rig.camera_faults.drop_rate.lock().unwrap() = 0.3;
+    let id = start(s.addr, 12);
+    let m = wait_sweep(s.addr, &id, Duration::from_secs(60));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert_eq!(m["frames"].as_array().unwrap().len(), 12);
+    all_frames_whole(s.addr, &id, &m);
+    // Frames were lost on the way, and none of them was stored: sequence numbers skip.
+    let metrics = String::from_utf8(http(s.addr, "GET", "/metrics", "").body).unwrap();
+    let retried: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("scheimd_frames_retried_total "))
+        .and_then(|v| v.parse().ok())
+        .unwrap();
+    assert!(retried >= 1.0, "{metrics}");
+    let last = m["frames"][11]["camera_sequence"].as_u64().unwrap();
+    assert_eq!(
+        last,
+        12 + retried as u64,
+        "every retry used one camera frame"
+    );
+}
+
+#[test]
+fn an_unplugged_camera_fails_the_sweep_keeps_its_frames_and_recovers() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("faults-camera")));
+    let id = start(s.addr, 30);
+    wait_frames(s.addr, &id, 2);
+    s.rig
+        .camera_faults
+        .disconnected
+        .store(true, Ordering::SeqCst);
+    let m = wait_sweep(s.addr, &id, Duration::from_secs(30));
+    assert_eq!(m["state"], "failed", "{m}");
+    assert!(m["error"].as_str().unwrap().contains("camera"), "{m}");
+    let kept = m["frames"].as_array().unwrap().len();
+    assert!((2..30).contains(&kept), "{kept}");
+    all_frames_whole(s.addr, &id, &m);
+    // Plugged back in, the next sweep runs.
+    s.rig
+        .camera_faults
+        .disconnected
+        .store(false, Ordering::SeqCst);
+    let again = start(s.addr, 3);
+    assert_eq!(
+        wait_sweep(s.addr, &again, Duration::from_secs(30))["state"],
+        "completed"
+    );
+}
+
+#[test]
+fn a_stage_reset_mid_sweep_fails_it_and_the_axes_need_homing() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("faults-reset")));
+    let id = start(s.addr, 30);
+    wait_frames(s.addr, &id, 2);
+    s.rig.stage_sim.control("reset");
+    let m = wait_sweep(s.addr, &id, Duration::from_secs(30));
+    assert_eq!(m["state"], "failed", "{m}");
+    assert!(m["frames"].as_array().unwrap().len() >= 2);
+    all_frames_whole(s.addr, &id, &m);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let st = http(s.addr, "GET", "/v1/status", "").json();
+        if st["stage"]["axes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|a| a["needs_home"] == true)
+        {
+            break;
+        }
+        assert!(Instant::now() < deadline, "{st}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Until homed, a sweep is refused before it exists.
+    let body = json!({ "poses": [{ "sensor_distance_mm": 160.0 }] });
+    let r = http(s.addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.body));
+    assert!(r.json()["type"].as_str().unwrap().ends_with("needs-home"));
+    let r = http(s.addr, "POST", "/v1/stage/home", "");
+    assert_eq!(
+        wait_op(s.addr, r.json()["url"].as_str().unwrap())["state"],
+        "succeeded"
+    );
+    let again = start(s.addr, 3);
+    assert_eq!(
+        wait_sweep(s.addr, &again, Duration::from_secs(30))["state"],
+        "completed"
+    );
+}
