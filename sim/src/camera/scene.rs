@@ -185,12 +185,6 @@ pub struct TextureCache {
     inv_feature: Option<f64>,
 }
 
-/// Value noise in [0, 1], smooth at scale 1.
-#[inline]
-fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
-    noise_fixed(to_fixed(x), to_fixed(y), seed, &mut NoiseCell::default())
-}
-
 /// The two octaves of [`Texture::Random`] from one fixed-point conversion per coordinate.
 #[inline]
 pub(crate) fn random_texture(x: i64, y: i64, seed: u64, cells: &mut [NoiseCell; 2]) -> f64 {
@@ -221,6 +215,18 @@ impl Texture {
                 let k = *cache.inv_feature.get_or_insert(FRAC_SCALE / feature_mm);
                 random_texture((u * k) as i64, (v * k) as i64, seed, &mut cache.cells)
             }
+            Texture::Iris {
+                iris_diameter_mm,
+                pupil_diameter_mm,
+                seed,
+            } => iris(
+                u,
+                v,
+                iris_diameter_mm,
+                pupil_diameter_mm,
+                seed,
+                &mut cache.cells,
+            ),
             _ => self.radiance(u, v),
         }
     }
@@ -255,24 +261,43 @@ impl Texture {
                 iris_diameter_mm,
                 pupil_diameter_mm,
                 seed,
-            } => {
-                let r = u.hypot(v);
-                if r < 0.5 * pupil_diameter_mm {
-                    0.04
-                } else if r < 0.5 * iris_diameter_mm {
-                    let theta = v.atan2(u);
-                    let t = (r - 0.5 * pupil_diameter_mm)
-                        / (0.5 * (iris_diameter_mm - pupil_diameter_mm));
-                    // Radial fibres (angular noise stretched along the radius) and crypts.
-                    let fibres = value_noise(theta * 40.0, t * 3.0, seed);
-                    let crypts = value_noise(theta * 12.0, t * 8.0, seed ^ 3);
-                    let collarette = (-((t - 0.35) / 0.05).powi(2)).exp();
-                    (0.25 + 0.35 * fibres + 0.2 * crypts * (1.0 - t) + 0.15 * collarette).min(0.95)
-                } else {
-                    0.8
-                }
-            }
+            } => iris(
+                u,
+                v,
+                iris_diameter_mm,
+                pupil_diameter_mm,
+                seed,
+                &mut [NoiseCell::default(); 2],
+            ),
         }
+    }
+}
+
+/// An iris: dark pupil, radial fibres (angular noise stretched along the radius), crypts, the
+/// collarette, bright sclera outside; `cells` caches the two noises' lattice cells.
+#[inline]
+fn iris(
+    u: f64,
+    v: f64,
+    iris_diameter_mm: f64,
+    pupil_diameter_mm: f64,
+    seed: u64,
+    cells: &mut [NoiseCell; 2],
+) -> f64 {
+    let r = u.hypot(v);
+    if r < 0.5 * pupil_diameter_mm {
+        0.04
+    } else if r < 0.5 * iris_diameter_mm {
+        let theta = v.atan2(u);
+        let t = (r - 0.5 * pupil_diameter_mm) / (0.5 * (iris_diameter_mm - pupil_diameter_mm));
+        let [c0, c1] = cells;
+        let fibres = noise_fixed(to_fixed(theta * 40.0), to_fixed(t * 3.0), seed, c0);
+        let crypts = noise_fixed(to_fixed(theta * 12.0), to_fixed(t * 8.0), seed ^ 3, c1);
+        let z = (t - 0.35) / 0.05;
+        let collarette = (-(z * z)).exp();
+        (0.25 + 0.35 * fibres + 0.2 * crypts * (1.0 - t) + 0.15 * collarette).min(0.95)
+    } else {
+        0.8
     }
 }
 
