@@ -10,7 +10,7 @@ use tokio::sync::broadcast;
 /// Events kept for replay.
 pub const RETAINED: usize = 4096;
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Event {
     /// Strictly increasing from 1 for the life of the daemon.
     pub id: u64,

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 /// Longest time to live a lease may ask for.
 pub const MAX_TTL: Duration = Duration::from_secs(3600);
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq, schemars::JsonSchema)]
 pub struct LeaseInfo {
     pub id: String,
     pub holder: String,

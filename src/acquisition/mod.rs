@@ -27,7 +27,7 @@ use storage::SweepStore;
 use tokio::sync::watch;
 
 /// A long operation (move or homing) and how it ended.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Operation {
     pub id: u64,
     pub kind: String,

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 /// Base of the problem `type` URIs.
 pub const PROBLEM_BASE: &str = "https://scheimd.dev/problems/";
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ApiError {
     /// `https://scheimd.dev/problems/<kind>`.
     #[serde(rename = "type")]

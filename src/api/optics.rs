@@ -45,7 +45,7 @@ fn default_grid(
     [DEFAULT_VOLUME_GRID[0], DEFAULT_VOLUME_GRID[1], depth]
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ProjectRequest {
     pub lens: Lens,
@@ -57,7 +57,7 @@ pub struct ProjectRequest {
     pub sensor: Option<SensorGrid>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ProjectResponse {
     /// Chief-ray image points in {I} (mm), seed 000 Eq. 3.27; null where the ray misses.
     pub image_mm: Vec<Option<[f64; 2]>>,
@@ -73,7 +73,7 @@ pub struct ProjectResponse {
     pub hinge_line: Option<Line>,
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FocusRequest {
     pub lens: Lens,
@@ -92,7 +92,7 @@ pub struct FocusRequest {
     pub framing_px: Option<[f64; 2]>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct FocusResponse {
     pub pose: Pose,
     /// Worst distance (mm, object side) of the requested plane's patch from the plane of sharp
@@ -111,7 +111,7 @@ pub struct FocusResponse {
     pub framing_error_mm: Option<[f64; 2]>,
 }
 
-#[derive(Debug, Clone, Copy, Deserialize, Serialize)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VolumeSpec {
     /// Centre of the box in {C} (mm).
@@ -120,7 +120,7 @@ pub struct VolumeSpec {
     pub size_mm: [f64; 3],
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VolumeRequest {
     pub lens: Lens,
@@ -139,13 +139,13 @@ pub struct VolumeRequest {
     pub framing_px: Option<[f64; 2]>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepFrame {
     pub pose: Pose,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepResponse {
     /// "focal" (sensor distance steps) or "tilt" (lens tilt steps, sensor distance following).
     pub kind: String,
@@ -156,7 +156,7 @@ pub struct SweepResponse {
     pub uncoverable_points: usize,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct DepthOfFieldResponse {
     pub near: Option<PlaneSpec>,
     pub far: Option<PlaneSpec>,
@@ -166,7 +166,7 @@ pub struct DepthOfFieldResponse {
     pub effective_f_number: f64,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct VolumeResponse {
     pub pose: Pose,
     /// The plane through the volume centre that the chosen pose was solved for.

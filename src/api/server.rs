@@ -114,13 +114,29 @@ pub struct Route {
     pub ok: (u16, &'static str),
     /// Refused while another client holds the motion lease.
     pub needs_lease: bool,
+    /// JSON Schemas of the request and success bodies, from the types the handler parses and
+    /// returns.
+    pub request: Option<SchemaFn>,
+    pub response: Option<SchemaFn>,
     pub handler: fn() -> axum::routing::MethodRouter<AppState>,
+}
+
+/// Adds a type's schema to the generator and returns a reference to it.
+pub type SchemaFn = fn(&mut schemars::SchemaGenerator) -> schemars::Schema;
+
+macro_rules! schema {
+    ($t:ty) => {
+        Some(|g: &mut schemars::SchemaGenerator| g.subschema_for::<$t>())
+    };
 }
 
 const JSON: &str = "application/json";
 
 macro_rules! route {
     ($m:ident $path:literal $summary:literal, body: $body:expr, ok: $ok:expr, lease: $lease:expr, $h:expr) => {
+        route!($m $path $summary, body: $body, ok: $ok, lease: $lease, req: None, resp: None, $h)
+    };
+    ($m:ident $path:literal $summary:literal, body: $body:expr, ok: $ok:expr, lease: $lease:expr, req: $req:expr, resp: $resp:expr, $h:expr) => {
         Route {
             method: Method::$m,
             path: $path,
@@ -128,6 +144,8 @@ macro_rules! route {
             body: $body,
             ok: $ok,
             needs_lease: $lease,
+            request: $req,
+            response: $resp,
             handler: || $h,
         }
     };
@@ -136,26 +154,26 @@ macro_rules! route {
 /// Every route of the API.
 pub fn routes() -> Vec<Route> {
     vec![
-        route!(GET "/v1/status" "One snapshot: axes, camera, plane of sharp focus, operations, lease", body: None, ok: (200, JSON), lease: false, get(status)),
-        route!(POST "/v1/optics/project" "Image points, conjugates, magnification, blur of world points", body: Some("ProjectRequest (as `scheimd optics project`)"), ok: (200, JSON), lease: false, post(optics_project)),
-        route!(POST "/v1/optics/focus" "The pose that puts the plane of sharp focus on a plane; with \"apply\": true the rig moves there (202)", body: Some("FocusRequest (as `scheimd optics focus`) + apply"), ok: (200, JSON), lease: true, post(optics_focus)),
-        route!(POST "/v1/optics/volume" "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", body: Some("VolumeRequest (as `scheimd optics volume`) + apply"), ok: (200, JSON), lease: true, post(optics_volume)),
-        route!(POST "/v1/stage/home" "Home the given axes (all when the body is empty): an operation", body: Some("{\"axes\": [axis, ...]} or empty"), ok: (202, JSON), lease: true, post(stage_home)),
-        route!(POST "/v1/stage/move" "Move any subset of axes (degrees, mm): an operation", body: Some("AxisTargets: lens_tilt_deg, lens_swing_deg, sensor_tilt_deg, sensor_swing_deg, sensor_distance_mm"), ok: (202, JSON), lease: true, post(stage_move)),
+        route!(GET "/v1/status" "One snapshot: axes, camera, plane of sharp focus, operations, lease", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(StatusResponse), get(status)),
+        route!(POST "/v1/optics/project" "Image points, conjugates, magnification, blur of world points", body: Some("ProjectRequest (as `scheimd optics project`)"), ok: (200, JSON), lease: false, req: schema!(optics_api::ProjectRequest), resp: schema!(optics_api::ProjectResponse), post(optics_project)),
+        route!(POST "/v1/optics/focus" "The pose that puts the plane of sharp focus on a plane; with \"apply\": true the rig moves there (202)", body: Some("FocusRequest (as `scheimd optics focus`) + apply"), ok: (200, JSON), lease: true, req: schema!(optics_api::FocusRequest), resp: schema!(optics_api::FocusResponse), post(optics_focus)),
+        route!(POST "/v1/optics/volume" "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", body: Some("VolumeRequest (as `scheimd optics volume`) + apply"), ok: (200, JSON), lease: true, req: schema!(optics_api::VolumeRequest), resp: schema!(optics_api::VolumeResponse), post(optics_volume)),
+        route!(POST "/v1/stage/home" "Home the given axes (all when the body is empty): an operation", body: Some("{\"axes\": [axis, ...]} or empty"), ok: (202, JSON), lease: true, req: schema!(HomeRequest), resp: schema!(Accepted), post(stage_home)),
+        route!(POST "/v1/stage/move" "Move any subset of axes (degrees, mm): an operation", body: Some("AxisTargets: lens_tilt_deg, lens_swing_deg, sensor_tilt_deg, sensor_swing_deg, sensor_distance_mm"), ok: (202, JSON), lease: true, req: schema!(AxisTargets), resp: schema!(Accepted), post(stage_move)),
         route!(POST "/v1/stage/stop" "Decelerated stop of every axis (anyone may stop)", body: None, ok: (200, JSON), lease: false, post(stage_stop)),
         route!(POST "/v1/stage/emergency-stop" "Immediate stop; the axes need homing afterwards", body: None, ok: (200, JSON), lease: false, post(stage_estop)),
-        route!(GET "/v1/operations/{id}" "A move's or homing's progress and outcome", body: None, ok: (200, JSON), lease: false, get(operation)),
-        route!(GET "/v1/lease" "The current motion lease, or null", body: None, ok: (200, JSON), lease: false, get(lease_get)),
-        route!(POST "/v1/lease" "Take the motion lease (409 while another holder has it)", body: Some("{\"holder\": name, \"ttl_s\": seconds}"), ok: (201, JSON), lease: false, post(lease_acquire)),
-        route!(PUT "/v1/lease/{id}" "Renew the lease", body: Some("{\"ttl_s\": seconds} or empty"), ok: (200, JSON), lease: false, put(lease_renew)),
+        route!(GET "/v1/operations/{id}" "A move's or homing's progress and outcome", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(crate::acquisition::Operation), get(operation)),
+        route!(GET "/v1/lease" "The current motion lease, or null", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(Option<crate::acquisition::lease::LeaseInfo>), get(lease_get)),
+        route!(POST "/v1/lease" "Take the motion lease (409 while another holder has it)", body: Some("{\"holder\": name, \"ttl_s\": seconds}"), ok: (201, JSON), lease: false, req: schema!(LeaseRequest), resp: schema!(crate::acquisition::lease::LeaseInfo), post(lease_acquire)),
+        route!(PUT "/v1/lease/{id}" "Renew the lease", body: Some("{\"ttl_s\": seconds} or empty"), ok: (200, JSON), lease: false, req: schema!(Renew), resp: schema!(crate::acquisition::lease::LeaseInfo), put(lease_renew)),
         route!(DELETE "/v1/lease/{id}" "Give the lease back", body: None, ok: (204, JSON), lease: false, axum::routing::delete(lease_release)),
-        route!(GET "/v1/camera/settings" "Exposure, gain, ROI, pixel format, trigger", body: None, ok: (200, JSON), lease: false, get(camera::get_settings)),
-        route!(PUT "/v1/camera/settings" "Change the camera settings (409 during a sweep)", body: Some("CameraSettings, every field"), ok: (200, JSON), lease: false, put(camera::put_settings)),
+        route!(GET "/v1/camera/settings" "Exposure, gain, ROI, pixel format, trigger", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(crate::hardware::camera::CameraSettings), get(camera::get_settings)),
+        route!(PUT "/v1/camera/settings" "Change the camera settings (409 during a sweep)", body: Some("CameraSettings, every field"), ok: (200, JSON), lease: false, req: schema!(crate::hardware::camera::CameraSettings), resp: schema!(crate::hardware::camera::CameraSettings), put(camera::put_settings)),
         route!(GET "/v1/camera/frame" "One frame: image/png, or image/tiff (16-bit) by ?format=tiff or Accept", body: None, ok: (200, "image/png"), lease: false, get(camera::frame)),
         route!(GET "/v1/camera/live" "The live view, multipart/x-mixed-replace MJPEG shared by every viewer", body: None, ok: (200, "multipart/x-mixed-replace"), lease: false, get(camera::live)),
-        route!(GET "/v1/sweeps" "Every stored sweep, oldest first", body: None, ok: (200, JSON), lease: false, get(sweeps_list)),
-        route!(POST "/v1/sweeps" "Start a sweep: explicit poses, a scan on one axis, or planned from a volume", body: Some("SweepRequest: one of poses | scan | volume; format, targets_mm, coc_um"), ok: (202, JSON), lease: true, post(sweeps_create)),
-        route!(GET "/v1/sweeps/{id}" "A sweep's manifest: state, plan, and every stored frame's metadata", body: None, ok: (200, JSON), lease: false, get(sweep_get)),
+        route!(GET "/v1/sweeps" "Every stored sweep, oldest first", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(Vec<sweeps::SweepSummary>), get(sweeps_list)),
+        route!(POST "/v1/sweeps" "Start a sweep: explicit poses, a scan on one axis, or planned from a volume", body: Some("SweepRequest: one of poses | scan | volume; format, targets_mm, coc_um"), ok: (202, JSON), lease: true, req: schema!(sweeps::SweepRequest), resp: schema!(sweeps::SweepAccepted), post(sweeps_create)),
+        route!(GET "/v1/sweeps/{id}" "A sweep's manifest: state, plan, and every stored frame's metadata", body: None, ok: (200, JSON), lease: false, req: None, resp: schema!(crate::acquisition::storage::Manifest), get(sweep_get)),
         route!(DELETE "/v1/sweeps/{id}" "Cancel a running sweep: the rig stops, the frames so far are kept", body: None, ok: (202, JSON), lease: false, axum::routing::delete(sweep_cancel)),
         route!(GET "/v1/sweeps/{id}/frames/{index}" "One stored frame (image/tiff or image/png as stored)", body: None, ok: (200, "image/tiff"), lease: false, get(sweep_frame)),
         route!(GET "/v1/events" "Server-sent events (state changes, progress, faults), resumable with Last-Event-ID", body: None, ok: (200, "text/event-stream"), lease: false, get(events::events)),
@@ -307,7 +325,7 @@ where
     Response::from_parts(parts, Body::from(bytes))
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, schemars::JsonSchema)]
 struct StatusResponse {
     stage: StageStatus,
     /// The plane of sharp focus at the measured axis positions (when every axis is known).
@@ -423,7 +441,7 @@ async fn optics_volume(State(st): State<AppState>, headers: HeaderMap, body: Byt
     .await
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct HomeRequest {
     #[serde(default)]
@@ -432,7 +450,7 @@ struct HomeRequest {
 
 /// Axis targets in degrees and mm, as moves and sweep frames give them; absent axes stay where
 /// they are.
-#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AxisTargets {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -529,7 +547,7 @@ impl AxisTargets {
     }
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, schemars::JsonSchema)]
 struct Accepted {
     id: u64,
     url: String,
@@ -614,12 +632,20 @@ async fn operation(
         .ok_or_else(|| ApiError::not_found(format!("operation {id} does not exist")))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct LeaseRequest {
     /// Who the lease is for, as people read it ("acquisition-station-2").
     holder: String,
     /// Seconds until it lapses unless renewed; default 60.
+    #[serde(default)]
+    ttl_s: Option<f64>,
+}
+
+#[derive(Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+struct Renew {
+    /// Seconds until it lapses unless renewed again; default 60.
     #[serde(default)]
     ttl_s: Option<f64>,
 }
@@ -670,12 +696,6 @@ async fn lease_renew(
     body: Bytes,
 ) -> Result<Response, ApiError> {
     let text = body_str(&body)?;
-    #[derive(Deserialize)]
-    #[serde(deny_unknown_fields)]
-    struct Renew {
-        #[serde(default)]
-        ttl_s: Option<f64>,
-    }
     let req: Renew = if text.trim().is_empty() {
         Renew { ttl_s: None }
     } else {
@@ -712,7 +732,7 @@ async fn lease_release(
     }
 }
 
-async fn sweeps_list(State(st): State<AppState>) -> Json<Vec<serde_json::Value>> {
+async fn sweeps_list(State(st): State<AppState>) -> Json<Vec<sweeps::SweepSummary>> {
     let store = st.acq.store.clone();
     let list = tokio::task::spawn_blocking(move || store.list())
         .await
@@ -758,7 +778,11 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
             (
                 StatusCode::ACCEPTED,
                 [(header::LOCATION, url.clone())],
-                Json(serde_json::json!({ "id": id, "url": url, "planned_frames": frames })),
+                Json(sweeps::SweepAccepted {
+                    id,
+                    url: url.clone(),
+                    planned_frames: frames,
+                }),
             )
                 .into_response(),
         )

@@ -13,7 +13,7 @@ use crate::optics::{Axis, AxisLimits, Pose};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SweepRequest {
     /// Explicit frames: each a set of axis targets (absent axes keep the previous frame's).
@@ -36,7 +36,7 @@ pub struct SweepRequest {
     pub coc_um: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScanSpec {
     pub axis: Axis,
@@ -48,7 +48,7 @@ pub struct ScanSpec {
     pub base: Option<AxisTargets>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VolumeSweepSpec {
     pub volume: VolumeSpec,
@@ -279,19 +279,41 @@ fn plan_from_volume(acq: &Acquisition, vol: VolumeSweepSpec) -> Result<(String, 
     Ok((sweep.kind.clone(), frames))
 }
 
-/// A manifest as the API shows it: the stored one plus whether it is still running here.
-pub fn summary(m: &Manifest) -> serde_json::Value {
-    serde_json::json!({
-        "id": m.id,
-        "state": m.state,
-        "kind": m.kind,
-        "planned_frames": m.planned_frames,
-        "frames": m.frames.len(),
-        "created_ms": m.created_ms,
-        "finished_ms": m.finished_ms,
-        "error": m.error,
-        "url": format!("/v1/sweeps/{}", m.id),
-    })
+/// One line of `GET /v1/sweeps`.
+#[derive(Debug, Clone, serde::Serialize, schemars::JsonSchema)]
+pub struct SweepSummary {
+    pub id: String,
+    pub state: crate::acquisition::storage::SweepState,
+    pub kind: String,
+    pub planned_frames: usize,
+    /// Frames stored so far.
+    pub frames: usize,
+    pub created_ms: u64,
+    pub finished_ms: Option<u64>,
+    pub error: Option<String>,
+    pub url: String,
+}
+
+/// The answer to `POST /v1/sweeps`.
+#[derive(Debug, Clone, serde::Serialize, schemars::JsonSchema)]
+pub struct SweepAccepted {
+    pub id: String,
+    pub url: String,
+    pub planned_frames: usize,
+}
+
+pub fn summary(m: &Manifest) -> SweepSummary {
+    SweepSummary {
+        id: m.id.clone(),
+        state: m.state,
+        kind: m.kind.clone(),
+        planned_frames: m.planned_frames,
+        frames: m.frames.len(),
+        created_ms: m.created_ms,
+        finished_ms: m.finished_ms,
+        error: m.error.clone(),
+        url: format!("/v1/sweeps/{}", m.id),
+    }
 }
 
 impl Validated {

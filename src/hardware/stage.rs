@@ -10,7 +10,7 @@ use tokio::sync::watch;
 
 /// One axis of the rig, as the config describes it. Units are degrees for rotations and mm for
 /// the sensor distance.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AxisConfig {
     pub axis: Axis,
@@ -74,7 +74,7 @@ impl AxisConfig {
 }
 
 /// The per-axis move state machine (SYSTEM.md "Motion").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum MoveState {
     Idle,
@@ -89,7 +89,7 @@ pub enum MoveState {
 }
 
 /// Where an axis is, with the times the values were true.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct AxisStatus {
     pub axis: Axis,
     /// Degrees or mm.
@@ -106,7 +106,7 @@ pub struct AxisStatus {
     pub host_time_ms: u64,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct StageStatus {
     pub link_up: bool,
     pub boot_nonce: Option<u32>,
@@ -127,7 +127,7 @@ pub struct StageStatus {
 }
 
 /// The device's identity and its axes, from Identify and AxisInfo.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct DeviceInfo {
     pub protocol_version: u8,
     pub firmware_version: String,
@@ -136,7 +136,7 @@ pub struct DeviceInfo {
     pub axes: Vec<DeviceAxis>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct DeviceAxis {
     pub firmware_axis: u8,
     /// "rotary" (degrees) or "linear" (mm).
@@ -148,7 +148,7 @@ pub struct DeviceAxis {
     pub max_accel_steps: u32,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct LinkCounters {
     pub bytes_sent: u64,
     pub payload_bytes_sent: u64,
@@ -159,7 +159,7 @@ pub struct LinkCounters {
 }
 
 /// Final positions of a completed move or homing.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct MoveReport {
     pub axes: Vec<AxisStatus>,
 }

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 /// An ideal (aberration-free) thick lens with a real stop, in the pupil-centric description.
 /// All lengths in mm along the lens axis from the lens pivot; positive towards the sensor.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Lens {
     /// Focal length f (mm), > 0.
@@ -27,7 +27,7 @@ pub struct Lens {
 
 /// The distances a lens data sheet gives (seed 001, Fig. 10): pupils relative to the principal
 /// planes, and where the front principal plane sits relative to the pivot.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LensDatasheet {
     pub focal_length_mm: f64,

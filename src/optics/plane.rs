@@ -14,7 +14,7 @@ pub struct Plane {
 }
 
 /// A plane as the API gives it: a point on it and a normal (any length, {C}).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlaneSpec {
     pub point_mm: [f64; 3],
@@ -22,7 +22,7 @@ pub struct PlaneSpec {
 }
 
 /// A line `point + t direction` in {C}; `direction` is a unit vector.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Line {
     pub point_mm: [f64; 3],
     pub direction: [f64; 3],

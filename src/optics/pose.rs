@@ -8,7 +8,19 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 
 /// The rig's focus axes, in the order of [`Pose::to_vector`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Axis {
     /// alpha_x: lens rotation about the x axis of {C}.
@@ -86,7 +98,7 @@ impl fmt::Display for Axis {
 }
 
 /// Positions of the five focus axes. Radians and mm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(from = "PoseDeg", into = "PoseDeg")]
 pub struct Pose {
     /// alpha_x (rad).
@@ -102,7 +114,7 @@ pub struct Pose {
 }
 
 /// The wire form of [`Pose`]: degrees and mm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PoseDeg {
     #[serde(default)]
@@ -211,7 +223,7 @@ impl Pose {
 }
 
 /// Soft limits of one axis in external units (degrees or mm), as config and requests give them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AxisLimits {
     pub min: f64,

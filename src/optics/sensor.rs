@@ -8,7 +8,7 @@ use super::error::{positive, InvalidInput, Result};
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorGrid {
     /// Pixel pitch (um), square pixels.

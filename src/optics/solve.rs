@@ -61,7 +61,7 @@ impl FocusTarget {
 }
 
 /// Which method produced a solution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SolveMethod {
     /// OPTICS.md Solve A (sensor moves).

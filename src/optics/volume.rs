@@ -69,7 +69,7 @@ pub struct VolumeProblem {
 }
 
 /// How much of the grid one pose images sharply.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Coverage {
     pub points: usize,
     pub sharp: usize,
@@ -152,7 +152,7 @@ pub fn coverage(
     c
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SweepKind {
     /// Sensor distance steps, everything else fixed.
@@ -162,7 +162,7 @@ pub enum SweepKind {
 }
 
 /// A sweep: frames in the order they are to be taken, and what they achieve.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct SweepPlan {
     pub kind: SweepKind,
     pub frames: Vec<Pose>,
