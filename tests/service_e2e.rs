@@ -172,3 +172,70 @@ fn under_systemd_it_notifies_and_sigterm_marks_the_sweep_and_exits_0() {
     assert!(m["error"].as_str().unwrap().contains("SIGTERM"));
     assert!(m["frames"].as_array().unwrap().len() >= 2);
 }
+
+#[test]
+fn a_configured_rig_on_a_serial_port_runs_a_sweep() {
+    // The stage is scheim-sim in its own process behind a pty, reached at a stable link path
+    // as a udev by-id link would be, over a link that loses 1 % of its bytes.
+    let dir = temp_storage("configured");
+    std::fs::create_dir_all(&dir).unwrap();
+    let link = dir.join("ttySCHEIM");
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_scheim-sim"))
+        .args(["stage", "--drop-rate", "0.01", "--link"])
+        .arg(&link)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn scheim-sim");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !link.exists() {
+        assert!(Instant::now() < deadline, "no pty link");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let sim_toml = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap();
+    let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
+    let config = sim_toml
+        .replace("lens = { profile = \"lenses/iris-150mm.json\" }", &format!("lens = {{ profile = \"{lens}\" }}"))
+        .replace("port = \"sim\"", &format!("port = \"{}\"", link.display()))
+        .replace("dir = \"/tmp/scheimd-sim/sweeps\"", &format!("dir = \"{}\"", dir.join("sweeps").display()));
+    assert!(config.contains(&link.display().to_string()), "the config template changed");
+    let cfg = dir.join("rig.toml");
+    std::fs::write(&cfg, config).unwrap();
+    let check = Command::new(env!("CARGO_BIN_EXE_scheimd")).arg("check-config").arg(&cfg).output().unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scheimd"));
+    cmd.args(["serve", "--bind", "127.0.0.1:0", "--config"])
+        .arg(&cfg)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .env_remove("NOTIFY_SOCKET");
+    let mut daemon = cmd.spawn().unwrap();
+    let mut reader = BufReader::new(daemon.stdout.take().unwrap());
+    let mut line = String::new();
+    reader.read_line(&mut line).unwrap();
+    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
+    assert!(line.contains("the configured rig"), "{line}");
+    let addr: SocketAddr = line.split("http://").nth(1).and_then(|r| r.split("/v1/status").next()).and_then(|a| a.parse().ok()).unwrap();
+    home(addr);
+    let status = http(addr, "GET", "/v1/status", "").json();
+    assert_eq!(status["stage"]["device"]["axis_count"], 5, "{status}");
+    assert_eq!(status["camera"]["width_px"], 1280);
+    let body = json!({ "scan": { "axis": "lens_tilt", "start": -1.0, "stop": 1.0, "step": 1.0 }, "format": "png" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let m = wait_sweep(addr, &id, Duration::from_secs(60));
+    assert_eq!(m["state"], "completed", "{m}");
+    for (k, f) in m["frames"].as_array().unwrap().iter().enumerate() {
+        let want = -1.0 + k as f64;
+        let got = f["measured"]["lens_tilt"].as_f64().unwrap();
+        assert!((got - want).abs() < 0.01, "frame {k}: {got}");
+    }
+    frames_are_whole(addr, &id, &m);
+    assert!(dir.join("sweeps").join(&id).join("manifest.json").exists());
+    let _ = Command::new("kill").args(["-TERM", &daemon.id().to_string()]).status();
+    let _ = daemon.wait();
+    let _ = sim.kill();
+    let _ = sim.wait();
+}
