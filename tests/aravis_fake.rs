@@ -3,6 +3,8 @@
 //! in-process Fake interface.
 #![cfg(feature = "aravis")]
 
+mod common;
+
 use scheimd::hardware::aravis_camera::AravisCamera;
 use scheimd::hardware::camera::Roi;
 use scheimd::hardware::{
@@ -279,4 +281,58 @@ fn frame_rate_figures_next_to_arv_camera_test() {
         }))
         .unwrap()
     );
+}
+
+#[test]
+fn the_daemon_sweeps_with_the_fake_gige_camera_on_a_serial_stage() {
+    let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+    let _fake = FakeGv::start();
+    drop(open_with_retry("127.0.0.1"));
+    let dir = common::temp_storage("aravis-serve");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut sim, link) = common::spawn_sim_stage(&dir, &[]);
+    let camera = "[camera]\nbackend = \"aravis\"\ndevice = \"127.0.0.1\"\nexposure_us = 2000.0\n";
+    let cfg = common::rig_config(&dir, &link, &dir.join("sweeps"), Some(camera));
+    let args: Vec<&std::ffi::OsStr> = vec![
+        "serve".as_ref(),
+        "--bind".as_ref(),
+        "127.0.0.1:0".as_ref(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+    ];
+    let (mut daemon, addr) = common::spawn_scheimd(&args, &[]);
+    common::home(addr);
+    let status = common::http(addr, "GET", "/v1/status", "").json();
+    assert!(
+        status["camera"]["model"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()),
+        "{status}"
+    );
+    assert_eq!(status["camera_settings"]["exposure_us"], 2000.0);
+    let body =
+        r#"{"poses": [{"sensor_distance_mm": 158}, {"sensor_distance_mm": 160}], "format": "png"}"#;
+    let r = common::http(addr, "POST", "/v1/sweeps", body);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let m = common::wait_sweep(addr, &id, Duration::from_secs(60));
+    assert_eq!(m["state"], "completed", "{m}");
+    // Frames are the camera's ROI.
+    let info_w = status["camera_settings"]["roi"]["width"].as_u64().unwrap();
+    for f in m["frames"].as_array().unwrap() {
+        let r = common::http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
+            "",
+        );
+        let img = image::load_from_memory(&r.body).unwrap();
+        assert_eq!(img.width() as u64, info_w);
+    }
+    let _ = Command::new("kill")
+        .args(["-TERM", &daemon.id().to_string()])
+        .status();
+    assert!(daemon.wait().unwrap().success());
+    let _ = sim.kill();
+    let _ = sim.wait();
 }

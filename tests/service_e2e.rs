@@ -6,51 +6,26 @@ mod common;
 
 use common::*;
 use serde_json::{json, Value};
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 fn spawn_daemon(storage: &Path, notify: Option<&Path>) -> (Child, SocketAddr) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scheimd"));
-    cmd.args(["serve", "--bind", "127.0.0.1:0", "--storage"])
-        .arg(storage)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .env_remove("NOTIFY_SOCKET");
-    if let Some(sock) = notify {
-        cmd.env("NOTIFY_SOCKET", sock)
-            .env("WATCHDOG_USEC", "300000");
-    }
-    let mut child = cmd.spawn().expect("spawn scheimd");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut reader = BufReader::new(stdout);
-    let mut line = String::new();
-    reader.read_line(&mut line).expect("first line");
-    // Keep reading, as a terminal or journald would.
-    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
-    let addr = line
-        .split("http://")
-        .nth(1)
-        .and_then(|r| r.split("/v1/status").next())
-        .and_then(|a| a.parse().ok())
-        .unwrap_or_else(|| panic!("no address in {line:?}"));
-    (child, addr)
-}
-
-fn home(addr: SocketAddr) {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
-        assert!(Instant::now() < deadline, "link never came up");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let r = http(addr, "POST", "/v1/stage/home", "");
-    assert_eq!(
-        wait_op(addr, r.json()["url"].as_str().unwrap())["state"],
-        "succeeded"
-    );
+    let mut args: Vec<&std::ffi::OsStr> = ["serve", "--bind", "127.0.0.1:0", "--storage"]
+        .iter()
+        .map(|s| s.as_ref())
+        .collect();
+    args.push(storage.as_os_str());
+    let envs: Vec<(&str, &std::ffi::OsStr)> = match notify {
+        Some(sock) => vec![
+            ("NOTIFY_SOCKET", sock.as_os_str()),
+            ("WATCHDOG_USEC", "300000".as_ref()),
+        ],
+        None => vec![],
+    };
+    spawn_scheimd(&args, &envs)
 }
 
 /// Starts a long sweep and waits until `frames` are stored; returns its id.
@@ -179,44 +154,28 @@ fn a_configured_rig_on_a_serial_port_runs_a_sweep() {
     // as a udev by-id link would be, over a link that loses 1 % of its bytes.
     let dir = temp_storage("configured");
     std::fs::create_dir_all(&dir).unwrap();
-    let link = dir.join("ttySCHEIM");
-    let mut sim = Command::new(env!("CARGO_BIN_EXE_scheim-sim"))
-        .args(["stage", "--drop-rate", "0.01", "--link"])
-        .arg(&link)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn scheim-sim");
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !link.exists() {
-        assert!(Instant::now() < deadline, "no pty link");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let sim_toml = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap();
-    let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
-    let config = sim_toml
-        .replace("lens = { profile = \"lenses/iris-150mm.json\" }", &format!("lens = {{ profile = \"{lens}\" }}"))
-        .replace("port = \"sim\"", &format!("port = \"{}\"", link.display()))
-        .replace("dir = \"/tmp/scheimd-sim/sweeps\"", &format!("dir = \"{}\"", dir.join("sweeps").display()));
-    assert!(config.contains(&link.display().to_string()), "the config template changed");
-    let cfg = dir.join("rig.toml");
-    std::fs::write(&cfg, config).unwrap();
-    let check = Command::new(env!("CARGO_BIN_EXE_scheimd")).arg("check-config").arg(&cfg).output().unwrap();
-    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
-
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_scheimd"));
-    cmd.args(["serve", "--bind", "127.0.0.1:0", "--config"])
+    let (mut sim, link) = spawn_sim_stage(&dir, &["--drop-rate", "0.01"]);
+    let cfg = rig_config(&dir, &link, &dir.join("sweeps"), None);
+    let check = Command::new(env!("CARGO_BIN_EXE_scheimd"))
+        .arg("check-config")
         .arg(&cfg)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .env_remove("NOTIFY_SOCKET");
-    let mut daemon = cmd.spawn().unwrap();
-    let mut reader = BufReader::new(daemon.stdout.take().unwrap());
-    let mut line = String::new();
-    reader.read_line(&mut line).unwrap();
-    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
-    assert!(line.contains("the configured rig"), "{line}");
-    let addr: SocketAddr = line.split("http://").nth(1).and_then(|r| r.split("/v1/status").next()).and_then(|a| a.parse().ok()).unwrap();
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    let (mut daemon, addr) = spawn_scheimd(
+        &[
+            "serve".as_ref(),
+            "--bind".as_ref(),
+            "127.0.0.1:0".as_ref(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+        ],
+        &[],
+    );
     home(addr);
     let status = http(addr, "GET", "/v1/status", "").json();
     assert_eq!(status["stage"]["device"]["axis_count"], 5, "{status}");
@@ -234,7 +193,9 @@ fn a_configured_rig_on_a_serial_port_runs_a_sweep() {
     }
     frames_are_whole(addr, &id, &m);
     assert!(dir.join("sweeps").join(&id).join("manifest.json").exists());
-    let _ = Command::new("kill").args(["-TERM", &daemon.id().to_string()]).status();
+    let _ = Command::new("kill")
+        .args(["-TERM", &daemon.id().to_string()])
+        .status();
     let _ = daemon.wait();
     let _ = sim.kill();
     let _ = sim.wait();

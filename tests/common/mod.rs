@@ -178,3 +178,106 @@ pub fn laplacian_variance(
     let mean = vals.iter().sum::<f64>() / n;
     vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n
 }
+
+/// Starts `scheimd` with `args`; returns the child and the address it printed.
+pub fn spawn_scheimd(
+    args: &[&std::ffi::OsStr],
+    envs: &[(&str, &std::ffi::OsStr)],
+) -> (std::process::Child, SocketAddr) {
+    use std::io::BufRead;
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"));
+    cmd.args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .env_remove("NOTIFY_SOCKET");
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().expect("spawn scheimd");
+    let mut reader = std::io::BufReader::new(child.stdout.take().expect("stdout"));
+    let mut line = String::new();
+    reader.read_line(&mut line).expect("first line");
+    // Keep reading, as a terminal or journald would.
+    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
+    let addr = line
+        .split("http://")
+        .nth(1)
+        .and_then(|r| r.split("/v1/status").next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no address in {line:?}"));
+    (child, addr)
+}
+
+/// Waits for the link, then homes every axis.
+pub fn home(addr: SocketAddr) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
+        assert!(Instant::now() < deadline, "link never came up");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = http(addr, "POST", "/v1/stage/home", "");
+    assert_eq!(
+        wait_op(addr, r.json()["url"].as_str().expect("url"))["state"],
+        "succeeded"
+    );
+}
+
+/// scheim-sim's stage firmware in its own process, at the link path `dir/ttySCHEIM`.
+pub fn spawn_sim_stage(
+    dir: &std::path::Path,
+    extra: &[&str],
+) -> (std::process::Child, std::path::PathBuf) {
+    let link = dir.join("ttySCHEIM");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_scheim-sim"))
+        .arg("stage")
+        .args(extra)
+        .arg("--link")
+        .arg(&link)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn scheim-sim");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !link.exists() {
+        assert!(Instant::now() < deadline, "no pty link");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    (child, link)
+}
+
+/// config/sim.toml with the stage on `port`, sweeps under `storage`, and `camera` (a TOML
+/// `[camera]` table) when given; written to `dir/rig.toml`.
+pub fn rig_config(
+    dir: &std::path::Path,
+    port: &std::path::Path,
+    storage: &std::path::Path,
+    camera: Option<&str>,
+) -> std::path::PathBuf {
+    let sim_toml = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml"))
+        .expect("sim.toml");
+    let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
+    let mut config = sim_toml
+        .replace(
+            "lens = { profile = \"lenses/iris-150mm.json\" }",
+            &format!("lens = {{ profile = \"{lens}\" }}"),
+        )
+        .replace("port = \"sim\"", &format!("port = \"{}\"", port.display()))
+        .replace(
+            "dir = \"/tmp/scheimd-sim/sweeps\"",
+            &format!("dir = \"{}\"", storage.display()),
+        );
+    assert!(
+        config.contains(&port.display().to_string()),
+        "the config template changed"
+    );
+    if let Some(camera) = camera {
+        config = config.replace(
+            "[camera]\nbackend = \"sim\"\nexposure_us = 10000.0\n",
+            camera,
+        );
+        assert!(config.contains(camera), "the config template changed");
+    }
+    let path = dir.join("rig.toml");
+    std::fs::write(&path, config).expect("write config");
+    path
+}
