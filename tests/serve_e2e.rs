@@ -4,52 +4,21 @@
 
 use scheimd::rig::{serve, SimRig, SimRigOptions};
 use serde_json::Value;
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-/// One HTTP/1.1 request with `Connection: close`; returns status, content type and body.
+mod common;
+
+use common::wait_op;
+
+/// Status, content type and body of one request.
 fn http(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, String, Vec<u8>) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut raw = Vec::new();
-    s.read_to_end(&mut raw).unwrap();
-    let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
-    let head = String::from_utf8_lossy(&raw[..split]).to_string();
-    let status = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-    let ctype = head
-        .lines()
-        .find_map(|l| {
-            l.to_ascii_lowercase()
-                .strip_prefix("content-type:")
-                .map(|v| v.trim().to_string())
-        })
-        .unwrap_or_default();
-    (status, ctype, raw[split + 4..].to_vec())
+    let r = common::http(addr, method, path, body);
+    (r.status, r.content_type, r.body)
 }
 
 fn json(body: &[u8]) -> Value {
     serde_json::from_slice(body).unwrap_or(Value::Null)
-}
-
-fn wait_op(addr: SocketAddr, url: &str) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let (code, _, body) = http(addr, "GET", url, "");
-        assert_eq!(code, 200);
-        let v = json(&body);
-        if v["state"] != "running" {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "operation {url} never finished");
-        std::thread::sleep(Duration::from_millis(50));
-    }
 }
 
 #[test]

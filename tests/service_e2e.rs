@@ -34,30 +34,8 @@ fn sweep_until(addr: SocketAddr, frames: usize) -> String {
     let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
-        .as_array()
-        .map_or(0, |f| f.len())
-        < frames
-    {
-        assert!(Instant::now() < deadline);
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_frames(addr, &id, frames);
     id
-}
-
-fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) {
-    for f in m["frames"].as_array().unwrap() {
-        let r = http(
-            addr,
-            "GET",
-            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
-            "",
-        );
-        assert_eq!(r.status, 200);
-        let img = image::load_from_memory(&r.body).expect("a whole frame");
-        assert_eq!(img.width(), f["width_px"].as_u64().unwrap() as u32);
-    }
 }
 
 #[test]

@@ -186,17 +186,7 @@ fn a_cancelled_sweep_stops_the_rig_and_keeps_its_frames() {
     assert_eq!(m["state"], "cancelled", "{m}");
     let kept = m["frames"].as_array().unwrap();
     assert!(kept.len() >= 3 && kept.len() < 41, "{} frames", kept.len());
-    for f in kept {
-        let r = http(
-            addr,
-            "GET",
-            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
-            "",
-        );
-        assert_eq!(r.status, 200);
-        assert_eq!(r.content_type, "image/png");
-        assert!(image::load_from_memory(&r.body).is_ok());
-    }
+    frames_are_whole(addr, &id, &m);
     // The rig is at rest, short of the sweep's end.
     std::thread::sleep(Duration::from_millis(300));
     let before = s.rig.stage_sim.physical_steps();

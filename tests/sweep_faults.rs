@@ -17,34 +17,6 @@ fn start(addr: std::net::SocketAddr, frames: usize) -> String {
     r.json()["id"].as_str().unwrap().to_string()
 }
 
-fn wait_frames(addr: std::net::SocketAddr, id: &str, n: usize) {
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
-        .as_array()
-        .map_or(0, |f| f.len())
-        < n
-    {
-        assert!(Instant::now() < deadline);
-        std::thread::sleep(Duration::from_millis(5));
-    }
-}
-
-fn all_frames_whole(addr: std::net::SocketAddr, id: &str, m: &serde_json::Value) {
-    let mut seqs = Vec::new();
-    for f in m["frames"].as_array().unwrap() {
-        let r = http(
-            addr,
-            "GET",
-            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
-            "",
-        );
-        assert_eq!(r.status, 200);
-        assert!(image::load_from_memory(&r.body).is_ok());
-        seqs.push(f["camera_sequence"].as_u64().unwrap());
-    }
-    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
-}
-
 #[test]
 fn dropped_frames_are_retried_and_the_sweep_completes() {
     let s = serve_rig(SimRigOptions::new(temp_storage("faults-drop")));
@@ -53,7 +25,8 @@ fn dropped_frames_are_retried_and_the_sweep_completes() {
     let m = wait_sweep(s.addr, &id, Duration::from_secs(60));
     assert_eq!(m["state"], "completed", "{m}");
     assert_eq!(m["frames"].as_array().unwrap().len(), 12);
-    all_frames_whole(s.addr, &id, &m);
+    let seqs = frames_are_whole(s.addr, &id, &m);
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
     // Frames were lost on the way, and none of them was stored: sequence numbers skip.
     let metrics = String::from_utf8(http(s.addr, "GET", "/metrics", "").body).unwrap();
     let retried: f64 = metrics
@@ -84,7 +57,8 @@ fn an_unplugged_camera_fails_the_sweep_keeps_its_frames_and_recovers() {
     assert!(m["error"].as_str().unwrap().contains("camera"), "{m}");
     let kept = m["frames"].as_array().unwrap().len();
     assert!((2..30).contains(&kept), "{kept}");
-    all_frames_whole(s.addr, &id, &m);
+    let seqs = frames_are_whole(s.addr, &id, &m);
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
     // Plugged back in, the next sweep runs.
     s.rig
         .camera_faults
@@ -106,7 +80,8 @@ fn a_stage_reset_mid_sweep_fails_it_and_the_axes_need_homing() {
     let m = wait_sweep(s.addr, &id, Duration::from_secs(30));
     assert_eq!(m["state"], "failed", "{m}");
     assert!(m["frames"].as_array().unwrap().len() >= 2);
-    all_frames_whole(s.addr, &id, &m);
+    let seqs = frames_are_whole(s.addr, &id, &m);
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {
         let st = http(s.addr, "GET", "/v1/status", "").json();

@@ -281,3 +281,45 @@ pub fn rig_config(
     std::fs::write(&path, config).expect("write config");
     path
 }
+
+/// Waits until sweep `id` has stored `n` frames.
+pub fn wait_frames(addr: SocketAddr, id: &str, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json()["frames"]
+        .as_array()
+        .map_or(0, |f| f.len())
+        < n
+    {
+        assert!(
+            Instant::now() < deadline,
+            "sweep {id} never reached {n} frames"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Downloads every frame the manifest `m` lists: each is served with its stored type and
+/// decodes to an image of the recorded width. Returns the camera sequence numbers.
+pub fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) -> Vec<u64> {
+    let mut seqs = Vec::new();
+    for f in m["frames"].as_array().expect("frames") {
+        let r = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/{}", f["index"]),
+            "",
+        );
+        assert_eq!(r.status, 200);
+        let file = f["file"].as_str().expect("file");
+        let mime = if file.ends_with(".png") {
+            "image/png"
+        } else {
+            "image/tiff"
+        };
+        assert_eq!(r.content_type, mime);
+        let img = image::load_from_memory(&r.body).expect("a whole frame");
+        assert_eq!(img.width() as u64, f["width_px"].as_u64().expect("width"));
+        seqs.push(f["camera_sequence"].as_u64().expect("sequence"));
+    }
+    seqs
+}
