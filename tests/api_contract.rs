@@ -78,3 +78,93 @@ fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
         401
     );
 }
+
+#[test]
+fn the_live_view_is_mjpeg_and_camera_settings_are_validated() {
+    use std::io::{Read, Write};
+    let s = serve_rig(SimRigOptions::new(temp_storage("live")));
+    let addr = s.addr;
+    // Two viewers at once; each gets whole JPEG parts.
+    let mut socks: Vec<std::net::TcpStream> = (0..2)
+        .map(|_| {
+            let mut sock = std::net::TcpStream::connect(addr).unwrap();
+            sock.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+                .unwrap();
+            write!(sock, "GET /v1/camera/live HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            sock
+        })
+        .collect();
+    for sock in &mut socks {
+        let mut raw = Vec::new();
+        let mut buf = [0u8; 65536];
+        let parts = |raw: &[u8]| raw.windows(15).filter(|w| w == b"--scheimd-frame").count();
+        while parts(&raw) < 3 {
+            let n = sock.read(&mut buf).unwrap();
+            assert!(n > 0, "the stream ended");
+            raw.extend_from_slice(&buf[..n]);
+        }
+        let text = String::from_utf8_lossy(&raw);
+        assert!(text.contains("multipart/x-mixed-replace; boundary=scheimd-frame"));
+        // The first part's JPEG decodes (between its headers and the next boundary).
+        let start = raw
+            .windows(4)
+            .position(|w| w == b"\xff\xd8\xff\xe0" || w[..3] == *b"\xff\xd8\xff")
+            .unwrap();
+        let end = start
+            + raw[start..]
+                .windows(2)
+                .position(|w| w == b"\xff\xd9")
+                .unwrap()
+            + 2;
+        let img = image::load_from_memory_with_format(&raw[start..end], image::ImageFormat::Jpeg)
+            .unwrap();
+        assert_eq!((img.width(), img.height()), (640, 512));
+    }
+    drop(socks);
+    // Settings: a bad ROI, a bad exposure, an unknown field, each a 4xx naming the field.
+    let settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    let mut roi = settings.clone();
+    roi["roi"]["width"] = serde_json::json!(5000);
+    let r = http(addr, "PUT", "/v1/camera/settings", &roi.to_string());
+    assert_eq!((r.status, r.json()["field"].as_str()), (422, Some("roi")));
+    let mut exposure = settings.clone();
+    exposure["exposure_us"] = serde_json::json!(-1.0);
+    let r = http(addr, "PUT", "/v1/camera/settings", &exposure.to_string());
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("exposure_us"))
+    );
+    let mut unknown = settings.clone();
+    unknown["shutter"] = serde_json::json!("fast");
+    assert_eq!(
+        http(addr, "PUT", "/v1/camera/settings", &unknown.to_string()).status,
+        400
+    );
+    assert_eq!(
+        http(addr, "GET", "/v1/camera/settings", "").json(),
+        settings
+    );
+    assert_eq!(
+        http(addr, "GET", "/v1/camera/frame?format=bmp", "").status,
+        422
+    );
+    let tiff = request(
+        addr,
+        "GET",
+        "/v1/camera/frame",
+        &[("Accept", "image/tiff")],
+        "",
+    );
+    assert_eq!(tiff.content_type, "image/tiff");
+}
+
+#[test]
+fn binding_off_loopback_without_a_token_is_refused() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
+        .args(["serve", "--bind", "0.0.0.0:0", "--storage"])
+        .arg(temp_storage("offloop"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("http.token"));
+}
