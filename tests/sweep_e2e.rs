@@ -104,6 +104,7 @@ fn an_iris_volume_is_swept_and_every_target_is_sharpest_where_the_plan_says() {
         frames.len() >= 3,
         "a tilt sweep of one frame proves nothing"
     );
+    eprintln!("tilt sweep of {} frames", frames.len());
 
     // Judge every frame from its pixels: where is each target sharpest?
     let n = targets().len();
