@@ -3,7 +3,7 @@
 //! capture and one JPEG encoding per frame, however many watch.
 
 use super::error::{parse_json, ApiError};
-use super::server::{body_str, AppState};
+use super::server::{blocking, body_str, AppState};
 use crate::acquisition::metrics::Metrics;
 use crate::acquisition::sweep::{encode, FrameFormat};
 use crate::acquisition::Acquisition;
@@ -66,15 +66,14 @@ pub async fn put_settings(
         ));
     }
     let cam = st.acq.camera.clone();
-    let applied = tokio::task::spawn_blocking(move || {
+    let applied = blocking("The camera task", move || {
         let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
         let info = c.info();
         validate_settings(&settings, info.width_px, info.height_px)?;
         c.configure(&settings)?;
         Ok::<_, CameraError>(c.settings())
     })
-    .await
-    .map_err(|e| ApiError::problem(500, "internal", "The camera task failed", e.to_string()))?
+    .await?
     .map_err(|e| camera_problem(&e))?;
     st.acq
         .events
@@ -109,9 +108,8 @@ pub async fn frame(
         None => FrameFormat::Png,
     };
     let frame = st.acq.capture().await.map_err(|e| camera_problem(&e))?;
-    let bytes = tokio::task::spawn_blocking(move || encode(&frame.image, format))
-        .await
-        .map_err(|e| ApiError::problem(500, "internal", "Encoding failed", e.to_string()))?
+    let bytes = blocking("Encoding", move || encode(&frame.image, format))
+        .await?
         .map_err(|e| ApiError::problem(500, "internal", "Encoding failed", e.to_string()))?;
     let mime = match format {
         FrameFormat::Png => "image/png",

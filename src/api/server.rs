@@ -360,6 +360,17 @@ async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
     })
 }
 
+/// Runs blocking work (planning, file IO, a camera call) off the async workers; a panic in it
+/// is a 500 that says what failed.
+pub async fn blocking<T: Send + 'static>(
+    what: &str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::problem(500, "internal", &format!("{what} failed"), e.to_string()))
+}
+
 pub fn body_str(body: &Bytes) -> Result<&str, ApiError> {
     std::str::from_utf8(body).map_err(|_| ApiError::malformed("the body is not UTF-8", None))
 }
@@ -422,11 +433,7 @@ async fn optics_volume(State(st): State<AppState>, headers: HeaderMap, body: Byt
     let run = || async {
         let (text, apply) = take_apply(body_str(&body)?)?;
         let req: optics_api::VolumeRequest = parse_json(&text)?;
-        let resp = tokio::task::spawn_blocking(move || optics_api::volume(&req))
-            .await
-            .map_err(|e| {
-                ApiError::problem(500, "internal", "The planner failed", e.to_string())
-            })??;
+        let resp = blocking("The planner", move || optics_api::volume(&req)).await??;
         let mut v =
             serde_json::to_value(&resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
         if apply {
@@ -469,6 +476,12 @@ pub struct AxisTargets {
 /// limits.
 #[derive(Debug, Clone)]
 pub struct Validated(pub Vec<(Axis, f64)>);
+
+impl Validated {
+    pub fn into_inner(self) -> Vec<(Axis, f64)> {
+        self.0
+    }
+}
 
 impl AxisTargets {
     pub fn from_pairs(pairs: &[(Axis, f64)]) -> AxisTargets {
@@ -753,11 +766,7 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
             ));
         }
         let acq = st.acq.clone();
-        let plan = tokio::task::spawn_blocking(move || sweeps::plan(&acq, req))
-            .await
-            .map_err(|e| {
-                ApiError::problem(500, "internal", "The planner failed", e.to_string())
-            })??;
+        let plan = blocking("The planner", move || sweeps::plan(&acq, req)).await??;
         // A sweep whose axes must be homed first would fail at its first move: refuse it now.
         let status = st.acq.stage.status();
         let moving: std::collections::BTreeSet<Axis> =
@@ -855,125 +864,134 @@ async fn sweep_frame(
 async fn metrics(State(st): State<AppState>) -> Response {
     let m = &st.acq.metrics;
     let s = st.acq.stage.status();
-    let mut out = String::new();
-    let mut put = |name: &str, kind: &str, help: &str, value: f64| {
-        out.push_str(&format!(
-            "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n"
-        ));
-    };
-    put(
-        "scheimd_http_requests_total",
-        "counter",
-        "HTTP requests received.",
-        Metrics::get(&m.http_requests) as f64,
-    );
-    put(
-        "scheimd_frames_stored_total",
-        "counter",
-        "Sweep frames written to storage.",
-        Metrics::get(&m.frames_stored) as f64,
-    );
-    put(
-        "scheimd_frames_retried_total",
-        "counter",
-        "Captures retried after a dropped or incomplete frame.",
-        Metrics::get(&m.frames_retried) as f64,
-    );
-    put(
-        "scheimd_sweeps_started_total",
-        "counter",
-        "Sweeps started.",
-        Metrics::get(&m.sweeps_started) as f64,
-    );
-    put(
-        "scheimd_sweeps_completed_total",
-        "counter",
-        "Sweeps completed.",
-        Metrics::get(&m.sweeps_completed) as f64,
-    );
-    put(
-        "scheimd_sweeps_cancelled_total",
-        "counter",
-        "Sweeps cancelled.",
-        Metrics::get(&m.sweeps_cancelled) as f64,
-    );
-    put(
-        "scheimd_sweeps_failed_total",
-        "counter",
-        "Sweeps failed.",
-        Metrics::get(&m.sweeps_failed) as f64,
-    );
-    put(
-        "scheimd_live_frames_total",
-        "counter",
-        "Frames encoded for the live view.",
-        Metrics::get(&m.live_frames) as f64,
-    );
-    put(
-        "scheimd_live_viewers",
-        "gauge",
-        "Clients watching the live view.",
-        Metrics::get(&m.live_viewers) as f64,
-    );
-    put(
-        "scheimd_stage_link_up",
-        "gauge",
-        "1 when the stage link is up.",
-        if s.link_up { 1.0 } else { 0.0 },
-    );
-    put(
-        "scheimd_stage_resets_total",
-        "counter",
-        "Stage device resets seen.",
-        s.resets as f64,
-    );
-    put(
-        "scheimd_stage_connections_total",
-        "counter",
-        "Times the serial port was opened.",
-        s.connections as f64,
-    );
-    put(
-        "scheimd_stage_retransmits_total",
-        "counter",
-        "Protocol frames sent again.",
-        s.link.retransmits as f64,
-    );
-    put(
-        "scheimd_stage_bad_frames_total",
-        "counter",
-        "Protocol frames received damaged.",
-        s.link.bad_frames as f64,
-    );
-    put(
-        "scheimd_stage_bytes_sent_total",
-        "counter",
-        "Bytes sent on the serial link.",
-        s.link.bytes_sent as f64,
-    );
-    put(
-        "scheimd_stage_bytes_received_total",
-        "counter",
-        "Bytes received on the serial link.",
-        s.link.bytes_received as f64,
-    );
-    put(
-        "scheimd_stage_faults",
-        "gauge",
-        "Latched device fault bits.",
-        s.faults as f64,
-    );
-    put(
-        "scheimd_axes_needing_home",
-        "gauge",
-        "Axes that must be homed before they move.",
-        s.axes.iter().filter(|a| a.needs_home).count() as f64,
-    );
-    put(
-        "scheimd_events_last_id",
-        "counter",
-        "Id of the newest event.",
-        st.acq.events.last_id() as f64,
-    );
+    let c = |counter: &std::sync::atomic::AtomicU64| Metrics::get(counter) as f64;
+    let rows: [(&str, &str, &str, f64); 20] = [
+        (
+            "scheimd_http_requests_total",
+            "counter",
+            "HTTP requests received.",
+            c(&m.http_requests),
+        ),
+        (
+            "scheimd_frames_stored_total",
+            "counter",
+            "Sweep frames written to storage.",
+            c(&m.frames_stored),
+        ),
+        (
+            "scheimd_frames_retried_total",
+            "counter",
+            "Captures retried after a dropped or incomplete frame.",
+            c(&m.frames_retried),
+        ),
+        (
+            "scheimd_sweeps_started_total",
+            "counter",
+            "Sweeps started.",
+            c(&m.sweeps_started),
+        ),
+        (
+            "scheimd_sweeps_completed_total",
+            "counter",
+            "Sweeps completed.",
+            c(&m.sweeps_completed),
+        ),
+        (
+            "scheimd_sweeps_cancelled_total",
+            "counter",
+            "Sweeps cancelled.",
+            c(&m.sweeps_cancelled),
+        ),
+        (
+            "scheimd_sweeps_failed_total",
+            "counter",
+            "Sweeps failed.",
+            c(&m.sweeps_failed),
+        ),
+        (
+            "scheimd_sweeps_interrupted_total",
+            "counter",
+            "Sweeps interrupted by a shutdown.",
+            c(&m.sweeps_interrupted),
+        ),
+        (
+            "scheimd_live_frames_total",
+            "counter",
+            "Frames encoded for the live view.",
+            c(&m.live_frames),
+        ),
+        (
+            "scheimd_live_viewers",
+            "gauge",
+            "Clients watching the live view.",
+            c(&m.live_viewers),
+        ),
+        (
+            "scheimd_stage_link_up",
+            "gauge",
+            "1 when the stage link is up.",
+            if s.link_up { 1.0 } else { 0.0 },
+        ),
+        (
+            "scheimd_stage_resets_total",
+            "counter",
+            "Stage device resets seen.",
+            s.resets as f64,
+        ),
+        (
+            "scheimd_stage_connections_total",
+            "counter",
+            "Times the serial port was opened.",
+            s.connections as f64,
+        ),
+        (
+            "scheimd_stage_retransmits_total",
+            "counter",
+            "Protocol frames sent again.",
+            s.link.retransmits as f64,
+        ),
+        (
+            "scheimd_stage_bad_frames_total",
+            "counter",
+            "Protocol frames received damaged.",
+            s.link.bad_frames as f64,
+        ),
+        (
+            "scheimd_stage_bytes_sent_total",
+            "counter",
+            "Bytes sent on the serial link.",
+            s.link.bytes_sent as f64,
+        ),
+        (
+            "scheimd_stage_bytes_received_total",
+            "counter",
+            "Bytes received on the serial link.",
+            s.link.bytes_received as f64,
+        ),
+        (
+            "scheimd_stage_faults",
+            "gauge",
+            "Latched device fault bits.",
+            s.faults as f64,
+        ),
+        (
+            "scheimd_axes_needing_home",
+            "gauge",
+            "Axes that must be homed before they move.",
+            s.axes.iter().filter(|a| a.needs_home).count() as f64,
+        ),
+        (
+            "scheimd_events_last_id",
+            "counter",
+            "Id of the newest event.",
+            st.acq.events.last_id() as f64,
+        ),
+    ];
+    let out: String = rows
+        .iter()
+        .map(|(name, kind, help, value)| {
+            format!("# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n")
+        })
+        .collect();
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

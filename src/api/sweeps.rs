@@ -4,7 +4,7 @@
 
 use super::error::ApiError;
 use super::optics::{self as optics_api, VolumeRequest, VolumeSpec};
-use super::server::{AxisTargets, Validated};
+use super::server::AxisTargets;
 use crate::acquisition::storage::Manifest;
 use crate::acquisition::sweep::{FrameFormat, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
@@ -313,11 +313,5 @@ pub fn summary(m: &Manifest) -> SweepSummary {
         finished_ms: m.finished_ms,
         error: m.error.clone(),
         url: format!("/v1/sweeps/{}", m.id),
-    }
-}
-
-impl Validated {
-    pub fn into_inner(self) -> Vec<(Axis, f64)> {
-        self.0
     }
 }
