@@ -62,9 +62,19 @@ pub fn encode(image: &FrameImage, format: FrameFormat) -> Result<Vec<u8>, image:
     Ok(bytes.into_inner())
 }
 
+/// Why a sweep did not start.
+#[derive(Debug)]
+pub enum StartError {
+    /// Another sweep is running: one at a time.
+    Busy(String),
+    Storage(std::io::Error),
+}
+
 impl Acquisition {
-    /// Creates the sweep's directory and manifest and starts it; returns its id.
-    pub fn start_sweep(&self, plan: SweepPlan) -> std::io::Result<String> {
+    /// Creates the sweep's directory and manifest and starts it; returns its id. The check
+    /// that no other sweep runs and the registration of this one happen under one lock, so two
+    /// requests at once cannot both start.
+    pub fn start_sweep(&self, plan: SweepPlan) -> Result<String, StartError> {
         static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let created = host_time_ms();
@@ -87,10 +97,14 @@ impl Acquisition {
             error: None,
             frames: Vec::new(),
         };
-        self.store.create(&manifest)?;
         let (tx, rx) = watch::channel(None);
-        if let Ok(mut s) = self.sweeps.lock() {
-            s.insert(id.clone(), tx);
+        {
+            let mut running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some(other) = running.keys().next() {
+                return Err(StartError::Busy(other.clone()));
+            }
+            self.store.create(&manifest).map_err(StartError::Storage)?;
+            running.insert(id.clone(), tx);
         }
         Metrics::inc(&self.metrics.sweeps_started);
         self.events.publish(

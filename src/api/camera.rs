@@ -176,6 +176,11 @@ impl LiveView {
                 }
             }
             me.producing.store(false, Ordering::SeqCst);
+            // A viewer that came between the last check and the flag going down found the
+            // flag still up and started nothing: start again for it.
+            if me.tx.receiver_count() > 0 {
+                me.ensure_producer();
+            }
         });
     }
 }

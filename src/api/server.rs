@@ -7,6 +7,7 @@ use super::optics as optics_api;
 use super::{camera, events, sweeps};
 use crate::acquisition::lease::MAX_TTL;
 use crate::acquisition::metrics::Metrics;
+use crate::acquisition::sweep::StartError;
 use crate::acquisition::{measured_pose, stage_error_kind, Acquisition};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
 use crate::optics::{Axis, Imaging};
@@ -779,8 +780,16 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
             return Err(stage_problem(&StageError::NeedsHome { axis: a.axis }));
         }
         let frames = plan.frames.len();
-        let id = st.acq.start_sweep(plan).map_err(|e| {
-            ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())
+        let id = st.acq.start_sweep(plan).map_err(|e| match e {
+            StartError::Busy(other) => ApiError::problem(
+                409,
+                "busy",
+                "A sweep is running",
+                format!("{other} is running: cancel it or wait"),
+            ),
+            StartError::Storage(e) => {
+                ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())
+            }
         })?;
         let url = format!("/v1/sweeps/{id}");
         Ok::<_, ApiError>(
