@@ -204,6 +204,15 @@ pub async fn serve(
     }
 }
 
+/// The simulator's sensor for a config's sensor grid (the pivot is the optics' concern).
+fn sensor_spec(g: &SensorGrid) -> SensorSpec {
+    SensorSpec {
+        pixel_pitch_um: g.pixel_pitch_um,
+        width_px: g.width_px,
+        height_px: g.height_px,
+    }
+}
+
 /// A started rig: the API state, and the in-process simulator when the rig is simulated.
 pub struct Running {
     pub state: AppState,
@@ -222,11 +231,7 @@ pub fn from_config(
     if config.stage.port == "sim" && sim_camera_ok {
         let mut options = SimRigOptions::new(storage);
         options.token = token;
-        options.sensor = SensorSpec {
-            pixel_pitch_um: config.sensor.pixel_pitch_um,
-            width_px: config.sensor.width_px,
-            height_px: config.sensor.height_px,
-        };
+        options.sensor = sensor_spec(&config.sensor);
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
         return Ok(Running {
             state: rig.state.clone(),
@@ -247,12 +252,7 @@ pub fn from_config(
                 let s = rx.borrow().clone();
                 crate::acquisition::measured_pose(&s).unwrap_or(Pose::fronto_parallel(160.0))
             });
-            let sensor = SensorSpec {
-                pixel_pitch_um: config.sensor.pixel_pitch_um,
-                width_px: config.sensor.width_px,
-                height_px: config.sensor.height_px,
-            };
-            Box::new(SimCamera::new(config.lens, sensor, sim_scene(), pose))
+            Box::new(SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose))
         }
         #[cfg(feature = "aravis")]
         CameraBackend::Aravis => Box::new(

@@ -50,13 +50,8 @@ pub async fn put_settings(
     body: Bytes,
 ) -> Result<Json<CameraSettings>, ApiError> {
     let settings: CameraSettings = parse_json(body_str(&body)?)?;
-    if !st.acq.running_sweeps().is_empty() {
-        return Err(ApiError::problem(
-            409,
-            "busy",
-            "A sweep is running",
-            "camera settings change between sweeps",
-        ));
+    if let Some(other) = st.acq.running_sweeps().first() {
+        return Err(ApiError::sweep_running(other));
     }
     let roi_pixels = settings.roi.width as u64 * settings.roi.height as u64;
     if roi_pixels > MAX_FRAME_PIXELS {

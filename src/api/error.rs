@@ -43,6 +43,16 @@ impl ApiError {
         }
     }
 
+    /// 409 while sweep `id` runs: sweeps and camera changes wait for it.
+    pub fn sweep_running(id: &str) -> ApiError {
+        ApiError::problem(
+            409,
+            "busy",
+            "A sweep is running",
+            format!("{id} is running: cancel it or wait for it to end"),
+        )
+    }
+
     pub fn not_found(detail: impl Into<String>) -> ApiError {
         ApiError::problem(404, "not-found", "No such resource", detail)
     }

@@ -255,8 +255,9 @@ async fn idempotent<F, Fut>(
 ) -> Response
 where
     F: FnOnce() -> Fut,
-    Fut: std::future::Future<Output = Response>,
+    Fut: std::future::Future<Output = Result<Response, ApiError>>,
 {
+    let f = || async { f().await.unwrap_or_else(|e| e.into_response()) };
     let Some(key) = headers.get("idempotency-key").and_then(|v| v.to_str().ok()) else {
         return f().await;
     };
@@ -406,9 +407,25 @@ fn apply_pose(
         .into_iter()
         .map(|a| (a, a.to_external(pose.get(a))))
         .collect();
-    let targets = AxisTargets::from_pairs(&pairs).validate(&st.acq, "pose")?;
+    let targets = AxisTargets::from_pairs(&pairs).validate(&RigAxes::of(&st.acq), "pose")?;
     let id = st.acq.start_move(targets.into_inner());
     Ok(serde_json::json!({ "id": id, "url": format!("/v1/operations/{id}") }))
+}
+
+/// The optics answer; with `apply`, also the move to `pose` (202, under the lease).
+fn answer_or_apply(
+    st: &AppState,
+    headers: &HeaderMap,
+    resp: &impl Serialize,
+    pose: &crate::optics::Pose,
+    apply: bool,
+) -> Result<Response, ApiError> {
+    let mut v = serde_json::to_value(resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
+    if !apply {
+        return Ok(Json(v).into_response());
+    }
+    v["applied"] = apply_pose(st, headers, pose)?;
+    Ok((StatusCode::ACCEPTED, Json(v)).into_response())
 }
 
 async fn optics_focus(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
@@ -416,18 +433,9 @@ async fn optics_focus(State(st): State<AppState>, headers: HeaderMap, body: Byte
         let (text, apply) = take_apply(body_str(&body)?)?;
         let req = parse_json(&text)?;
         let resp = optics_api::focus(&req)?;
-        let mut v =
-            serde_json::to_value(&resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
-        if apply {
-            v["applied"] = apply_pose(&st, &headers, &resp.pose)?;
-            return Ok::<_, ApiError>((StatusCode::ACCEPTED, Json(v)).into_response());
-        }
-        Ok(Json(v).into_response())
+        answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
     };
-    idempotent(&st, &headers, "focus", &body, || async {
-        run().await.unwrap_or_else(|e| e.into_response())
-    })
-    .await
+    idempotent(&st, &headers, "focus", &body, run).await
 }
 
 async fn optics_volume(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
@@ -435,18 +443,9 @@ async fn optics_volume(State(st): State<AppState>, headers: HeaderMap, body: Byt
         let (text, apply) = take_apply(body_str(&body)?)?;
         let req: optics_api::VolumeRequest = parse_json(&text)?;
         let resp = blocking("The planner", move || optics_api::volume(&req)).await??;
-        let mut v =
-            serde_json::to_value(&resp).map_err(|e| ApiError::malformed(e.to_string(), None))?;
-        if apply {
-            v["applied"] = apply_pose(&st, &headers, &resp.pose)?;
-            return Ok::<_, ApiError>((StatusCode::ACCEPTED, Json(v)).into_response());
-        }
-        Ok(Json(v).into_response())
+        answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
     };
-    idempotent(&st, &headers, "volume", &body, || async {
-        run().await.unwrap_or_else(|e| e.into_response())
-    })
-    .await
+    idempotent(&st, &headers, "volume", &body, run).await
 }
 
 #[derive(Deserialize, schemars::JsonSchema)]
@@ -471,6 +470,21 @@ pub struct AxisTargets {
     pub sensor_swing_deg: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensor_distance_mm: Option<f64>,
+}
+
+/// The rig's axes and their soft limits (degrees or mm), read once for a whole request.
+#[derive(Debug, Clone)]
+pub struct RigAxes(Vec<(Axis, Option<(f64, f64)>)>);
+
+impl RigAxes {
+    pub fn of(acq: &Acquisition) -> RigAxes {
+        RigAxes(
+            acq.axes()
+                .into_iter()
+                .map(|a| (a, acq.stage.soft_limits(a)))
+                .collect(),
+        )
+    }
 }
 
 /// Targets that passed [`AxisTargets::validate`]: finite, axes of this rig, inside the soft
@@ -503,17 +517,26 @@ impl AxisTargets {
         }
     }
 
+    fn get(&self, a: Axis) -> Option<f64> {
+        match a {
+            Axis::LensTilt => self.lens_tilt_deg,
+            Axis::LensSwing => self.lens_swing_deg,
+            Axis::SensorTilt => self.sensor_tilt_deg,
+            Axis::SensorSwing => self.sensor_swing_deg,
+            Axis::SensorDistance => self.sensor_distance_mm,
+        }
+    }
+
     fn pairs(&self) -> Vec<(Axis, f64)> {
-        let mut t = self.clone();
         Axis::ALL
             .into_iter()
-            .filter_map(|a| t.slot(a).map(|v| (a, v)))
+            .filter_map(|a| self.get(a).map(|v| (a, v)))
             .collect()
     }
 
-    /// At least one target, each valid for `acq`'s rig; `prefix` leads the field names.
-    pub fn validate(&self, acq: &Acquisition, prefix: &str) -> Result<Validated, ApiError> {
-        let v = self.validate_partial(acq, prefix)?;
+    /// At least one target, each valid for the rig; `prefix` leads the field names.
+    pub fn validate(&self, rig: &RigAxes, prefix: &str) -> Result<Validated, ApiError> {
+        let v = self.validate_partial(rig, prefix)?;
         if v.0.is_empty() {
             return Err(ApiError::invalid_field(
                 prefix,
@@ -524,8 +547,7 @@ impl AxisTargets {
     }
 
     /// As [`AxisTargets::validate`], none allowed.
-    pub fn validate_partial(&self, acq: &Acquisition, prefix: &str) -> Result<Validated, ApiError> {
-        let axes = acq.axes();
+    pub fn validate_partial(&self, rig: &RigAxes, prefix: &str) -> Result<Validated, ApiError> {
         let field = |a: Axis| {
             let name = format!("{}_{}", a.name(), a.external_unit());
             if prefix.is_empty() {
@@ -542,13 +564,13 @@ impl AxisTargets {
                     "must be a finite number",
                 ));
             }
-            if !axes.contains(&axis) {
+            let Some(&(_, limits)) = rig.0.iter().find(|(a, _)| *a == axis) else {
                 return Err(ApiError::invalid_field(
                     field(axis),
                     format!("{axis} is not an axis of this rig"),
                 ));
-            }
-            if let Some((min, max)) = acq.stage.soft_limits(axis) {
+            };
+            if let Some((min, max)) = limits {
                 if !(value >= min && value <= max) {
                     return Err(ApiError::invalid_field(
                         field(axis),
@@ -600,10 +622,7 @@ async fn stage_home(State(st): State<AppState>, headers: HeaderMap, body: Bytes)
         }
         Ok::<_, ApiError>(accepted(st.acq.start_home(axes)))
     };
-    idempotent(&st, &headers, "home", &body, || async {
-        run().await.unwrap_or_else(|e| e.into_response())
-    })
-    .await
+    idempotent(&st, &headers, "home", &body, run).await
 }
 
 async fn stage_move(State(st): State<AppState>, headers: HeaderMap, body: Bytes) -> Response {
@@ -611,13 +630,10 @@ async fn stage_move(State(st): State<AppState>, headers: HeaderMap, body: Bytes)
         check_lease(&st, &headers)?;
         let req: AxisTargets = parse_json(body_str(&body)?)?;
         // Everything that can be refused is refused now, before an operation exists.
-        let targets = req.validate(&st.acq, "")?;
+        let targets = req.validate(&RigAxes::of(&st.acq), "")?;
         Ok::<_, ApiError>(accepted(st.acq.start_move(targets.into_inner())))
     };
-    idempotent(&st, &headers, "move", &body, || async {
-        run().await.unwrap_or_else(|e| e.into_response())
-    })
-    .await
+    idempotent(&st, &headers, "move", &body, run).await
 }
 
 async fn stage_stop(State(st): State<AppState>) -> Result<StatusCode, ApiError> {
@@ -758,13 +774,8 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
     let run = || async {
         check_lease(&st, &headers)?;
         let req: sweeps::SweepRequest = parse_json(body_str(&body)?)?;
-        if !st.acq.running_sweeps().is_empty() {
-            return Err(ApiError::problem(
-                409,
-                "busy",
-                "A sweep is running",
-                "one sweep at a time: cancel it or wait",
-            ));
+        if let Some(other) = st.acq.running_sweeps().first() {
+            return Err(ApiError::sweep_running(other));
         }
         let acq = st.acq.clone();
         let plan = blocking("The planner", move || sweeps::plan(&acq, req)).await??;
@@ -781,12 +792,7 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
         }
         let frames = plan.frames.len();
         let id = st.acq.start_sweep(plan).map_err(|e| match e {
-            StartError::Busy(other) => ApiError::problem(
-                409,
-                "busy",
-                "A sweep is running",
-                format!("{other} is running: cancel it or wait"),
-            ),
+            StartError::Busy(other) => ApiError::sweep_running(&other),
             StartError::Storage(e) => {
                 ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())
             }
@@ -805,10 +811,7 @@ async fn sweeps_create(State(st): State<AppState>, headers: HeaderMap, body: Byt
                 .into_response(),
         )
     };
-    idempotent(&st, &headers, "sweeps", &body, || async {
-        run().await.unwrap_or_else(|e| e.into_response())
-    })
-    .await
+    idempotent(&st, &headers, "sweeps", &body, run).await
 }
 
 fn sweep_manifest(

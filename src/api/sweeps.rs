@@ -4,7 +4,7 @@
 
 use super::error::ApiError;
 use super::optics::{self as optics_api, VolumeRequest, VolumeSpec};
-use super::server::AxisTargets;
+use super::server::{AxisTargets, RigAxes};
 use crate::acquisition::storage::Manifest;
 use crate::acquisition::sweep::{FrameFormat, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
@@ -106,6 +106,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
             finite(&format!("targets_mm[{i}][{k}]"), *v)?;
         }
     }
+    let rig = RigAxes::of(acq);
     let mut coc_um = req.coc_um;
     let (kind, frames) = if let Some(poses) = req.poses {
         if poses.is_empty() || poses.len() > MAX_FRAMES {
@@ -117,7 +118,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
         let frames = poses
             .iter()
             .enumerate()
-            .map(|(i, p)| p.validate(acq, &format!("poses[{i}]")).map(|v| v.0))
+            .map(|(i, p)| p.validate(&rig, &format!("poses[{i}]")).map(|v| v.0))
             .collect::<Result<Vec<_>, _>>()?;
         ("explicit".to_string(), frames)
     } else if let Some(scan) = req.scan {
@@ -141,7 +142,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
             ));
         }
         let base = match &scan.base {
-            Some(b) => b.validate_partial(acq, "scan.base")?.0,
+            Some(b) => b.validate_partial(&rig, "scan.base")?.0,
             None => Vec::new(),
         };
         let field = "scan.axis".to_string();
@@ -155,12 +156,12 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
                 .collect();
             f.push((scan.axis, v));
             let one = AxisTargets::from_pairs(&f);
-            frames.push(one.validate(acq, &field)?.0);
+            frames.push(one.validate(&rig, &field)?.0);
         }
         ("scan".to_string(), frames)
     } else if let Some(vol) = req.volume {
         coc_um = coc_um.or(Some(vol.coc_um));
-        plan_from_volume(acq, vol)?
+        plan_from_volume(acq, &rig, vol)?
     } else {
         unreachable!("exactly one source was checked above")
     };
@@ -219,7 +220,11 @@ pub fn volume_request(
 /// Setpoints per frame.
 type Frames = Vec<Vec<(Axis, f64)>>;
 
-fn plan_from_volume(acq: &Acquisition, vol: VolumeSweepSpec) -> Result<(String, Frames), ApiError> {
+fn plan_from_volume(
+    acq: &Acquisition,
+    rig: &RigAxes,
+    vol: VolumeSweepSpec,
+) -> Result<(String, Frames), ApiError> {
     let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid);
     let resp = optics_api::volume(&request).map_err(|mut e| {
         if let Some(f) = &e.field {
@@ -272,7 +277,7 @@ fn plan_from_volume(acq: &Acquisition, vol: VolumeSweepSpec) -> Result<(String, 
                 .map(|a| (*a, a.to_external(f.pose.get(*a))))
                 .collect();
             AxisTargets::from_pairs(&pairs)
-                .validate(acq, &format!("volume (planned frame {i})"))
+                .validate(rig, &format!("volume (planned frame {i})"))
                 .map(|v| v.0)
         })
         .collect::<Result<Vec<_>, _>>()?;

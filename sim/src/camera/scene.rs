@@ -206,34 +206,10 @@ fn fast_floor(x: f64) -> f64 {
 }
 
 impl Texture {
-    /// [`Texture::radiance`], reusing lattice values across neighbouring lookups (the renderer's
-    /// hot path; identical results).
+    /// [`Texture::radiance`], reusing lattice values across neighbouring lookups through
+    /// `cache` (one per plane: the renderer's hot path). A fresh cache gives the same value.
     #[inline]
     pub fn radiance_cached(&self, u: f64, v: f64, cache: &mut TextureCache) -> f64 {
-        match *self {
-            Texture::Random { feature_mm, seed } => {
-                let k = *cache.inv_feature.get_or_insert(FRAC_SCALE / feature_mm);
-                random_texture((u * k) as i64, (v * k) as i64, seed, &mut cache.cells)
-            }
-            Texture::Iris {
-                iris_diameter_mm,
-                pupil_diameter_mm,
-                seed,
-            } => iris(
-                u,
-                v,
-                iris_diameter_mm,
-                pupil_diameter_mm,
-                seed,
-                &mut cache.cells,
-            ),
-            _ => self.radiance(u, v),
-        }
-    }
-
-    /// Radiance (0..1) at plane coordinates (u, v) in mm from the rectangle's centre.
-    #[inline]
-    pub fn radiance(&self, u: f64, v: f64) -> f64 {
         match *self {
             Texture::Checkerboard { square_mm } => {
                 let k = fast_floor(u / square_mm) as i64 + fast_floor(v / square_mm) as i64;
@@ -243,12 +219,10 @@ impl Texture {
                     0.2
                 }
             }
-            Texture::Random { feature_mm, seed } => random_texture(
-                to_fixed(u / feature_mm),
-                to_fixed(v / feature_mm),
-                seed,
-                &mut [NoiseCell::default(); 2],
-            ),
+            Texture::Random { feature_mm, seed } => {
+                let k = *cache.inv_feature.get_or_insert(FRAC_SCALE / feature_mm);
+                random_texture((u * k) as i64, (v * k) as i64, seed, &mut cache.cells)
+            }
             Texture::Bars { line_pairs_per_mm } => {
                 if (u * line_pairs_per_mm).rem_euclid(1.0) < 0.5 {
                     0.8
@@ -267,9 +241,15 @@ impl Texture {
                 iris_diameter_mm,
                 pupil_diameter_mm,
                 seed,
-                &mut [NoiseCell::default(); 2],
+                &mut cache.cells,
             ),
         }
+    }
+
+    /// Radiance (0..1) at plane coordinates (u, v) in mm from the rectangle's centre.
+    #[inline]
+    pub fn radiance(&self, u: f64, v: f64) -> f64 {
+        self.radiance_cached(u, v, &mut TextureCache::default())
     }
 }
 
