@@ -2,7 +2,8 @@
 //! HTTP, printed as JSON. Sweep wall time against its physical bound (the sum over frames of
 //! move + settle + exposure, the moves timed from the axes' trapezoidal profiles), status
 //! requests per second, frame download MB/s, and memory while 20 clients watch the live view
-//! during a sweep.
+//! during a sweep. The readout is the simulated sensor's (rows x its line time), as each
+//! frame's record reports it.
 
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::rig::{serve, SimRig, SimRigOptions};
@@ -92,7 +93,8 @@ fn wait(
         if Instant::now() > deadline {
             return Err(format!("{url} did not finish: {v}"));
         }
-        std::thread::sleep(Duration::from_millis(5));
+        // Slow enough that the bench's own requests do not compete with the sweep.
+        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -154,7 +156,9 @@ pub fn run() -> Result<Value, String> {
         .find(|a| a.axis == crate::optics::Axis::SensorDistance)
         .ok_or("no sensor distance axis")?;
     let frames = m["frames"].as_array().cloned().unwrap_or_default();
+    // move + settle + exposure + readout per frame, and the same without the readout.
     let mut bound = 0.0;
+    let mut bound_without_readout = 0.0;
     let mut previous = 155.0;
     for f in &frames {
         let target = f["setpoints"]["sensor_distance"]
@@ -162,9 +166,13 @@ pub fn run() -> Result<Value, String> {
             .unwrap_or(previous);
         let moves = (target - previous).abs() > 1e-9;
         if moves {
-            bound += axis.move_time_s(target - previous) + axis.settle_ms as f64 * 1e-3;
+            let motion = axis.move_time_s(target - previous) + axis.settle_ms as f64 * 1e-3;
+            bound += motion;
+            bound_without_readout += motion;
         }
-        bound += exposure_s;
+        let readout_s = f["readout_us"].as_f64().unwrap_or(0.0) * 1e-6;
+        bound += exposure_s + readout_s;
+        bound_without_readout += exposure_s;
         previous = target;
     }
     let id = m["id"].as_str().unwrap_or_default().to_string();
@@ -266,6 +274,8 @@ pub fn run() -> Result<Value, String> {
             "wall_s": wall,
             "physical_bound_s": bound,
             "overhead_vs_bound": wall / bound - 1.0,
+            "readout_s_in_bound": bound - bound_without_readout,
+            "overhead_vs_bound_without_readout": wall / bound_without_readout - 1.0,
             "wall_s_with_20_live_viewers": wall_watched,
         },
         "status_requests_per_s": { "one_client": rps_1, "four_clients": rps_4 },

@@ -51,6 +51,9 @@ pub struct FrameRecord {
     pub settled_ms: u64,
     pub exposure_us: f64,
     pub gain_db: f64,
+    /// Readout time after the exposure (us), when the camera reports it.
+    #[serde(default)]
+    pub readout_us: Option<f64>,
     pub width_px: u32,
     pub height_px: u32,
     pub bit_depth: u8,

@@ -216,6 +216,7 @@ impl Acquisition {
                     settled_ms,
                     exposure_us: frame.exposure_us,
                     gain_db: frame.gain_db,
+                    readout_us: frame.readout_us,
                     width_px: frame.image.width(),
                     height_px: frame.image.height(),
                     bit_depth: match frame.image {

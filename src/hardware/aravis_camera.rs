@@ -275,6 +275,7 @@ impl Camera for AravisCamera {
                 host_time_ms: super::host_time_ms(),
                 exposure_us: self.settings.exposure_us,
                 gain_db: self.settings.gain_db,
+                readout_us: None,
                 image,
             }),
             BufferStatus::MissingPackets => Err(CameraError::Incomplete {

@@ -95,6 +95,9 @@ pub struct Frame {
     pub host_time_ms: u64,
     pub exposure_us: f64,
     pub gain_db: f64,
+    /// Time from the end of the exposure to the frame being read out (us), when the backend
+    /// knows it (the simulated sensor models one; real backends do not report it).
+    pub readout_us: Option<f64>,
     pub image: FrameImage,
 }
 

@@ -45,6 +45,11 @@ pub struct CameraFaults {
     pub disconnected: AtomicBool,
 }
 
+/// Readout time per sensor row (us): a 60 frames/s class 1280 x 1024 sensor reads a full
+/// frame in 16 ms. The simulated camera delivers a frame exposure + rows x this after it
+/// starts, as such a sensor would.
+pub const LINE_TIME_US: f64 = 16.0;
+
 pub struct SimCamera {
     lens: Lens,
     sensor: SensorSpec,
@@ -215,12 +220,14 @@ impl Camera for SimCamera {
             }
             self.triggered -= 1;
         }
-        // The render stands in for the exposure; the frame is not delivered before a real
-        // exposure of this length would have ended, so sweeps take their physical time.
+        // The render stands in for the exposure and the readout; the frame is not delivered
+        // before a real sensor would have exposed and read it out, so sweeps take their
+        // physical time.
         let exposing = Instant::now();
         let image = self.render();
-        let exposure = Duration::from_secs_f64(self.settings.exposure_us * 1e-6);
-        if let Some(rest) = exposure.checked_sub(exposing.elapsed()) {
+        let readout_us = self.settings.roi.height as f64 * LINE_TIME_US;
+        let physical = Duration::from_secs_f64((self.settings.exposure_us + readout_us) * 1e-6);
+        if let Some(rest) = physical.checked_sub(exposing.elapsed()) {
             std::thread::sleep(rest);
         }
         self.sequence += 1;
@@ -239,6 +246,7 @@ impl Camera for SimCamera {
             host_time_ms: super::host_time_ms(),
             exposure_us: self.settings.exposure_us,
             gain_db: self.settings.gain_db,
+            readout_us: Some(readout_us),
             image,
         })
     }

@@ -209,6 +209,7 @@ impl Camera for V4l2Camera {
             host_time_ms: super::host_time_ms(),
             exposure_us: self.settings.exposure_us,
             gain_db: self.settings.gain_db,
+            readout_us: None,
             image: FrameImage::Mono8(gray),
         })
     }

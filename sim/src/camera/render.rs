@@ -572,16 +572,22 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
     let mut rng = crate::stage::serve::Rng::new(ph.seed);
     let mut spare: Option<f64> = None;
     let mut gauss = move || {
-        // Box-Muller, both of its normals used.
+        // Marsaglia's polar method: exact normals in pairs, one log and no trigonometry.
         if let Some(z) = spare.take() {
             return z;
         }
-        let u1 = ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64).max(1e-300);
-        let u2 = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-        spare = Some(r * s);
-        r * c
+        let uniform = |rng: &mut crate::stage::serve::Rng| {
+            (rng.next_u64() >> 11) as f64 * (2.0 / (1u64 << 53) as f64) - 1.0
+        };
+        loop {
+            let (u, v) = (uniform(&mut rng), uniform(&mut rng));
+            let s = u * u + v * v;
+            if s > 0.0 && s < 1.0 {
+                let f = (-2.0 * s.ln() / s).sqrt();
+                spare = Some(v * f);
+                return u * f;
+            }
+        }
     };
     let max_dn = ((1u32 << ph.bit_depth.clamp(1, 16)) - 1) as f64;
     let dn_per_e = max_dn / ph.full_well_e * ph.gain;
