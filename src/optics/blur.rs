@@ -7,6 +7,10 @@ use super::imaging::Imaging;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::Serialize;
 
+/// Below this defocus (relative to the size of the image point's coordinates) the blur is
+/// computed at a parallel plane this far from the conjugate and scaled ([`blur_of_image_point`]).
+const NEAR_FOCUS: f64 = 1e-4;
+
 /// A blur ellipse on the sensor, in {I} (mm).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct BlurEllipse {
@@ -71,7 +75,7 @@ pub fn blur_spot(im: &Imaging, x: &Vector3<f64>) -> Option<BlurEllipse> {
 pub fn blur_of_image_point(im: &Imaging, x_img: &Vector3<f64>) -> Option<BlurEllipse> {
     let defocus = im.sensor_plane().signed_distance(x_img);
     let scale = x_img.norm().max(1.0);
-    if defocus.abs() <= 1e-13 * scale {
+    if defocus == 0.0 {
         let c = im.camera_to_sensor(x_img);
         return Some(BlurEllipse {
             center_mm: [c.x, c.y],
@@ -80,6 +84,32 @@ pub fn blur_of_image_point(im: &Imaging, x_img: &Vector3<f64>) -> Option<BlurEll
             angle_rad: 0.0,
         });
     }
+    // Close to focus the conic's coefficients cancel (at 1e-10 mm of defocus the ellipse fit
+    // fails outright). Sections of the cone by planes parallel to the sensor are similar about
+    // its apex x', so the blur there is the blur at a plane further off, scaled about x' by the
+    // ratio of the two defocus distances: exact, and well conditioned.
+    let reference = NEAR_FOCUS * scale;
+    if defocus.abs() < reference {
+        let shifted = reference.copysign(defocus);
+        let n_z = im.sensor_normal().z;
+        let far = im.with_sensor_distance(im.pose.sensor_distance_mm + (defocus - shifted) / n_z);
+        let b = conic_blur(&far, x_img)?;
+        let k = defocus / shifted;
+        let c_far = far.sensor_to_camera(&Vector2::from(b.center_mm));
+        let c = im.camera_to_sensor(&(x_img + (c_far - x_img) * k));
+        return Some(BlurEllipse {
+            center_mm: [c.x, c.y],
+            semi_major_mm: b.semi_major_mm * k,
+            semi_minor_mm: b.semi_minor_mm * k,
+            angle_rad: b.angle_rad,
+        });
+    }
+    conic_blur(im, x_img)
+}
+
+/// The pupil disc pulled back to the sensor through `x_img`, for a defocus far enough from zero
+/// that the conic is well conditioned.
+fn conic_blur(im: &Imaging, x_img: &Vector3<f64>) -> Option<BlurEllipse> {
     let rho = 0.5 * im.lens.exit_pupil_diameter_mm();
     let h = sensor_to_pupil(im, x_img);
     // Pupil disc a^2 + b^2 - rho^2 = 0, pulled back to the sensor: Q = H^T C H.
@@ -165,5 +195,43 @@ mod tests {
         // A point on the plane of sharp focus has no blur.
         let sharp = blur_spot(&im, &Vector3::new(10.0, 5.0, -1000.0)).unwrap();
         assert!(sharp.diameter_mm() < 1e-9);
+    }
+
+    #[test]
+    fn the_blur_shrinks_continuously_to_zero_at_focus() {
+        // A tilted, swung pose: the ellipse is elongated and off centre. Moving the sensor by d
+        // scales the blur by d exactly (the sections are similar about the conjugate), from
+        // millimetres of defocus down to 1e-13 mm, where the conic on its own has no precision.
+        let lens = crate::bench::iris_lens();
+        let pose = crate::bench::tilted_pose();
+        let x = Vector3::new(40.0, -30.0, -1900.0);
+        let im0 = Imaging::new(&lens, &pose).unwrap();
+        let xi = im0.conjugate(&x).unwrap();
+        let n = im0.sensor_normal();
+        // The blur with the sensor placed about d mm from the conjugate, and the defocus that
+        // placement really has (the sensor distance itself rounds at 1e-14 mm).
+        let at = |d: f64| {
+            let im = im0.with_sensor_distance((n.dot(&xi) - d) / n.z);
+            let b = blur_of_image_point(&im, &xi).unwrap();
+            (b, im.sensor_plane().signed_distance(&xi))
+        };
+        let (reference, d_ref) = at(1.0);
+        for d in [0.3, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12, -1e-10, -1e-4] {
+            let (b, d) = at(d);
+            let ratio = b.diameter_mm() * d_ref.abs() / (reference.diameter_mm() * d.abs());
+            assert!((ratio - 1.0).abs() < 1e-6, "defocus {d}: ratio {ratio}");
+            assert!(
+                (b.semi_minor_mm / b.semi_major_mm
+                    - reference.semi_minor_mm / reference.semi_major_mm)
+                    .abs()
+                    < 1e-6
+            );
+        }
+        // Its centre tends to where the conjugate's chief ray meets the sensor.
+        let c = at(1e-12).0.center_mm;
+        let chief = im0
+            .with_sensor_distance(n.dot(&xi) / n.z)
+            .camera_to_sensor(&xi);
+        assert!((c[0] - chief.x).abs() < 1e-6 && (c[1] - chief.y).abs() < 1e-6);
     }
 }
