@@ -65,6 +65,10 @@ fn volume(c: &mut Criterion) {
     let mut g = c.benchmark_group("volume");
     g.sample_size(10);
     g.bench_function("plan_20x20x20", |b| b.iter(|| plan_volume(black_box(&p))));
+    let example = &scheimd::bench::iris_volumes()[0].1;
+    g.bench_function("plan_example_20x20x20", |b| {
+        b.iter(|| plan_volume(black_box(example)))
+    });
     g.finish();
 }
 

@@ -97,7 +97,53 @@ pub fn volume_problem(grid: usize) -> VolumeProblem {
         limits: Limits::none(),
         grid: [grid; 3],
         framing_mm: Vector2::zeros(),
+        overlap: 0.0,
     }
+}
+
+/// Iris volumes for the sweep-length figures: config/examples/volume.json (2 m, 60 x 40 x 300 mm,
+/// c 20 um, f/4) and three others (far and wide; near and deep at f/2.8; far and deep at f/8),
+/// each with a 20 x 20 x 20 grid and no soft limits on the two swept axes.
+pub fn iris_volumes() -> Vec<(&'static str, VolumeProblem)> {
+    let make = |center_z: f64, size: [f64; 3], coc_um: f64, f_number: f64| {
+        let mut p = volume_problem(20);
+        p.lens.f_number = f_number;
+        p.volume = CaptureVolume {
+            center: Vector3::new(0.0, 0.0, center_z),
+            size: Vector3::from(size),
+        };
+        p.coc_mm = coc_um * 1e-3;
+        p
+    };
+    vec![
+        (
+            "example_2m_60x40x300",
+            make(-2000.0, [60.0, 40.0, 300.0], 20.0, 4.0),
+        ),
+        (
+            "far_2.6m_80x50x250",
+            make(-2600.0, [80.0, 50.0, 250.0], 20.0, 4.0),
+        ),
+        (
+            "near_1.2m_30x20x400_f2.8",
+            make(-1200.0, [30.0, 20.0, 400.0], 15.0, 2.8),
+        ),
+        (
+            "far_3m_100x80x600_f8",
+            make(-3000.0, [100.0, 80.0, 600.0], 30.0, 8.0),
+        ),
+    ]
+}
+
+/// Frames of one planned sweep against the lower bound for its family.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepLength {
+    pub volume: &'static str,
+    pub kind: crate::optics::volume::SweepKind,
+    pub frames: usize,
+    pub lower_bound_frames: usize,
+    pub dof_integral: f64,
+    pub covered_fraction: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -114,8 +160,13 @@ pub struct OpticsBenchReport {
     pub focus_general_4_axes_us: f64,
     /// All five axes with framing.
     pub focus_general_5_axes_us: f64,
-    /// 20 x 20 x 20 grid, best pose + focal sweep + tilt sweep.
+    /// 20 x 20 x 20 grid, best pose + focal sweep + tilt sweep, on a 300 x 200 x 400 mm box at
+    /// 2 m (wider than the field of view, so planned where it is seen).
     pub volume_plan_20_ms: f64,
+    /// The same for config/examples/volume.json's box (60 x 40 x 300 mm, within the view).
+    pub volume_plan_example_ms: f64,
+    /// Frames of each planned sweep against its lower bound, for [`iris_volumes`].
+    pub sweep_lengths: Vec<SweepLength>,
 }
 
 /// Runs `f` repeatedly for at least `budget`, returns the mean seconds per call.
@@ -158,6 +209,28 @@ pub fn run_optics_bench(points: usize, budget: Duration) -> OpticsBenchReport {
     let volume = time_per_call(budget, || {
         black_box(plan_volume(black_box(&vp)));
     }) * 1e3;
+    let volumes = iris_volumes();
+    let example = time_per_call(budget, || {
+        black_box(plan_volume(black_box(&volumes[0].1)));
+    }) * 1e3;
+    let sweep_lengths = volumes
+        .iter()
+        .flat_map(|(name, p)| {
+            let plan = plan_volume(p);
+            [plan.focal_sweep, plan.tilt_sweep]
+                .into_iter()
+                .flatten()
+                .map(|s| SweepLength {
+                    volume: name,
+                    kind: s.kind,
+                    frames: s.frames.len(),
+                    lower_bound_frames: s.figures.lower_bound_frames,
+                    dof_integral: s.figures.dof_integral,
+                    covered_fraction: s.figures.coverage.covered_fraction,
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
     OpticsBenchReport {
         points,
         projection_points_per_second: points as f64 / batched,
@@ -177,5 +250,7 @@ pub fn run_optics_bench(points: usize, budget: Duration) -> OpticsBenchReport {
         ]),
         focus_general_5_axes_us: solve(&Axis::ALL),
         volume_plan_20_ms: volume,
+        volume_plan_example_ms: example,
+        sweep_lengths,
     }
 }

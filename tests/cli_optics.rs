@@ -83,7 +83,21 @@ fn volume_example_reports_both_sweeps() {
             v[sweep]
         );
         assert!(v[sweep]["frame_count"].as_u64().unwrap() >= 2);
+        // Covered as a volume: nothing left, and the plan within a frame of its bound.
+        assert_eq!(v[sweep]["uncovered_mm3"], json!(0.0), "{sweep}");
+        assert_eq!(v[sweep]["largest_gap"], json!(null), "{sweep}");
+        let frames = v[sweep]["frame_count"].as_u64().unwrap();
+        let bound = v[sweep]["lower_bound_frames"].as_u64().unwrap();
+        assert!(
+            frames >= bound && frames <= bound + 1,
+            "{sweep}: {frames} vs {bound}"
+        );
     }
+    // One pose holds part of the volume, and says what is left and why.
+    let c = &v["coverage"];
+    let f = c["covered_fraction"].as_f64().unwrap();
+    assert!(f > 0.0 && f < 1.0, "{c}");
+    assert_eq!(c["uncovered"][0]["reason"], json!("outside_depth_of_field"));
     assert!(["focal", "tilt", "equal"].contains(&v["shorter_sweep"].as_str().unwrap()));
     // Every frame respects the example's soft limits.
     for f in v["tilt_sweep"]["frames"].as_array().unwrap() {
@@ -147,6 +161,12 @@ fn bad_input_names_the_field() {
     let mut v = example("volume");
     v["coc_um"] = json!(0.0);
     assert_bad("volume", &v.to_string(), "coc_um");
+
+    for overlap in [json!(-0.1), json!(0.99), json!("half")] {
+        let mut v = example("volume");
+        v["overlap"] = overlap;
+        assert_bad("volume", &v.to_string(), "overlap");
+    }
 
     let mut v = example("volume");
     v["volume"]["center_mm"] = json!([0.0, 0.0, 500.0]);

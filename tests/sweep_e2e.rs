@@ -28,10 +28,12 @@ fn targets() -> Vec<[f64; 3]> {
     ]
 }
 
-fn scene() -> Scene {
+/// Fronto-parallel plates of random texture, 3.6 mm square, centred on `centers`; textures
+/// seeded from `seed` on.
+fn plates(centers: &[[f64; 3]], seed: u64) -> Scene {
     Scene {
         background: 0.2,
-        planes: targets()
+        planes: centers
             .iter()
             .enumerate()
             .map(|(i, t)| TexturedPlane {
@@ -41,11 +43,15 @@ fn scene() -> Scene {
                 height_mm: 3.6,
                 texture: Texture::Random {
                     feature_mm: 0.12,
-                    seed: i as u64 + 1,
+                    seed: seed + i as u64,
                 },
             })
             .collect(),
     }
+}
+
+fn scene() -> Scene {
+    plates(&targets(), 1)
 }
 
 fn volume() -> Value {
@@ -147,8 +153,16 @@ fn an_iris_volume_is_swept_and_every_target_is_sharpest_where_the_plan_says() {
             })
             .collect();
         assert!(!covering.is_empty(), "the plan covers target {t} nowhere");
+        // Where two frames' depths of field meet, a target at the seam is nearly as sharp in
+        // both; the renderer's blur and the noise can order such a pair either way. So: the
+        // frames the model says hold it sharp are, from the pixels, where it is sharpest, to
+        // within 5 %.
+        let best_covering = covering
+            .iter()
+            .map(|&k| sharpness[t][k])
+            .fold(0.0, f64::max);
         assert!(
-            covering.contains(&best),
+            best_covering >= 0.95 * sharpness[t][best],
             "target {t} is sharpest in frame {best}, the plan says {covering:?}; sharpness {:?}",
             sharpness[t]
         );
@@ -156,6 +170,168 @@ fn an_iris_volume_is_swept_and_every_target_is_sharpest_where_the_plan_says() {
         // And the focus really varies: the best frame is clearly sharper than the worst.
         let worst = sharpness[t].iter().cloned().fold(f64::INFINITY, f64::min);
         assert!(sharpness[t][best] > 1.5 * worst, "{:?}", sharpness[t]);
+    }
+}
+
+/// Where the grid-stabbing planner of before left its focal sweep's gaps for this request (the
+/// built-in rig from a sensor distance of 160 mm, the volume below, c = 20 um): on every line
+/// through the box, 7.5 to 11.75 mm of depth between consecutive frames' depths of field, centred
+/// at these z ({C}, mm); a plate there was about 1.45 c out of focus in its nearest frame.
+const OLD_GAP_DEPTHS_MM: [f64; 5] = [-1968.6, -2005.6, -2042.6, -2079.5, -2116.5];
+
+/// One plate per old gap, spread across the field of view so that none hides another.
+fn gap_plates() -> Vec<[f64; 3]> {
+    let lateral = [
+        [-7.0, -4.5],
+        [0.0, 4.5],
+        [7.0, -4.5],
+        [-7.0, 4.5],
+        [7.0, 4.5],
+    ];
+    OLD_GAP_DEPTHS_MM
+        .iter()
+        .zip(lateral)
+        .map(|(z, [x, y])| [x, y, *z])
+        .collect()
+}
+
+/// The sensor distance at which the rig's untilted lens blurs the on-axis point at depth `z` by
+/// `blur_mm`, the sensor behind its focus (the blur grows linearly with that distance).
+fn sensor_distance_for_blur(p: &[f64; 3], blur_mm: f64) -> f64 {
+    use scheimd::optics::{blur_spot, Imaging, Pose};
+    let lens = scheimd::rig::sim_lens();
+    let x = nalgebra::Vector3::from(*p);
+    let im = Imaging::new(&lens, &Pose::fronto_parallel(160.0)).unwrap();
+    let z0 = im.conjugate(&x).unwrap().z;
+    let kappa = blur_spot(&im.with_sensor_distance(z0 + 1.0), &x)
+        .unwrap()
+        .diameter_mm();
+    z0 + blur_mm / kappa
+}
+
+#[test]
+fn plates_where_the_grid_planner_left_gaps_are_sharp_in_some_frame_from_the_pixels() {
+    let centers = gap_plates();
+    let mut options = SimRigOptions::new(temp_storage("sweep-gaps"));
+    options.scene = plates(&centers, 40);
+    let s = serve_rig(options);
+    let addr = s.addr;
+    let mut settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    settings["pixel_format"] = json!("Mono16");
+    assert_eq!(
+        http(addr, "PUT", "/v1/camera/settings", &settings.to_string()).status,
+        200
+    );
+    home(addr);
+    let sensor = scheimd::optics::SensorGrid {
+        pixel_pitch_um: 3.45,
+        width_px: 640,
+        height_px: 512,
+        pivot_px: None,
+    };
+    let coc_mm = 0.020;
+    // Where a plate images with the untilted lens (the model places the window; the pixels
+    // judge the focus), and how sharp its window is in a frame.
+    let window = |p: &[f64; 3], pose: &scheimd::optics::Pose| {
+        let im = scheimd::optics::Imaging::new(&scheimd::rig::sim_lens(), pose).unwrap();
+        let q = im.chief_ray_image(&nalgebra::Vector3::from(*p)).unwrap();
+        sensor.mm_to_px(&q)
+    };
+    let sharpness = |img: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+                     p: &[f64; 3],
+                     pose: &scheimd::optics::Pose| {
+        let c = window(p, pose);
+        local_contrast(img, c.x, c.y, 20)
+    };
+    let frame_at = |z: f64| {
+        let r = http(
+            addr,
+            "POST",
+            "/v1/stage/move",
+            &json!({ "lens_tilt_deg": 0.0, "sensor_distance_mm": z }).to_string(),
+        );
+        assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+        assert_eq!(
+            wait_op(addr, r.json()["url"].as_str().unwrap())["state"],
+            "succeeded"
+        );
+        let r = http(addr, "GET", "/v1/camera/frame?format=tiff", "");
+        assert_eq!(r.status, 200);
+        image::load_from_memory(&r.body).unwrap().to_luma16()
+    };
+    // The judge: each plate's sharpness with the rig set to blur it by exactly c, and by 1.5 c.
+    // A plate is sharp in the sweep when some frame is at least as sharp as at c; the judge must
+    // tell c from 1.5 c, or it proves nothing.
+    let mut at_c = Vec::new();
+    for p in &centers {
+        let z_c = sensor_distance_for_blur(p, coc_mm);
+        let z_worse = sensor_distance_for_blur(p, 1.5 * coc_mm);
+        let pose = |z| scheimd::optics::Pose::fronto_parallel(z);
+        let s_c = sharpness(&frame_at(z_c), p, &pose(z_c));
+        let s_worse = sharpness(&frame_at(z_worse), p, &pose(z_worse));
+        assert!(
+            s_worse < 0.85 * s_c,
+            "the judge cannot tell a blur of c from 1.5 c at {p:?}: {s_c} vs {s_worse}"
+        );
+        at_c.push(s_c);
+    }
+
+    // The planned focal sweep from a known pose.
+    let r = http(
+        addr,
+        "POST",
+        "/v1/stage/move",
+        &json!({ "lens_tilt_deg": 0.0, "sensor_distance_mm": 160.0 }).to_string(),
+    );
+    assert_eq!(
+        wait_op(addr, r.json()["url"].as_str().unwrap())["state"],
+        "succeeded"
+    );
+    let body = json!({
+        "volume": {
+            "volume": { "center_mm": [0.0, 0.0, -2000.0], "size_mm": [20.0, 16.0, 300.0] },
+            "coc_um": 20.0, "sweep": "focal",
+        },
+        "targets_mm": centers, "format": "tiff",
+    });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let m = wait_sweep(addr, &id, Duration::from_secs(120));
+    assert_eq!(m["state"], "completed", "{m}");
+    let frames = m["frames"].as_array().unwrap();
+    eprintln!("focal sweep of {} frames", frames.len());
+    let mut best = vec![(0.0f64, usize::MAX); centers.len()];
+    for (k, f) in frames.iter().enumerate() {
+        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/frames/{k}"), "");
+        let img = image::load_from_memory(&r.body).unwrap().to_luma16();
+        let pose = scheimd::optics::Pose::fronto_parallel(
+            f["measured"]["sensor_distance"].as_f64().unwrap(),
+        );
+        for (t, p) in centers.iter().enumerate() {
+            let v = sharpness(&img, p, &pose);
+            if v > best[t].0 {
+                best[t] = (v, k);
+            }
+        }
+    }
+    for (t, p) in centers.iter().enumerate() {
+        let (v, k) = best[t];
+        eprintln!(
+            "plate {t} at z = {}: sharpest in frame {k}, {:.2} x its sharpness at c",
+            p[2],
+            v / at_c[t]
+        );
+        assert!(
+            v >= 0.97 * at_c[t],
+            "plate {t} at z = {} (an old gap) is sharp in no frame: best {v} in frame {k}, \
+             {} at a blur of c",
+            p[2],
+            at_c[t]
+        );
+        // ... and the model agrees about which frame that is.
+        let covers = frames[k]["covers_targets"].as_array().unwrap();
+        assert!(covers.iter().any(|c| c == t), "frame {k}: {covers:?}");
     }
 }
 

@@ -4,7 +4,7 @@
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
-use crate::optics::volume::{SweepKind, IRIS_DIAMETER_MM};
+use crate::optics::volume::{SweepFigures, SweepKind, IRIS_DIAMETER_MM};
 use crate::optics::{
     plan_volume, solve_focus, Axis, AxisLimits, AxisSet, CaptureVolume, Coverage, FocusProblem,
     FocusTarget, Imaging, InvalidInput, Lens, Limits, Line, Plane, PlaneSpec, Pose, SensorGrid,
@@ -24,8 +24,9 @@ pub const DEFAULT_VOLUME_GRID: [usize; 3] = [9, 9, 9];
 pub const MAX_DEFAULT_DEPTH_SAMPLES: usize = 41;
 
 /// The default grid: 9 x 9 across, and along z at least 9 samples and enough that neighbours are
-/// at most half the untilted depth of field apart (`2 N_w c / m_t^2` object side), up to 41, so
-/// that "every grid point sharp in some frame" leaves no unsharp slab between samples.
+/// at most half the untilted depth of field apart (`2 N_w c / m_t^2` object side), up to 41. The
+/// plans do not rest on it (coverage is measured on the continuous box); it samples the iris
+/// resolution and cross-checks the plans at points they were not made on.
 fn default_grid(
     lens: &Lens,
     center: &Vector3<f64>,
@@ -137,7 +138,17 @@ pub struct VolumeRequest {
     pub grid: Option<[usize; 3]>,
     #[serde(default)]
     pub framing_px: Option<[f64; 2]>,
+    /// Margin of each depth of field kept for a subject that moves between frames, as a
+    /// fraction in [0, 0.95] (default 0): every point of the volume is planned to lie in the
+    /// central `1 - overlap` of some frame's depth of field, so consecutive frames' depths of
+    /// field overlap by that fraction.
+    #[serde(default)]
+    pub overlap: Option<f64>,
 }
+
+/// Largest `overlap` a volume request may ask for: at 0.95 a sweep already has 20 times the
+/// frames it needs.
+pub const MAX_OVERLAP: f64 = 0.95;
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepFrame {
@@ -147,13 +158,13 @@ pub struct SweepFrame {
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepResponse {
-    /// "focal" (sensor distance steps) or "tilt" (lens tilt steps, sensor distance following).
-    pub kind: String,
+    /// `focal` (sensor distance steps) or `tilt` (lens tilt steps, the sensor distance following
+    /// so that the planes of focus pivot on one line outside the volume).
+    pub kind: SweepKind,
     pub frame_count: usize,
     pub frames: Vec<SweepFrame>,
-    /// Fraction of grid points sharp in at least one frame (exact blur, checked again).
-    pub covered_fraction: f64,
-    pub uncoverable_points: usize,
+    #[serde(flatten)]
+    pub figures: SweepFigures,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
@@ -360,10 +371,7 @@ pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
 
 fn sweep_response(lens: &Lens, s: &SweepPlan) -> SweepResponse {
     SweepResponse {
-        kind: match s.kind {
-            SweepKind::Focal => "focal".into(),
-            SweepKind::Tilt => "tilt".into(),
-        },
+        kind: s.kind,
         frame_count: s.frames.len(),
         frames: s
             .frames
@@ -376,17 +384,23 @@ fn sweep_response(lens: &Lens, s: &SweepPlan) -> SweepResponse {
                     .map(plane_spec),
             })
             .collect(),
-        covered_fraction: s.covered_fraction,
-        uncoverable_points: s.uncoverable_points,
+        figures: s.figures.clone(),
     }
 }
 
 /// Which sweep to prefer: full coverage first, then fewer frames.
 fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan>) -> String {
-    if single.sharp == single.points && single.points > 0 {
+    if single.volume.uncovered_mm3 <= single.volume.uncovered_tolerance_mm3
+        && single.volume.covered_fraction > 0.0
+    {
         return "single_pose".into();
     }
-    let key = |s: &SweepPlan| (-(s.covered_fraction * 1e9).round() as i64, s.frames.len());
+    let key = |s: &SweepPlan| {
+        (
+            -(s.figures.coverage.covered_fraction * 1e9).round() as i64,
+            s.frames.len(),
+        )
+    };
     match (focal, tilt) {
         (Some(f), Some(t)) => match key(f).cmp(&key(t)) {
             std::cmp::Ordering::Less => "focal".into(),
@@ -446,6 +460,14 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
     let limits = limits_of(&req.limits)?;
     check_limits_hold(&req.pose, &limits)?;
     let framing = framing_mm(Some(&req.sensor), req.framing_px)?;
+    let overlap = req.overlap.unwrap_or(0.0);
+    if !(0.0..=MAX_OVERLAP).contains(&overlap) {
+        return Err(InvalidInput::new(
+            "overlap",
+            format!("must be in [0, {MAX_OVERLAP}], got {overlap}"),
+        )
+        .into());
+    }
     let problem = VolumeProblem {
         lens: req.lens,
         sensor: req.sensor,
@@ -456,6 +478,7 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         limits,
         grid,
         framing_mm: framing,
+        overlap,
     };
     let plan = plan_volume(&problem);
     let im = Imaging::new_unchecked(&req.lens, &plan.focus.pose);
@@ -469,6 +492,11 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
             effective_f_number: d.effective_f_number,
         }
     });
+    let shorter_sweep = shorter(
+        &plan.coverage,
+        plan.focal_sweep.as_ref(),
+        plan.tilt_sweep.as_ref(),
+    );
     Ok(VolumeResponse {
         pose: plan.focus.pose,
         target_plane: plane_spec(&plan.target_plane),
@@ -479,11 +507,7 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         depth_of_field: dof,
         coverage: plan.coverage,
         iris_diameter_mm: IRIS_DIAMETER_MM,
-        shorter_sweep: shorter(
-            &plan.coverage,
-            plan.focal_sweep.as_ref(),
-            plan.tilt_sweep.as_ref(),
-        ),
+        shorter_sweep,
         focal_sweep: plan
             .focal_sweep
             .as_ref()

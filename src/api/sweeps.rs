@@ -9,6 +9,7 @@ use crate::acquisition::storage::Manifest;
 use crate::acquisition::sweep::{FrameFormat, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
 use crate::hardware::stage::Stage;
+use crate::optics::volume::SweepKind;
 use crate::optics::{Axis, AxisLimits, Pose};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -58,6 +59,10 @@ pub struct VolumeSweepSpec {
     pub sweep: Option<String>,
     #[serde(default)]
     pub grid: Option<[usize; 3]>,
+    /// As in `POST /v1/optics/volume`: the fraction of each depth of field by which
+    /// consecutive frames overlap (default 0).
+    #[serde(default)]
+    pub overlap: Option<f64>,
 }
 
 fn finite(field: &str, v: f64) -> Result<f64, ApiError> {
@@ -184,6 +189,7 @@ pub fn volume_request(
     volume: VolumeSpec,
     coc_um: f64,
     grid: Option<[usize; 3]>,
+    overlap: Option<f64>,
 ) -> VolumeRequest {
     let status = acq.stage.status();
     let axes: Vec<Axis> = status.axes.iter().map(|a| a.axis).collect();
@@ -214,6 +220,7 @@ pub fn volume_request(
         limits,
         grid,
         framing_px: None,
+        overlap,
     }
 }
 
@@ -225,7 +232,7 @@ fn plan_from_volume(
     rig: &RigAxes,
     vol: VolumeSweepSpec,
 ) -> Result<(String, Frames), ApiError> {
-    let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid);
+    let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid, vol.overlap);
     let resp = optics_api::volume(&request).map_err(|mut e| {
         if let Some(f) = &e.field {
             e.field = Some(format!("volume.{f}"));
@@ -262,7 +269,7 @@ fn plan_from_volume(
             ),
         ));
     }
-    let moving: &[Axis] = if sweep.kind == "tilt" {
+    let moving: &[Axis] = if sweep.kind == SweepKind::Tilt {
         &[Axis::LensTilt, Axis::SensorDistance]
     } else {
         &[Axis::SensorDistance]
@@ -281,7 +288,11 @@ fn plan_from_volume(
                 .map(|v| v.0)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    Ok((sweep.kind.clone(), frames))
+    let kind = match sweep.kind {
+        SweepKind::Focal => "focal",
+        SweepKind::Tilt => "tilt",
+    };
+    Ok((kind.to_string(), frames))
 }
 
 /// One line of `GET /v1/sweeps`.

@@ -147,6 +147,19 @@ impl Imaging {
         Some(self.camera_to_sensor(&(self.exit_pupil + v * s)))
     }
 
+    /// The chief ray that images onto the sensor point `p_i` ({I}, mm), traced back into object
+    /// space: it leaves the entrance pupil E along the returned unit direction ({C}), towards the
+    /// object. Inverse of Eq. 3.27: `S - E' = s v` with `v = A (x - E)`, `A = R_l M_p R_l^T`, and
+    /// `s < 0` for a real image, so `x = E - mu A^-1 (S - E')`, `mu > 0`.
+    pub fn chief_ray_from_sensor(&self, p_i: &Vector2<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let s = self.sensor_to_camera(p_i);
+        let m_inv =
+            Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 1.0 / self.lens.pupil_magnification));
+        let a_inv = self.lens_rotation * m_inv * self.lens_rotation.transpose();
+        let d = -(a_inv * (s - self.exit_pupil));
+        (self.entrance_pupil, d.normalize())
+    }
+
     /// The sharp (conjugate) image point of `x` ({C}), OPTICS.md Forward model 2. `None` for a
     /// point on the front focal plane (its image is at infinity).
     pub fn conjugate(&self, x: &Vector3<f64>) -> Option<Vector3<f64>> {
@@ -345,6 +358,59 @@ impl Projector {
 
     pub fn project_all(&self, points: &[[f64; 3]]) -> Vec<[f64; 2]> {
         points.iter().map(|x| self.project(x)).collect()
+    }
+
+    /// The image of the line `p + s d` ({C}) as three affine forms in s: the chief ray of the
+    /// point at s meets the sensor at `I_j = num[j](s) / den(s)` ({I}, mm), and reaches it only
+    /// where `den(s) < 0`. Each form is `[value at s = 0, slope]`. Because the map is projective,
+    /// a region of {I} bounded by lines pulls back to linear conditions on s (see
+    /// [`LineImage::within`]).
+    pub fn along_line(&self, p: &Vector3<f64>, d: &Vector3<f64>) -> LineImage {
+        let form = |row: &[f64; 4]| {
+            [
+                row[0] * p.x + row[1] * p.y + row[2] * p.z + row[3],
+                row[0] * d.x + row[1] * d.y + row[2] * d.z,
+            ]
+        };
+        LineImage {
+            num: [form(&self.rows[0]), form(&self.rows[1])],
+            den: form(&self.den),
+        }
+    }
+}
+
+/// A line's chief-ray image, from [`Projector::along_line`].
+#[derive(Debug, Clone, Copy)]
+pub struct LineImage {
+    pub num: [[f64; 2]; 2],
+    pub den: [f64; 2],
+}
+
+impl LineImage {
+    /// The interval of s within `[a, b]` whose chief rays reach the sensor inside the rectangle
+    /// `lo <= I <= hi` ({I}, mm). With `den(s) < 0`, `lo_j <= num_j / den` is
+    /// `num_j - lo_j den <= 0`, and `num_j / den <= hi_j` is `hi_j den - num_j <= 0`: five
+    /// half-lines of s (with `den < 0` itself), whose intersection is one interval.
+    pub fn within(&self, lo: [f64; 2], hi: [f64; 2], a: f64, b: f64) -> Option<(f64, f64)> {
+        let (mut s0, mut s1) = (a, b);
+        // `c0 + c1 s <= 0` (strictly `< 0` for the denominator, which only matters at a point).
+        let mut keep = |c0: f64, c1: f64| {
+            if c1 > 0.0 {
+                s1 = s1.min(-c0 / c1);
+            } else if c1 < 0.0 {
+                s0 = s0.max(-c0 / c1);
+            } else if c0 > 0.0 {
+                s1 = f64::NEG_INFINITY;
+            }
+        };
+        keep(self.den[0], self.den[1]);
+        for j in 0..2 {
+            let [n0, n1] = self.num[j];
+            let [d0, d1] = self.den;
+            keep(n0 - lo[j] * d0, n1 - lo[j] * d1);
+            keep(hi[j] * d0 - n0, hi[j] * d1 - n1);
+        }
+        (s0 <= s1).then_some((s0, s1))
     }
 }
 

@@ -25,7 +25,7 @@ pub mod volume;
 
 pub use blur::{blur_spot, BlurEllipse};
 pub use error::InvalidInput;
-pub use imaging::{Imaging, Projector};
+pub use imaging::{Imaging, LineImage, Projector};
 pub use lens::{Lens, LensDatasheet};
 pub use plane::{Line, Plane, PlaneSpec};
 pub use pose::{Axis, AxisLimits, AxisSet, Limits, Pose};

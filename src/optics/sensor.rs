@@ -66,6 +66,14 @@ impl SensorGrid {
         q.x >= 0.0 && q.y >= 0.0 && q.x <= self.width_px as f64 && q.y <= self.height_px as f64
     }
 
+    /// The active area as a rectangle of {I} (mm): `(lower corner, upper corner)`, the region
+    /// [`SensorGrid::contains_mm`] accepts.
+    pub fn active_area_mm(&self) -> ([f64; 2], [f64; 2]) {
+        let lo = self.px_to_mm(&Vector2::zeros());
+        let hi = self.px_to_mm(&Vector2::new(self.width_px as f64, self.height_px as f64));
+        ([lo.x, lo.y], [hi.x, hi.y])
+    }
+
     /// Half-diagonal of the active area (mm).
     pub fn half_diagonal_mm(&self) -> f64 {
         0.5 * self.pitch_mm() * (self.width_px as f64).hypot(self.height_px as f64)

@@ -159,6 +159,35 @@ pub fn temp_storage(name: &str) -> std::path::PathBuf {
 }
 
 /// Variance of the 4-neighbour Laplacian over a window (a standard focus measure).
+/// The variance of 3 x 3 means over a window: the texture's contrast at scales a defocus blur of
+/// several pixels removes, with the sensor's pixel noise averaged down ninefold (the Laplacian,
+/// which answers mostly to single-pixel detail, is dominated by that noise once the blur spans a
+/// few pixels).
+pub fn local_contrast(
+    img: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+    cx: f64,
+    cy: f64,
+    half: i64,
+) -> f64 {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (cx, cy) = (cx.round() as i64, cy.round() as i64);
+    let p = |x: i64, y: i64| img.get_pixel(x as u32, y as u32).0[0] as f64;
+    let mut vals = Vec::new();
+    for y in (cy - half).max(1)..(cy + half).min(h - 1) {
+        for x in (cx - half).max(1)..(cx + half).min(w - 1) {
+            let m: f64 = (-1..=1)
+                .flat_map(|dy| (-1..=1).map(move |dx| (dx, dy)))
+                .map(|(dx, dy)| p(x + dx, y + dy))
+                .sum::<f64>()
+                / 9.0;
+            vals.push(m);
+        }
+    }
+    let n = vals.len().max(1) as f64;
+    let mean = vals.iter().sum::<f64>() / n;
+    vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n
+}
+
 pub fn laplacian_variance(
     img: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
     cx: f64,
