@@ -6,7 +6,8 @@
 //! frame's record reports it.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::rig::{serve, SimRig, SimRigOptions};
+use crate::rig::{SimRig, SimRigOptions};
+use crate::serve::{serve, ServeLimits};
 use serde_json::{json, Value};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -15,6 +16,7 @@ use std::time::{Duration, Instant};
 /// One keep-alive HTTP/1.1 connection.
 struct Conn {
     reader: BufReader<TcpStream>,
+    addr: SocketAddr,
 }
 
 impl Conn {
@@ -24,14 +26,16 @@ impl Conn {
         s.set_read_timeout(Some(Duration::from_secs(60)))?;
         Ok(Conn {
             reader: BufReader::new(s),
+            addr,
         })
     }
 
     /// Sends a request and reads the whole response; returns status and body.
     fn call(&mut self, method: &str, path: &str, body: &str) -> std::io::Result<(u16, Vec<u8>)> {
+        let addr = self.addr;
         write!(
             self.reader.get_mut(),
-            "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
             body.len()
         )?;
         let mut line = String::new();
@@ -122,9 +126,14 @@ pub fn run() -> Result<Value, String> {
     let (tx, rx) = std::sync::mpsc::channel();
     let state = rig.state.clone();
     rt.spawn(async move {
-        let _ = serve(state, SocketAddr::from(([127, 0, 0, 1], 0)), |a| {
-            let _ = tx.send(a);
-        })
+        let _ = serve(
+            state,
+            SocketAddr::from(([127, 0, 0, 1], 0)),
+            ServeLimits::default(),
+            |a| {
+                let _ = tx.send(a);
+            },
+        )
         .await;
     });
     let addr = rx
@@ -237,7 +246,7 @@ pub fn run() -> Result<Value, String> {
                     return 0;
                 };
                 let _ = s.set_read_timeout(Some(Duration::from_millis(500)));
-                let _ = write!(s, "GET /v1/camera/live HTTP/1.1\r\nHost: x\r\n\r\n");
+                let _ = write!(s, "GET /v1/camera/live HTTP/1.1\r\nHost: {addr}\r\n\r\n");
                 let mut buf = vec![0u8; 1 << 16];
                 let mut got = 0u64;
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {

@@ -75,10 +75,29 @@ pub struct HttpConfig {
     /// Bearer token for mutating calls; required when bound off loopback.
     #[serde(default)]
     pub token: Option<String>,
+    /// Host names (besides its addresses, and `localhost` on loopback) under which browsers
+    /// may reach the daemon; any other `Host` or `Origin` is refused (DNS rebinding).
+    #[serde(default)]
+    pub allowed_hosts: Vec<String>,
+    /// Connections served at once; more are answered 503 and closed.
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// Seconds a client has to send a request's headers, and an idle keep-alive connection
+    /// stays open.
+    #[serde(default = "default_header_timeout")]
+    pub header_read_timeout_s: f64,
 }
 
 fn default_bind() -> String {
     "127.0.0.1:8080".into()
+}
+
+fn default_max_connections() -> usize {
+    crate::serve::DEFAULT_MAX_CONNECTIONS
+}
+
+fn default_header_timeout() -> f64 {
+    crate::serve::DEFAULT_HEADER_READ_TIMEOUT.as_secs_f64()
 }
 
 impl Default for HttpConfig {
@@ -86,6 +105,9 @@ impl Default for HttpConfig {
         HttpConfig {
             bind: default_bind(),
             token: None,
+            allowed_hosts: Vec::new(),
+            max_connections: default_max_connections(),
+            header_read_timeout_s: default_header_timeout(),
         }
     }
 }
@@ -115,6 +137,8 @@ pub struct Config {
     pub storage: StorageConfig,
     pub bind: SocketAddr,
     pub token: Option<String>,
+    pub allowed_hosts: Vec<String>,
+    pub limits: crate::serve::ServeLimits,
 }
 
 /// Shortest bearer token accepted.
@@ -230,12 +254,49 @@ impl Config {
         })?;
         let token = file.http.token.clone();
         if let Some(t) = &token {
-            if t.len() < MIN_TOKEN_LEN {
+            // A header value carries visible ASCII; white space would be trimmed off it, and a
+            // token of spaces is no secret.
+            if t.len() < MIN_TOKEN_LEN || !t.bytes().all(|b| b.is_ascii_graphic()) {
                 return Err(InvalidInput::new(
                     "http.token",
-                    format!("must be at least {MIN_TOKEN_LEN} characters"),
+                    format!(
+                        "must be at least {MIN_TOKEN_LEN} visible ASCII characters, no white \
+                         space"
+                    ),
                 ));
             }
+            let distinct: std::collections::BTreeSet<u8> = t.bytes().collect();
+            if distinct.len() < 8 {
+                return Err(InvalidInput::new(
+                    "http.token",
+                    "is too regular: use a random string (openssl rand -hex 24)",
+                ));
+            }
+        }
+        for (i, h) in file.http.allowed_hosts.iter().enumerate() {
+            let plain = !h.is_empty()
+                && h.len() <= 253
+                && h.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.');
+            if !plain {
+                return Err(InvalidInput::new(
+                    format!("http.allowed_hosts[{i}]"),
+                    format!("{h:?} is not a host name"),
+                ));
+            }
+        }
+        if !(1..=65_536).contains(&file.http.max_connections) {
+            return Err(InvalidInput::new(
+                "http.max_connections",
+                "must be 1 to 65536",
+            ));
+        }
+        let t = file.http.header_read_timeout_s;
+        if !(t.is_finite() && (0.1..=3600.0).contains(&t)) {
+            return Err(InvalidInput::new(
+                "http.header_read_timeout_s",
+                "must be 0.1 to 3600 seconds",
+            ));
         }
         if !bind.ip().is_loopback() && token.is_none() {
             return Err(InvalidInput::new(
@@ -259,6 +320,11 @@ impl Config {
             storage,
             bind,
             token,
+            allowed_hosts: file.http.allowed_hosts.clone(),
+            limits: crate::serve::ServeLimits {
+                max_connections: file.http.max_connections,
+                header_read_timeout: std::time::Duration::from_secs_f64(t),
+            },
         })
     }
 
@@ -402,6 +468,22 @@ mod tests {
                 "storage.extra",
             ),
             (good.replace("port = \"sim\"", "port = \"\""), "stage.port"),
+            (
+                good.replace("[http]", "[http]\ntoken = \"                    \""),
+                "http.token",
+            ),
+            (
+                good.replace("[http]", "[http]\ntoken = \"aaaaaaaaaaaaaaaaaaaa\""),
+                "http.token",
+            ),
+            (
+                good.replace("[http]", "[http]\nallowed_hosts = [\"rig.lab\", \"a b\"]"),
+                "http.allowed_hosts[1]",
+            ),
+            (
+                good.replace("[http]", "[http]\nmax_connections = 0"),
+                "http.max_connections",
+            ),
         ];
         for (text, key) in cases {
             let e = err(&text);

@@ -15,4 +15,5 @@ pub mod config;
 pub mod hardware;
 pub mod optics;
 pub mod rig;
+pub mod serve;
 pub mod service;

@@ -1,7 +1,7 @@
 //! `scheimd`: command-line entry point.
 
 use clap::{Parser, Subcommand};
-use scheimd::api::error::parse_json;
+use scheimd::api::json::parse_json;
 use scheimd::api::{optics as api_optics, ApiError};
 use std::io::Read;
 use std::path::PathBuf;
@@ -102,6 +102,27 @@ fn print_json<T: serde::Serialize>(value: &T, pretty: bool) -> Result<(), ApiErr
     Ok(())
 }
 
+/// The CLI computes; only `scheimd serve` moves a rig.
+fn no_apply(apply: bool) -> Result<(), ApiError> {
+    if apply {
+        return Err(ApiError::invalid_field(
+            "apply",
+            "only the daemon moves a rig: POST this body to /v1/optics/... instead",
+        ));
+    }
+    Ok(())
+}
+
+fn focus_cli(req: &api_optics::FocusRequest) -> Result<api_optics::FocusResponse, ApiError> {
+    no_apply(req.apply)?;
+    api_optics::focus(req)
+}
+
+fn volume_cli(req: &api_optics::VolumeRequest) -> Result<api_optics::VolumeResponse, ApiError> {
+    no_apply(req.apply)?;
+    api_optics::volume(req)
+}
+
 fn run_json<Req, Resp>(
     args: &InputArgs,
     handler: fn(&Req) -> Result<Resp, ApiError>,
@@ -161,7 +182,8 @@ fn serve(
             }
         };
         let sim = config.as_ref().is_none_or(|c| c.stage.port == "sim");
-        scheimd::rig::serve(state.state.clone(), bind, |addr| {
+        let limits = config.as_ref().map(|c| c.limits).unwrap_or_default();
+        scheimd::serve::serve(state.state.clone(), bind, limits, |addr| {
             // Written so that a closed stdout cannot take the daemon down.
             let say = |line: String| {
                 use std::io::Write;
@@ -171,9 +193,9 @@ fn serve(
             say(format!("scheimd on {rig}: http://{addr}/v1/status (sweeps in {})", storage.display()));
             say(format!("try: curl -s http://{addr}/v1/status"));
             say(format!("     curl -s -X POST http://{addr}/v1/stage/home"));
-            say(format!("     curl -s -X POST -d '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move"));
+            say(format!("     curl -s --json '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move"));
             say(format!("     curl -s -o frame.png http://{addr}/v1/camera/frame"));
-            say(format!("     curl -s -X POST -d '{{\"scan\": {{\"axis\": \"sensor_distance\", \"start\": 158, \"stop\": 162, \"step\": 1}}}}' http://{addr}/v1/sweeps"));
+            say(format!("     curl -s --json '{{\"scan\": {{\"axis\": \"sensor_distance\", \"start\": 158, \"stop\": 162, \"step\": 1}}}}' http://{addr}/v1/sweeps"));
             say(format!("     curl -sN http://{addr}/v1/events"));
         })
         .await
@@ -217,8 +239,8 @@ fn main() -> ExitCode {
         },
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
-            OpticsCommand::Focus(a) => run_json(&a, api_optics::focus),
-            OpticsCommand::Volume(a) => run_json(&a, api_optics::volume),
+            OpticsCommand::Focus(a) => run_json(&a, focus_cli),
+            OpticsCommand::Volume(a) => run_json(&a, volume_cli),
             OpticsCommand::Bench { points, seconds } => {
                 if points == 0 || !(seconds > 0.0 && seconds.is_finite()) {
                     Err(ApiError::invalid_field(

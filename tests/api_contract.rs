@@ -39,7 +39,7 @@ fn every_documented_operation_is_routed() {
 #[test]
 fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
     let mut options = SimRigOptions::new(temp_storage("token"));
-    options.token = Some("s3cret".into());
+    options.token = Some("a-long-r4ndom-t0ken".into());
     let rt = tokio::runtime::Runtime::new().unwrap();
     let rig = rt
         .block_on(async { scheimd::rig::SimRig::start(options) })
@@ -47,7 +47,8 @@ fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
     let (tx, rx) = std::sync::mpsc::channel();
     let state = rig.state.clone();
     rt.spawn(async move {
-        let _ = scheimd::rig::serve(state, "127.0.0.1:0".parse().unwrap(), |a| {
+        let limits = scheimd::serve::ServeLimits::default();
+        let _ = scheimd::serve::serve(state, "127.0.0.1:0".parse().unwrap(), limits, |a| {
             let _ = tx.send(a);
         })
         .await;
@@ -69,14 +70,32 @@ fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
         addr,
         "POST",
         "/v1/stage/home",
-        &[("Authorization", "Bearer s3cret")],
+        &[("Authorization", "bearer a-long-r4ndom-t0ken")],
         "",
     );
     assert_eq!(ok.status, 202);
+    // Anyone may stop: the stops need no token (they never move a motor, and a person at the
+    // rig must always be able to stop it).
+    assert_eq!(http(addr, "POST", "/v1/stage/stop", "").status, 200);
     assert_eq!(
         http(addr, "POST", "/v1/stage/emergency-stop", "").status,
-        401
+        200
     );
+    // The token's prefix, or the token with more after it, is not the token.
+    for wrong in [
+        "Bearer a-long-r4ndom",
+        "Bearer a-long-r4ndom-t0kenX",
+        "Basic a-long-r4ndom-t0ken",
+    ] {
+        let r = request(
+            addr,
+            "POST",
+            "/v1/stage/clear-faults",
+            &[("Authorization", wrong)],
+            "",
+        );
+        assert_eq!(r.status, 401, "{wrong}");
+    }
 }
 
 #[test]
@@ -90,7 +109,12 @@ fn the_live_view_is_mjpeg_and_camera_settings_are_validated() {
             let mut sock = std::net::TcpStream::connect(addr).unwrap();
             sock.set_read_timeout(Some(std::time::Duration::from_secs(10)))
                 .unwrap();
-            write!(sock, "GET /v1/camera/live HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            write!(
+                sock,
+                "GET /v1/camera/live HTTP/1.1\r\nHost: {}\r\n\r\n",
+                s.addr
+            )
+            .unwrap();
             sock
         })
         .collect();
@@ -144,10 +168,9 @@ fn the_live_view_is_mjpeg_and_camera_settings_are_validated() {
         http(addr, "GET", "/v1/camera/settings", "").json(),
         settings
     );
-    assert_eq!(
-        http(addr, "GET", "/v1/camera/frame?format=bmp", "").status,
-        422
-    );
+    let bmp = http(addr, "GET", "/v1/camera/frame?format=bmp", "");
+    assert_eq!(bmp.status, 400);
+    assert_eq!(bmp.json()["field"], "format");
     let tiff = request(
         addr,
         "GET",

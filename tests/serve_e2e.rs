@@ -2,7 +2,8 @@
 //! homing and moves as operations, a camera frame, and bad input answered with problem+json that
 //! names the field and leaves the rig unmoved.
 
-use scheimd::rig::{serve, SimRig, SimRigOptions};
+use scheimd::rig::{SimRig, SimRigOptions};
+use scheimd::serve::{serve, ServeLimits};
 use serde_json::Value;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -31,9 +32,12 @@ fn api_end_to_end_on_the_simulated_rig() {
     let (tx, rx) = std::sync::mpsc::channel();
     let state = rig.state.clone();
     rt.spawn(async move {
-        let _ = serve(state, "127.0.0.1:0".parse().unwrap(), |a| {
-            tx.send(a).unwrap()
-        })
+        let _ = serve(
+            state,
+            "127.0.0.1:0".parse().unwrap(),
+            ServeLimits::default(),
+            |a| tx.send(a).unwrap(),
+        )
         .await;
     });
     let addr = rx.recv_timeout(Duration::from_secs(5)).unwrap();
@@ -133,7 +137,7 @@ fn api_end_to_end_on_the_simulated_rig() {
     assert_eq!((code, ctype.as_str()), (200, "image/tiff"));
     assert!(tiff.starts_with(b"II*\0") || tiff.starts_with(b"MM\0*"));
     let (code, _, _) = http(addr, "GET", "/v1/camera/frame?format=bmp", "");
-    assert_eq!(code, 422);
+    assert_eq!(code, 400);
     let (code, _, _) = http(addr, "GET", "/v1/operations/999", "");
     assert_eq!(code, 404);
     drop(rig);

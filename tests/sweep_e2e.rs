@@ -421,7 +421,7 @@ fn bad_sweeps_get_a_problem_naming_the_field_and_nothing_moves() {
         (r#"{"poses": []}"#, 422, Some("poses")),
         (
             r#"{"poses": [{"sensor_distance_mm": 160}], "format": "bmp"}"#,
-            422,
+            400,
             Some("format"),
         ),
         (
@@ -586,7 +586,11 @@ fn events_replay_from_last_event_id_and_metrics_count() {
         let extra = last
             .map(|l| format!("Last-Event-ID: {l}\r\n"))
             .unwrap_or_default();
-        write!(sock, "GET /v1/events HTTP/1.1\r\nHost: x\r\n{extra}\r\n").unwrap();
+        write!(
+            sock,
+            "GET /v1/events HTTP/1.1\r\nHost: {addr}\r\n{extra}\r\n"
+        )
+        .unwrap();
         let mut raw = Vec::new();
         let mut buf = [0u8; 65536];
         while let Ok(n) = sock.read(&mut buf) {

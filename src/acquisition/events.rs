@@ -1,6 +1,12 @@
 //! The event log behind `GET /v1/events`: every state change, progress step and fault gets a
 //! sequence number; the last [`RETAINED`] are kept so that a client that reconnects with
 //! `Last-Event-ID` is replayed what it missed, and told when it missed too much.
+//!
+//! Ordering: an event is recorded and sent to the live subscribers under one lock, and a
+//! subscription takes its live receiver and its replay bound (`upto`) under the same lock, so
+//! the replay (ids up to `upto`) and the live stream (ids after it) never overlap or skip. The
+//! replay is read from the log a chunk at a time as the client consumes it: a client costs a
+//! chunk of memory, not a copy of the log.
 
 use serde::Serialize;
 use std::collections::VecDeque;
@@ -9,6 +15,13 @@ use tokio::sync::broadcast;
 
 /// Events kept for replay.
 pub const RETAINED: usize = 4096;
+
+/// Most events one client is replayed; one that missed more is told (`gap`) and replayed only
+/// the newest this many.
+pub const REPLAY_CAP: u64 = 1024;
+
+/// Events read from the log at a time for a replay.
+pub const REPLAY_CHUNK: usize = 64;
 
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Event {
@@ -32,11 +45,30 @@ pub struct EventBus {
     tx: broadcast::Sender<Event>,
 }
 
+/// How a subscription begins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resume {
+    /// Everything after the id given (or the whole log) is retained: replayed as it is.
+    Whole,
+    /// Events after the id given are no longer all retained, or more than [`REPLAY_CAP`] were
+    /// missed: the client should re-read `/v1/status`; the replay starts later.
+    Gap,
+    /// The id given lies in the future (another boot's id, or garbage): the client must
+    /// resynchronise; nothing is replayed.
+    Reset,
+}
+
+/// Events a replay was to deliver were dropped from the log before it got to them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Overrun;
+
 /// What a subscriber gets: the retained events after the one it last saw, then the live ones.
 pub struct Subscription {
-    pub replay: Vec<Event>,
-    /// True when events after `last_seen` were already dropped from the log.
-    pub gap: bool,
+    bus: EventBus,
+    /// The next id to replay, and the last.
+    next: u64,
+    upto: u64,
+    pub resume: Resume,
     pub live: broadcast::Receiver<Event>,
 }
 
@@ -58,9 +90,13 @@ impl EventBus {
         }
     }
 
+    fn lock(&self) -> std::sync::MutexGuard<'_, Log> {
+        self.log.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Records an event and sends it to the live subscribers; returns its id.
     pub fn publish(&self, kind: &str, data: serde_json::Value) -> u64 {
-        let mut log = self.log.lock().unwrap_or_else(|e| e.into_inner());
+        let mut log = self.lock();
         let event = Event {
             id: log.next_id,
             kind: kind.into(),
@@ -77,33 +113,81 @@ impl EventBus {
         event.id
     }
 
-    /// Subscribes, replaying what came after `last_seen` (everything retained when `None`).
+    /// Subscribes, to replay what came after `last_seen` (everything retained when `None`).
     pub fn subscribe(&self, last_seen: Option<u64>) -> Subscription {
-        let log = self.log.lock().unwrap_or_else(|e| e.into_inner());
+        let log = self.lock();
         let live = self.tx.subscribe();
-        let after = last_seen.unwrap_or(0);
+        let upto = log.next_id - 1;
         let oldest = log.events.front().map(|e| e.id).unwrap_or(log.next_id);
+        let (next, resume) = match last_seen {
+            Some(id) if id > upto => (upto + 1, Resume::Reset),
+            Some(id) if id + 1 < oldest || upto - id > REPLAY_CAP => {
+                (oldest.max(upto.saturating_sub(REPLAY_CAP) + 1), Resume::Gap)
+            }
+            Some(id) => (id + 1, Resume::Whole),
+            None => (
+                oldest.max(upto.saturating_sub(REPLAY_CAP) + 1),
+                Resume::Whole,
+            ),
+        };
+        drop(log);
         Subscription {
-            replay: log
-                .events
-                .iter()
-                .filter(|e| e.id > after)
-                .cloned()
-                .collect(),
-            gap: last_seen.is_some() && after + 1 < oldest,
+            bus: self.clone(),
+            next,
+            upto,
+            resume,
             live,
         }
     }
 
     /// Id of the newest event (0 before the first).
     pub fn last_id(&self) -> u64 {
-        self.log.lock().map(|l| l.next_id - 1).unwrap_or(0)
+        self.lock().next_id - 1
+    }
+}
+
+impl Subscription {
+    /// The next chunk of the replay (empty when it is over), or [`Overrun`] when events it was
+    /// to replay were dropped from the log meanwhile (a client that reads too slowly).
+    pub fn next_replay(&mut self) -> Result<Vec<Event>, Overrun> {
+        if self.next > self.upto {
+            return Ok(Vec::new());
+        }
+        let log = self.bus.lock();
+        let oldest = log.events.front().map(|e| e.id).unwrap_or(log.next_id);
+        if self.next < oldest {
+            self.next = self.upto + 1;
+            return Err(Overrun);
+        }
+        let start = (self.next - oldest) as usize;
+        let chunk: Vec<Event> = log
+            .events
+            .iter()
+            .skip(start)
+            .take_while(|e| e.id <= self.upto)
+            .take(REPLAY_CHUNK)
+            .cloned()
+            .collect();
+        self.next = chunk.last().map_or(self.upto + 1, |e| e.id + 1);
+        Ok(chunk)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn replay_all(sub: &mut Subscription) -> Vec<u64> {
+        let mut out = Vec::new();
+        loop {
+            let chunk = sub.next_replay().expect("no loss");
+            if chunk.is_empty() {
+                return out;
+            }
+            assert!(chunk.len() <= REPLAY_CHUNK);
+            out.extend(chunk.iter().map(|e| e.id));
+        }
+    }
 
     #[tokio::test]
     async fn replay_then_live_without_gaps_or_repeats() {
@@ -112,24 +196,49 @@ mod tests {
             bus.publish("test", serde_json::json!({ "i": i }));
         }
         let mut sub = bus.subscribe(Some(2));
-        assert_eq!(
-            sub.replay.iter().map(|e| e.id).collect::<Vec<_>>(),
-            vec![3, 4, 5]
-        );
-        assert!(!sub.gap);
+        assert_eq!(sub.resume, Resume::Whole);
         bus.publish("test", serde_json::json!({}));
+        assert_eq!(replay_all(&mut sub), vec![3, 4, 5]);
         assert_eq!(sub.live.recv().await.map(|e| e.id).ok(), Some(6));
     }
 
     #[test]
-    fn a_client_that_missed_too_much_is_told() {
+    fn a_client_that_missed_too_much_is_told_and_replayed_at_most_the_cap() {
         let bus = EventBus::new();
         for _ in 0..RETAINED + 10 {
             bus.publish("test", serde_json::Value::Null);
         }
-        let sub = bus.subscribe(Some(3));
-        assert!(sub.gap);
-        assert_eq!(sub.replay.len(), RETAINED);
-        assert!(!bus.subscribe(Some(bus.last_id())).gap);
+        let mut sub = bus.subscribe(Some(3));
+        assert_eq!(sub.resume, Resume::Gap);
+        let ids = replay_all(&mut sub);
+        assert_eq!(ids.len() as u64, REPLAY_CAP);
+        assert_eq!(*ids.last().unwrap(), bus.last_id());
+        let last = bus.last_id();
+        assert_eq!(bus.subscribe(Some(last)).resume, Resume::Whole);
+        // Missed fewer than the log holds but more than the cap: a gap too.
+        assert_eq!(
+            bus.subscribe(Some(last - REPLAY_CAP - 1)).resume,
+            Resume::Gap
+        );
+        // An id from the future (another boot's) asks for a reset, and replays nothing.
+        let mut future = bus.subscribe(Some(last + 100));
+        assert_eq!(future.resume, Resume::Reset);
+        assert!(replay_all(&mut future).is_empty());
+    }
+
+    #[test]
+    fn a_slow_reader_whose_replay_was_overwritten_is_told() {
+        let bus = EventBus::new();
+        for _ in 0..10 {
+            bus.publish("test", serde_json::Value::Null);
+        }
+        let mut sub = bus.subscribe(Some(0));
+        let first = sub.next_replay().unwrap();
+        assert_eq!(first.len(), 10);
+        let mut sub = bus.subscribe(Some(0));
+        for _ in 0..RETAINED {
+            bus.publish("test", serde_json::Value::Null);
+        }
+        assert!(sub.next_replay().is_err());
     }
 }

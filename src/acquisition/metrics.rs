@@ -14,6 +14,8 @@ pub struct Metrics {
     pub sweeps_interrupted: AtomicU64,
     pub live_frames: AtomicU64,
     pub live_viewers: AtomicU64,
+    /// Connections closed at once because the connection limit was reached.
+    pub connections_refused: AtomicU64,
 }
 
 impl Metrics {

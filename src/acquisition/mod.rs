@@ -12,7 +12,7 @@ pub mod metrics;
 pub mod storage;
 pub mod sweep;
 
-use crate::hardware::camera::Camera;
+use crate::hardware::camera::{Camera, CameraError, Frame};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
 use crate::hardware::SerialStage;
 use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, SensorGrid};
@@ -43,13 +43,25 @@ pub struct Operation {
 /// Operations kept for `GET /v1/operations/{id}`.
 const OPERATIONS_KEPT: usize = 1000;
 
-/// Why a running sweep is told to stop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StopReason {
-    /// `DELETE /v1/sweeps/{id}`: the sweep ends as cancelled.
-    Cancel,
-    /// The daemon is stopping (SIGTERM): it ends as interrupted.
-    Shutdown,
+/// Why a running sweep is told to stop: `DELETE /v1/sweeps/{id}`, a stop or an emergency stop
+/// end it as cancelled, the daemon stopping (SIGTERM) as interrupted; the manifest's
+/// `stopped_by` names which.
+pub use storage::StoppedBy as StopReason;
+
+/// How long a shutdown waits for the stage to stop and for a sweep to write its final state,
+/// whatever the hardware does (an unplugged stage answers nothing).
+pub const SHUTDOWN_BUDGET: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// How long a stop waits for the device's answer before it is reported as unanswered.
+const STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Motion refused because something else owns it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MotionBusy {
+    /// A sweep runs: it owns the motion until it ends; stop or emergency-stop it to move.
+    Sweep(String),
+    /// A move or homing runs (a sweep waits for it).
+    Operation(u64),
 }
 
 #[derive(Clone)]
@@ -69,6 +81,31 @@ pub struct Acquisition {
     sweep_tasks: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>>,
     /// The newest frame captured (for the live view), sent only while someone listens.
     latest: Arc<watch::Sender<Option<Arc<crate::hardware::camera::Frame>>>>,
+    /// The newest frame captured by anyone, and when: what a viewer gets during a sweep.
+    last_frame: Arc<Mutex<Option<Captured>>>,
+    /// One capture for all the viewers that ask at once.
+    viewer_gate: Arc<tokio::sync::Mutex<()>>,
+    /// Set, under the sweeps lock, while the camera is being reconfigured: no sweep starts then.
+    camera_busy: Arc<std::sync::atomic::AtomicBool>,
+}
+
+/// A frame and when it was captured.
+type Captured = (std::time::Instant, Arc<Frame>);
+
+/// Where a viewer's frame came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameSource {
+    /// Captured for this request (or for a viewer that asked at the same moment).
+    Fresh,
+    /// The running sweep's newest frame: viewers never take the camera from a sweep.
+    Sweep,
+}
+
+/// Why the camera settings were not changed.
+#[derive(Debug)]
+pub enum ConfigureError {
+    Busy(MotionBusy),
+    Camera(CameraError),
 }
 
 impl Acquisition {
@@ -82,6 +119,10 @@ impl Acquisition {
         store: SweepStore,
     ) -> std::io::Result<Acquisition> {
         let interrupted = store.recover()?;
+        let metrics = Arc::new(Metrics::default());
+        for _ in &interrupted {
+            Metrics::inc(&metrics.sweeps_interrupted);
+        }
         let acq = Acquisition {
             stage,
             camera: Arc::new(Mutex::new(camera)),
@@ -90,12 +131,15 @@ impl Acquisition {
             store,
             events: EventBus::new(),
             lease: MotionLease::default(),
-            metrics: Arc::new(Metrics::default()),
+            metrics,
             ops: Arc::default(),
             next_op: Arc::new(AtomicU64::new(1)),
             sweeps: Arc::default(),
             sweep_tasks: Arc::default(),
             latest: Arc::new(watch::channel(None).0),
+            last_frame: Arc::default(),
+            viewer_gate: Arc::default(),
+            camera_busy: Arc::default(),
         };
         for id in interrupted {
             tracing::warn!(sweep = %id, "sweep was interrupted by a restart");
@@ -204,25 +248,92 @@ impl Acquisition {
             .unwrap_or_default()
     }
 
-    /// Moves the rig (an operation); the targets were validated by the caller.
-    pub fn start_move(&self, targets: Vec<(Axis, f64)>) -> u64 {
+    /// Moves the rig (an operation); the targets were validated by the caller. Refused while a
+    /// sweep runs: it owns the motion (checked under the lock that registers sweeps, so a
+    /// sweep cannot start between the check and the move).
+    pub fn start_move(&self, targets: Vec<(Axis, f64)>) -> Result<u64, MotionBusy> {
+        let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(id) = running.keys().next() {
+            return Err(MotionBusy::Sweep(id.clone()));
+        }
         let id = self.begin_operation("move");
+        drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
             let r = acq.stage.move_to(&targets).await.map(|_| ());
             acq.finish_operation(id, r);
         });
-        id
+        Ok(id)
     }
 
-    pub fn start_home(&self, axes: Vec<Axis>) -> u64 {
+    /// Homes the axes (an operation); refused while a sweep runs, as a move is.
+    pub fn start_home(&self, axes: Vec<Axis>) -> Result<u64, MotionBusy> {
+        let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(id) = running.keys().next() {
+            return Err(MotionBusy::Sweep(id.clone()));
+        }
         let id = self.begin_operation("home");
+        drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
             let r = acq.stage.home(&axes).await.map(|_| ());
             acq.finish_operation(id, r);
         });
-        id
+        Ok(id)
+    }
+
+    /// The first move or homing still running.
+    pub(crate) fn running_operation(&self) -> Option<u64> {
+        let ops = self.ops.lock().unwrap_or_else(|e| e.into_inner());
+        ops.values().find(|o| o.state == "running").map(|o| o.id)
+    }
+
+    /// Tells the running sweep (if any) to end, for `reason`.
+    fn end_sweeps(&self, reason: StopReason) {
+        let senders: Vec<_> = self
+            .sweeps
+            .lock()
+            .map(|s| s.values().cloned().collect())
+            .unwrap_or_default();
+        for tx in senders {
+            let _ = tx.send(Some(reason));
+        }
+    }
+
+    /// A decelerated stop of every axis, which also ends a running sweep (`stopped_by:
+    /// stop`). Anyone may stop. Waits at most [`STOP_TIMEOUT`] for the device's answer.
+    pub async fn stop(&self) -> Result<(), StageError> {
+        self.end_sweeps(StopReason::Stop);
+        match tokio::time::timeout(STOP_TIMEOUT, self.stage.stop()).await {
+            Ok(r) => r,
+            Err(_) => Err(StageError::LinkDown),
+        }
+    }
+
+    /// Stops every axis dead (sent at once, outside the link's queue), latches the device's
+    /// ESTOP fault, and ends a running sweep (`stopped_by: emergency_stop`). Anyone may.
+    pub fn emergency_stop(&self) {
+        self.stage.emergency_stop();
+        self.end_sweeps(StopReason::EmergencyStop);
+        self.events
+            .publish("fault", serde_json::json!({ "emergency_stop": true }));
+        tracing::warn!("emergency stop");
+    }
+
+    /// Clears the device's latched faults (after an emergency stop, say) so that the axes can
+    /// be homed again; they still need homing. Refused while a sweep runs.
+    pub async fn clear_faults(&self) -> Result<(), ClearError> {
+        if let Some(id) = self.running_sweeps().into_iter().next() {
+            return Err(ClearError::Busy(MotionBusy::Sweep(id)));
+        }
+        let r = tokio::time::timeout(STOP_TIMEOUT, self.stage.clear_faults())
+            .await
+            .unwrap_or(Err(StageError::LinkDown));
+        r.map_err(ClearError::Stage)?;
+        self.events
+            .publish("stage", serde_json::json!({ "faults_cleared": true }));
+        tracing::info!("faults cleared");
+        Ok(())
     }
 
     /// Follows the newest captured frame.
@@ -230,10 +341,85 @@ impl Acquisition {
         self.latest.subscribe()
     }
 
-    pub(crate) fn show(&self, frame: &crate::hardware::camera::Frame) {
-        if self.latest.receiver_count() > 0 {
-            self.latest.send_replace(Some(Arc::new(frame.clone())));
+    pub(crate) fn show(&self, shared: &Arc<Frame>) {
+        let shared = shared.clone();
+        if let Ok(mut last) = self.last_frame.lock() {
+            *last = Some((std::time::Instant::now(), shared.clone()));
         }
+        if self.latest.receiver_count() > 0 {
+            self.latest.send_replace(Some(shared));
+        }
+    }
+
+    /// A frame for a viewer (`GET /v1/camera/frame`, the live view). While a sweep runs it is
+    /// the sweep's newest frame: a viewer never takes the camera from a sweep. Otherwise one
+    /// capture serves every viewer that asked while it ran.
+    pub async fn frame_for_viewer(&self) -> Result<(Arc<Frame>, FrameSource), CameraError> {
+        let asked = std::time::Instant::now();
+        let newest = || {
+            self.last_frame
+                .lock()
+                .ok()
+                .and_then(|l| l.as_ref().map(|(at, f)| (*at, f.clone())))
+        };
+        if !self.running_sweeps().is_empty() {
+            return newest()
+                .map(|(_, f)| (f, FrameSource::Sweep))
+                .ok_or(CameraError::NotStarted);
+        }
+        let _one_at_a_time = self.viewer_gate.lock().await;
+        if let Some((at, f)) = newest() {
+            if at >= asked {
+                return Ok((f, FrameSource::Fresh));
+            }
+        }
+        if !self.running_sweeps().is_empty() {
+            return newest()
+                .map(|(_, f)| (f, FrameSource::Sweep))
+                .ok_or(CameraError::NotStarted);
+        }
+        Ok((self.capture().await?, FrameSource::Fresh))
+    }
+
+    /// Applies camera settings, refused while a sweep runs; a sweep cannot start while they are
+    /// being applied (the check and the mark are made under the lock that registers sweeps).
+    pub async fn configure_camera(
+        &self,
+        settings: crate::hardware::camera::CameraSettings,
+    ) -> Result<crate::hardware::camera::CameraSettings, ConfigureError> {
+        {
+            let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some(id) = running.keys().next() {
+                return Err(ConfigureError::Busy(MotionBusy::Sweep(id.clone())));
+            }
+            self.camera_busy.store(true, Ordering::SeqCst);
+        }
+        struct Done(Arc<std::sync::atomic::AtomicBool>);
+        impl Drop for Done {
+            fn drop(&mut self) {
+                self.0.store(false, Ordering::SeqCst);
+            }
+        }
+        let _done = Done(self.camera_busy.clone());
+        let cam = self.camera.clone();
+        let applied = tokio::task::spawn_blocking(move || {
+            let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
+            let info = c.info();
+            crate::hardware::camera::validate_settings(&settings, info.width_px, info.height_px)?;
+            c.configure(&settings)?;
+            Ok::<_, CameraError>(c.settings())
+        })
+        .await
+        .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())))
+        .map_err(ConfigureError::Camera)?;
+        self.events
+            .publish("camera", serde_json::json!({ "settings": applied }));
+        Ok(applied)
+    }
+
+    /// Whether the camera is being reconfigured (a sweep waits).
+    pub(crate) fn camera_busy(&self) -> bool {
+        self.camera_busy.load(Ordering::SeqCst)
     }
 
     /// The model's plane of sharp focus at a pose.
@@ -250,25 +436,35 @@ impl Acquisition {
     }
 
     /// Stops everything for a shutdown: running sweeps end as interrupted, the stage stops.
+    /// Bounded by [`SHUTDOWN_BUDGET`] whatever the hardware does: a sweep whose final state is
+    /// not written by then is left for recovery to mark interrupted at the next start.
     pub async fn shutdown(&self) {
-        let senders: Vec<_> = self
-            .sweeps
-            .lock()
-            .map(|s| s.values().cloned().collect())
-            .unwrap_or_default();
-        for tx in senders {
-            let _ = tx.send(Some(StopReason::Shutdown));
+        self.end_sweeps(StopReason::Shutdown);
+        let deadline = tokio::time::Instant::now() + SHUTDOWN_BUDGET;
+        if tokio::time::timeout_at(deadline, self.stage.stop())
+            .await
+            .is_err()
+        {
+            tracing::warn!("the stage did not answer the stop");
         }
-        let _ = self.stage.stop().await;
         let tasks: Vec<_> = self
             .sweep_tasks
             .lock()
             .map(|mut t| t.drain(..).collect())
             .unwrap_or_default();
         for t in tasks {
-            let _ = tokio::time::timeout(std::time::Duration::from_secs(5), t).await;
+            if tokio::time::timeout_at(deadline, t).await.is_err() {
+                tracing::warn!("a sweep did not end within the shutdown budget");
+            }
         }
     }
+}
+
+/// Why faults were not cleared.
+#[derive(Debug)]
+pub enum ClearError {
+    Busy(MotionBusy),
+    Stage(StageError),
 }
 
 /// The measured pose, when every configured axis has a position; axes the rig lacks keep

@@ -3,6 +3,12 @@
 //! fsynced, renamed and its directory fsynced, so a crash leaves either the old file or the
 //! new one, never half of one; the manifest names a frame only after the frame is on disk. At
 //! start-up [`SweepStore::recover`] marks the sweeps that were running as interrupted.
+//!
+//! A full disk must not leave a sweep `running` for ever: each sweep directory holds a reserve
+//! file sized for its final manifest ([`RESERVE`]); when a write fails for want of space, the
+//! reserve is given up and the manifest written in its place. A manifest that still cannot be
+//! written (the disk gone read-only, say) is kept in memory, and [`SweepStore::load`] and
+//! [`SweepStore::list`] answer with it, so the API reports the state the sweep truly ended in.
 
 use crate::optics::{Axis, PlaneSpec};
 use serde::{Deserialize, Serialize};
@@ -13,12 +19,27 @@ use std::path::{Path, PathBuf};
 
 pub const MANIFEST: &str = "manifest.json";
 
+/// The space kept free in each sweep directory for its final manifest (a temporary name, so
+/// that recovery removes it like any other leftover).
+pub const RESERVE: &str = ".reserve.tmp";
+
+/// Manifest bytes per frame record, with room to spare (a record is about 900 bytes of pretty
+/// JSON).
+pub const MANIFEST_BYTES_PER_FRAME: u64 = 2048;
+
+/// Bytes a sweep of `frames` needs on disk besides its frames: every rewrite of the manifest
+/// keeps the old one until the rename, so twice the final manifest, plus its reserve.
+pub fn manifest_bytes(frames: usize) -> u64 {
+    3 * (4096 + MANIFEST_BYTES_PER_FRAME * frames as u64)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SweepState {
     Running,
     Completed,
-    /// Stopped on request (DELETE); the frames so far are kept.
+    /// Stopped on request (DELETE, a stop or an emergency stop: `stopped_by` says which); the
+    /// frames so far are kept.
     Cancelled,
     /// Stopped by a hardware error, named in `error`.
     Failed,
@@ -80,13 +101,50 @@ pub struct Manifest {
     /// The planned setpoints of every frame, in order.
     pub plan: Vec<BTreeMap<Axis, f64>>,
     pub error: Option<String>,
+    /// What ended the sweep early, when something did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_by: Option<StoppedBy>,
     pub frames: Vec<FrameRecord>,
+}
+
+/// What ended a sweep before its last frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StoppedBy {
+    /// `DELETE /v1/sweeps/{id}`.
+    Cancel,
+    /// `POST /v1/stage/stop`.
+    Stop,
+    /// `POST /v1/stage/emergency-stop`.
+    EmergencyStop,
+    /// The daemon was stopping (SIGTERM).
+    Shutdown,
 }
 
 /// The storage root.
 #[derive(Debug, Clone)]
 pub struct SweepStore {
     root: PathBuf,
+    /// Manifests whose last write failed, by sweep id: what the API reports for them.
+    unsaved: std::sync::Arc<std::sync::Mutex<std::collections::HashMap<String, Manifest>>>,
+}
+
+fn is_full(e: &io::Error) -> bool {
+    e.kind() == io::ErrorKind::StorageFull || e.raw_os_error() == Some(28)
+}
+
+/// Bytes available to an unprivileged writer on the filesystem holding `path` (statvfs).
+pub fn free_bytes(path: &Path) -> io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes())
+        .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "a NUL in the path"))?;
+    // SAFETY: `c` is a valid NUL-terminated path and `s` a properly sized, writable statvfs
+    // that the call fills in; nothing is retained past it.
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(c.as_ptr(), &mut s) } != 0 {
+        return Err(io::Error::last_os_error());
+    }
+    Ok(s.f_bavail as u64 * s.f_frsize as u64)
 }
 
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new one: a temporary
@@ -110,7 +168,15 @@ impl SweepStore {
     pub fn open(root: impl Into<PathBuf>) -> io::Result<SweepStore> {
         let root = root.into();
         fs::create_dir_all(&root)?;
-        Ok(SweepStore { root })
+        Ok(SweepStore {
+            root,
+            unsaved: Default::default(),
+        })
+    }
+
+    /// Bytes free for new sweeps.
+    pub fn free_bytes(&self) -> io::Result<u64> {
+        free_bytes(&self.root)
     }
 
     pub fn root(&self) -> &Path {
@@ -127,56 +193,135 @@ impl SweepStore {
         plain.then(|| self.root.join(id))
     }
 
+    /// Creates the sweep's directory, its reserve (sized for `planned_frames`) and its first
+    /// manifest.
     pub fn create(&self, manifest: &Manifest) -> io::Result<()> {
         let dir = self
             .dir(&manifest.id)
             .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "bad sweep id"))?;
         fs::create_dir(&dir)?;
         File::open(&self.root)?.sync_all()?;
+        let reserve = vec![0u8; manifest_bytes(manifest.planned_frames) as usize / 3];
+        write_atomic(&dir.join(RESERVE), &reserve)?;
         self.save(manifest)
     }
 
+    /// Replaces the manifest whole. Out of space, the reserve goes and the write is tried again;
+    /// a manifest that cannot be written is remembered, and answered by [`SweepStore::load`].
     pub fn save(&self, manifest: &Manifest) -> io::Result<()> {
         let dir = self
             .dir(&manifest.id)
             .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "bad sweep id"))?;
         let bytes = serde_json::to_vec_pretty(manifest).map_err(io::Error::other)?;
-        write_atomic(&dir.join(MANIFEST), &bytes)
+        let path = dir.join(MANIFEST);
+        let mut r = write_atomic(&path, &bytes);
+        if r.as_ref().is_err_and(is_full) && fs::remove_file(dir.join(RESERVE)).is_ok() {
+            tracing::warn!(sweep = %manifest.id, "storage full: the manifest takes the reserve");
+            r = write_atomic(&path, &bytes);
+        }
+        let mut unsaved = self.unsaved.lock().unwrap_or_else(|e| e.into_inner());
+        match &r {
+            Ok(()) => {
+                unsaved.remove(&manifest.id);
+            }
+            Err(_) => {
+                unsaved.insert(manifest.id.clone(), manifest.clone());
+            }
+        }
+        r
     }
 
-    pub fn load(&self, id: &str) -> Option<Manifest> {
-        let text = fs::read(self.dir(id)?.join(MANIFEST)).ok()?;
-        serde_json::from_slice(&text).ok()
+    /// A sweep's manifest has reached its final state: its reserve is no longer needed.
+    pub fn finish(&self, id: &str) {
+        if let Some(dir) = self.dir(id) {
+            let _ = fs::remove_file(dir.join(RESERVE));
+        }
     }
 
-    /// Every sweep with a readable manifest, oldest first.
-    pub fn list(&self) -> Vec<Manifest> {
-        let mut out: Vec<Manifest> = fs::read_dir(&self.root)
+    /// The manifest of sweep `id`: `Ok(None)` when there is no such sweep, an error when its
+    /// manifest cannot be read or is not a manifest (a sweep never vanishes behind a 404).
+    pub fn load(&self, id: &str) -> io::Result<Option<Manifest>> {
+        if let Some(m) = self
+            .unsaved
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(id)
+        {
+            return Ok(Some(m.clone()));
+        }
+        let Some(dir) = self.dir(id) else {
+            return Ok(None);
+        };
+        let text = match fs::read(dir.join(MANIFEST)) {
+            Ok(t) => t,
+            Err(e) if e.kind() == io::ErrorKind::NotFound && !dir.exists() => return Ok(None),
+            Err(e) => return Err(e),
+        };
+        serde_json::from_slice(&text)
+            .map(Some)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{MANIFEST}: {e}")))
+    }
+
+    /// Every sweep directory, oldest first: its manifest, or why it cannot be read.
+    pub fn list(&self) -> Vec<(String, io::Result<Manifest>)> {
+        let mut out: Vec<(String, io::Result<Manifest>)> = fs::read_dir(&self.root)
             .into_iter()
             .flatten()
             .flatten()
-            .filter_map(|e| self.load(&e.file_name().to_string_lossy()))
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+            .filter_map(|e| {
+                let id = e.file_name().to_string_lossy().to_string();
+                self.dir(&id)?;
+                let m = self.load(&id).and_then(|m| {
+                    m.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no manifest"))
+                });
+                Some((id, m))
+            })
             .collect();
-        out.sort_by(|a, b| (a.created_ms, &a.id).cmp(&(b.created_ms, &b.id)));
+        let key = |(id, m): &(String, io::Result<Manifest>)| {
+            (m.as_ref().map_or(u64::MAX, |m| m.created_ms), id.clone())
+        };
+        out.sort_by_key(key);
         out
     }
 
-    /// The path of a frame that the manifest of `id` lists.
-    pub fn frame_path(&self, id: &str, index: usize) -> Option<(PathBuf, FrameRecord)> {
-        let m = self.load(id)?;
-        let rec = m.frames.into_iter().find(|f| f.index == index)?;
-        Some((self.dir(id)?.join(&rec.file), rec))
+    /// The manifest lists which frames a sweep has; a path is returned only for those.
+    pub fn frame_path(&self, id: &str, index: usize) -> io::Result<Option<(PathBuf, FrameRecord)>> {
+        let Some(m) = self.load(id)? else {
+            return Ok(None);
+        };
+        let Some(dir) = self.dir(id) else {
+            return Ok(None);
+        };
+        Ok(m.frames
+            .into_iter()
+            .find(|f| f.index == index)
+            .map(|rec| (dir.join(&rec.file), rec)))
     }
 
-    /// After a restart: sweeps still marked running are marked interrupted, and temporary
-    /// files left by a crash are removed. Returns the ids marked.
+    /// After a restart: sweeps still marked running are marked interrupted, and what a crash
+    /// left behind goes: temporary files (and reserves), and frame files the manifest does not
+    /// list (written, but not yet recorded, when the daemon died). Returns the ids marked.
     pub fn recover(&self) -> io::Result<Vec<String>> {
         let mut marked = Vec::new();
-        for mut m in self.list() {
+        for (id, m) in self.list() {
+            let mut m = match m {
+                Ok(m) => m,
+                Err(e) => {
+                    tracing::error!(sweep = %id, "cannot read the manifest: {e}");
+                    continue;
+                }
+            };
             if let Some(dir) = self.dir(&m.id) {
                 for e in fs::read_dir(&dir)?.flatten() {
                     let name = e.file_name().to_string_lossy().to_string();
-                    if name.starts_with('.') && name.ends_with(".tmp") {
+                    let temporary = name.starts_with('.') && name.ends_with(".tmp");
+                    let orphan =
+                        name.starts_with("frame-") && !m.frames.iter().any(|f| f.file == name);
+                    if temporary || orphan {
+                        if orphan {
+                            tracing::warn!(sweep = %m.id, file = %name, "removing a frame the manifest never listed");
+                        }
                         let _ = fs::remove_file(e.path());
                     }
                 }
@@ -210,6 +355,7 @@ mod tests {
             coc_um: 20.0,
             plan: vec![],
             error: None,
+            stopped_by: None,
             frames: vec![],
         }
     }
@@ -224,10 +370,25 @@ mod tests {
         done.state = SweepState::Completed;
         store.create(&done).unwrap();
         fs::write(root.join("a").join(".frame-0001.png.tmp"), b"half").unwrap();
+        // A frame written whole but never recorded (the crash came between the two).
+        fs::write(root.join("a").join("frame-00000.png"), b"whole").unwrap();
         assert_eq!(store.recover().unwrap(), vec!["a".to_string()]);
-        assert_eq!(store.load("a").unwrap().state, SweepState::Interrupted);
-        assert_eq!(store.load("b").unwrap().state, SweepState::Completed);
+        assert_eq!(
+            store.load("a").unwrap().unwrap().state,
+            SweepState::Interrupted
+        );
+        assert_eq!(
+            store.load("b").unwrap().unwrap().state,
+            SweepState::Completed
+        );
+        // A corrupt manifest is an error, not a missing sweep.
+        fs::write(root.join("b").join(MANIFEST), b"{ not json").unwrap();
+        assert!(store.load("b").is_err());
+        assert!(store.load("c").unwrap().is_none());
+        assert!(store.list().iter().any(|(id, m)| id == "b" && m.is_err()));
         assert!(!root.join("a").join(".frame-0001.png.tmp").exists());
+        assert!(!root.join("a").join("frame-00000.png").exists());
+        assert!(!root.join("a").join(RESERVE).exists());
         assert!(store.dir("../etc").is_none());
         let _ = fs::remove_dir_all(&root);
     }

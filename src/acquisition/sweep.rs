@@ -67,7 +67,22 @@ pub fn encode(image: &FrameImage, format: FrameFormat) -> Result<Vec<u8>, image:
 pub enum StartError {
     /// Another sweep is running: one at a time.
     Busy(String),
+    /// A move or homing is running: the sweep would find its axes busy.
+    Operation(u64),
+    /// The camera is being reconfigured.
+    CameraBusy,
+    /// The storage cannot hold the sweep: bytes it needs, bytes free.
+    NoSpace {
+        needed: u64,
+        free: u64,
+    },
     Storage(std::io::Error),
+}
+
+/// Bytes a frame of `width x height` takes on disk at `bytes_per_pixel`, at most (an
+/// uncompressed TIFF or a PNG that did not compress, and their headers).
+fn frame_bytes(width: u32, height: u32, bytes_per_pixel: u64) -> u64 {
+    width as u64 * height as u64 * bytes_per_pixel + 4096
 }
 
 impl Acquisition {
@@ -95,13 +110,37 @@ impl Acquisition {
                 .map(|f| f.iter().copied().collect())
                 .collect(),
             error: None,
+            stopped_by: None,
             frames: Vec::new(),
         };
+        // Room for every frame at its largest, and the manifest with its reserve.
+        let per_frame = {
+            let c = self.camera.lock().unwrap_or_else(|e| e.into_inner());
+            let s = c.settings();
+            let bpp = match s.pixel_format {
+                crate::hardware::camera::PixelFormat::Mono8 => 1,
+                crate::hardware::camera::PixelFormat::Mono16 => 2,
+            };
+            frame_bytes(s.roi.width, s.roi.height, bpp)
+        };
+        let needed = per_frame * plan.frames.len() as u64
+            + super::storage::manifest_bytes(plan.frames.len());
+        let free = self.store.free_bytes().map_err(StartError::Storage)?;
+        if needed > free {
+            return Err(StartError::NoSpace { needed, free });
+        }
         let (tx, rx) = watch::channel(None);
         {
+            // One lock decides who owns the motion: no second sweep, no sweep over a move.
             let mut running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(other) = running.keys().next() {
                 return Err(StartError::Busy(other.clone()));
+            }
+            if let Some(op) = self.running_operation() {
+                return Err(StartError::Operation(op));
+            }
+            if self.camera_busy() {
+                return Err(StartError::CameraBusy);
             }
             self.store.create(&manifest).map_err(StartError::Storage)?;
             running.insert(id.clone(), tx);
@@ -235,11 +274,12 @@ impl Acquisition {
         }
         manifest.state = match (stopped, &outcome) {
             (_, Err(_)) => SweepState::Failed,
-            (Some(StopReason::Cancel), _) => SweepState::Cancelled,
             (Some(StopReason::Shutdown), _) => SweepState::Interrupted,
+            (Some(_), _) => SweepState::Cancelled,
             (None, Ok(())) => SweepState::Completed,
         };
         manifest.error = outcome.err();
+        manifest.stopped_by = stopped;
         if stopped == Some(StopReason::Shutdown) {
             manifest.error = Some("the daemon was stopped (SIGTERM) while the sweep ran".into());
         }
@@ -251,8 +291,10 @@ impl Acquisition {
             _ => &self.metrics.sweeps_failed,
         };
         Metrics::inc(counter);
-        if let Err(e) = self.store.save(&manifest) {
-            tracing::error!(sweep = %manifest.id, "cannot save the manifest: {e}");
+        // The store answers with this state even when it cannot be written.
+        match self.store.save(&manifest) {
+            Ok(()) => self.store.finish(&manifest.id),
+            Err(e) => tracing::error!(sweep = %manifest.id, "cannot save the final manifest: {e}"),
         }
         if let Ok(mut s) = self.sweeps.lock() {
             s.remove(&manifest.id);
@@ -263,6 +305,7 @@ impl Acquisition {
             serde_json::json!({
                 "id": manifest.id, "state": manifest.state, "frames": manifest.frames.len(),
                 "planned_frames": manifest.planned_frames, "error": manifest.error,
+                "stopped_by": manifest.stopped_by,
             }),
         );
     }
@@ -290,7 +333,7 @@ impl Acquisition {
     }
 
     /// One frame, retried when the camera drops it or delivers it incomplete.
-    pub async fn capture(&self) -> Result<Frame, CameraError> {
+    pub async fn capture(&self) -> Result<std::sync::Arc<Frame>, CameraError> {
         let mut last = CameraError::NotStarted;
         for _ in 0..CAPTURE_TRIES {
             let cam = self.camera.clone();
@@ -303,6 +346,7 @@ impl Acquisition {
             .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())));
             match r {
                 Ok(f) => {
+                    let f = std::sync::Arc::new(f);
                     self.show(&f);
                     return Ok(f);
                 }

@@ -1,13 +1,32 @@
-//! The request and response types that scheimd serves, and the handlers that turn one into the
-//! other. The `scheimd optics` CLI calls these handlers today; the REST routes will call the same
-//! ones, so the CLI and the API cannot drift apart.
+//! The REST API (SYSTEM.md "HTTP API conventions") and the request and response types the CLI
+//! shares with it.
+//!
+//! Where a reader starts: [`routes`], the table every route, its layers and the OpenAPI document
+//! come from. Layout, leaf-first: [`error`], [`json`] (with [`strict`]), [`state`], [`live`],
+//! [`targets`], [`guard`] and [`idempotency`] import no handler; the resource modules
+//! ([`status`], [`stage`], [`lease`], [`optics`] with its [`optics::http`], [`camera`],
+//! [`sweeps`], [`events`], [`metrics`], [`openapi`]) hold their handlers beside their request
+//! types and import only the leaves; only [`routes`] names every handler.
 
 pub mod camera;
 pub mod error;
 pub mod events;
+pub mod guard;
+pub mod idempotency;
+pub mod json;
+pub mod lease;
+pub mod live;
+pub mod metrics;
 pub mod openapi;
 pub mod optics;
-pub mod server;
+pub mod routes;
+pub mod stage;
+pub mod state;
+pub mod status;
+pub mod strict;
 pub mod sweeps;
+pub mod targets;
 
 pub use error::ApiError;
+pub use routes::router;
+pub use state::{AppState, Security};

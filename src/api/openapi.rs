@@ -1,10 +1,53 @@
 //! `GET /v1/openapi.json`: an OpenAPI 3.1 document generated from the route table that also
-//! builds the router ([`super::server::routes`]), so every path and method it lists exists and
-//! every route is listed. Errors are RFC 9457 problem documents, described once.
+//! builds the router ([`super::routes::routes`]), so every path and method it lists exists,
+//! every route is listed, and what a route asks (token, lease, idempotency key, body) is what
+//! its layers check. Errors are RFC 9457 problem documents, described once.
 
-use super::server::routes;
+use super::routes::{routes, Access, Body, LeaseRule, Param};
 use axum::Json;
 use serde_json::{json, Map, Value};
+
+fn problem_response(description: &str) -> Value {
+    json!({
+        "description": description,
+        "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } },
+    })
+}
+
+/// A query-string type's schema, as OpenAPI parameters (one per property).
+fn query_parameters(schema: &Value, defs: &Map<String, Value>) -> Vec<Value> {
+    let schema = match schema.get("$ref").and_then(|r| r.as_str()) {
+        Some(r) => r
+            .rsplit('/')
+            .next()
+            .and_then(|name| defs.get(name))
+            .unwrap_or(schema),
+        None => schema,
+    };
+    let required: Vec<&str> = schema["required"]
+        .as_array()
+        .map(|r| r.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    schema["properties"]
+        .as_object()
+        .map(|props| {
+            props
+                .iter()
+                .map(|(name, s)| {
+                    let mut s = s.clone();
+                    let description = s
+                        .as_object_mut()
+                        .and_then(|o| o.remove("description"))
+                        .unwrap_or(Value::Null);
+                    json!({
+                        "name": name, "in": "query", "required": required.contains(&name.as_str()),
+                        "description": description, "schema": s,
+                    })
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
 
 pub fn generate() -> Value {
     let settings = schemars::generate::SchemaSettings::draft2020_12().with(|s| {
@@ -14,48 +57,92 @@ pub fn generate() -> Value {
     let mut generator = settings.into_generator();
     let mut paths = Map::new();
     for r in routes() {
+        let mut responses = Map::new();
+        for &(status, media) in r.ok {
+            let entry = responses
+                .entry(status.to_string())
+                .or_insert_with(|| json!({ "description": "success" }));
+            if let Some(media) = media {
+                let schema = match (media, r.response) {
+                    ("application/json", Some(f)) => f(&mut generator).to_value(),
+                    ("application/json", None) => json!({}),
+                    ("text/plain", _) => json!({ "type": "string" }),
+                    (m, _) => {
+                        json!({ "type": "string", "format": "binary", "contentMediaType": m })
+                    }
+                };
+                entry["content"][media] = json!({ "schema": schema });
+            }
+        }
+        responses.insert(
+            "4XX".into(),
+            problem_response("refused: the problem's `field` names what to change"),
+        );
+        responses.insert(
+            "5XX".into(),
+            problem_response("the hardware is unavailable or failed"),
+        );
         let mut op = json!({
             "summary": r.summary,
-            "operationId": format!("{} {}", r.method, r.path),
-            "responses": {
-                r.ok.0.to_string(): {
-                    "description": "success",
-                    "content": { r.ok.1: r.response.map(|f| json!({ "schema": f(&mut generator) })).unwrap_or(json!({})) },
-                },
-                "4XX": { "description": "refused; the problem names the field", "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } } },
-                "5XX": { "description": "hardware unavailable or failed", "content": { "application/problem+json": { "schema": { "$ref": "#/components/schemas/Problem" } } } },
-            },
+            "operationId": r.operation_id,
+            "responses": responses,
         });
-        let params: Vec<Value> = r
-            .path
-            .split('/')
-            .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
-            .map(|name| json!({ "name": name, "in": "path", "required": true, "schema": { "type": "string" } }))
-            .chain(r.needs_lease.then(|| json!({
-                "name": "Motion-Lease", "in": "header", "required": false,
-                "description": "The lease's id; needed while a lease is held",
-                "schema": { "type": "string" },
-            })))
-            .chain(r.body.is_some().then(|| json!({
-                "name": "Idempotency-Key", "in": "header", "required": false,
-                "description": "A retry with the same key and body gets the first answer",
-                "schema": { "type": "string" },
-            })))
+        let mut params: Vec<Value> = r
+            .params
+            .iter()
+            .map(|(name, ty)| {
+                let schema = match ty {
+                    Param::Integer => json!({ "type": "integer", "minimum": 0 }),
+                    Param::Text => json!({ "type": "string", "minLength": 1, "maxLength": 64 }),
+                };
+                json!({ "name": name, "in": "path", "required": true, "schema": schema })
+            })
             .collect();
+        if let Some(q) = r.query {
+            let s = q(&mut generator).to_value();
+            let defs = generator.definitions().clone();
+            params.extend(query_parameters(&s, &defs));
+        }
+        if r.lease != LeaseRule::None {
+            params.push(json!({
+                "name": "Motion-Lease", "in": "header", "required": false,
+                "description": if r.lease == LeaseRule::Always {
+                    "The motion lease's id; needed while a lease is held"
+                } else {
+                    "The motion lease's id; needed with \"apply\": true while a lease is held"
+                },
+                "schema": { "type": "string" },
+            }));
+        }
+        if r.idempotent {
+            params.push(json!({
+                "name": "Idempotency-Key", "in": "header", "required": false,
+                "description": "A retry with the same key and body gets the first answer again",
+                "schema": { "type": "string", "minLength": 1, "maxLength": super::idempotency::MAX_KEY_LEN },
+            }));
+        }
         if !params.is_empty() {
             op["parameters"] = Value::Array(params);
         }
-        if let Some(body) = r.body {
+        let body = match r.body {
+            Body::None => None,
+            Body::Required(d) => Some((d, true)),
+            Body::Optional(d) => Some((d, false)),
+        };
+        if let Some((description, required)) = body {
             let schema = r
                 .request
                 .map(|f| json!({ "schema": f(&mut generator) }))
                 .unwrap_or(json!({}));
-            op["requestBody"] =
-                json!({ "description": body, "content": { "application/json": schema } });
+            op["requestBody"] = json!({
+                "description": description, "required": required,
+                "content": { "application/json": schema },
+            });
         }
-        if r.method != axum::http::Method::GET {
-            op["security"] = json!([{}, { "bearer": [] }]);
-        }
+        op["security"] = match r.access {
+            Access::Mutate => json!([{}, { "bearer": [] }]),
+            Access::Read | Access::Anyone => json!([{}]),
+        };
         let entry = paths
             .entry(r.path.to_string())
             .or_insert_with(|| Value::Object(Map::new()));
@@ -68,10 +155,11 @@ pub fn generate() -> Value {
             "version": env!("CARGO_PKG_VERSION"),
             "description": "Controller of a motorized Scheimpflug iris camera. Degrees and mm at every interface; vectors in the camera frame {C} (OPTICS.md).",
         },
+        "servers": [{ "url": "/", "description": "this daemon" }],
         "paths": paths,
         "components": {
             "schemas": problem_and(generator.take_definitions(true)),
-            "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer", "description": "http.token; required for mutating calls when one is configured" } },
+            "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer", "description": "http.token; required for the calls that change state, but the stops, when one is configured" } },
         },
     })
 }
@@ -81,15 +169,15 @@ fn problem_and(mut schemas: Map<String, Value>) -> Value {
     schemas.insert(
         "Problem".into(),
         json!({
-                    "type": "object",
-                    "required": ["type", "title", "status", "detail"],
-                    "properties": {
-                        "type": { "type": "string", "format": "uri" },
-                        "title": { "type": "string" },
-                        "status": { "type": "integer" },
-                        "detail": { "type": "string" },
-                        "field": { "type": "string", "description": "JSON path of the offending field" },
-                    },
+            "type": "object",
+            "required": ["type", "title", "status", "detail"],
+            "properties": {
+                "type": { "type": "string", "format": "uri" },
+                "title": { "type": "string" },
+                "status": { "type": "integer" },
+                "detail": { "type": "string" },
+                "field": { "type": "string", "description": "JSON path of the offending field, or the header's name" },
+            },
         }),
     );
     Value::Object(schemas)
@@ -127,5 +215,14 @@ mod tests {
         }
         // Pose is described in degrees, as it is on the wire.
         assert!(schemas["Pose"]["properties"]["lens_tilt_deg"].is_object());
+        // Operation ids are unique.
+        let mut ids: Vec<String> = Vec::new();
+        for (_, methods) in doc["paths"].as_object().unwrap() {
+            for (_, op) in methods.as_object().unwrap() {
+                let id = op["operationId"].as_str().unwrap().to_string();
+                assert!(!ids.contains(&id), "{id} twice");
+                ids.push(id);
+            }
+        }
     }
 }

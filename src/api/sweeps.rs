@@ -2,15 +2,21 @@
 //! one axis) or planned from an iris volume; its progress and manifest; each frame; DELETE
 //! cancels. Everything that can be refused is refused before the sweep exists.
 
-use super::error::ApiError;
+use super::error::{stage_problem, ApiError};
+use super::json::JsonBody;
 use super::optics::{self as optics_api, VolumeRequest, VolumeSpec};
-use super::server::{AxisTargets, RigAxes};
-use crate::acquisition::storage::Manifest;
-use crate::acquisition::sweep::{FrameFormat, SweepPlan, MAX_FRAMES};
+use super::state::{blocking, AppState};
+use super::targets::{AxisTargets, RigAxes};
+use crate::acquisition::storage::{Manifest, SweepState};
+use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
-use crate::hardware::stage::Stage;
+use crate::hardware::stage::{Stage, StageError};
 use crate::optics::volume::SweepKind;
 use crate::optics::{Axis, AxisLimits, Pose};
+use axum::extract::{Path, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
@@ -26,9 +32,9 @@ pub struct SweepRequest {
     /// Planned by the volume planner with this rig's lens, sensor, axes and soft limits.
     #[serde(default)]
     pub volume: Option<VolumeSweepSpec>,
-    /// "tiff" (default; 16-bit frames keep their depth) or "png".
+    /// `tiff` (default; 16-bit frames keep their depth) or `png`.
     #[serde(default)]
-    pub format: Option<String>,
+    pub format: Option<StoredFormat>,
     /// Points (mm, {C}) whose coverage each frame's record lists (`covers_targets`).
     #[serde(default)]
     pub targets_mm: Option<Vec<[f64; 3]>>,
@@ -54,15 +60,35 @@ pub struct ScanSpec {
 pub struct VolumeSweepSpec {
     pub volume: VolumeSpec,
     pub coc_um: f64,
-    /// "tilt", "focal", or "shorter" (default: the planner's choice).
+    /// Which planned sweep to run (default `shorter`: the planner's choice).
     #[serde(default)]
-    pub sweep: Option<String>,
+    pub sweep: Option<SweepChoice>,
     #[serde(default)]
     pub grid: Option<[usize; 3]>,
     /// As in `POST /v1/optics/volume`: the fraction of each depth of field by which
     /// consecutive frames overlap (default 0).
     #[serde(default)]
     pub overlap: Option<f64>,
+}
+
+/// How frames are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StoredFormat {
+    Tiff,
+    Png,
+}
+
+/// Which of a volume's planned sweeps to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SweepChoice {
+    /// Lens tilt steps on a fan of planes of focus.
+    Tilt,
+    /// Sensor distance steps.
+    Focal,
+    /// The one the planner finds shorter (full coverage first, then fewer frames).
+    Shorter,
 }
 
 fn finite(field: &str, v: f64) -> Result<f64, ApiError> {
@@ -75,15 +101,9 @@ fn finite(field: &str, v: f64) -> Result<f64, ApiError> {
 
 /// Turns a request into a validated plan for `acq`'s rig.
 pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError> {
-    let format = match req.format.as_deref() {
-        None | Some("tiff") => FrameFormat::Tiff,
-        Some("png") => FrameFormat::Png,
-        Some(other) => {
-            return Err(ApiError::invalid_field(
-                "format",
-                format!("{other:?}: use \"tiff\" or \"png\""),
-            ))
-        }
+    let format = match req.format {
+        None | Some(StoredFormat::Tiff) => FrameFormat::Tiff,
+        Some(StoredFormat::Png) => FrameFormat::Png,
     };
     let given = [
         req.poses.is_some(),
@@ -221,6 +241,7 @@ pub fn volume_request(
         grid,
         framing_px: None,
         overlap,
+        apply: false,
     }
 }
 
@@ -239,20 +260,13 @@ fn plan_from_volume(
         }
         e
     })?;
-    let choice = vol.sweep.as_deref().unwrap_or("shorter");
-    let sweep = match choice {
-        "tilt" => resp.tilt_sweep,
-        "focal" => resp.focal_sweep,
-        "shorter" => match resp.shorter_sweep.as_str() {
+    let sweep = match vol.sweep.unwrap_or(SweepChoice::Shorter) {
+        SweepChoice::Tilt => resp.tilt_sweep,
+        SweepChoice::Focal => resp.focal_sweep,
+        SweepChoice::Shorter => match resp.shorter_sweep.as_str() {
             "focal" | "single_pose" => resp.focal_sweep.or(resp.tilt_sweep),
             _ => resp.tilt_sweep.or(resp.focal_sweep),
         },
-        other => {
-            return Err(ApiError::invalid_field(
-                "volume.sweep",
-                format!("{other:?}: use tilt, focal or shorter"),
-            ))
-        }
     };
     let Some(sweep) = sweep else {
         return Err(ApiError::invalid_field(
@@ -299,7 +313,8 @@ fn plan_from_volume(
 #[derive(Debug, Clone, serde::Serialize, schemars::JsonSchema)]
 pub struct SweepSummary {
     pub id: String,
-    pub state: crate::acquisition::storage::SweepState,
+    /// Null when the manifest cannot be read (`error` says why).
+    pub state: Option<SweepState>,
     pub kind: String,
     pub planned_frames: usize,
     /// Frames stored so far.
@@ -321,7 +336,7 @@ pub struct SweepAccepted {
 pub fn summary(m: &Manifest) -> SweepSummary {
     SweepSummary {
         id: m.id.clone(),
-        state: m.state,
+        state: Some(m.state),
         kind: m.kind.clone(),
         planned_frames: m.planned_frames,
         frames: m.frames.len(),
@@ -330,4 +345,146 @@ pub fn summary(m: &Manifest) -> SweepSummary {
         error: m.error.clone(),
         url: format!("/v1/sweeps/{}", m.id),
     }
+}
+
+/// A store that cannot be read is the daemon's failure, never a missing sweep.
+fn storage_problem(id: &str, e: std::io::Error) -> ApiError {
+    ApiError::internal(&format!("Reading sweep {id}"), e)
+}
+
+pub async fn list(State(st): State<AppState>) -> Result<Json<Vec<SweepSummary>>, ApiError> {
+    let store = st.acq.store.clone();
+    let list = blocking("Listing sweeps", move || store.list()).await?;
+    Ok(Json(
+        list.into_iter()
+            .map(|(id, m)| match m {
+                Ok(m) => summary(&m),
+                Err(e) => SweepSummary {
+                    url: format!("/v1/sweeps/{id}"),
+                    id,
+                    state: None,
+                    kind: String::new(),
+                    planned_frames: 0,
+                    frames: 0,
+                    created_ms: 0,
+                    finished_ms: None,
+                    error: Some(format!("the manifest cannot be read: {e}")),
+                },
+            })
+            .collect(),
+    ))
+}
+
+pub async fn create(
+    State(st): State<AppState>,
+    body: JsonBody<SweepRequest>,
+) -> Result<Response, ApiError> {
+    if let Some(other) = st.acq.running_sweeps().first() {
+        return Err(ApiError::sweep_running(other));
+    }
+    let acq = st.acq.clone();
+    let req = body.value;
+    let plan = blocking("The planner", move || plan(&acq, req)).await??;
+    // A sweep whose axes must be homed first would fail at its first move: refuse it now.
+    let status = st.acq.stage.status();
+    let moving: std::collections::BTreeSet<Axis> =
+        plan.frames.iter().flatten().map(|(a, _)| *a).collect();
+    if let Some(a) = status
+        .axes
+        .iter()
+        .find(|a| moving.contains(&a.axis) && a.needs_home)
+    {
+        return Err(stage_problem(&StageError::NeedsHome { axis: a.axis }));
+    }
+    let frames = plan.frames.len();
+    let id = st.acq.start_sweep(plan).map_err(|e| match e {
+        StartError::Busy(other) => ApiError::sweep_running(&other),
+        StartError::Operation(op) => {
+            super::error::motion_busy(&crate::acquisition::MotionBusy::Operation(op))
+        }
+        StartError::CameraBusy => ApiError::problem(
+            409,
+            "camera-busy",
+            "The camera is being reconfigured",
+            "retry once PUT /v1/camera/settings has answered",
+        ),
+        StartError::NoSpace { needed, free } => ApiError::problem(
+            507,
+            "storage-full",
+            "The sweep would not fit in the storage",
+            format!(
+                "{frames} frames need up to {:.1} MB; {:.1} MB are free",
+                needed as f64 / 1e6,
+                free as f64 / 1e6
+            ),
+        ),
+        StartError::Storage(e) => {
+            ApiError::problem(507, "storage", "The sweep cannot be stored", e.to_string())
+        }
+    })?;
+    let url = format!("/v1/sweeps/{id}");
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, url.clone())],
+        Json(SweepAccepted {
+            id,
+            url,
+            planned_frames: frames,
+        }),
+    )
+        .into_response())
+}
+
+async fn manifest(st: &AppState, id: String) -> Result<Manifest, ApiError> {
+    let store = st.acq.store.clone();
+    let key = id.clone();
+    blocking("Reading a manifest", move || store.load(&key))
+        .await?
+        .map_err(|e| storage_problem(&id, e))?
+        .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))
+}
+
+pub async fn get(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Manifest>, ApiError> {
+    Ok(Json(manifest(&st, id).await?))
+}
+
+pub async fn cancel(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let m = manifest(&st, id.clone()).await?;
+    if st.acq.cancel_sweep(&id) {
+        let mut s = summary(&m);
+        s.state = Some(SweepState::Running);
+        Ok((StatusCode::ACCEPTED, Json(s)).into_response())
+    } else {
+        Ok(Json(summary(&m)).into_response())
+    }
+}
+
+pub async fn frame(
+    State(st): State<AppState>,
+    Path((id, index)): Path<(String, usize)>,
+) -> Result<Response, ApiError> {
+    let store = st.acq.store.clone();
+    let key = id.clone();
+    let found = blocking("Reading a frame", move || {
+        let Some((path, rec)) = store.frame_path(&key, index)? else {
+            return Ok(None);
+        };
+        std::fs::read(path).map(|b| Some((b, rec)))
+    })
+    .await?
+    .map_err(|e| storage_problem(&id, e))?;
+    let (bytes, rec) = found
+        .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} has no stored frame {index}")))?;
+    let mime = if rec.file.ends_with(".png") {
+        "image/png"
+    } else {
+        "image/tiff"
+    };
+    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
 }

@@ -65,6 +65,9 @@ enum Command {
         reply: oneshot::Sender<Result<(), StageError>>,
     },
     EmergencyStop,
+    ClearFaults {
+        reply: oneshot::Sender<Result<(), StageError>>,
+    },
     Shutdown,
 }
 
@@ -244,6 +247,15 @@ impl Stage for SerialStage {
 
     fn emergency_stop(&self) {
         let _ = self.shared.commands.send(Command::EmergencyStop);
+    }
+
+    async fn clear_faults(&self) -> Result<(), StageError> {
+        let (tx, rx) = oneshot::channel();
+        self.shared
+            .commands
+            .send(Command::ClearFaults { reply: tx })
+            .map_err(|_| StageError::Shutdown)?;
+        rx.await.map_err(|_| StageError::Shutdown)?
     }
 
     fn status(&self) -> StageStatus {
@@ -582,7 +594,18 @@ impl Driver {
                     self.send(request, Some(op), i);
                 }
             }
+            // A stop or a clear with no link would wait for an answer that cannot come (the
+            // host queues requests until a device answers its sync): refused at once.
+            Command::Stop { reply } | Command::ClearFaults { reply } if !self.status.link_up => {
+                let _ = reply.send(Err(StageError::LinkDown));
+            }
             Command::Stop { reply } => match self.host.send(Request::Stop { axis: ALL_AXES }) {
+                Ok(id) => self.stop_replies.push((id, reply)),
+                Err(_) => {
+                    let _ = reply.send(Err(StageError::LinkDown));
+                }
+            },
+            Command::ClearFaults { reply } => match self.host.send(Request::ClearFaults) {
                 Ok(id) => self.stop_replies.push((id, reply)),
                 Err(_) => {
                     let _ = reply.send(Err(StageError::LinkDown));

@@ -215,6 +215,9 @@ pub trait Stage: Send + Sync {
     fn stop(&self) -> impl Future<Output = Result<(), StageError>> + Send;
     /// Immediate stop, no handshake; the axes need homing afterwards.
     fn emergency_stop(&self);
+    /// Clears the device's latched faults (an emergency stop, a stall, a limit, a host
+    /// timeout) so that it accepts homing again; the axes still need homing.
+    fn clear_faults(&self) -> impl Future<Output = Result<(), StageError>> + Send;
     fn status(&self) -> StageStatus;
     fn subscribe(&self) -> watch::Receiver<StageStatus>;
 }

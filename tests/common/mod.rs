@@ -1,7 +1,8 @@
 //! HTTP/1.1 over a real loopback socket, and the built-in rig served on an ephemeral port.
 #![allow(dead_code)]
 
-use scheimd::rig::{serve, SimRig, SimRigOptions};
+use scheimd::rig::{SimRig, SimRigOptions};
+use scheimd::serve::{serve, ServeLimits};
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -31,7 +32,7 @@ pub fn request(
     s.set_read_timeout(Some(Duration::from_secs(60)))
         .expect("timeout");
     let mut head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
         body.len()
     );
     for (k, v) in headers {
@@ -127,12 +128,17 @@ pub struct Served {
 
 /// The built-in rig on 127.0.0.1:0, link up, every axis homed.
 pub fn serve_rig(options: SimRigOptions) -> Served {
+    serve_rig_with(options, ServeLimits::default())
+}
+
+/// As [`serve_rig`], with other connection limits.
+pub fn serve_rig_with(options: SimRigOptions, limits: ServeLimits) -> Served {
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let rig = rt.block_on(async { SimRig::start(options) }).expect("rig");
     let (tx, rx) = std::sync::mpsc::channel();
     let state = rig.state.clone();
     rt.spawn(async move {
-        let _ = serve(state, "127.0.0.1:0".parse().expect("addr"), |a| {
+        let _ = serve(state, "127.0.0.1:0".parse().expect("addr"), limits, |a| {
             let _ = tx.send(a);
         })
         .await;

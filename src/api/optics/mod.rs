@@ -1,6 +1,9 @@
-//! `optics project | focus | volume`: bodies and handlers shared by the CLI and the REST API.
-//! Degrees and mm in every field, frames named: `*_mm` vectors are in {C} unless they say
-//! `image` (then {I}, mm) or `px` (pixels).
+//! `optics project | focus | volume`: bodies and handlers shared by the CLI and the REST API
+//! ([`http`] serves them). Degrees and mm in every field, frames named: `*_mm` vectors are in
+//! {C} unless they say `image` (then {I}, mm) or `px` (pixels). A leaf for the rest of `api`:
+//! the sweep planner calls [`volume`] too.
+
+pub mod http;
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
@@ -91,6 +94,9 @@ pub struct FocusRequest {
     pub sensor: Option<SensorGrid>,
     #[serde(default)]
     pub framing_px: Option<[f64; 2]>,
+    /// REST only: also move the rig to the pose (202, the move's operation in `applied`).
+    #[serde(default)]
+    pub apply: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
@@ -144,6 +150,10 @@ pub struct VolumeRequest {
     /// field overlap by that fraction.
     #[serde(default)]
     pub overlap: Option<f64>,
+    /// REST only: also move the rig to the planned single pose (202, the move's operation in
+    /// `applied`).
+    #[serde(default)]
+    pub apply: bool,
 }
 
 /// Largest `overlap` a volume request may ask for: at 0.95 a sweep already has 20 times the

@@ -1,0 +1,176 @@
+//! Request bodies: JSON of the expected shape, or a problem that names the field.
+//!
+//! [`JsonBody`] is the one extractor every handler with a body uses. It keeps the body's bytes
+//! (the idempotency layer fingerprints them), insists on `Content-Type: application/json` for a
+//! non-empty body (a browser sends `text/plain` from any web page without asking first; JSON it
+//! may only send after a CORS preflight this server never grants), refuses bodies over
+//! [`MAX_BODY`], and parses with [`parse_json`]. A leaf module: no handler is imported here.
+
+use super::error::ApiError;
+use super::strict::Strict;
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Request};
+use axum::http::header;
+use serde::de::DeserializeOwned;
+
+/// Largest request body accepted (bytes).
+pub const MAX_BODY: usize = 1 << 20;
+
+/// Parses a JSON body into `T`, naming the path of the first bad field
+/// (`lens.focal_length_mm`, `axes[2]`) on failure. Objects only where `T` has named fields
+/// ([`Strict`]).
+pub fn parse_json<T: DeserializeOwned>(body: &str) -> Result<T, ApiError> {
+    let de = &mut serde_json::Deserializer::from_str(body);
+    let value: T = serde_path_to_error::deserialize(Strict(&mut *de)).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let field = (path != "." && !path.is_empty()).then_some(path);
+        ApiError::malformed(inner.to_string(), field)
+    })?;
+    de.end()
+        .map_err(|e| ApiError::malformed(e.to_string(), None))?;
+    Ok(value)
+}
+
+/// A JSON body parsed into `T`, with its bytes kept. An empty body is refused as malformed;
+/// handlers whose body may be absent take [`OptionalJsonBody`].
+pub struct JsonBody<T> {
+    pub value: T,
+    pub bytes: Bytes,
+}
+
+/// The body's bytes, after the size and media-type checks.
+async fn checked_bytes(req: Request) -> Result<Bytes, ApiError> {
+    let is_json = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| {
+            let essence = v
+                .split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase();
+            essence == "application/json" || essence.ends_with("+json")
+        });
+    let bytes = axum::body::to_bytes(req.into_body(), MAX_BODY)
+        .await
+        .map_err(|_| {
+            ApiError::problem(
+                413,
+                "body-too-large",
+                "The request body is too large",
+                format!("at most {MAX_BODY} bytes"),
+            )
+        })?;
+    if !bytes.iter().all(u8::is_ascii_whitespace) && is_json != Some(true) {
+        return Err(ApiError::problem(
+            415,
+            "unsupported-media-type",
+            "The body must be JSON",
+            "send the body with Content-Type: application/json",
+        )
+        .with_field("Content-Type"));
+    }
+    Ok(bytes)
+}
+
+fn text(bytes: &Bytes) -> Result<&str, ApiError> {
+    std::str::from_utf8(bytes).map_err(|_| ApiError::malformed("the body is not UTF-8", None))
+}
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for JsonBody<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, _state: &S) -> Result<Self, Self::Rejection> {
+        let bytes = checked_bytes(req).await?;
+        let value = parse_json(text(&bytes)?)?;
+        Ok(JsonBody { value, bytes })
+    }
+}
+
+/// A body that may be absent: empty (or only white space) is `None`.
+pub struct OptionalJsonBody<T>(pub Option<T>);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequest<S> for OptionalJsonBody<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, _state: &S) -> Result<Self, Self::Rejection> {
+        let bytes = checked_bytes(req).await?;
+        let t = text(&bytes)?;
+        if t.trim().is_empty() {
+            return Ok(OptionalJsonBody(None));
+        }
+        Ok(OptionalJsonBody(Some(parse_json(t)?)))
+    }
+}
+
+/// A query string parsed into `T`; a problem naming the parameter otherwise (axum's `Query`
+/// answers in plain text and names nothing).
+pub struct QueryParams<T>(pub T);
+
+impl<T: DeserializeOwned, S: Send + Sync> axum::extract::FromRequestParts<S> for QueryParams<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        _state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        let q = parts.uri.query().unwrap_or("");
+        let de = serde_urlencoded::Deserializer::new(url_parse(q));
+        serde_path_to_error::deserialize(de)
+            .map(QueryParams)
+            .map_err(|e| {
+                let path = e.path().to_string();
+                let field = (path != "." && !path.is_empty()).then_some(path);
+                let mut p = ApiError::malformed(e.into_inner().to_string(), field);
+                p.title = "A query parameter is not valid".into();
+                p
+            })
+    }
+}
+
+fn url_parse(q: &str) -> form_urlencoded::Parse<'_> {
+    form_urlencoded::parse(q.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Inner {
+        a: f64,
+    }
+
+    #[derive(Debug, serde::Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Outer {
+        #[serde(default)]
+        x: Option<f64>,
+        #[serde(default)]
+        inner: Option<Inner>,
+        #[serde(default)]
+        list: Vec<Inner>,
+    }
+
+    #[test]
+    fn objects_only_where_fields_are_named_at_every_depth() {
+        let ok: Outer = parse_json(r#"{"x": 1, "inner": {"a": 2}, "list": [{"a": 3}]}"#).unwrap();
+        assert_eq!(ok.inner, Some(Inner { a: 2.0 }));
+        // serde alone accepts each of these positionally.
+        for (body, field) in [
+            ("[1]", None),
+            (r#"{"inner": [2]}"#, Some("inner")),
+            (r#"{"list": [[3]]}"#, Some("list[0]")),
+        ] {
+            let e = parse_json::<Outer>(body).unwrap_err();
+            assert_eq!(e.status, 400, "{body}");
+            assert_eq!(e.field.as_deref(), field, "{body}: {e}");
+        }
+        // Trailing text after the value is refused too.
+        assert!(parse_json::<Outer>(r#"{"x": 1} {"x": 2}"#).is_err());
+    }
+}

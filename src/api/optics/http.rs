@@ -1,0 +1,79 @@
+//! `POST /v1/optics/project|focus|volume`: the CLI's computations over HTTP. With
+//! `"apply": true`, focus and volume also move the rig to the pose they found (202, under the
+//! motion lease, refused while a sweep owns the motion).
+
+use super::{FocusRequest, ProjectRequest, ProjectResponse, VolumeRequest};
+use crate::api::error::{motion_busy, ApiError};
+use crate::api::guard::lease_allows;
+use crate::api::json::JsonBody;
+use crate::api::state::{blocking, AppState};
+use crate::api::targets::{AxisTargets, RigAxes};
+use crate::optics::{Axis, Pose};
+use axum::extract::State;
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Serialize;
+
+pub async fn project(body: JsonBody<ProjectRequest>) -> Result<Json<ProjectResponse>, ApiError> {
+    let req = body.value;
+    let resp = blocking("Projecting", move || super::project(&req)).await??;
+    Ok(Json(resp))
+}
+
+/// The move to `pose` on this rig's axes (an operation), once the lease and the soft limits
+/// allow it: `{id, url}`.
+fn apply_pose(st: &AppState, headers: &HeaderMap, pose: &Pose) -> Result<(u64, String), ApiError> {
+    lease_allows(st, headers)?;
+    let pairs: Vec<(Axis, f64)> = st
+        .acq
+        .axes()
+        .into_iter()
+        .map(|a| (a, a.to_external(pose.get(a))))
+        .collect();
+    let targets = AxisTargets::from_pairs(&pairs).validate(&RigAxes::of(&st.acq), "pose")?;
+    let id = st
+        .acq
+        .start_move(targets.into_inner())
+        .map_err(|e| motion_busy(&e))?;
+    Ok((id, format!("/v1/operations/{id}")))
+}
+
+/// The answer; with `apply`, also the move to `pose` (202, `applied: {id, url}`, and the
+/// operation's `Location`).
+fn answer_or_apply(
+    st: &AppState,
+    headers: &HeaderMap,
+    resp: &impl Serialize,
+    pose: &Pose,
+    apply: bool,
+) -> Result<Response, ApiError> {
+    let mut v = serde_json::to_value(resp).map_err(|e| ApiError::internal("Encoding", e))?;
+    if !apply {
+        return Ok(Json(v).into_response());
+    }
+    let (id, url) = apply_pose(st, headers, pose)?;
+    v["applied"] = serde_json::json!({ "id": id, "url": url });
+    Ok((StatusCode::ACCEPTED, [(header::LOCATION, url)], Json(v)).into_response())
+}
+
+pub async fn focus(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    body: JsonBody<FocusRequest>,
+) -> Result<Response, ApiError> {
+    let req = body.value;
+    let resp = super::focus(&req)?;
+    answer_or_apply(&st, &headers, &resp, &resp.pose, req.apply)
+}
+
+pub async fn volume(
+    State(st): State<AppState>,
+    headers: HeaderMap,
+    body: JsonBody<VolumeRequest>,
+) -> Result<Response, ApiError> {
+    let req = body.value;
+    let apply = req.apply;
+    let resp = blocking("The planner", move || super::volume(&req)).await??;
+    answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
+}

@@ -1,0 +1,334 @@
+//! Every route of the API, in one table: the router is built from it and the OpenAPI document is
+//! generated from it ([`super::openapi`]), and each route's flags choose the layers it passes
+//! ([`super::guard`], [`super::idempotency`]), so behaviour, table and document cannot disagree.
+//! This is the only module that names the handlers.
+
+use super::error::ApiError;
+use super::json::MAX_BODY;
+use super::state::AppState;
+use super::{
+    camera, events, guard, idempotency, lease, metrics, openapi, optics, stage, status, sweeps,
+};
+use axum::http::Method;
+use axum::middleware::{from_fn, from_fn_with_state};
+use axum::routing::{delete, get, post, put, MethodRouter};
+use axum::Router;
+
+/// Who may call a route.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Reads: anyone who may reach the daemon.
+    Read,
+    /// Changes state: the bearer token when one is configured.
+    Mutate,
+    /// Changes state, yet anyone may: the stops (SYSTEM.md "Anyone may stop"). They never move a
+    /// motor, and a person at the rig must always be able to stop it.
+    Anyone,
+}
+
+/// When the motion lease is checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LeaseRule {
+    None,
+    /// The route always moves the rig: checked before the handler.
+    Always,
+    /// The route moves the rig when its body says `"apply": true`: the handler checks then.
+    WhenApplied,
+}
+
+/// The request body.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Body {
+    None,
+    Required(&'static str),
+    /// May be empty.
+    Optional(&'static str),
+}
+
+/// A path parameter's type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Param {
+    Integer,
+    Text,
+}
+
+/// Adds a type's schema to the generator and returns a reference to it.
+pub type SchemaFn = fn(&mut schemars::SchemaGenerator) -> schemars::Schema;
+
+pub struct Route {
+    pub method: Method,
+    pub path: &'static str,
+    /// snake_case, unique: what generated clients call the operation.
+    pub operation_id: &'static str,
+    pub summary: &'static str,
+    pub body: Body,
+    /// Success statuses, each with its media type (`None`: no body).
+    pub ok: &'static [(u16, Option<&'static str>)],
+    pub params: &'static [(&'static str, Param)],
+    pub access: Access,
+    pub lease: LeaseRule,
+    /// Takes an `Idempotency-Key`.
+    pub idempotent: bool,
+    /// A stream (events, live view): no request timeout.
+    pub stream: bool,
+    /// JSON Schemas of the request body, the success body and the query string, from the
+    /// types the handler parses and returns.
+    pub request: Option<SchemaFn>,
+    pub response: Option<SchemaFn>,
+    pub query: Option<SchemaFn>,
+    pub handler: fn() -> MethodRouter<AppState>,
+}
+
+macro_rules! schema {
+    ($t:ty) => {
+        Some(|g: &mut schemars::SchemaGenerator| g.subschema_for::<$t>())
+    };
+}
+
+const JSON: Option<&str> = Some("application/json");
+
+/// The defaults every route starts from.
+const fn base(
+    method: Method,
+    path: &'static str,
+    operation_id: &'static str,
+    summary: &'static str,
+    handler: fn() -> MethodRouter<AppState>,
+) -> Route {
+    Route {
+        method,
+        path,
+        operation_id,
+        summary,
+        body: Body::None,
+        ok: &[(200, JSON)],
+        params: &[],
+        access: Access::Read,
+        lease: LeaseRule::None,
+        idempotent: false,
+        stream: false,
+        request: None,
+        response: None,
+        query: None,
+        handler,
+    }
+}
+
+/// Every route of the API.
+pub fn routes() -> Vec<Route> {
+    use crate::acquisition::lease::LeaseInfo;
+    use crate::hardware::camera::CameraSettings;
+    vec![
+        Route {
+            response: schema!(status::StatusResponse),
+            ..base(Method::GET, "/v1/status", "get_status", "One snapshot: axes, camera, plane of sharp focus, operations, lease", || get(status::status))
+        },
+        Route {
+            body: Body::Required("ProjectRequest (as `scheimd optics project`)"),
+            access: Access::Mutate,
+            request: schema!(optics::ProjectRequest),
+            response: schema!(optics::ProjectResponse),
+            ..base(Method::POST, "/v1/optics/project", "project_points", "Image points, conjugates, magnification, blur of world points", || post(optics::http::project))
+        },
+        Route {
+            body: Body::Required("FocusRequest (as `scheimd optics focus`); \"apply\": true also moves the rig there"),
+            ok: &[(200, JSON), (202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::WhenApplied,
+            idempotent: true,
+            request: schema!(optics::FocusRequest),
+            response: schema!(optics::FocusResponse),
+            ..base(Method::POST, "/v1/optics/focus", "solve_focus", "The pose that puts the plane of sharp focus on a plane; with \"apply\": true the rig moves there (202)", || post(optics::http::focus))
+        },
+        Route {
+            body: Body::Required("VolumeRequest (as `scheimd optics volume`); \"apply\": true also moves the rig to the pose"),
+            ok: &[(200, JSON), (202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::WhenApplied,
+            idempotent: true,
+            request: schema!(optics::VolumeRequest),
+            response: schema!(optics::VolumeResponse),
+            ..base(Method::POST, "/v1/optics/volume", "plan_volume", "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", || post(optics::http::volume))
+        },
+        Route {
+            body: Body::Optional("{\"axes\": [axis, ...]}, or empty for every axis"),
+            ok: &[(202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            idempotent: true,
+            request: schema!(stage::HomeRequest),
+            response: schema!(super::targets::Accepted),
+            ..base(Method::POST, "/v1/stage/home", "home_axes", "Home the given axes (all when the body is empty): an operation", || post(stage::home))
+        },
+        Route {
+            body: Body::Required("AxisTargets: lens_tilt_deg, lens_swing_deg, sensor_tilt_deg, sensor_swing_deg, sensor_distance_mm"),
+            ok: &[(202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            idempotent: true,
+            request: schema!(super::targets::AxisTargets),
+            response: schema!(super::targets::Accepted),
+            ..base(Method::POST, "/v1/stage/move", "move_axes", "Move any subset of axes (degrees, mm): an operation; refused while a sweep runs", || post(stage::move_to))
+        },
+        Route {
+            access: Access::Anyone,
+            response: schema!(stage::Stopped),
+            ..base(Method::POST, "/v1/stage/stop", "stop", "Decelerated stop of every axis; ends a running sweep (anyone may stop)", || post(stage::stop))
+        },
+        Route {
+            access: Access::Anyone,
+            response: schema!(stage::Stopped),
+            ..base(Method::POST, "/v1/stage/emergency-stop", "emergency_stop", "Immediate stop; latches the device's fault (POST /v1/stage/clear-faults, then home); ends a running sweep (anyone may stop)", || post(stage::emergency_stop))
+        },
+        Route {
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            response: schema!(stage::Cleared),
+            ..base(Method::POST, "/v1/stage/clear-faults", "clear_faults", "Clear the device's latched faults (after an emergency stop): homing is possible again", || post(stage::clear_faults))
+        },
+        Route {
+            params: &[("id", Param::Integer)],
+            response: schema!(crate::acquisition::Operation),
+            ..base(Method::GET, "/v1/operations/{id}", "get_operation", "A move's or homing's progress and outcome", || get(stage::operation))
+        },
+        Route {
+            response: schema!(Option<LeaseInfo>),
+            ..base(Method::GET, "/v1/lease", "get_lease", "The current motion lease, or null", || get(lease::get))
+        },
+        Route {
+            body: Body::Required("{\"holder\": name, \"ttl_s\": seconds}"),
+            ok: &[(201, JSON)],
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(lease::LeaseRequest),
+            response: schema!(LeaseInfo),
+            ..base(Method::POST, "/v1/lease", "take_lease", "Take the motion lease (409 while another holder has it)", || post(lease::acquire))
+        },
+        Route {
+            body: Body::Optional("{\"ttl_s\": seconds}, or empty for 60 s"),
+            params: &[("id", Param::Text)],
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(lease::Renew),
+            response: schema!(LeaseInfo),
+            ..base(Method::PUT, "/v1/lease/{id}", "renew_lease", "Renew the lease", || put(lease::renew))
+        },
+        Route {
+            ok: &[(204, None)],
+            params: &[("id", Param::Text)],
+            access: Access::Mutate,
+            ..base(Method::DELETE, "/v1/lease/{id}", "release_lease", "Give the lease back", || delete(lease::release))
+        },
+        Route {
+            response: schema!(CameraSettings),
+            ..base(Method::GET, "/v1/camera/settings", "get_camera_settings", "Exposure, gain, ROI, pixel format, trigger", || get(camera::get_settings))
+        },
+        Route {
+            body: Body::Required("CameraSettings, every field"),
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(CameraSettings),
+            response: schema!(CameraSettings),
+            ..base(Method::PUT, "/v1/camera/settings", "put_camera_settings", "Change the camera settings (409 during a sweep)", || put(camera::put_settings))
+        },
+        Route {
+            ok: &[(200, Some("image/png")), (200, Some("image/tiff"))],
+            query: schema!(camera::FrameQuery),
+            ..base(Method::GET, "/v1/camera/frame", "get_camera_frame", "One frame: image/png, or image/tiff (16-bit) by ?format=tiff or Accept; during a sweep, the sweep's newest frame", || get(camera::frame))
+        },
+        Route {
+            ok: &[(200, Some("multipart/x-mixed-replace"))],
+            stream: true,
+            ..base(Method::GET, "/v1/camera/live", "get_camera_live", "The live view, multipart/x-mixed-replace MJPEG shared by every viewer", || get(camera::live))
+        },
+        Route {
+            response: schema!(Vec<sweeps::SweepSummary>),
+            ..base(Method::GET, "/v1/sweeps", "list_sweeps", "Every stored sweep, oldest first", || get(sweeps::list))
+        },
+        Route {
+            body: Body::Required("SweepRequest: one of poses | scan | volume; format, targets_mm, coc_um"),
+            ok: &[(202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            idempotent: true,
+            request: schema!(sweeps::SweepRequest),
+            response: schema!(sweeps::SweepAccepted),
+            ..base(Method::POST, "/v1/sweeps", "start_sweep", "Start a sweep: explicit poses, a scan on one axis, or planned from a volume", || post(sweeps::create))
+        },
+        Route {
+            params: &[("id", Param::Text)],
+            response: schema!(crate::acquisition::storage::Manifest),
+            ..base(Method::GET, "/v1/sweeps/{id}", "get_sweep", "A sweep's manifest: state, plan, and every stored frame's metadata", || get(sweeps::get))
+        },
+        Route {
+            ok: &[(200, JSON), (202, JSON)],
+            params: &[("id", Param::Text)],
+            access: Access::Mutate,
+            response: schema!(sweeps::SweepSummary),
+            ..base(Method::DELETE, "/v1/sweeps/{id}", "cancel_sweep", "Cancel a running sweep (202; the rig stops, the frames so far are kept); a finished one answers 200", || delete(sweeps::cancel))
+        },
+        Route {
+            ok: &[(200, Some("image/tiff")), (200, Some("image/png"))],
+            params: &[("id", Param::Text), ("index", Param::Integer)],
+            ..base(Method::GET, "/v1/sweeps/{id}/frames/{index}", "get_sweep_frame", "One stored frame (image/tiff or image/png as stored)", || get(sweeps::frame))
+        },
+        Route {
+            ok: &[(200, Some("text/event-stream"))],
+            stream: true,
+            query: schema!(events::EventsQuery),
+            ..base(Method::GET, "/v1/events", "get_events", "Server-sent events (state changes, progress, faults), resumable with Last-Event-ID", || get(events::events))
+        },
+        Route {
+            ..base(Method::GET, "/v1/openapi.json", "get_openapi", "This document", || get(openapi::document))
+        },
+        Route {
+            ok: &[(200, Some("text/plain"))],
+            ..base(Method::GET, "/metrics", "get_metrics", "Prometheus text format", || get(metrics::metrics))
+        },
+    ]
+}
+
+/// The route's handler behind the layers its flags ask for: (outermost) the token, the lease,
+/// idempotency, the request timeout.
+fn layered(r: &Route, st: &AppState) -> MethodRouter<AppState> {
+    let mut mr = (r.handler)();
+    if !r.stream {
+        mr = mr.layer(from_fn(guard::timeout));
+    }
+    if r.idempotent {
+        let key: &'static str = r.operation_id;
+        mr = mr.layer(from_fn_with_state(
+            (st.idempotency.clone(), key),
+            idempotency::layer,
+        ));
+    }
+    if r.lease == LeaseRule::Always {
+        mr = mr.layer(from_fn_with_state(st.clone(), guard::lease));
+    }
+    if r.access == Access::Mutate {
+        mr = mr.layer(from_fn_with_state(st.clone(), guard::auth));
+    }
+    mr
+}
+
+pub fn router(state: AppState) -> Router {
+    // Routes sharing a path are merged into one method router.
+    let mut by_path: Vec<(&'static str, MethodRouter<AppState>)> = Vec::new();
+    for r in routes() {
+        let mr = layered(&r, &state);
+        match by_path.iter_mut().find(|(p, _)| *p == r.path) {
+            Some((_, existing)) => *existing = std::mem::take(existing).merge(mr),
+            None => by_path.push((r.path, mr)),
+        }
+    }
+    by_path
+        .into_iter()
+        .fold(Router::new(), |router, (path, mr)| router.route(path, mr))
+        .fallback(|| async {
+            ApiError::not_found("no route has this path (GET /v1/openapi.json lists them)")
+        })
+        .layer(from_fn_with_state(state.clone(), guard::site))
+        .layer(from_fn(guard::problems))
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY))
+        .with_state(state)
+}

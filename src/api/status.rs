@@ -1,0 +1,44 @@
+//! `GET /v1/status`: one snapshot of the rig.
+
+use super::state::AppState;
+use crate::acquisition::measured_pose;
+use crate::hardware::stage::{Stage, StageStatus};
+use crate::optics::Imaging;
+use axum::extract::State;
+use axum::Json;
+use serde::Serialize;
+
+#[derive(Serialize, schemars::JsonSchema)]
+pub struct StatusResponse {
+    stage: StageStatus,
+    /// The plane of sharp focus at the measured axis positions (when every axis is known).
+    plane_of_sharp_focus: Option<crate::optics::PlaneSpec>,
+    camera: crate::hardware::camera::CameraInfo,
+    camera_settings: crate::hardware::camera::CameraSettings,
+    operations_running: usize,
+    sweeps_running: Vec<String>,
+    lease: Option<crate::acquisition::lease::LeaseInfo>,
+    last_event_id: u64,
+}
+
+pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
+    let stage = st.acq.stage.status();
+    let plane = measured_pose(&stage)
+        .and_then(|p| Imaging::new(&st.acq.lens, &p).ok())
+        .and_then(|im| im.plane_of_sharp_focus())
+        .map(|p| p.api_spec());
+    let (camera, camera_settings) = {
+        let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
+        (c.info(), c.settings())
+    };
+    Json(StatusResponse {
+        stage,
+        plane_of_sharp_focus: plane,
+        camera,
+        camera_settings,
+        operations_running: st.acq.running_operations(),
+        sweeps_running: st.acq.running_sweeps(),
+        lease: st.acq.lease.current(),
+        last_event_id: st.acq.events.last_id(),
+    })
+}

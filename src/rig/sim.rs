@@ -1,0 +1,161 @@
+//! The built-in simulated rig, in process: scheim-sim's stage firmware behind a real pty (the
+//! daemon reaches it through the same serial driver as a real rig) and the simulated camera
+//! rendering at the axes' true positions.
+
+use crate::acquisition::storage::SweepStore;
+use crate::acquisition::Acquisition;
+use crate::api::{AppState, Security};
+use crate::hardware::serial_stage::SerialOptions;
+use crate::hardware::sim_camera::{CameraFaults, SimCamera};
+use crate::hardware::sim_rig::sim_rig_axes;
+use crate::hardware::SerialStage;
+use crate::optics::{Lens, Pose, SensorGrid};
+use scheim_sim::camera::render::SensorSpec;
+use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
+use scheim_sim::stage::firmware::default_axes;
+use scheim_sim::stage::serve::{InProcessStage, SimOptions};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// The 150 mm iris lens of config/lenses/iris-150mm.json (the benches' fixture).
+pub fn sim_lens() -> Lens {
+    crate::bench::iris_lens()
+}
+
+/// An iris in front of a checkerboard, around 2 m.
+pub fn sim_scene() -> Scene {
+    Scene {
+        background: 0.1,
+        planes: vec![
+            TexturedPlane {
+                center_mm: [0.0, 0.0, -2000.0],
+                normal: [0.0, 0.0, 1.0],
+                width_mm: 30.0,
+                height_mm: 30.0,
+                texture: Texture::Iris {
+                    iris_diameter_mm: 11.0,
+                    pupil_diameter_mm: 4.0,
+                    seed: 1,
+                },
+            },
+            TexturedPlane {
+                center_mm: [0.0, 0.0, -2100.0],
+                normal: [0.0, 0.0, 1.0],
+                width_mm: 300.0,
+                height_mm: 300.0,
+                texture: Texture::Checkerboard { square_mm: 2.0 },
+            },
+        ],
+    }
+}
+
+/// What the built-in rig is started with.
+#[derive(Debug, Clone)]
+pub struct SimRigOptions {
+    /// Sweep storage root.
+    pub storage: PathBuf,
+    pub scene: Scene,
+    pub sensor: SensorSpec,
+    /// Bearer token for mutating calls (required when bound off loopback).
+    pub token: Option<String>,
+    /// Host names besides the daemon's addresses (`http.allowed_hosts`).
+    pub allowed_hosts: Vec<String>,
+}
+
+impl SimRigOptions {
+    /// The built-in rig: [`sim_scene`], a 640 x 512 sensor of 3.45 um pixels, storing sweeps in
+    /// `storage`.
+    pub fn new(storage: impl Into<PathBuf>) -> SimRigOptions {
+        SimRigOptions {
+            storage: storage.into(),
+            scene: sim_scene(),
+            sensor: SensorSpec {
+                pixel_pitch_um: 3.45,
+                width_px: 640,
+                height_px: 512,
+            },
+            token: None,
+            allowed_hosts: Vec::new(),
+        }
+    }
+
+    /// The API's security settings for these options (the address is learned at bind time).
+    pub fn security(&self) -> Security {
+        Security {
+            token: self.token.as_deref().map(Arc::from),
+            hosts: crate::api::state::HostPolicy::new(
+                std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+                self.allowed_hosts.clone(),
+            ),
+        }
+    }
+}
+
+/// A running simulated rig and the API state over it.
+pub struct SimRig {
+    pub stage_sim: InProcessStage,
+    pub state: AppState,
+    /// The simulated camera's fault injection (dropped frames, unplugging).
+    pub camera_faults: Arc<CameraFaults>,
+}
+
+impl SimRig {
+    /// Starts the stage firmware behind its pty, the serial driver on it, the simulated camera
+    /// and the controller. Call inside a tokio runtime.
+    pub fn start(options: SimRigOptions) -> std::io::Result<SimRig> {
+        let axes = default_axes();
+        let start_positions = axes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                (s.min_steps as f64 + s.max_steps as f64) * 0.5 + 137.0 * (i as f64 + 1.0)
+            })
+            .collect();
+        let stage_sim = InProcessStage::start(SimOptions {
+            axes,
+            start_positions,
+            drop_rate: 0.0,
+            corrupt_rate: 0.0,
+            latency_ms: 0.0,
+            seed: 1,
+            time_scale: 1.0,
+            link: None,
+            control: None,
+        })?;
+        let config = sim_rig_axes();
+        let stage = SerialStage::open(SerialOptions::new(stage_sim.path.clone()), config.clone());
+        let truth = stage_sim.truth_handle();
+        // The camera sees the axes' true positions: physical steps through the config's units.
+        let pose = Arc::new(move || {
+            let steps = truth.lock().map(|g| g.clone()).unwrap_or_default();
+            let mut p = Pose::fronto_parallel(160.0);
+            for c in &config {
+                if let Some(s) = steps.get(c.firmware_axis as usize) {
+                    p.set(
+                        c.axis,
+                        c.axis.to_internal(c.home_position + s / c.steps_per_unit),
+                    );
+                }
+            }
+            p
+        });
+        let security = options.security();
+        let sensor = options.sensor;
+        let camera = SimCamera::new(sim_lens(), sensor, options.scene, pose);
+        let camera_faults = camera.faults.clone();
+        let grid = SensorGrid {
+            pixel_pitch_um: sensor.pixel_pitch_um,
+            width_px: sensor.width_px,
+            height_px: sensor.height_px,
+            pivot_px: None,
+        };
+        let store = SweepStore::open(&options.storage)?;
+        let acq = Acquisition::new(stage, Box::new(camera), sim_lens(), grid, store)?;
+        let state = AppState::new(acq, security);
+        Ok(SimRig {
+            stage_sim,
+            state,
+            camera_faults,
+        })
+    }
+}
