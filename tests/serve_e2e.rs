@@ -57,13 +57,13 @@ fn api_end_to_end_on_the_simulated_rig() {
     };
     assert_eq!(status["stage"]["axes"].as_array().unwrap().len(), 5);
 
-    // A move before homing fails as an operation (needs_home), and the rig stays put.
+    // A move before homing is refused before an operation exists, and the rig stays put.
     let before = rig.stage_sim.physical_steps();
     let (code, _, body) = http(addr, "POST", "/v1/stage/move", r#"{"lens_tilt_deg": 2}"#);
-    assert_eq!(code, 202);
-    let op = wait_op(addr, json(&body)["url"].as_str().unwrap());
-    assert_eq!(op["state"], "failed");
-    assert_eq!(op["error_kind"], "needs_home", "{op}");
+    assert_eq!(code, 409);
+    let p = json(&body);
+    assert_eq!(p["type"], "https://scheimd.dev/problems/needs-home", "{p}");
+    assert_eq!(p["field"], "lens_tilt_deg", "{p}");
     assert_eq!(rig.stage_sim.physical_steps(), before);
 
     // Home, move, check the truth.

@@ -1,6 +1,7 @@
 //! The daemon as a process: `kill -9` mid-sweep and a restart find the sweep interrupted with
-//! every listed frame whole; under a systemd-style notify socket it reports READY and
-//! WATCHDOG, and SIGTERM stops motion, marks the running sweep and exits 0.
+//! every listed frame whole (twenty times, at random points); under a systemd-style notify
+//! socket it reports READY and WATCHDOG, and SIGTERM stops motion, marks the running sweep and
+//! exits 0, with the stage unplugged too; a full disk ends a sweep `failed`, not `running`.
 
 mod common;
 
@@ -177,4 +178,234 @@ fn a_configured_rig_on_a_serial_port_runs_a_sweep() {
     let _ = daemon.wait();
     let _ = sim.kill();
     let _ = sim.wait();
+}
+
+fn sigterm_and_wait(child: &mut Child, within: Duration) -> std::process::ExitStatus {
+    let term = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("scheimd did not exit within {within:?} of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn sigterm_with_the_stage_unplugged_exits_promptly() {
+    // The stage controller's process ends, as a pulled USB cable ends a real one.
+    let dir = temp_storage("unplugged");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut sim, link) = spawn_sim_stage(&dir, &[]);
+    let cfg = rig_config(&dir, &link, &dir.join("sweeps"), None);
+    let (mut daemon, addr) = spawn_scheimd(
+        &[
+            "serve".as_ref(),
+            "--bind".as_ref(),
+            "127.0.0.1:0".as_ref(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+        ],
+        &[],
+    );
+    home(addr);
+    let _ = sim.kill();
+    let _ = sim.wait();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != false {
+        assert!(
+            Instant::now() < deadline,
+            "the daemon never saw the stage go"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // A stop with no stage answers at once; it does not hang the caller.
+    let t = Instant::now();
+    let r = http(addr, "POST", "/v1/stage/stop", "");
+    assert_eq!(r.status, 503, "{}", String::from_utf8_lossy(&r.body));
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    // Under systemd's default 15 s stop timeout, with room to spare.
+    let t = Instant::now();
+    let status = sigterm_and_wait(&mut daemon, Duration::from_secs(10));
+    assert!(status.success(), "{status:?}");
+    eprintln!("exited {:?} after SIGTERM", t.elapsed());
+}
+
+/// Files of a sweep directory that recovery should have removed: temporaries and frames the
+/// manifest does not list.
+fn leftovers(dir: &Path, m: &Value) -> Vec<String> {
+    let listed: Vec<&str> = m["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|f| f["file"].as_str())
+        .collect();
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| {
+            n.ends_with(".tmp") || (n.starts_with("frame-") && !listed.contains(&n.as_str()))
+        })
+        .collect()
+}
+
+fn metric(addr: SocketAddr, name: &str) -> f64 {
+    let text = String::from_utf8(http(addr, "GET", "/metrics", "").body).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} ")))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{name} not in {text}"))
+}
+
+#[test]
+fn twenty_kill_9s_at_random_points_of_a_sweep_leave_whole_frames_and_nothing_else() {
+    let storage = temp_storage("kill9-loop");
+    // A deterministic spread of moments: before the first frame, during a write, between.
+    let mut seed: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut next = || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        seed
+    };
+    let (mut child, mut addr) = spawn_daemon(&storage, None);
+    let mut interrupted: Vec<String> = Vec::new();
+    for round in 0..20 {
+        home(addr);
+        let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 190.0, "step": 1.0 }, "format": "tiff" });
+        let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+        assert_eq!(
+            r.status,
+            202,
+            "round {round}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        let id = r.json()["id"].as_str().unwrap().to_string();
+        std::thread::sleep(Duration::from_millis(next() % 1500));
+        child.kill().expect("SIGKILL");
+        child.wait().expect("reaped");
+        interrupted.push(id.clone());
+        (child, addr) = spawn_daemon(&storage, None);
+        // Exactly the one sweep this start recovered is counted.
+        assert_eq!(
+            metric(addr, "scheimd_sweeps_interrupted_total"),
+            1.0,
+            "round {round}"
+        );
+        let m = http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json();
+        assert_eq!(m["state"], "interrupted", "round {round}: {m}");
+        frames_are_whole(addr, &id, &m);
+        let left = leftovers(&storage.join(&id), &m);
+        assert!(left.is_empty(), "round {round}: {left:?}");
+    }
+    // Every sweep of the twenty is listed, interrupted, whole.
+    let list = http(addr, "GET", "/v1/sweeps", "").json();
+    for id in &interrupted {
+        let s = list
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["id"] == id.as_str())
+            .unwrap_or_else(|| panic!("{id} is not listed"));
+        assert_eq!(s["state"], "interrupted");
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// `scheimd serve` in a mount namespace of its own over a 3 MB tmpfs at `mnt`; the shell there
+/// fills the disk once a sweep directory appears. Needs root or unprivileged user namespaces.
+fn spawn_on_small_disk(mnt: &Path) -> (Child, SocketAddr) {
+    use std::io::BufRead;
+    let script = format!(
+        "mount -t tmpfs -o size=3m tmpfs '{m}' || exit 97; \
+         ( until ls -d '{m}'/sweeps/sweep-* >/dev/null 2>&1; do sleep 0.02; done; sleep 0.4; \
+           dd if=/dev/zero of='{m}/filler' bs=16k 2>/dev/null ) & \
+         exec '{bin}' serve --bind 127.0.0.1:0 --storage '{m}/sweeps'",
+        m = mnt.display(),
+        bin = env!("CARGO_BIN_EXE_scheimd"),
+    );
+    let mut child = Command::new("unshare")
+        .args(["--mount", "--map-root-user", "sh", "-c", &script])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .env_remove("NOTIFY_SOCKET")
+        .spawn()
+        .expect("unshare (util-linux) runs the daemon in a mount namespace of its own");
+    let mut reader = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    reader.read_line(&mut line).unwrap();
+    std::thread::spawn(move || std::io::copy(&mut reader, &mut std::io::sink()));
+    let addr = line
+        .split("http://")
+        .nth(1)
+        .and_then(|r| r.split("/v1/status").next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| {
+            let status = child.wait().ok();
+            panic!(
+                "no daemon on a 3 MB tmpfs (exit {status:?}): this test needs root or \
+                 unprivileged user namespaces to mount one"
+            )
+        });
+    (child, addr)
+}
+
+#[test]
+fn a_full_disk_ends_the_sweep_failed_and_a_sweep_too_big_is_refused() {
+    let dir = temp_storage("full-disk");
+    let mnt = dir.join("mnt");
+    std::fs::create_dir_all(&mnt).unwrap();
+    let (mut child, addr) = spawn_on_small_disk(&mnt);
+    home(addr);
+    let mut settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    settings["pixel_format"] = json!("Mono16");
+    assert_eq!(
+        http(addr, "PUT", "/v1/camera/settings", &settings.to_string()).status,
+        200
+    );
+    // 41 frames of 640 x 512 x 16 bit (27 MB) cannot fit in 3 MB: refused, with the figures.
+    let big = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 190.0, "step": 1.0 }, "format": "tiff" });
+    let r = http(addr, "POST", "/v1/sweeps", &big.to_string());
+    assert_eq!(r.status, 507, "{}", String::from_utf8_lossy(&r.body));
+    assert!(
+        r.json()["detail"].as_str().unwrap().contains("MB"),
+        "{}",
+        r.json()
+    );
+    // Four frames (2.6 MB) fit when asked; then the disk fills under the sweep.
+    let small = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 153.0, "step": 1.0 }, "format": "tiff" });
+    let r = http(addr, "POST", "/v1/sweeps", &small.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let m = wait_sweep(addr, &id, Duration::from_secs(60));
+    assert_eq!(m["state"], "failed", "{m}");
+    assert!(m["error"].as_str().unwrap().contains("space"), "{m}");
+    frames_are_whole(addr, &id, &m);
+    // The list agrees, and the daemon answers on.
+    let list = http(addr, "GET", "/v1/sweeps", "").json();
+    assert!(
+        list.as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["id"] == id.as_str() && s["state"] == "failed"),
+        "{list}"
+    );
+    assert!(http(addr, "GET", "/v1/sweeps", "")
+        .json()
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["state"] != "running"));
+    let status = sigterm_and_wait(&mut child, Duration::from_secs(10));
+    assert!(status.success(), "{status:?}");
 }

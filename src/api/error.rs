@@ -153,7 +153,8 @@ pub fn stage_problem(e: &StageError) -> ApiError {
     if let StageError::SoftLimit { axis, .. }
     | StageError::NotFinite { axis }
     | StageError::UnknownAxis { axis }
-    | StageError::DuplicateAxis { axis } = e
+    | StageError::DuplicateAxis { axis }
+    | StageError::NeedsHome { axis } = e
     {
         p.field = Some(format!("{}_{}", axis.name(), axis.external_unit()));
     }

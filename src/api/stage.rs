@@ -52,8 +52,19 @@ pub async fn move_to(
     State(st): State<AppState>,
     body: JsonBody<AxisTargets>,
 ) -> Result<Response, ApiError> {
-    // Everything that can be refused is refused now, before an operation exists.
+    // Everything that can be refused is refused now, before an operation exists: a target that
+    // is no axis of this rig or outside its soft limits, an axis that must be homed first.
     let targets = body.value.validate(&RigAxes::of(&st.acq), "")?;
+    let status = st.acq.stage.status();
+    if let Some(a) = status
+        .axes
+        .iter()
+        .find(|a| a.needs_home && targets.0.iter().any(|(t, _)| *t == a.axis))
+    {
+        return Err(stage_problem(
+            &crate::hardware::stage::StageError::NeedsHome { axis: a.axis },
+        ));
+    }
     let id = st
         .acq
         .start_move(targets.into_inner())

@@ -529,14 +529,18 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
     Ok(())
 }
 
+/// A control command for the in-process stage and, for a query, where its answer goes.
+type Queued = (String, Option<std::sync::mpsc::Sender<String>>);
+
 /// A simulated stage served on a pty from a thread of the calling process: what `scheimd serve`
 /// uses when no real rig is configured. The axes' physical positions are published after every
 /// step, for the simulated camera.
 pub struct InProcessStage {
     pub path: PathBuf,
     truth: std::sync::Arc<std::sync::Mutex<Vec<f64>>>,
-    /// Control-socket commands waiting for the simulator's thread (fault injection).
-    commands: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+    /// Control-socket commands waiting for the simulator's thread (fault injection, queries),
+    /// each with where its answer goes.
+    commands: std::sync::Arc<std::sync::Mutex<Vec<Queued>>>,
     stop: std::sync::Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -547,7 +551,7 @@ impl InProcessStage {
         let path = pty.path.clone();
         let truth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
         let stop = std::sync::Arc::new(AtomicBool::new(false));
-        let commands = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+        let commands = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Queued>::new()));
         let (t, s, c) = (truth.clone(), stop.clone(), commands.clone());
         let thread = std::thread::Builder::new()
             .name("scheim-sim-stage".into())
@@ -558,12 +562,15 @@ impl InProcessStage {
                 let mut unplug = None;
                 while !s.load(Ordering::SeqCst) {
                     let now = Instant::now();
-                    let queued: Vec<String> = c
+                    let queued: Vec<Queued> = c
                         .lock()
                         .map(|mut q| q.drain(..).collect())
                         .unwrap_or_default();
-                    for line in queued {
-                        let _ = sim.command(&line, now, &mut unplug);
+                    for (line, reply) in queued {
+                        let answer = sim.command(&line, now, &mut unplug);
+                        if let Some(r) = reply {
+                            let _ = r.send(answer);
+                        }
                     }
                     let dt = now.duration_since(last).as_secs_f64() * options.time_scale;
                     last = now;
@@ -601,8 +608,35 @@ impl InProcessStage {
     /// in-process pty cannot be unplugged.
     pub fn control(&self, line: &str) {
         if let Ok(mut q) = self.commands.lock() {
-            q.push(line.to_string());
+            q.push((line.to_string(), None));
         }
+    }
+
+    /// Asks the simulator's thread as the control socket would (`truth`, `stats`, or a fault
+    /// command) and waits for its answer (JSON for the queries).
+    pub fn query(&self, line: &str) -> Option<String> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.commands
+            .lock()
+            .ok()?
+            .push((line.to_string(), Some(tx)));
+        rx.recv_timeout(Duration::from_secs(5)).ok()
+    }
+
+    /// Moves the device started, per axis (from `truth`).
+    pub fn moves_started(&self) -> Vec<u64> {
+        let truth: serde_json::Value = self
+            .query("truth")
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+        truth["axes"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|x| x["moves_started"].as_u64().unwrap_or(0))
+                    .collect()
+            })
+            .unwrap_or_default()
     }
 
     /// A cheap handle to the same positions, for other threads.
