@@ -13,6 +13,12 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
+/// Headers of a forged request, the status it gets, the field the problem names.
+type Forged<'a> = (Vec<(&'a str, &'a str)>, u16, &'a str);
+
+/// Method, path, headers, body, and the status the refusal has.
+type Refused<'a> = (&'a str, &'a str, &'a [(&'a str, &'a str)], String, u16);
+
 fn faults(addr: std::net::SocketAddr) -> u64 {
     http(addr, "GET", "/v1/status", "").json()["stage"]["faults"]
         .as_u64()
@@ -202,7 +208,7 @@ fn a_foreign_web_page_cannot_move_the_motors() {
     let mv = r#"{"lens_tilt_deg": 2}"#;
     let own = format!("http://{addr}");
     let rebound = format!("evil.example:{}", addr.port());
-    let cases: Vec<(Vec<(&str, &str)>, u16, &str)> = vec![
+    let cases: Vec<Forged> = vec![
         // The "simple" request a page may send anywhere without asking first.
         (vec![("Content-Type", "text/plain")], 415, "Content-Type"),
         (
@@ -293,7 +299,7 @@ fn bodies_of_the_wrong_shape_move_nothing_and_every_error_is_a_problem_document(
     std::thread::sleep(Duration::from_millis(200));
     assert_eq!(s.rig.stage_sim.physical_steps(), before);
     let big = format!("{{\"holder\": \"{}\"}}", "x".repeat(2 << 20));
-    let cases: Vec<(&str, &str, &[(&str, &str)], String, u16)> = vec![
+    let cases: Vec<Refused> = vec![
         ("GET", "/v1/nothing", &[], String::new(), 404),
         ("DELETE", "/v1/status", &[], String::new(), 405),
         ("PATCH", "/v1/stage/move", &[], String::new(), 405),
