@@ -137,6 +137,9 @@ where
     print_json(&resp, args.pretty)
 }
 
+/// The runtime's blocking pool (tokio's default is 512 threads).
+const MAX_BLOCKING_THREADS: usize = 64;
+
 /// Where the built-in rig keeps sweeps when no config names a directory.
 fn default_storage() -> PathBuf {
     std::env::var_os("XDG_RUNTIME_DIR")
@@ -166,7 +169,12 @@ fn serve(
     let storage = storage
         .or(config.as_ref().map(|c| c.storage.dir.clone()))
         .unwrap_or_else(default_storage);
-    let runtime = tokio::runtime::Runtime::new()
+    // Blocking work (captures, encoding, file IO) runs on at most this many threads, so that
+    // the whole daemon stays inside the unit's TasksMax=128.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .max_blocking_threads(MAX_BLOCKING_THREADS)
+        .build()
         .map_err(|e| ApiError::malformed(format!("cannot start the runtime: {e}"), None))?;
     let result = runtime.block_on(async {
         let state = match &config {

@@ -409,3 +409,102 @@ fn a_full_disk_ends_the_sweep_failed_and_a_sweep_too_big_is_refused() {
     let status = sigterm_and_wait(&mut child, Duration::from_secs(10));
     assert!(status.success(), "{status:?}");
 }
+
+#[test]
+fn out_of_file_descriptors_a_sweep_fails_cleanly_and_the_daemon_recovers() {
+    // 64 descriptors, and clients that want 150 connections (above http.max_connections'
+    // default, as an attacker would be): the daemon runs out of descriptors in the middle of a
+    // sweep. It must end that sweep in a state the API reports, and serve again once they go.
+    let dir = temp_storage("nofile");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("rig.toml");
+    let sim =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap();
+    let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
+    let text = sim
+        .replace(
+            "lens = { profile = \"lenses/iris-150mm.json\" }",
+            &format!("lens = {{ profile = \"{lens}\" }}"),
+        )
+        .replace("[http]", "[http]\nheader_read_timeout_s = 1.0");
+    assert!(
+        text.contains("header_read_timeout_s"),
+        "the config template changed"
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let storage = dir.join("sweeps");
+    let (mut child, addr) = spawn_scheimd_under(
+        &["prlimit", "--nofile=64:64"],
+        &[
+            "serve".as_ref(),
+            "--config".as_ref(),
+            cfg.as_os_str(),
+            "--bind".as_ref(),
+            "127.0.0.1:0".as_ref(),
+            "--storage".as_ref(),
+            storage.as_os_str(),
+        ],
+        &[],
+    );
+    home(addr);
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 170.0, "step": 1.0 }, "format": "tiff" });
+    let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let flood: Vec<std::net::TcpStream> = (0..150)
+        .filter_map(|_| std::net::TcpStream::connect(addr).ok())
+        .collect();
+    std::thread::sleep(Duration::from_secs(3));
+    drop(flood);
+    // Back: the daemon answers, and the sweep ended one way or the other.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let m = loop {
+        let r = request(addr, "GET", &format!("/v1/sweeps/{id}"), &[], "");
+        if r.status == 200 && r.json()["state"] != "running" {
+            break r.json();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the sweep never ended, or the daemon never came back"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    eprintln!(
+        "sweep ended {} ({:?}) with {} frames",
+        m["state"],
+        m["error"],
+        m["frames"].as_array().unwrap().len()
+    );
+    assert!(
+        ["completed", "failed"].contains(&m["state"].as_str().unwrap()),
+        "{m}"
+    );
+    frames_are_whole(addr, &id, &m);
+    // The disk agrees once descriptors are free again.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let text =
+            std::fs::read_to_string(storage.join(&id).join("manifest.json")).unwrap_or_default();
+        if serde_json::from_str::<Value>(&text).is_ok_and(|d| d["state"] == m["state"]) {
+            break;
+        }
+        let _ = http(addr, "GET", &format!("/v1/sweeps/{id}"), "");
+        assert!(
+            Instant::now() < deadline,
+            "the manifest on disk never caught up: {text}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // And the next sweep runs whole.
+    let small = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 152.0, "step": 1.0 }, "format": "png" });
+    let r = http(addr, "POST", "/v1/sweeps", &small.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let next = wait_sweep(
+        addr,
+        r.json()["id"].as_str().unwrap(),
+        Duration::from_secs(60),
+    );
+    assert_eq!(next["state"], "completed", "{next}");
+    let status = sigterm_and_wait(&mut child, Duration::from_secs(10));
+    assert!(status.success(), "{status:?}");
+}

@@ -241,13 +241,19 @@ impl SweepStore {
     /// The manifest of sweep `id`: `Ok(None)` when there is no such sweep, an error when its
     /// manifest cannot be read or is not a manifest (a sweep never vanishes behind a 404).
     pub fn load(&self, id: &str) -> io::Result<Option<Manifest>> {
-        if let Some(m) = self
+        let unsaved = self
             .unsaved
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .get(id)
-        {
-            return Ok(Some(m.clone()));
+            .cloned();
+        if let Some(m) = unsaved {
+            // What could not be written may be writable now (descriptors or space freed): try
+            // again, and answer with it either way.
+            if self.save(&m).is_ok() && m.state.is_final() {
+                self.finish(id);
+            }
+            return Ok(Some(m));
         }
         let Some(dir) = self.dir(id) else {
             return Ok(None);

@@ -225,8 +225,25 @@ pub fn spawn_scheimd(
     args: &[&std::ffi::OsStr],
     envs: &[(&str, &std::ffi::OsStr)],
 ) -> (std::process::Child, SocketAddr) {
+    spawn_scheimd_under(&[], args, envs)
+}
+
+/// As [`spawn_scheimd`], the daemon run by `wrapper` (`["prlimit", "--nofile=64"]`, say).
+pub fn spawn_scheimd_under(
+    wrapper: &[&str],
+    args: &[&std::ffi::OsStr],
+    envs: &[(&str, &std::ffi::OsStr)],
+) -> (std::process::Child, SocketAddr) {
     use std::io::BufRead;
-    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"));
+    let bin = env!("CARGO_BIN_EXE_scheimd");
+    let mut cmd = match wrapper.split_first() {
+        Some((first, rest)) => {
+            let mut c = std::process::Command::new(first);
+            c.args(rest).arg(bin);
+            c
+        }
+        None => std::process::Command::new(bin),
+    };
     cmd.args(args)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
