@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Runs every test, the hardware backends included (features aravis and v4l2). Installs their
-# Debian packages first when they are missing: libaravis-dev and libusb-1.0-0-dev to build the
+# Runs every test, the hardware backends included (features aravis and v4l2), then
+# schemathesis against the daemon's OpenAPI document. Installs the Debian packages first when
+# they are missing: libaravis-dev and libusb-1.0-0-dev to build the
 # Aravis backend, aravis-tools for the fake GigE Vision camera the tests run, libclang-dev for
 # nokhwa's V4L2 bindings.
 set -euo pipefail
@@ -21,3 +22,6 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 
 cargo test --workspace --features aravis,v4l2 "$@"
+
+# The API against its own OpenAPI document (PyPI schemathesis, in a venv under target/).
+./scripts/schemathesis.sh

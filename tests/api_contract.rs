@@ -55,6 +55,11 @@ fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
     });
     let addr = rx.recv_timeout(std::time::Duration::from_secs(5)).unwrap();
     assert_eq!(http(addr, "GET", "/v1/status", "").status, 200);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
+        assert!(std::time::Instant::now() < deadline, "link never came up");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
     let r = http(addr, "POST", "/v1/stage/home", "");
     assert_eq!(r.status, 401);
     assert_eq!(r.content_type, "application/problem+json");

@@ -156,7 +156,7 @@ fn bad_input_names_the_field() {
 
     let mut v = example("volume");
     v["grid"] = json!([1000, 1000, 1000]);
-    assert_bad("volume", &v.to_string(), "grid");
+    assert_bad("volume", &v.to_string(), "grid[0]");
 
     let mut v = example("volume");
     v["coc_um"] = json!(0.0);

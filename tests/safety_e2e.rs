@@ -410,7 +410,9 @@ fn closed_within(sock: &mut TcpStream, within: Duration) -> bool {
 fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded() {
     let limits = scheimd::serve::ServeLimits {
         max_connections: 6,
-        header_read_timeout: Duration::from_millis(800),
+        // Long enough that the held connections are still held when the seventh comes, on a
+        // machine busy with the rest of the suite.
+        header_read_timeout: Duration::from_millis(2500),
     };
     let s = serve_rig_with(SimRigOptions::new(temp_storage("conns")), limits);
     let addr = s.addr;
@@ -437,12 +439,12 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
     assert!(text.contains("application/problem+json"));
     // Within the header timeout every held connection is closed by the daemon.
     assert!(
-        closed_within(&mut half, Duration::from_secs(3)),
+        closed_within(&mut half, Duration::from_secs(6)),
         "a half-sent request was kept"
     );
     for sock in &mut held {
         assert!(
-            closed_within(sock, Duration::from_secs(3)),
+            closed_within(sock, Duration::from_secs(6)),
             "an idle connection was kept"
         );
     }

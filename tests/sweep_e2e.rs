@@ -357,8 +357,19 @@ fn a_cancelled_sweep_stops_the_rig_and_keeps_its_frames() {
         http(addr, "POST", "/v1/sweeps", &body.to_string()).status,
         409
     );
-    let r = http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "");
+    // A running sweep is not deleted: it is cancelled first.
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "").status,
+        409
+    );
+    let r = http(addr, "POST", &format!("/v1/sweeps/{id}/cancel"), "");
     assert_eq!(r.status, 202);
+    assert_eq!(
+        r.json()["state"],
+        "running",
+        "the cancel is under way: {}",
+        r.json()
+    );
     let m = wait_sweep(addr, &id, Duration::from_secs(20));
     assert_eq!(m["state"], "cancelled", "{m}");
     let kept = m["frames"].as_array().unwrap();
@@ -384,6 +395,29 @@ fn a_cancelled_sweep_stops_the_rig_and_keeps_its_frames() {
         http(addr, "GET", &format!("/v1/sweeps/{id}/frames/999"), "").status,
         404
     );
+    // Cancelling again answers with the summary; deleting the ended sweep removes it whole.
+    let again = http(addr, "POST", &format!("/v1/sweeps/{id}/cancel"), "");
+    assert_eq!(
+        (again.status, again.json()["state"].as_str()),
+        (200, Some("cancelled"))
+    );
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "").status,
+        204
+    );
+    assert_eq!(
+        http(addr, "GET", &format!("/v1/sweeps/{id}"), "").status,
+        404
+    );
+    assert_eq!(
+        http(addr, "GET", &format!("/v1/sweeps/{id}/frames/0"), "").status,
+        404
+    );
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "").status,
+        404
+    );
+    assert!(!std::path::Path::new(&s.rig.state.acq.store.root().join(&id)).exists());
 }
 
 #[test]
@@ -548,12 +582,29 @@ fn two_clients_compete_for_the_motion_lease() {
 fn a_retried_post_with_the_same_idempotency_key_starts_one_operation() {
     let s = serve_rig(SimRigOptions::new(temp_storage("sweep-idem")));
     let addr = s.addr;
-    let key = [("Idempotency-Key", "move-1")];
+    let key = [("Idempotency-Key", "move-1-3f0c9a7e2b")];
     let mv = r#"{"sensor_distance_mm": 163}"#;
     let first = request(addr, "POST", "/v1/stage/move", &key, mv);
     let again = request(addr, "POST", "/v1/stage/move", &key, mv);
     assert_eq!((first.status, again.status), (202, 202));
     assert_eq!(first.json()["id"], again.json()["id"]);
+    // The replay is the whole first answer, Location included, and says it is a replay.
+    let raw = |extra: &str| {
+        use std::io::{Read, Write};
+        let mut sock = std::net::TcpStream::connect(addr).unwrap();
+        write!(
+            sock,
+            "POST /v1/stage/move HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\n{extra}Content-Length: {}\r\n\r\n{mv}",
+            mv.len()
+        )
+        .unwrap();
+        let mut text = String::new();
+        sock.read_to_string(&mut text).unwrap();
+        text.to_ascii_lowercase()
+    };
+    let replay = raw("Idempotency-Key: move-1-3f0c9a7e2b\r\n");
+    assert!(replay.contains("location: /v1/operations/"), "{replay}");
+    assert!(replay.contains("idempotent-replayed: true"), "{replay}");
     let other = request(
         addr,
         "POST",
@@ -563,6 +614,45 @@ fn a_retried_post_with_the_same_idempotency_key_starts_one_operation() {
     );
     assert_eq!(other.status, 422);
     wait_op(addr, first.json()["url"].as_str().unwrap());
+    // Keys too short to be unique are refused, naming the header.
+    let short = request(
+        addr,
+        "POST",
+        "/v1/stage/move",
+        &[("Idempotency-Key", "k1")],
+        mv,
+    );
+    assert_eq!(
+        (short.status, short.json()["field"].as_str()),
+        (422, Some("Idempotency-Key"))
+    );
+    // Every route the table marks idempotent honours the key: the lease, camera settings.
+    let lk = [("Idempotency-Key", "lease-take-77aa01")];
+    let take = r#"{"holder": "station-1", "ttl_s": 30}"#;
+    let l1 = request(addr, "POST", "/v1/lease", &lk, take);
+    let l2 = request(addr, "POST", "/v1/lease", &lk, take);
+    assert_eq!(
+        (l1.status, l2.status),
+        (201, 201),
+        "{}",
+        String::from_utf8_lossy(&l2.body)
+    );
+    assert_eq!(l1.json()["id"], l2.json()["id"]);
+    let settings = http(addr, "GET", "/v1/camera/settings", "").body;
+    let ck = [("Idempotency-Key", "settings-0001-aa")];
+    let body = String::from_utf8(settings).unwrap();
+    let c1 = request(addr, "PUT", "/v1/camera/settings", &ck, &body);
+    assert_eq!(c1.status, 200);
+    let mut changed: Value = serde_json::from_str(&body).unwrap();
+    changed["gain_db"] = json!(6.0);
+    let c2 = request(
+        addr,
+        "PUT",
+        "/v1/camera/settings",
+        &ck,
+        &changed.to_string(),
+    );
+    assert_eq!(c2.status, 422, "a key reused for other settings");
 }
 
 #[test]

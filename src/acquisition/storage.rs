@@ -305,6 +305,27 @@ impl SweepStore {
             .map(|rec| (dir.join(&rec.file), rec)))
     }
 
+    /// Removes a sweep that has ended, frames and all. Refused (`Ok(false)`) while its manifest
+    /// says it runs; `Ok(true)` once it is gone.
+    pub fn remove(&self, id: &str) -> io::Result<bool> {
+        let Some(m) = self.load(id)? else {
+            return Err(io::Error::new(io::ErrorKind::NotFound, "no such sweep"));
+        };
+        if !m.state.is_final() {
+            return Ok(false);
+        }
+        let dir = self
+            .dir(id)
+            .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "bad sweep id"))?;
+        fs::remove_dir_all(&dir)?;
+        File::open(&self.root)?.sync_all()?;
+        self.unsaved
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(id);
+        Ok(true)
+    }
+
     /// After a restart: sweeps still marked running are marked interrupted, and what a crash
     /// left behind goes: temporary files (and reserves), and frame files the manifest does not
     /// list (written, but not yet recorded, when the daemon died). Returns the ids marked.

@@ -23,6 +23,12 @@ pub const KEYS_KEPT: usize = 10_000;
 /// The longest key accepted.
 pub const MAX_KEY_LEN: usize = 200;
 
+/// The shortest: a key names one request among all a client ever makes (a UUID has 36).
+pub const MIN_KEY_LEN: usize = 16;
+
+/// The keys accepted, as the OpenAPI document states them: visible ASCII, no spaces.
+pub const KEY_PATTERN: &str = "^[!-~]{16,200}$";
+
 /// A response kept for a key: `None` while the first request is in flight.
 struct Entry {
     fingerprint: u64,
@@ -130,15 +136,16 @@ pub async fn layer(
     let Some(key) = req.headers().get("idempotency-key").cloned() else {
         return next.run(req).await;
     };
+    let visible = |k: &str| k.bytes().all(|b| b.is_ascii_graphic());
     let key = match key.to_str() {
-        Ok(k) if !k.is_empty() && k.len() <= MAX_KEY_LEN => k.to_string(),
-        _ => {
-            return ApiError::invalid_field(
-                "Idempotency-Key",
-                format!("1 to {MAX_KEY_LEN} visible ASCII characters"),
-            )
-            .into_response()
-        }
+        Ok(k) if (MIN_KEY_LEN..=MAX_KEY_LEN).contains(&k.len()) && visible(k) => k.to_string(),
+        _ => return ApiError::invalid_field(
+            "Idempotency-Key",
+            format!(
+                "{MIN_KEY_LEN} to {MAX_KEY_LEN} visible ASCII characters, no spaces (a UUID, say)"
+            ),
+        )
+        .into_response(),
     };
     let (parts, body) = req.into_parts();
     let Ok(bytes) = axum::body::to_bytes(body, MAX_BODY).await else {

@@ -15,6 +15,9 @@ use std::time::Duration;
 /// Longest holder name.
 pub const MAX_HOLDER: usize = 200;
 
+/// Shortest lease (s): one that lapses before its holder can use it is none.
+pub const MIN_TTL_S: f64 = 1.0;
+
 #[derive(Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LeaseRequest {
@@ -23,7 +26,7 @@ pub struct LeaseRequest {
     holder: String,
     /// Seconds until it lapses unless renewed; default 60.
     #[serde(default)]
-    #[schemars(range(min = 0.001, max = 3600.0))]
+    #[schemars(range(min = 1.0, max = 3600.0))]
     ttl_s: Option<f64>,
 }
 
@@ -32,16 +35,16 @@ pub struct LeaseRequest {
 pub struct Renew {
     /// Seconds until it lapses unless renewed again; default 60.
     #[serde(default)]
-    #[schemars(range(min = 0.001, max = 3600.0))]
+    #[schemars(range(min = 1.0, max = 3600.0))]
     ttl_s: Option<f64>,
 }
 
 fn ttl(ttl_s: Option<f64>) -> Result<Duration, ApiError> {
     let s = ttl_s.unwrap_or(60.0);
-    if !(s >= 0.001 && s <= MAX_TTL.as_secs_f64()) {
+    if !(s >= MIN_TTL_S && s <= MAX_TTL.as_secs_f64()) {
         return Err(ApiError::invalid_field(
             "ttl_s",
-            format!("must be in [0.001, {}] seconds", MAX_TTL.as_secs()),
+            format!("must be in [{MIN_TTL_S}, {}] seconds", MAX_TTL.as_secs()),
         ));
     }
     Ok(Duration::from_secs_f64(s))
@@ -56,7 +59,7 @@ pub async fn acquire(
     body: JsonBody<LeaseRequest>,
 ) -> Result<Response, ApiError> {
     let req = body.value;
-    if req.holder.trim().is_empty() || req.holder.len() > MAX_HOLDER {
+    if req.holder.trim().is_empty() || req.holder.chars().count() > MAX_HOLDER {
         return Err(ApiError::invalid_field(
             "holder",
             format!("1 to {MAX_HOLDER} characters, not only white space"),
@@ -87,12 +90,13 @@ pub async fn renew(
     OptionalJsonBody(req): OptionalJsonBody<Renew>,
 ) -> Result<Json<LeaseInfo>, ApiError> {
     let ttl = ttl(req.and_then(|r| r.ttl_s))?;
+    // A lease that lapsed or was given back is no resource any more.
     st.acq.lease.renew(&id, ttl).map(Json).ok_or_else(|| {
         ApiError::problem(
-            409,
+            404,
             "lease-lapsed",
             "That lease is not held",
-            format!("{id} is not the current lease"),
+            format!("{id} is not the current lease: it lapsed or was given back"),
         )
     })
 }

@@ -19,6 +19,7 @@ pub mod live;
 pub mod metrics;
 pub mod openapi;
 pub mod optics;
+pub mod present;
 pub mod routes;
 pub mod stage;
 pub mod state;

@@ -4,8 +4,20 @@
 //! its layers check. Errors are RFC 9457 problem documents, described once.
 
 use super::routes::{routes, Access, Body, LeaseRule, Param};
+use super::state::AppState;
+use crate::optics::Axis;
+use axum::extract::State;
 use axum::Json;
 use serde_json::{json, Map, Value};
+
+/// What the document says of the rig it is served by: its axes with their soft limits, and its
+/// sensor. With it, a request the schema allows is one this rig can do (a move within the
+/// limits, an ROI within the sensor).
+#[derive(Debug, Clone)]
+pub struct RigFacts {
+    pub axes: Vec<(Axis, Option<(f64, f64)>)>,
+    pub sensor_px: (u32, u32),
+}
 
 fn problem_response(description: &str) -> Value {
     json!({
@@ -49,7 +61,13 @@ fn query_parameters(schema: &Value, defs: &Map<String, Value>) -> Vec<Value> {
         .unwrap_or_default()
 }
 
+/// The document as it stands for any rig.
 pub fn generate() -> Value {
+    generate_for(None)
+}
+
+/// The document, for `rig` when given ([`RigFacts`]).
+pub fn generate_for(rig: Option<&RigFacts>) -> Value {
     let settings = schemars::generate::SchemaSettings::draft2020_12().with(|s| {
         s.definitions_path = "/components/schemas".into();
         s.meta_schema = None;
@@ -74,6 +92,20 @@ pub fn generate() -> Value {
                 entry["content"][media] = json!({ "schema": schema });
             }
         }
+        for l in r.links.iter() {
+            let params: Map<String, Value> = l
+                .parameters
+                .iter()
+                .map(|(k, v)| {
+                    let v = v.parse::<u64>().map(Value::from).unwrap_or(json!(v));
+                    (k.to_string(), v)
+                })
+                .collect();
+            if let Some(entry) = responses.get_mut(&l.status.to_string()) {
+                entry["links"][l.name] =
+                    json!({ "operationId": l.operation_id, "parameters": params });
+            }
+        }
         responses.insert(
             "4XX".into(),
             problem_response("refused: the problem's `field` names what to change"),
@@ -92,8 +124,10 @@ pub fn generate() -> Value {
             .iter()
             .map(|(name, ty)| {
                 let schema = match ty {
-                    Param::Integer => json!({ "type": "integer", "minimum": 0 }),
-                    Param::Text => json!({ "type": "string", "minLength": 1, "maxLength": 64 }),
+                    Param::Integer(max) => {
+                        json!({ "type": "integer", "minimum": 0, "maximum": max })
+                    }
+                    Param::Id => json!({ "type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$" }),
                 };
                 json!({ "name": name, "in": "path", "required": true, "schema": schema })
             })
@@ -118,7 +152,7 @@ pub fn generate() -> Value {
             params.push(json!({
                 "name": "Idempotency-Key", "in": "header", "required": false,
                 "description": "A retry with the same key and body gets the first answer again",
-                "schema": { "type": "string", "minLength": 1, "maxLength": super::idempotency::MAX_KEY_LEN },
+                "schema": { "type": "string", "pattern": super::idempotency::KEY_PATTERN },
             }));
         }
         if !params.is_empty() {
@@ -158,14 +192,73 @@ pub fn generate() -> Value {
         "servers": [{ "url": "/", "description": "this daemon" }],
         "paths": paths,
         "components": {
-            "schemas": problem_and(generator.take_definitions(true)),
+            "schemas": for_rig(problem_and(generator.take_definitions(true)), rig),
             "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer", "description": "http.token; required for the calls that change state, but the stops, when one is configured" } },
         },
     })
 }
 
+/// The schemas, narrowed to `rig`'s axes, soft limits and sensor.
+fn for_rig(mut schemas: Value, rig: Option<&RigFacts>) -> Value {
+    let Some(rig) = rig else {
+        return schemas;
+    };
+    if let Some(props) = schemas["AxisTargets"]["properties"].as_object_mut() {
+        props.retain(|name, _| {
+            rig.axes
+                .iter()
+                .any(|(a, _)| format!("{}_{}", a.name(), a.external_unit()) == *name)
+        });
+        for (a, limits) in &rig.axes {
+            let name = format!("{}_{}", a.name(), a.external_unit());
+            if let (Some(p), Some((min, max))) = (props.get_mut(&name), limits) {
+                p["minimum"] = json!(min);
+                p["maximum"] = json!(max);
+                if let Some(o) = p.as_object_mut() {
+                    o.remove("exclusiveMinimum");
+                }
+            }
+        }
+    }
+    let names: Vec<Value> = rig.axes.iter().map(|(a, _)| json!(a.name())).collect();
+    schemas["HomeRequest"]["properties"]["axes"]["items"] =
+        json!({ "type": "string", "enum": names });
+    schemas["HomeRequest"]["properties"]["axes"]["maxItems"] = json!(names.len());
+    let (w, h) = rig.sensor_px;
+    if let Some(roi) = schemas["Roi"]["properties"].as_object_mut() {
+        roi["x"]["maximum"] = json!(w.saturating_sub(1));
+        roi["y"]["maximum"] = json!(h.saturating_sub(1));
+        roi["width"]["maximum"] = json!(w);
+        roi["height"]["maximum"] = json!(h);
+    }
+    schemas
+}
+
+/// Drops `"default": null` where the schema does not allow `null` (serde's default of an
+/// `Option` the API refuses `null` for): a default the schema forbids would be a contradiction.
+fn drop_impossible_defaults(v: &mut Value) {
+    match v {
+        Value::Object(o) => {
+            let nullable = match o.get("type") {
+                Some(Value::String(t)) => t == "null",
+                Some(Value::Array(ts)) => ts.iter().any(|t| t == "null"),
+                _ => o.contains_key("anyOf") || o.contains_key("oneOf"),
+            };
+            if o.get("default") == Some(&Value::Null) && !nullable {
+                o.remove("default");
+            }
+            o.values_mut().for_each(drop_impossible_defaults);
+        }
+        Value::Array(a) => a.iter_mut().for_each(drop_impossible_defaults),
+        _ => {}
+    }
+}
+
 /// The generated schemas and the problem document's.
 fn problem_and(mut schemas: Map<String, Value>) -> Value {
+    for v in schemas.values_mut() {
+        drop_impossible_defaults(v);
+    }
     schemas.insert(
         "Problem".into(),
         json!({
@@ -183,8 +276,20 @@ fn problem_and(mut schemas: Map<String, Value>) -> Value {
     Value::Object(schemas)
 }
 
-pub async fn document() -> Json<Value> {
-    Json(generate())
+/// `GET /v1/openapi.json`, for the rig this daemon drives.
+pub async fn document(State(st): State<AppState>) -> Json<Value> {
+    let axes = st
+        .acq
+        .axes()
+        .into_iter()
+        .map(|a| (a, st.acq.stage.soft_limits(a)))
+        .collect();
+    let sensor_px = {
+        let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
+        let i = c.info();
+        (i.width_px, i.height_px)
+    };
+    Json(generate_for(Some(&RigFacts { axes, sensor_px })))
 }
 
 #[cfg(test)]

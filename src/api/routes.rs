@@ -48,8 +48,23 @@ pub enum Body {
 /// A path parameter's type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Param {
-    Integer,
-    Text,
+    /// A whole number from 0 to this.
+    Integer(u64),
+    /// An id this daemon issued: letters, digits, `-` and `_`, 1 to 64 of them.
+    Id,
+}
+
+/// Operation ids count up from 1 (2^53 - 1: the largest integer JSON carries exactly).
+const MAX_ID: u64 = (1 << 53) - 1;
+
+/// An OpenAPI link: from a success response to another operation, with the values its
+/// parameters take from that response (runtime expressions such as `$response.body#/id`).
+#[derive(Debug, Clone, Copy)]
+pub struct Link {
+    pub status: u16,
+    pub name: &'static str,
+    pub operation_id: &'static str,
+    pub parameters: &'static [(&'static str, &'static str)],
 }
 
 /// Adds a type's schema to the generator and returns a reference to it.
@@ -76,6 +91,7 @@ pub struct Route {
     pub request: Option<SchemaFn>,
     pub response: Option<SchemaFn>,
     pub query: Option<SchemaFn>,
+    pub links: &'static [Link],
     pub handler: fn() -> MethodRouter<AppState>,
 }
 
@@ -110,9 +126,65 @@ const fn base(
         request: None,
         response: None,
         query: None,
+        links: &[],
         handler,
     }
 }
+
+const BODY_ID: &[(&str, &str)] = &[("id", "$response.body#/id")];
+const APPLIED_ID: &[(&str, &str)] = &[("id", "$response.body#/applied/id")];
+const TO_OPERATION: &[Link] = &[Link {
+    status: 202,
+    name: "operation",
+    operation_id: "get_operation",
+    parameters: BODY_ID,
+}];
+const APPLIED_OPERATION: &[Link] = &[Link {
+    status: 202,
+    name: "operation",
+    operation_id: "get_operation",
+    parameters: APPLIED_ID,
+}];
+const TO_SWEEP: &[Link] = &[
+    Link {
+        status: 202,
+        name: "manifest",
+        operation_id: "get_sweep",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 202,
+        name: "cancel",
+        operation_id: "cancel_sweep",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 202,
+        name: "delete",
+        operation_id: "delete_sweep",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 202,
+        name: "first_frame",
+        operation_id: "get_sweep_frame",
+        parameters: &[("id", "$response.body#/id"), ("index", "0")],
+    },
+];
+const TO_LEASE: &[Link] = &[
+    Link {
+        status: 201,
+        name: "renew",
+        operation_id: "renew_lease",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 201,
+        name: "release",
+        operation_id: "release_lease",
+        parameters: BODY_ID,
+    },
+];
 
 /// Every route of the API.
 pub fn routes() -> Vec<Route> {
@@ -138,6 +210,7 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(optics::FocusRequest),
             response: schema!(optics::FocusResponse),
+            links: APPLIED_OPERATION,
             ..base(Method::POST, "/v1/optics/focus", "solve_focus", "The pose that puts the plane of sharp focus on a plane; with \"apply\": true the rig moves there (202)", || post(optics::http::focus))
         },
         Route {
@@ -148,6 +221,7 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(optics::VolumeRequest),
             response: schema!(optics::VolumeResponse),
+            links: APPLIED_OPERATION,
             ..base(Method::POST, "/v1/optics/volume", "plan_volume", "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", || post(optics::http::volume))
         },
         Route {
@@ -158,6 +232,7 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(stage::HomeRequest),
             response: schema!(super::targets::Accepted),
+            links: TO_OPERATION,
             ..base(Method::POST, "/v1/stage/home", "home_axes", "Home the given axes (all when the body is empty): an operation", || post(stage::home))
         },
         Route {
@@ -168,6 +243,7 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(super::targets::AxisTargets),
             response: schema!(super::targets::Accepted),
+            links: TO_OPERATION,
             ..base(Method::POST, "/v1/stage/move", "move_axes", "Move any subset of axes (degrees, mm): an operation; refused while a sweep runs", || post(stage::move_to))
         },
         Route {
@@ -187,7 +263,7 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::POST, "/v1/stage/clear-faults", "clear_faults", "Clear the device's latched faults (after an emergency stop): homing is possible again", || post(stage::clear_faults))
         },
         Route {
-            params: &[("id", Param::Integer)],
+            params: &[("id", Param::Integer(MAX_ID))],
             response: schema!(crate::acquisition::Operation),
             ..base(Method::GET, "/v1/operations/{id}", "get_operation", "A move's or homing's progress and outcome", || get(stage::operation))
         },
@@ -202,11 +278,12 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(lease::LeaseRequest),
             response: schema!(LeaseInfo),
+            links: TO_LEASE,
             ..base(Method::POST, "/v1/lease", "take_lease", "Take the motion lease (409 while another holder has it)", || post(lease::acquire))
         },
         Route {
             body: Body::Optional("{\"ttl_s\": seconds}, or empty for 60 s"),
-            params: &[("id", Param::Text)],
+            params: &[("id", Param::Id)],
             access: Access::Mutate,
             idempotent: true,
             request: schema!(lease::Renew),
@@ -215,7 +292,7 @@ pub fn routes() -> Vec<Route> {
         },
         Route {
             ok: &[(204, None)],
-            params: &[("id", Param::Text)],
+            params: &[("id", Param::Id)],
             access: Access::Mutate,
             ..base(Method::DELETE, "/v1/lease/{id}", "release_lease", "Give the lease back", || delete(lease::release))
         },
@@ -253,23 +330,30 @@ pub fn routes() -> Vec<Route> {
             idempotent: true,
             request: schema!(sweeps::SweepRequest),
             response: schema!(sweeps::SweepAccepted),
+            links: TO_SWEEP,
             ..base(Method::POST, "/v1/sweeps", "start_sweep", "Start a sweep: explicit poses, a scan on one axis, or planned from a volume", || post(sweeps::create))
         },
         Route {
-            params: &[("id", Param::Text)],
+            params: &[("id", Param::Id)],
             response: schema!(crate::acquisition::storage::Manifest),
             ..base(Method::GET, "/v1/sweeps/{id}", "get_sweep", "A sweep's manifest: state, plan, and every stored frame's metadata", || get(sweeps::get))
         },
         Route {
             ok: &[(200, JSON), (202, JSON)],
-            params: &[("id", Param::Text)],
+            params: &[("id", Param::Id)],
             access: Access::Mutate,
             response: schema!(sweeps::SweepSummary),
-            ..base(Method::DELETE, "/v1/sweeps/{id}", "cancel_sweep", "Cancel a running sweep (202; the rig stops, the frames so far are kept); a finished one answers 200", || delete(sweeps::cancel))
+            ..base(Method::POST, "/v1/sweeps/{id}/cancel", "cancel_sweep", "Cancel a running sweep (202; the rig stops, the frames so far are kept); one that has ended answers 200", || post(sweeps::cancel))
+        },
+        Route {
+            ok: &[(204, None)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            ..base(Method::DELETE, "/v1/sweeps/{id}", "delete_sweep", "Remove a sweep that has ended, frames and all (409 while it runs)", || delete(sweeps::delete))
         },
         Route {
             ok: &[(200, Some("image/tiff")), (200, Some("image/png"))],
-            params: &[("id", Param::Text), ("index", Param::Integer)],
+            params: &[("id", Param::Id), ("index", Param::Integer(crate::acquisition::sweep::MAX_FRAMES as u64 - 1))],
             ..base(Method::GET, "/v1/sweeps/{id}/frames/{index}", "get_sweep_frame", "One stored frame (image/tiff or image/png as stored)", || get(sweeps::frame))
         },
         Route {
@@ -292,21 +376,22 @@ pub fn routes() -> Vec<Route> {
 /// idempotency, the request timeout.
 fn layered(r: &Route, st: &AppState) -> MethodRouter<AppState> {
     let mut mr = (r.handler)();
+    // route_layer, not layer: a method the route lacks gets its 405 without passing these.
     if !r.stream {
-        mr = mr.layer(from_fn(guard::timeout));
+        mr = mr.route_layer(from_fn(guard::timeout));
     }
     if r.idempotent {
         let key: &'static str = r.operation_id;
-        mr = mr.layer(from_fn_with_state(
+        mr = mr.route_layer(from_fn_with_state(
             (st.idempotency.clone(), key),
             idempotency::layer,
         ));
     }
     if r.lease == LeaseRule::Always {
-        mr = mr.layer(from_fn_with_state(st.clone(), guard::lease));
+        mr = mr.route_layer(from_fn_with_state(st.clone(), guard::lease));
     }
     if r.access == Access::Mutate {
-        mr = mr.layer(from_fn_with_state(st.clone(), guard::auth));
+        mr = mr.route_layer(from_fn_with_state(st.clone(), guard::auth));
     }
     mr
 }

@@ -18,9 +18,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HomeRequest {
-    /// The axes to home; all of the rig's when absent.
+    /// The axes to home, each once; all of the rig's when absent (or null).
     #[serde(default)]
-    #[schemars(length(min = 1, max = 5))]
+    #[schemars(length(min = 1, max = 5), extend("uniqueItems" = true))]
     pub axes: Option<Vec<Axis>>,
 }
 

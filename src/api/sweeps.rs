@@ -5,6 +5,7 @@
 use super::error::{stage_problem, ApiError};
 use super::json::JsonBody;
 use super::optics::{self as optics_api, VolumeRequest, VolumeSpec};
+use super::present;
 use super::state::{blocking, AppState};
 use super::targets::{AxisTargets, RigAxes};
 use crate::acquisition::storage::{Manifest, SweepState};
@@ -22,24 +23,31 @@ use std::collections::BTreeMap;
 
 #[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(extend("oneOf" = [{"required": ["poses"]}, {"required": ["scan"]}, {"required": ["volume"]}]))]
 pub struct SweepRequest {
     /// Explicit frames: each a set of axis targets (absent axes keep the previous frame's).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "Vec<AxisTargets>", length(min = 1, max = 2000))]
     pub poses: Option<Vec<AxisTargets>>,
     /// Start, stop and step on one axis, the other axes at `base` (or where they are).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "ScanSpec")]
     pub scan: Option<ScanSpec>,
     /// Planned by the volume planner with this rig's lens, sensor, axes and soft limits.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "VolumeSweepSpec")]
     pub volume: Option<VolumeSweepSpec>,
     /// `tiff` (default; 16-bit frames keep their depth) or `png`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "StoredFormat")]
     pub format: Option<StoredFormat>,
     /// Points (mm, {C}) whose coverage each frame's record lists (`covers_targets`).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "Vec<[f64; 3]>", length(max = 10_000), inner(inner(range(min = -1e7, max = 1e7))))]
     pub targets_mm: Option<Vec<[f64; 3]>>,
     /// Circle of confusion for `covers_targets` (um); the volume's when planned, else 20.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "f64", range(min = crate::optics::wire::MIN_COC_UM, max = crate::optics::wire::MAX_COC_UM))]
     pub coc_um: Option<f64>,
 }
 
@@ -48,10 +56,15 @@ pub struct SweepRequest {
 pub struct ScanSpec {
     pub axis: Axis,
     /// Degrees or mm.
+    #[schemars(range(min = -1e6, max = 1e6))]
     pub start: f64,
+    #[schemars(range(min = -1e6, max = 1e6))]
     pub stop: f64,
+    /// Non-zero, pointing from start to stop; at most 2000 frames.
+    #[schemars(range(min = -1e6, max = 1e6), extend("not" = {"const": 0}))]
     pub step: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "AxisTargets")]
     pub base: Option<AxisTargets>,
 }
 
@@ -59,15 +72,20 @@ pub struct ScanSpec {
 #[serde(deny_unknown_fields)]
 pub struct VolumeSweepSpec {
     pub volume: VolumeSpec,
+    /// Circle of confusion on the sensor (um).
+    #[schemars(range(min = crate::optics::wire::MIN_COC_UM, max = crate::optics::wire::MAX_COC_UM))]
     pub coc_um: f64,
     /// Which planned sweep to run (default `shorter`: the planner's choice).
     #[serde(default)]
     pub sweep: Option<SweepChoice>,
-    #[serde(default)]
+    /// Grid points per side, 1 to 40 each (as in `POST /v1/optics/volume`).
+    #[serde(default, deserialize_with = "crate::optics::wire::grid")]
+    #[schemars(inner(range(min = 1, max = 40)))]
     pub grid: Option<[usize; 3]>,
     /// As in `POST /v1/optics/volume`: the fraction of each depth of field by which
     /// consecutive frames overlap (default 0).
     #[serde(default)]
+    #[schemars(range(min = 0.0, max = 0.95))]
     pub overlap: Option<f64>,
 }
 
@@ -89,14 +107,6 @@ pub enum SweepChoice {
     Focal,
     /// The one the planner finds shorter (full coverage first, then fewer frames).
     Shorter,
-}
-
-fn finite(field: &str, v: f64) -> Result<f64, ApiError> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ApiError::invalid_field(field, "must be a finite number"))
-    }
 }
 
 /// Turns a request into a validated plan for `acq`'s rig.
@@ -127,9 +137,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
         ));
     }
     for (i, t) in targets_mm.iter().enumerate() {
-        for (k, v) in t.iter().enumerate() {
-            finite(&format!("targets_mm[{i}][{k}]"), *v)?;
-        }
+        crate::optics::wire::point(&format!("targets_mm[{i}]"), t)?;
     }
     let rig = RigAxes::of(acq);
     let mut coc_um = req.coc_um;
@@ -147,10 +155,13 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
             .collect::<Result<Vec<_>, _>>()?;
         ("explicit".to_string(), frames)
     } else if let Some(scan) = req.scan {
+        let bound = |field: &str, v: f64| {
+            crate::optics::wire::within(field, v, -1e6, 1e6).map_err(ApiError::from)
+        };
         let (start, stop, step) = (
-            finite("scan.start", scan.start)?,
-            finite("scan.stop", scan.stop)?,
-            finite("scan.step", scan.step)?,
+            bound("scan.start", scan.start)?,
+            bound("scan.stop", scan.stop)?,
+            bound("scan.step", scan.step)?,
         );
         if step == 0.0 || (stop - start) * step < 0.0 {
             return Err(ApiError::invalid_field(
@@ -190,10 +201,10 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
     } else {
         unreachable!("exactly one source was checked above")
     };
-    let coc_um = finite("coc_um", coc_um.unwrap_or(20.0))?;
-    if coc_um <= 0.0 {
-        return Err(ApiError::invalid_field("coc_um", "must be positive"));
-    }
+    let coc_um = {
+        use crate::optics::wire::{within, MAX_COC_UM, MIN_COC_UM};
+        within("coc_um", coc_um.unwrap_or(20.0), MIN_COC_UM, MAX_COC_UM)?
+    };
     Ok(SweepPlan {
         kind,
         frames,
@@ -451,17 +462,43 @@ pub async fn get(
     Ok(Json(manifest(&st, id).await?))
 }
 
+/// `POST /v1/sweeps/{id}/cancel`: a running sweep stops (202; the rig stops, the frames so far
+/// are kept, it ends `cancelled`); one that has ended answers with its summary (200).
 pub async fn cancel(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let m = manifest(&st, id.clone()).await?;
     if st.acq.cancel_sweep(&id) {
-        let mut s = summary(&m);
-        s.state = Some(SweepState::Running);
-        Ok((StatusCode::ACCEPTED, Json(s)).into_response())
+        Ok((StatusCode::ACCEPTED, Json(summary(&m))).into_response())
     } else {
         Ok(Json(summary(&m)).into_response())
+    }
+}
+
+/// `DELETE /v1/sweeps/{id}`: a sweep that has ended is removed, frames and all (204); a running
+/// one is refused (409: cancel it first).
+pub async fn delete(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if st.acq.running_sweeps().contains(&id) {
+        return Err(ApiError::sweep_running(&id));
+    }
+    let store = st.acq.store.clone();
+    let key = id.clone();
+    match blocking("Removing a sweep", move || store.remove(&key)).await? {
+        Ok(true) => {
+            st.acq
+                .events
+                .publish("sweep", serde_json::json!({ "id": id, "state": "deleted" }));
+            Ok(StatusCode::NO_CONTENT)
+        }
+        Ok(false) => Err(ApiError::sweep_running(&id)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(ApiError::not_found(format!("sweep {id:?} does not exist")))
+        }
+        Err(e) => Err(storage_problem(&id, e)),
     }
 }
 

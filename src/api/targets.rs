@@ -3,6 +3,7 @@
 //! an operation. A leaf module: stage moves, sweep frames and `apply` all use it.
 
 use super::error::ApiError;
+use super::present;
 use crate::acquisition::Acquisition;
 use crate::optics::Axis;
 use axum::http::{header, StatusCode};
@@ -14,16 +15,42 @@ use serde::{Deserialize, Serialize};
 /// they are.
 #[derive(Debug, Clone, Default, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(extend("minProperties" = 1))]
 pub struct AxisTargets {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "present::value",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schemars(with = "f64", range(min = -80.0, max = 80.0))]
     pub lens_tilt_deg: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "present::value",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schemars(with = "f64", range(min = -80.0, max = 80.0))]
     pub lens_swing_deg: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "present::value",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schemars(with = "f64", range(min = -80.0, max = 80.0))]
     pub sensor_tilt_deg: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "present::value",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schemars(with = "f64", range(min = -80.0, max = 80.0))]
     pub sensor_swing_deg: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "present::value",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schemars(with = "f64", extend("exclusiveMinimum" = 0))]
     pub sensor_distance_mm: Option<f64>,
 }
 

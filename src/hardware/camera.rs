@@ -24,9 +24,15 @@ pub enum TriggerMode {
 /// Region of interest in sensor pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Roi {
+    #[serde(deserialize_with = "crate::optics::wire::u32")]
     pub x: u32,
+    #[serde(deserialize_with = "crate::optics::wire::u32")]
     pub y: u32,
+    #[serde(deserialize_with = "crate::optics::wire::u32")]
+    #[schemars(range(min = 1))]
     pub width: u32,
+    #[serde(deserialize_with = "crate::optics::wire::u32")]
+    #[schemars(range(min = 1))]
     pub height: u32,
 }
 
@@ -43,8 +49,11 @@ pub struct CameraInfo {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CameraSettings {
+    /// Exposure time (us), more than 0 and at most 10 s.
+    #[schemars(extend("exclusiveMinimum" = 0), range(max = 10_000_000.0))]
     pub exposure_us: f64,
     /// Analog gain, dB.
+    #[schemars(range(min = 0.0, max = 48.0))]
     pub gain_db: f64,
     pub roi: Roi,
     pub pixel_format: PixelFormat,

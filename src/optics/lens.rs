@@ -13,15 +13,23 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Lens {
-    /// Focal length f (mm), > 0.
+    /// Focal length f (mm).
+    #[schemars(range(min = super::wire::MIN_FOCAL_MM, max = super::wire::MAX_FOCAL_MM))]
     pub focal_length_mm: f64,
-    /// Pupil magnification m_p = exit / entrance pupil diameter, > 0.
+    /// Pupil magnification m_p = exit / entrance pupil diameter.
+    #[schemars(range(
+        min = super::wire::MIN_PUPIL_MAGNIFICATION,
+        max = super::wire::MAX_PUPIL_MAGNIFICATION
+    ))]
     pub pupil_magnification: f64,
     /// d_e: entrance pupil position from the pivot along the lens axis (mm).
+    #[schemars(range(min = -super::wire::MAX_PUPIL_OFFSET_MM, max = super::wire::MAX_PUPIL_OFFSET_MM))]
     pub entrance_pupil_mm: f64,
     /// d'_e: exit pupil position from the pivot along the lens axis (mm).
+    #[schemars(range(min = -super::wire::MAX_PUPIL_OFFSET_MM, max = super::wire::MAX_PUPIL_OFFSET_MM))]
     pub exit_pupil_mm: f64,
-    /// F-number N for an object at infinity, > 0.
+    /// F-number N for an object at infinity.
+    #[schemars(range(min = super::wire::MIN_F_NUMBER, max = super::wire::MAX_F_NUMBER))]
     pub f_number: f64,
 }
 
@@ -50,11 +58,23 @@ pub const DATASHEET_TOLERANCE_MM: f64 = 0.05;
 impl Lens {
     /// Checks every field; the error names the first bad one (`lens.<field>`).
     pub fn validate(&self) -> Result<()> {
-        positive("lens.focal_length_mm", self.focal_length_mm)?;
-        positive("lens.pupil_magnification", self.pupil_magnification)?;
-        finite("lens.entrance_pupil_mm", self.entrance_pupil_mm)?;
-        finite("lens.exit_pupil_mm", self.exit_pupil_mm)?;
-        positive("lens.f_number", self.f_number)?;
+        use super::wire::*;
+        within(
+            "lens.focal_length_mm",
+            self.focal_length_mm,
+            MIN_FOCAL_MM,
+            MAX_FOCAL_MM,
+        )?;
+        within(
+            "lens.pupil_magnification",
+            self.pupil_magnification,
+            MIN_PUPIL_MAGNIFICATION,
+            MAX_PUPIL_MAGNIFICATION,
+        )?;
+        let d = MAX_PUPIL_OFFSET_MM;
+        within("lens.entrance_pupil_mm", self.entrance_pupil_mm, -d, d)?;
+        within("lens.exit_pupil_mm", self.exit_pupil_mm, -d, d)?;
+        within("lens.f_number", self.f_number, MIN_F_NUMBER, MAX_F_NUMBER)?;
         Ok(())
     }
 

@@ -22,6 +22,7 @@ pub mod pose;
 pub mod sensor;
 pub mod solve;
 pub mod volume;
+pub mod wire;
 
 pub use blur::{blur_spot, BlurEllipse};
 pub use error::InvalidInput;

@@ -17,7 +17,10 @@ pub struct Plane {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlaneSpec {
+    /// A point of the plane ({C}, mm; within 1e7 mm when given in a request).
     pub point_mm: [f64; 3],
+    /// Any length but zero.
+    #[schemars(extend("contains" = {"not": {"const": 0}}))]
     pub normal: [f64; 3],
 }
 
@@ -62,12 +65,8 @@ impl Plane {
 
     /// Validated construction from the API form; errors name `field.point_mm` / `field.normal`.
     pub fn from_spec(spec: &PlaneSpec, field: &str) -> Result<Plane> {
-        if spec.point_mm.iter().any(|v| !v.is_finite()) {
-            return Err(InvalidInput::new(
-                format!("{field}.point_mm"),
-                "must be three finite numbers",
-            ));
-        }
+        super::wire::point(&format!("{field}.point_mm"), &spec.point_mm)?;
+        super::wire::point(&format!("{field}.normal"), &spec.normal)?;
         let n = Vector3::from(spec.normal);
         if spec.normal.iter().any(|v| !v.is_finite()) || n.norm() < 1e-12 {
             return Err(InvalidInput::new(
@@ -174,7 +173,7 @@ mod tests {
         };
         assert_eq!(
             Plane::from_spec(&bad, "plane").unwrap_err().field,
-            "plane.point_mm"
+            "plane.point_mm[0]"
         );
     }
 }

@@ -118,13 +118,22 @@ pub struct Pose {
 #[serde(deny_unknown_fields)]
 pub struct PoseDeg {
     #[serde(default)]
+    #[schemars(range(min = -80.0, max = 80.0))]
     pub lens_tilt_deg: f64,
     #[serde(default)]
+    #[schemars(range(min = -80.0, max = 80.0))]
     pub lens_swing_deg: f64,
     #[serde(default)]
+    #[schemars(range(min = -80.0, max = 80.0))]
     pub sensor_tilt_deg: f64,
     #[serde(default)]
+    #[schemars(range(min = -80.0, max = 80.0))]
     pub sensor_swing_deg: f64,
+    /// z'_o (mm): the sensor lies behind the lens pivot.
+    #[schemars(range(
+        min = super::wire::MIN_SENSOR_DISTANCE_MM,
+        max = super::wire::MAX_SENSOR_DISTANCE_MM
+    ))]
     pub sensor_distance_mm: f64,
 }
 
@@ -205,17 +214,26 @@ impl Pose {
             let v = self.get(axis);
             let field = format!("pose.{}_{}", axis.name(), axis.external_unit());
             finite(&field, v)?;
-            if axis.is_angular() && v.abs() > MAX_ROTATION_RAD {
+            // The hair of slack: 80 degrees as a request gives it converts to radians a bit off
+            // the constant's own rounding.
+            if axis.is_angular() && v.abs() > MAX_ROTATION_RAD * (1.0 + 1e-12) {
                 return Err(InvalidInput::new(
                     field,
                     format!("{:.3} deg is beyond the model's +-80 deg", v.to_degrees()),
                 ));
             }
         }
-        if self.sensor_distance_mm <= 0.0 {
+        use super::wire::{MAX_SENSOR_DISTANCE_MM, MIN_SENSOR_DISTANCE_MM};
+        if !(self.sensor_distance_mm >= MIN_SENSOR_DISTANCE_MM
+            && self.sensor_distance_mm <= MAX_SENSOR_DISTANCE_MM)
+        {
             return Err(InvalidInput::new(
                 "pose.sensor_distance_mm",
-                "must be > 0 (the sensor lies behind the lens pivot, at +z)",
+                format!(
+                    "must be within [{MIN_SENSOR_DISTANCE_MM}, {MAX_SENSOR_DISTANCE_MM}] mm (the \
+                     sensor lies behind the lens pivot, at +z), got {}",
+                    self.sensor_distance_mm
+                ),
             ));
         }
         Ok(())
@@ -249,8 +267,9 @@ impl Limits {
         let mut out = Limits::default();
         for (axis, l) in limits {
             let field = format!("{field_prefix}.{}", axis.name());
-            finite(&format!("{field}.min"), l.min)?;
-            finite(&format!("{field}.max"), l.max)?;
+            let m = super::wire::MAX_COORD_MM;
+            super::wire::within(&format!("{field}.min"), l.min, -m, m)?;
+            super::wire::within(&format!("{field}.max"), l.max, -m, m)?;
             if l.min > l.max {
                 return Err(InvalidInput::new(
                     field,

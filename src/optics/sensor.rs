@@ -4,7 +4,7 @@
 //! The readout axes are taken to run along {I}'s axes: column u grows with x_I, row v with y_I.
 //! The pixel that sits on the pivot defaults to the centre of the array.
 
-use super::error::{positive, InvalidInput, Result};
+use super::error::{InvalidInput, Result};
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
@@ -12,27 +12,45 @@ use serde::{Deserialize, Serialize};
 #[serde(deny_unknown_fields)]
 pub struct SensorGrid {
     /// Pixel pitch (um), square pixels.
+    #[schemars(range(min = super::wire::MIN_PIXEL_PITCH_UM, max = super::wire::MAX_PIXEL_PITCH_UM))]
     pub pixel_pitch_um: f64,
+    #[serde(deserialize_with = "super::wire::u32")]
+    #[schemars(range(min = 1, max = super::wire::MAX_SENSOR_SIDE_PX))]
     pub width_px: u32,
+    #[serde(deserialize_with = "super::wire::u32")]
+    #[schemars(range(min = 1, max = super::wire::MAX_SENSOR_SIDE_PX))]
     pub height_px: u32,
     /// Pixel coordinates (u, v) of the sensor pivot; `None` = the array's centre.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(inner(range(min = -super::wire::MAX_PIXEL_COORD, max = super::wire::MAX_PIXEL_COORD)))]
     pub pivot_px: Option<[f64; 2]>,
 }
 
 impl SensorGrid {
     pub fn validate(&self) -> Result<()> {
-        positive("sensor.pixel_pitch_um", self.pixel_pitch_um)?;
-        if self.width_px == 0 {
-            return Err(InvalidInput::new("sensor.width_px", "must be > 0"));
+        use super::wire::*;
+        within(
+            "sensor.pixel_pitch_um",
+            self.pixel_pitch_um,
+            MIN_PIXEL_PITCH_UM,
+            MAX_PIXEL_PITCH_UM,
+        )?;
+        let side = |v: u32| v >= 1 && v <= MAX_SENSOR_SIDE_PX;
+        if !side(self.width_px) {
+            return Err(InvalidInput::new(
+                "sensor.width_px",
+                format!("must be 1 to {MAX_SENSOR_SIDE_PX}"),
+            ));
         }
-        if self.height_px == 0 {
-            return Err(InvalidInput::new("sensor.height_px", "must be > 0"));
+        if !side(self.height_px) {
+            return Err(InvalidInput::new(
+                "sensor.height_px",
+                format!("must be 1 to {MAX_SENSOR_SIDE_PX}"),
+            ));
         }
         if let Some([u, v]) = self.pivot_px {
-            if !u.is_finite() || !v.is_finite() {
-                return Err(InvalidInput::new("sensor.pivot_px", "must be finite"));
-            }
+            within("sensor.pivot_px[0]", u, -MAX_PIXEL_COORD, MAX_PIXEL_COORD)?;
+            within("sensor.pivot_px[1]", v, -MAX_PIXEL_COORD, MAX_PIXEL_COORD)?;
         }
         Ok(())
     }

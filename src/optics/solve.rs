@@ -104,14 +104,19 @@ pub struct FocusProblem {
 }
 
 /// Limits that the model itself imposes on top of the soft limits: rotations within +-80 deg,
-/// and the sensor pivot at least 0.1 mm behind both the lens pivot and the exit pupil.
+/// and the sensor pivot at least 0.1 mm behind both the lens pivot and the exit pupil and at
+/// most [`super::wire::MAX_SENSOR_DISTANCE_MM`] from it (a pose past that is no answer for any
+/// rig, and no pose the API accepts back).
 fn effective_limits(problem: &FocusProblem) -> Limits {
     let mut lim = problem.limits;
     for axis in Axis::ALL {
         let (lo, hi) = if axis.is_angular() {
             (-MAX_ROTATION_RAD, MAX_ROTATION_RAD)
         } else {
-            (problem.lens.exit_pupil_mm.max(0.0) + 0.1, f64::INFINITY)
+            (
+                problem.lens.exit_pupil_mm.max(0.0) + 0.1,
+                super::wire::MAX_SENSOR_DISTANCE_MM,
+            )
         };
         let (a, b) = lim.get(axis).unwrap_or((lo, hi));
         lim.set(axis, a.max(lo), b.min(hi));
@@ -403,18 +408,29 @@ fn motion_residuals(pose: &Pose, current: &Pose, axes: AxisSet) -> Vec<f64> {
         .collect()
 }
 
+/// Sweeps an SVD of the solver's small Jacobians may take: they converge in a few dozen.
+const SVD_MAX_ITERATIONS: usize = 500;
+
 /// Pseudo-inverse of `a` (m x d) and an orthonormal basis (d x d') of its null space, from one
 /// SVD. Singular values below `1e-9` of the largest count as zero, so that round-off in an
 /// already-projected Jacobian is not inverted into a huge step.
 fn pinv_and_null(a: &DMatrix<f64>) -> (DMatrix<f64>, DMatrix<f64>) {
     let (m, d) = a.shape();
+    // A Jacobian that is not finite has no step to give (and nalgebra's SVD, given no cap on
+    // its iterations, never ends on one): no step, nothing fixed.
+    let no_step = || (DMatrix::zeros(d, m), DMatrix::identity(d, d));
+    if a.iter().any(|v| !v.is_finite()) {
+        return no_step();
+    }
     // Pad to at least d rows so that the SVD returns a full V.
     let rows = m.max(d);
     let mut padded = DMatrix::zeros(rows, d);
     padded.view_mut((0, 0), (m, d)).copy_from(a);
-    let svd = padded.svd(true, true);
+    let Some(svd) = padded.try_svd(true, true, f64::EPSILON * 5.0, SVD_MAX_ITERATIONS) else {
+        return no_step();
+    };
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return (DMatrix::zeros(d, m), DMatrix::identity(d, d));
+        return no_step();
     };
     let sigma = &svd.singular_values;
     let max = sigma.iter().cloned().fold(0.0, f64::max);
@@ -694,6 +710,42 @@ fn manifold_solve(problem: &FocusProblem, limits: &Limits) -> Option<(Pose, usiz
         }
     }
     Some((pose, iterations, method))
+}
+
+#[cfg(test)]
+mod hang_tests {
+    use super::*;
+
+    #[test]
+    fn a_jacobian_of_infinities_ends_the_solve_instead_of_an_endless_svd() {
+        // A lens and a plane far outside any rig (what a fuzzer sends): every derivative
+        // overflows. nalgebra's SVD, given no cap, never returned on such a matrix.
+        let lens = Lens {
+            focal_length_mm: 1e308,
+            pupil_magnification: 1e16,
+            entrance_pupil_mm: -1e-136,
+            exit_pupil_mm: 1e-55,
+            f_number: 1e307,
+        };
+        let plane = Plane::new(Vector3::new(-1.5e16, -3.4e38, 5.7e16), -1.0).unwrap();
+        let mut current = Pose::fronto_parallel(1e308);
+        current.lens_swing = -0.4;
+        let problem = FocusProblem {
+            lens,
+            current,
+            axes: AxisSet::of(&[Axis::SensorDistance, Axis::SensorTilt, Axis::LensSwing]),
+            limits: Limits::none(),
+            target: FocusTarget::on_plane(plane, &Vector3::new(-1.6e16, 5.9e16, 1e-15)),
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(solve_focus(&problem).iterations);
+        });
+        assert!(
+            rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(),
+            "the solver did not return"
+        );
+    }
 }
 
 #[cfg(test)]

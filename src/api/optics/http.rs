@@ -63,8 +63,11 @@ pub async fn focus(
     body: JsonBody<FocusRequest>,
 ) -> Result<Response, ApiError> {
     let req = body.value;
-    let resp = super::focus(&req)?;
-    answer_or_apply(&st, &headers, &resp, &resp.pose, req.apply)
+    let apply = req.apply;
+    // Off the async workers, as every computation is: however long it runs, the request
+    // timeout can answer and the other requests go on.
+    let resp = blocking("Solving", move || super::focus(&req)).await??;
+    answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
 }
 
 pub async fn volume(

@@ -21,6 +21,9 @@ use std::collections::BTreeMap;
 pub const MAX_PROJECT_POINTS: usize = 1_000_000;
 /// Most grid points one `volume` request may ask for.
 pub const MAX_VOLUME_GRID_POINTS: usize = 64_000;
+/// Most grid points along one side (40^3 = [`MAX_VOLUME_GRID_POINTS`], so a grid within it per
+/// side is within it whole: the schema can say this, not the product).
+pub const MAX_GRID_SIDE: usize = 40;
 /// Default grid across (x, y) a volume; along z the default follows the depth of field.
 pub const DEFAULT_VOLUME_GRID: [usize; 3] = [9, 9, 9];
 /// Most depth samples the default grid takes.
@@ -55,6 +58,7 @@ pub struct ProjectRequest {
     pub lens: Lens,
     pub pose: Pose,
     /// World points in {C} (mm).
+    #[schemars(length(max = 1_000_000), inner(inner(range(min = -1e7, max = 1e7))))]
     pub points_mm: Vec<[f64; 3]>,
     /// With a sensor, pixel coordinates are reported too.
     #[serde(default)]
@@ -69,8 +73,9 @@ pub struct ProjectResponse {
     pub image_px: Option<Vec<Option<[f64; 2]>>>,
     /// Sharp (conjugate) image points in {C} (mm); null on the front focal plane.
     pub conjugate_mm: Vec<Option<[f64; 3]>>,
-    pub transverse_magnification: Vec<f64>,
-    pub effective_f_number: Vec<f64>,
+    /// Null for a point on the front focal plane (its image is at infinity).
+    pub transverse_magnification: Vec<Option<f64>>,
+    pub effective_f_number: Vec<Option<f64>>,
     /// Blur spot diameter on the sensor (um); null where undefined.
     pub blur_diameter_um: Vec<Option<f64>>,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
@@ -84,15 +89,18 @@ pub struct FocusRequest {
     /// Where the axes stand now; axes not in `axes` keep these values.
     pub pose: Pose,
     pub plane: PlaneSpec,
+    #[schemars(extend("uniqueItems" = true))]
     pub axes: Vec<Axis>,
     /// Soft limits per axis, degrees or mm.
     #[serde(default)]
+    #[schemars(extend("propertyNames" = {"enum": ["lens_tilt", "lens_swing", "sensor_tilt", "sensor_swing", "sensor_distance"]}))]
     pub limits: BTreeMap<Axis, AxisLimits>,
     /// With a sensor, `framing_px` (default: the pivot pixel) is where `plane.point_mm` should
     /// image, using spare axes.
     #[serde(default)]
     pub sensor: Option<SensorGrid>,
     #[serde(default)]
+    #[schemars(inner(range(min = -1e6, max = 1e6)))]
     pub framing_px: Option<[f64; 2]>,
     /// REST only: also move the rig to the pose (202, the move's operation in `applied`).
     #[serde(default)]
@@ -103,8 +111,8 @@ pub struct FocusRequest {
 pub struct FocusResponse {
     pub pose: Pose,
     /// Worst distance (mm, object side) of the requested plane's patch from the plane of sharp
-    /// focus of `pose`.
-    pub residual_mm: f64,
+    /// focus of `pose`; null when `pose` has no plane of sharp focus to measure against.
+    pub residual_mm: Option<f64>,
     pub reachable: bool,
     pub method: String,
     pub at_limit: Vec<Axis>,
@@ -121,9 +129,14 @@ pub struct FocusResponse {
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VolumeSpec {
-    /// Centre of the box in {C} (mm).
+    /// Centre of the box in {C} (mm), in front of the lens (z < 0).
+    #[schemars(
+        inner(range(min = -1e7, max = 1e7)),
+        extend("prefixItems" = [{"type": "number"}, {"type": "number"}, {"type": "number", "exclusiveMaximum": 0}])
+    )]
     pub center_mm: [f64; 3],
-    /// Edge lengths along x, y, z of {C} (mm).
+    /// Edge lengths along x, y, z of {C} (mm), each >= 0.
+    #[schemars(inner(range(min = 0.0, max = 1e7)))]
     pub size_mm: [f64; 3],
 }
 
@@ -135,20 +148,27 @@ pub struct VolumeRequest {
     pub pose: Pose,
     pub volume: VolumeSpec,
     /// Circle of confusion on the sensor (um).
+    #[schemars(range(min = crate::optics::wire::MIN_COC_UM, max = crate::optics::wire::MAX_COC_UM))]
     pub coc_um: f64,
+    #[schemars(extend("uniqueItems" = true))]
     pub axes: Vec<Axis>,
     #[serde(default)]
+    #[schemars(extend("propertyNames" = {"enum": ["lens_tilt", "lens_swing", "sensor_tilt", "sensor_swing", "sensor_distance"]}))]
     pub limits: BTreeMap<Axis, AxisLimits>,
-    /// Sample points per side (x, y, z); default 9 x 9 x 9.
-    #[serde(default)]
+    /// Sample points per side (x, y, z), 1 to 40 each; default 9 x 9 across, along z half a
+    /// depth of field apart.
+    #[serde(default, deserialize_with = "crate::optics::wire::grid")]
+    #[schemars(inner(range(min = 1, max = 40)))]
     pub grid: Option<[usize; 3]>,
     #[serde(default)]
+    #[schemars(inner(range(min = -1e6, max = 1e6)))]
     pub framing_px: Option<[f64; 2]>,
     /// Margin of each depth of field kept for a subject that moves between frames, as a
     /// fraction in [0, 0.95] (default 0): every point of the volume is planned to lie in the
     /// central `1 - overlap` of some frame's depth of field, so consecutive frames' depths of
     /// field overlap by that fraction.
     #[serde(default)]
+    #[schemars(range(min = 0.0, max = 0.95))]
     pub overlap: Option<f64>,
     /// REST only: also move the rig to the planned single pose (202, the move's operation in
     /// `applied`).
@@ -192,7 +212,8 @@ pub struct VolumeResponse {
     pub pose: Pose,
     /// The plane through the volume centre that the chosen pose was solved for.
     pub target_plane: PlaneSpec,
-    pub residual_mm: f64,
+    /// As in the focus answer; null when no candidate pose has a plane of sharp focus.
+    pub residual_mm: Option<f64>,
     pub reachable: bool,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
     pub hinge_line: Option<Line>,
@@ -206,6 +227,12 @@ pub struct VolumeResponse {
     /// "single_pose" when one pose covers every point, else the sweep with fewer frames that
     /// covers the most: "focal", "tilt", or "equal"; "none" when there is no sweep.
     pub shorter_sweep: String,
+}
+
+/// A number JSON can carry, or null (serde_json would write an infinity as null all the same,
+/// where the schema promised a number).
+fn finite_or_null(v: f64) -> Option<f64> {
+    v.is_finite().then_some(v)
 }
 
 fn limits_of(map: &BTreeMap<Axis, AxisLimits>) -> Result<Limits, InvalidInput> {
@@ -251,10 +278,11 @@ fn framing_mm(
     sensor: Option<&SensorGrid>,
     framing_px: Option<[f64; 2]>,
 ) -> Result<Vector2<f64>, InvalidInput> {
+    let m = crate::optics::wire::MAX_PIXEL_COORD;
     match (sensor, framing_px) {
-        (_, Some([u, v])) if !(u.is_finite() && v.is_finite()) => Err(InvalidInput::new(
+        (_, Some([u, v])) if !(u.abs() <= m && v.abs() <= m) => Err(InvalidInput::new(
             "framing_px",
-            "must be two finite numbers",
+            format!("must be two numbers within +-{m}"),
         )),
         (Some(s), Some(px)) => Ok(s.px_to_mm(&Vector2::from(px))),
         (None, Some(_)) => Err(InvalidInput::new(
@@ -280,14 +308,8 @@ pub fn project(req: &ProjectRequest) -> Result<ProjectResponse, ApiError> {
         )
         .into());
     }
-    if let Some(i) = req
-        .points_mm
-        .iter()
-        .position(|p| p.iter().any(|v| !v.is_finite()))
-    {
-        return Err(
-            InvalidInput::new(format!("points_mm[{i}]"), "must be three finite numbers").into(),
-        );
+    for (i, p) in req.points_mm.iter().enumerate() {
+        crate::optics::wire::point(&format!("points_mm[{i}]"), p)?;
     }
     let projector = im.projector();
     let image: Vec<Option<[f64; 2]>> = req
@@ -311,8 +333,8 @@ pub fn project(req: &ProjectRequest) -> Result<ProjectResponse, ApiError> {
     for x in &req.points_mm {
         let x = Vector3::from(*x);
         conjugate_mm.push(im.conjugate(&x).map(Into::into));
-        m_t.push(im.transverse_magnification(&x));
-        n_w.push(im.effective_f_number(&x));
+        m_t.push(finite_or_null(im.transverse_magnification(&x)));
+        n_w.push(finite_or_null(im.effective_f_number(&x)));
         blur.push(crate::optics::blur_spot(&im, &x).map(|b| b.diameter_mm() * 1e3));
     }
     Ok(ProjectResponse {
@@ -364,7 +386,7 @@ pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
     let im = Imaging::new_unchecked(&req.lens, &sol.pose);
     Ok(FocusResponse {
         pose: sol.pose,
-        residual_mm: sol.residual_mm,
+        residual_mm: finite_or_null(sol.residual_mm),
         reachable: sol.reachable,
         method: serde_json::to_value(sol.method)
             .ok()
@@ -428,17 +450,18 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
     req.sensor.validate()?;
     let center = Vector3::from(req.volume.center_mm);
     let size = Vector3::from(req.volume.size_mm);
-    if center.iter().any(|v| !v.is_finite()) {
-        return Err(InvalidInput::new("volume.center_mm", "must be three finite numbers").into());
-    }
+    crate::optics::wire::point("volume.center_mm", &req.volume.center_mm)?;
     if center.z >= 0.0 {
         return Err(
             InvalidInput::new("volume.center_mm", "must lie in front of the lens (z < 0)").into(),
         );
     }
-    if size.iter().any(|v| !v.is_finite() || *v < 0.0) {
+    if size
+        .iter()
+        .any(|v| !(*v >= 0.0 && *v <= crate::optics::wire::MAX_COORD_MM))
+    {
         return Err(
-            InvalidInput::new("volume.size_mm", "must be three finite numbers >= 0").into(),
+            InvalidInput::new("volume.size_mm", "must be three numbers from 0 to 1e7 mm").into(),
         );
     }
     if center.z + 0.5 * size.z >= 0.0 {
@@ -448,15 +471,20 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         )
         .into());
     }
-    if !(req.coc_um.is_finite() && req.coc_um > 0.0) {
-        return Err(InvalidInput::new("coc_um", format!("must be > 0, got {}", req.coc_um)).into());
+    {
+        use crate::optics::wire::{within, MAX_COC_UM, MIN_COC_UM};
+        within("coc_um", req.coc_um, MIN_COC_UM, MAX_COC_UM)?;
     }
     let grid = match req.grid {
         Some(g) => g,
         None => default_grid(&req.lens, &center, &size, req.coc_um * 1e-3),
     };
-    if grid.contains(&0) {
-        return Err(InvalidInput::new("grid", "every side needs at least one point").into());
+    if let Some(i) = grid.iter().position(|&n| n == 0 || n > MAX_GRID_SIDE) {
+        return Err(InvalidInput::new(
+            format!("grid[{i}]"),
+            format!("1 to {MAX_GRID_SIDE} points per side"),
+        )
+        .into());
     }
     let total = grid.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n));
     if total.is_none_or(|t| t > MAX_VOLUME_GRID_POINTS) {
@@ -510,7 +538,7 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
     Ok(VolumeResponse {
         pose: plan.focus.pose,
         target_plane: plane_spec(&plan.target_plane),
-        residual_mm: plan.focus.residual_mm,
+        residual_mm: finite_or_null(plan.focus.residual_mm),
         reachable: plan.focus.reachable,
         plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
         hinge_line: im.hinge_line(),

@@ -142,7 +142,8 @@ impl SweepFamily for TiltFan {
         let xc = im.conjugate(&self.pivot)?;
         let n = im.sensor_normal();
         let z = n.dot(&xc) / n.z;
-        (z > 0.0).then(|| im.with_sensor_distance(z))
+        (z > 0.0 && z <= crate::optics::wire::MAX_SENSOR_DISTANCE_MM)
+            .then(|| im.with_sensor_distance(z))
     }
 
     /// Bracketed on the sampled tilts, then regula falsi on the exact defocus; past the range's

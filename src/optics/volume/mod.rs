@@ -480,10 +480,10 @@ fn sweep(
 
 /// Focal sweep: the orientation of `base` fixed, the sensor distance stepped.
 fn focal_sweep(p: &VolumeProblem, base: &Pose, points: &[Vector3<f64>]) -> SweepPlan {
-    let range = p
-        .limits
-        .get(Axis::SensorDistance)
-        .unwrap_or((p.lens.exit_pupil_mm.max(0.0) + 0.1, f64::INFINITY));
+    let range = p.limits.get(Axis::SensorDistance).unwrap_or((
+        p.lens.exit_pupil_mm.max(0.0) + 0.1,
+        super::wire::MAX_SENSOR_DISTANCE_MM,
+    ));
     let fam = FocalFamily::new(&p.lens, base, range);
     sweep(p, &fam, None, points)
 }
