@@ -139,13 +139,15 @@ pub async fn layer(
     let visible = |k: &str| k.bytes().all(|b| b.is_ascii_graphic());
     let key = match key.to_str() {
         Ok(k) if (MIN_KEY_LEN..=MAX_KEY_LEN).contains(&k.len()) && visible(k) => k.to_string(),
-        _ => return ApiError::invalid_field(
-            "Idempotency-Key",
-            format!(
+        _ => {
+            return ApiError::invalid_field(
+                "Idempotency-Key",
+                format!(
                 "{MIN_KEY_LEN} to {MAX_KEY_LEN} visible ASCII characters, no spaces (a UUID, say)"
             ),
-        )
-        .into_response(),
+            )
+            .into_response()
+        }
     };
     let (parts, body) = req.into_parts();
     let Ok(bytes) = axum::body::to_bytes(body, MAX_BODY).await else {

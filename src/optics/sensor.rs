@@ -35,7 +35,7 @@ impl SensorGrid {
             MIN_PIXEL_PITCH_UM,
             MAX_PIXEL_PITCH_UM,
         )?;
-        let side = |v: u32| v >= 1 && v <= MAX_SENSOR_SIDE_PX;
+        let side = |v: u32| (1..=MAX_SENSOR_SIDE_PX).contains(&v);
         if !side(self.width_px) {
             return Err(InvalidInput::new(
                 "sensor.width_px",
