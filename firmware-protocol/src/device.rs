@@ -66,6 +66,7 @@ pub struct DeviceStats {
     pub executed: u32,
     pub duplicates: u32,
     pub out_of_order: u32,
+    pub naks_sent: u32,
     pub bad_frames: u32,
     pub tx_overflow: u32,
 }
@@ -178,8 +179,13 @@ impl Device {
                 }),
             }
         } else {
-            // Ahead of a lost frame: dropped; the host resends in order.
+            // Ahead of a lost frame: dropped; the host resends in order. A NAK tells it at
+            // once, so that it need not wait out its timeout.
             self.stats.out_of_order += 1;
+            let ahead = header.seq.wrapping_sub(expected) & SEQ_MASK;
+            if ahead as usize <= WINDOW {
+                self.send_nak();
+            }
         }
     }
 
@@ -278,6 +284,18 @@ impl Device {
             if !self.tx.push_all(&frame[..len]) {
                 self.stats.tx_overflow += 1;
             }
+        }
+    }
+
+    /// A frame with no payload: the expected number alone (PROTOCOL.md section 2).
+    fn send_nak(&mut self) {
+        let ack = self.expected.unwrap_or(0);
+        let mut frame = [0u8; MAX_FRAME];
+        if let Some(len) = encode_frame(Header::seq(ack), &[], &mut frame) {
+            if !self.tx.push_all(&frame[..len]) {
+                self.stats.tx_overflow += 1;
+            }
+            self.stats.naks_sent += 1;
         }
     }
 

@@ -18,10 +18,16 @@ pub struct HostConfig {
     /// Retransmission timeout before any round trip was measured.
     pub rto_initial_us: u64,
     /// Each retransmission of a frame doubles its timeout, up to this many times the current
-    /// estimate (and `rto_max_us`): a serial line has no congestion to back off from.
+    /// estimate (and `rto_max_us`). 1, no doubling, by default: a serial line has no
+    /// congestion to back off from, a frame is lost to noise and the next try is as likely to
+    /// pass as the first; the estimate already carries four deviations of margin, and a dead
+    /// device is declared lost after `link_timeout_us` however often it was asked.
     pub backoff_limit: u64,
     pub rto_min_us: u64,
     pub rto_max_us: u64,
+    /// Resend at once what the device's frames show lost (PROTOCOL.md section 2, "Fast
+    /// retransmission"), instead of waiting for the timeout. Off only to measure the gain.
+    pub fast_retransmit: bool,
 }
 
 impl Default for HostConfig {
@@ -30,11 +36,12 @@ impl Default for HostConfig {
             heartbeat_us: 100_000,
             link_timeout_us: 1_500_000,
             rto_initial_us: 100_000,
-            backoff_limit: 4,
+            backoff_limit: 1,
             rto_min_us: 10_000,
             // A serial line has no congestion to back off from; the cap only keeps a dead
             // device from being flooded.
             rto_max_us: 200_000,
+            fast_retransmit: true,
         }
     }
 }
@@ -132,6 +139,15 @@ pub struct HostStats {
     pub payload_bytes_received: u64,
     pub bad_frames: u64,
     pub resyncs: u64,
+    /// Of `retransmits`, those sent before their timeout: on a NAK, or on an acknowledgement
+    /// that passed a request whose answer never came.
+    pub fast_retransmits: u64,
+    /// NAK frames received (the device dropped a frame ahead of a lost one).
+    pub naks_received: u64,
+    /// GetEvents sent to fill a gap in the device's events.
+    pub replays: u64,
+    /// GetEvents sent or resent by [`Host::probe_events`].
+    pub probes: u64,
 }
 
 #[derive(Debug)]
@@ -198,6 +214,41 @@ impl Host {
 
     pub fn boot_nonce(&self) -> Option<u32> {
         self.boot_nonce
+    }
+
+    /// Asks for any device events past the last one received (`GetEvents` from the next one
+    /// expected), now rather than at the next heartbeat: for a caller that knows an event is
+    /// due (a move whose profile has run out), so that a lost `MotionDone` costs a round trip,
+    /// not heartbeats. Answered with the missing events, if any, and a Pong. While one is
+    /// unanswered, calling again resends it, at most once a round trip. Does nothing before
+    /// the link is up.
+    pub fn probe_events(&mut self, now_us: u64) {
+        if self.state != LinkState::Up {
+            return;
+        }
+        let Some(from) = self.next_event else { return };
+        if let Some(i) = self
+            .window
+            .iter()
+            .position(|s| s.is_some_and(|s| s.origin == Origin::Replay))
+        {
+            let Some(s) = self.window[i] else { return };
+            let interval = self
+                .srtt_us
+                .map_or(self.rto_us, |srtt| srtt as u64)
+                .max(self.config.rto_min_us / 4);
+            if now_us.saturating_sub(s.last_sent_us) >= interval {
+                self.stats.probes += 1;
+                self.fast_resend(i, now_us);
+            }
+            return;
+        }
+        if self.replay_pending || self.window_used() >= WINDOW {
+            return;
+        }
+        self.replay_pending = true;
+        self.stats.probes += 1;
+        self.send_internal(Origin::Replay, Request::GetEvents { from }, now_us);
     }
 
     /// Smoothed round-trip time, once measured.
@@ -347,6 +398,7 @@ impl Host {
             if !self.replay_pending && self.window_used() < WINDOW {
                 self.replay_wanted = None;
                 self.replay_pending = true;
+                self.stats.replays += 1;
                 self.send_internal(Origin::Replay, Request::GetEvents { from }, now_us);
             }
         }
@@ -375,26 +427,96 @@ impl Host {
     /// Feeds bytes received from the device.
     pub fn handle_bytes(&mut self, now_us: u64, bytes: &[u8]) {
         self.stats.bytes_received += bytes.len() as u64;
-        let mut frames: Ring<([u8; MAX_FRAME], usize), 16> = Ring::new();
+        let mut frames: Ring<(Header, [u8; MAX_FRAME], usize), 16> = Ring::new();
         for chunk in bytes.chunks(MAX_FRAME) {
             let before = self.decoder.errors;
-            self.decoder.feed(chunk, |_, p| {
+            self.decoder.feed(chunk, |h, p| {
                 let mut copy = [0u8; MAX_FRAME];
                 copy[..p.len()].copy_from_slice(p);
-                frames.push_overwrite((copy, p.len()));
+                frames.push_overwrite((h, copy, p.len()));
             });
             self.stats.bad_frames += (self.decoder.errors - before) as u64;
-            while let Some((payload, len)) = frames.pop() {
+            while let Some((header, payload, len)) = frames.pop() {
                 self.last_rx_us = now_us;
                 self.link_lost_reported = false;
                 self.stats.payload_bytes_received += len as u64;
+                if len == 0 {
+                    self.handle_nak(now_us, header.seq);
+                    continue;
+                }
                 match DeviceMessage::decode(&payload[..len]) {
                     Ok(msg) => self.handle_message(now_us, msg),
                     Err(_) => self.stats.bad_frames += 1,
                 }
+                // The frame's CRC held, so its acknowledgement is the device's: read it after
+                // the message, which may have answered a request it passes.
+                self.handle_ack(now_us, header.seq);
             }
         }
         self.fill_window(now_us);
+    }
+
+    /// An acknowledgement `ack` (the number the device expects next) passes every request it
+    /// is ahead of: those were executed. One among them still unanswered had its answer lost
+    /// (the line keeps the device's frames in order, and the answer went before this frame):
+    /// it is resent at once, and the device answers the duplicate from its cache.
+    fn handle_ack(&mut self, now_us: u64, ack: u8) {
+        if !self.config.fast_retransmit || self.state != LinkState::Up {
+            return;
+        }
+        for i in 0..WINDOW {
+            let Some(s) = self.window[i] else { continue };
+            let passed = ack.wrapping_sub(s.seq) & SEQ_MASK;
+            if passed >= 1 && passed as usize <= WINDOW {
+                self.fast_resend(i, now_us);
+            }
+        }
+    }
+
+    /// A NAK: the device dropped a frame ahead of `expected`, so the frame numbered `expected`
+    /// was lost and every later one in flight was dropped. They are resent in order (go back
+    /// N from `expected`).
+    fn handle_nak(&mut self, now_us: u64, expected: u8) {
+        self.stats.naks_received += 1;
+        if !self.config.fast_retransmit || self.state != LinkState::Up {
+            return;
+        }
+        self.handle_ack(now_us, expected);
+        // A NAK for a frame no longer outstanding is stale (the resend already arrived).
+        if !self.window.iter().flatten().any(|s| s.seq == expected) {
+            return;
+        }
+        for ahead in 0..WINDOW as u8 {
+            let seq = expected.wrapping_add(ahead) & SEQ_MASK;
+            if let Some(i) = self
+                .window
+                .iter()
+                .position(|s| s.is_some_and(|s| s.seq == seq))
+            {
+                self.fast_resend(i, now_us);
+            }
+        }
+    }
+
+    /// Resends slot `i` now, unless it went out within the last half round trip: what
+    /// arrives that soon after a resend was caused by frames sent before it (every NAK of the
+    /// frames behind it says the same), and would resend it again. The first NAK or
+    /// acknowledgement after a send comes a whole round trip later, so it is never held back.
+    /// Its timeout is not doubled: nothing timed out.
+    fn fast_resend(&mut self, i: usize, now_us: u64) {
+        let Some(mut s) = self.window[i] else { return };
+        let guard = self
+            .srtt_us
+            .map_or(self.rto_us / 2, |srtt| (srtt / 2.0) as u64);
+        if now_us.saturating_sub(s.last_sent_us) < guard {
+            return;
+        }
+        s.last_sent_us = now_us;
+        s.retransmitted = true;
+        self.window[i] = Some(s);
+        self.stats.retransmits += 1;
+        self.stats.fast_retransmits += 1;
+        self.push_tx(&s.frame[..s.len], s.len - crate::frame::MIN_FRAME);
     }
 
     fn handle_message(&mut self, now_us: u64, msg: DeviceMessage) {

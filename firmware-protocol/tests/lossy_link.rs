@@ -2,182 +2,28 @@
 //! writes and latency. Every command must execute exactly once, in order; every event must reach
 //! the host exactly once, in order; nothing spurious may happen.
 
+mod common;
+
+use common::{run, Line, Outcome, Recorder};
 use firmware_protocol::device::{Device, DeviceIdentity, EventSink, Firmware};
 use firmware_protocol::host::{FailReason, Host, HostConfig, HostEvent};
-use firmware_protocol::message::{DeviceMessage, EventKind, Request, Status};
-use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
-use std::collections::VecDeque;
+use firmware_protocol::message::{DeviceMessage, Request, Status};
 
-/// Firmware that records what it executed and raises one MotionDone per Move.
-#[derive(Default)]
-struct Recorder {
-    executed: Vec<u16>,
-}
-
-impl Firmware for Recorder {
-    fn execute(
-        &mut self,
-        _now: u64,
-        seq: u8,
-        req: &Request,
-        events: &mut EventSink,
-    ) -> DeviceMessage {
-        if let Request::Move {
-            move_id,
-            axis,
-            target,
-        } = *req
-        {
-            self.executed.push(move_id);
-            events.push(EventKind::MotionDone, axis, move_id, target, 0);
-        }
-        DeviceMessage::Ack {
-            req: seq,
-            status: Status::Ok,
-        }
-    }
-    fn faults(&self) -> u8 {
-        0
-    }
-}
-
-struct Channel {
-    rng: SmallRng,
-    drop: f64,
-    corrupt: f64,
-    duplicate: f64,
-    latency_us: u64,
-    in_flight: VecDeque<(u64, u8)>,
-}
-
-impl Channel {
-    fn new(seed: u64, drop: f64, corrupt: f64, duplicate: f64) -> Channel {
-        Channel {
-            rng: SmallRng::seed_from_u64(seed),
-            drop,
-            corrupt,
-            duplicate,
-            latency_us: 800,
-            in_flight: VecDeque::new(),
-        }
-    }
-
-    fn write(&mut self, now: u64, bytes: &[u8]) {
-        let copies = if self.rng.gen_bool(self.duplicate) {
-            2
-        } else {
-            1
-        };
-        for _ in 0..copies {
-            for &b in bytes {
-                if self.rng.gen_bool(self.drop) {
-                    continue;
-                }
-                let b = if self.rng.gen_bool(self.corrupt) {
-                    b ^ (1 << self.rng.gen_range(0..8))
-                } else {
-                    b
-                };
-                let jitter = self.rng.gen_range(0..200);
-                let at = now + self.latency_us + jitter;
-                // Bytes keep their order on a serial line.
-                let at = self.in_flight.back().map_or(at, |&(t, _)| at.max(t));
-                self.in_flight.push_back((at, b));
-            }
-        }
-    }
-
-    fn read(&mut self, now: u64) -> Vec<u8> {
-        let mut out = Vec::new();
-        while self.in_flight.front().is_some_and(|&(t, _)| t <= now) {
-            out.push(self.in_flight.pop_front().unwrap().1);
-        }
-        out
-    }
-}
-
-struct Outcome {
-    executed: Vec<u16>,
-    answered: Vec<u16>,
-    events: Vec<u16>,
-    spurious: Vec<HostEvent>,
-    simulated_s: f64,
-}
-
-fn run(commands: u16, seed: u64, drop: f64, corrupt: f64, duplicate: f64) -> Outcome {
-    // At 5 % byte loss four frames in five fail a round trip; the default 1.5 s of silence
-    // would be reached by chance now and then, and this test is about exactly-once delivery.
-    let config = HostConfig {
+/// A long link timeout: these tests are about exactly-once delivery, not about declaring a
+/// bad line dead.
+fn patient() -> HostConfig {
+    HostConfig {
         link_timeout_us: 10_000_000,
         ..HostConfig::default()
-    };
-    let mut host = Host::new(config, 0);
-    let mut device = Device::new(DeviceIdentity {
-        firmware: [0, 1, 0],
-        axis_count: 1,
-        boot_nonce: 0xC0FFEE,
-    });
-    let mut fw = Recorder::default();
-    let mut to_device = Channel::new(seed, drop, corrupt, duplicate);
-    let mut to_host = Channel::new(seed ^ 0x5555, drop, corrupt, duplicate);
-    let mut next_cmd: u16 = 0;
-    let mut answered = Vec::new();
-    let mut events = Vec::new();
-    let mut spurious = Vec::new();
-    let mut connected = false;
-    let mut now: u64 = 0;
-    let mut buf = [0u8; 4096];
-    while (answered.len() < commands as usize || events.len() < commands as usize)
-        && now < 36_000_000_000
-    {
-        now += 250;
-        // Keep the host's queue topped up.
-        while connected && next_cmd < commands && host.queued() < 8 {
-            host.send(Request::Move {
-                move_id: next_cmd,
-                axis: 0,
-                target: next_cmd as i32,
-            })
-            .unwrap();
-            next_cmd += 1;
-        }
-        let rx = to_device.read(now);
-        device.handle_bytes(now, &rx, &mut fw);
-        let n = device.poll_transmit(&mut buf);
-        to_host.write(now, &buf[..n]);
-        let rx = to_host.read(now);
-        host.handle_bytes(now, &rx);
-        if now >= host.poll_timeout() {
-            host.handle_timeout(now);
-        }
-        let n = host.poll_transmit(now, &mut buf);
-        to_device.write(now, &buf[..n]);
-        while let Some(e) = host.poll_event() {
-            match e {
-                HostEvent::Connected { .. } if !connected => connected = true,
-                HostEvent::Response {
-                    request: Request::Move { move_id, .. },
-                    message:
-                        DeviceMessage::Ack {
-                            status: Status::Ok, ..
-                        },
-                    ..
-                } => answered.push(move_id),
-                HostEvent::DeviceEvent(ev) if ev.kind == EventKind::MotionDone => {
-                    events.push(ev.move_id)
-                }
-                HostEvent::Heartbeat { .. } => {}
-                other => spurious.push(other),
-            }
-        }
     }
-    Outcome {
-        executed: fw.executed,
-        answered,
-        events,
-        spurious,
-        simulated_s: now as f64 / 1e6,
+}
+
+fn lossy(drop: f64, corrupt: f64, duplicate: f64) -> Line {
+    Line {
+        drop,
+        corrupt,
+        duplicate,
+        byte_us: 0.0,
     }
 }
 
@@ -221,14 +67,14 @@ fn assert_exactly_once(o: &Outcome, commands: u16) {
 
 #[test]
 fn clean_link() {
-    let o = run(500, 1, 0.0, 0.0, 0.0);
+    let o = run(500, 1, lossy(0.0, 0.0, 0.0), patient());
     assert_exactly_once(&o, 500);
 }
 
 #[test]
 fn ten_thousand_commands_over_a_bad_link() {
     // 5 % of bytes lost, 1 % corrupted, 2 % of writes duplicated, in both directions.
-    let o = run(10_000, 42, 0.05, 0.01, 0.02);
+    let o = run(10_000, 42, lossy(0.05, 0.01, 0.02), patient());
     assert_exactly_once(&o, 10_000);
     eprintln!("simulated {:.1} s", o.simulated_s);
 }
@@ -236,7 +82,7 @@ fn ten_thousand_commands_over_a_bad_link() {
 #[test]
 fn several_seeds() {
     for seed in 100..105 {
-        let o = run(1_000, seed, 0.05, 0.01, 0.02);
+        let o = run(1_000, seed, lossy(0.05, 0.01, 0.02), patient());
         assert_exactly_once(&o, 1_000);
     }
 }

@@ -72,6 +72,9 @@ fn every_vector_in_the_spec_decodes_and_round_trips() {
             let n = r.encode(&mut p).unwrap();
             assert_eq!(&p[..n], &payload[..]);
             format!("{r:?}")
+        } else if payload.is_empty() {
+            // A device frame with no payload is a NAK (PROTOCOL.md section 2).
+            "Nak".to_string()
         } else {
             let m = DeviceMessage::decode(payload).unwrap();
             let mut p = [0u8; 64];
@@ -103,6 +106,7 @@ fn every_vector_in_the_spec_decodes_and_round_trips() {
         "PositionReply",
         "Ack",
         "Event",
+        "Nak",
     ] {
         assert!(kinds.contains(k), "no vector for {k}");
     }
