@@ -130,7 +130,66 @@ fn protocol_round_trips(path: &std::path::Path, samples: usize) -> (Vec<f64>, f6
     (out, efficiency)
 }
 
+/// Short moves per second through the whole driver (0.05 deg back and forth, each waited for
+/// as a sweep waits for its moves) over the in-process simulator's pty, `drop` of the bytes
+/// lost in each direction; the link with or without fast retransmission.
+fn moves_under_loss(drop: f64, fast_retransmit: bool, n: usize) -> serde_json::Value {
+    use scheim_sim::stage::firmware::default_axes;
+    use scheim_sim::stage::serve::{InProcessStage, SimOptions};
+    let axes = default_axes();
+    let start_positions = axes.iter().map(|_| 0.0).collect();
+    let sim = InProcessStage::start(SimOptions {
+        axes,
+        start_positions,
+        drop_rate: 0.0,
+        corrupt_rate: 0.0,
+        latency_ms: 0.0,
+        seed: 7,
+        time_scale: 1.0,
+        link: None,
+        control: None,
+    })
+    .expect("simulator");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut options = SerialOptions::new(sim.path.clone());
+        options.link.fast_retransmit = fast_retransmit;
+        // A bad line is not a dead one: these figures are about throughput.
+        options.link.link_timeout_us = 10_000_000;
+
+        let stage = SerialStage::open(options, sim_rig_axes());
+        assert!(stage.wait_connected(Duration::from_secs(5)).await);
+        stage.home(&[Axis::LensSwing]).await.unwrap();
+        sim.control(&format!("drop-rate {drop}"));
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let before = stage.status().link;
+        let step = 0.05;
+        let t0 = Instant::now();
+        let mut failed = 0;
+        for k in 0..n {
+            let target = if k % 2 == 0 { step } else { 0.0 };
+            if stage.move_to(&[(Axis::LensSwing, target)]).await.is_err() {
+                failed += 1;
+            }
+        }
+        let elapsed = t0.elapsed().as_secs_f64();
+        let after = stage.status().link;
+        serde_json::json!({
+            "byte_loss": drop,
+            "fast_retransmit": fast_retransmit,
+            "moves": n,
+            "failed": failed,
+            "moves_per_second": n as f64 / elapsed,
+            "retransmits": after.retransmits - before.retransmits,
+        })
+    })
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "--loss-only") {
+        loss_report();
+        return;
+    }
     let samples = 2000;
     let dir = std::env::temp_dir().join(format!("scheimd-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -178,7 +237,9 @@ fn main() {
     let _ = sim.wait();
     let _ = std::fs::remove_dir_all(&dir);
 
+    let loss = loss_table();
     let report = serde_json::json!({
+        "moves_under_loss": loss,
         "samples": samples,
         "raw_pty_echo_us": { "p50": percentile(&echo, 0.5), "p99": percentile(&echo, 0.99) },
         "protocol_round_trip_us": { "p50": percentile(&rt, 0.5), "p99": percentile(&rt, 0.99) },
@@ -195,4 +256,29 @@ fn main() {
     });
     println!("{}", serde_json::to_string_pretty(&report).unwrap());
     let _ = std::io::stdout().flush();
+}
+
+/// Moves per second at 0, 1 and 5 % byte loss, with and without fast retransmission, each as a
+/// fraction of the lossless rate with the same setting, in one run.
+fn loss_table() -> Vec<serde_json::Value> {
+    let n = 200;
+    let mut rows = Vec::new();
+    for fast in [false, true] {
+        let mut lossless = 0.0;
+        for drop in [0.0, 0.01, 0.05] {
+            let mut row = moves_under_loss(drop, fast, n);
+            let rate = row["moves_per_second"].as_f64().unwrap_or(0.0);
+            if drop == 0.0 {
+                lossless = rate;
+            }
+            row["of_lossless"] = serde_json::json!(rate / lossless);
+            rows.push(row);
+        }
+    }
+    rows
+}
+
+fn loss_report() {
+    let rows = loss_table();
+    println!("{}", serde_json::to_string_pretty(&rows).unwrap());
 }

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Runs every test, the hardware backends included (features aravis and v4l2), then
-# schemathesis against the daemon's OpenAPI document. Installs the Debian packages first when
-# they are missing: libaravis-dev and libusb-1.0-0-dev to build the
+# Runs every test, the hardware backends included (features aravis and v4l2), a one-minute
+# fault soak, then schemathesis against the daemon's OpenAPI document. Installs the Debian
+# packages first when they are missing: libaravis-dev and libusb-1.0-0-dev to build the
 # Aravis backend, aravis-tools for the fake GigE Vision camera the tests run, libclang-dev for
 # nokhwa's V4L2 bindings.
 set -euo pipefail
@@ -22,6 +22,11 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 
 cargo test --workspace --features aravis,v4l2 "$@"
+
+# A one-minute fault soak on the built-in rig (README, "Fault soak"): sweeps back to back, a
+# fault every few seconds; fails unless no move was lost or doubled, no frame mislabelled,
+# every fault surfaced and every sweep ended. Its JSON report is printed.
+RUST_LOG=warn cargo run --quiet --features aravis,v4l2 --bin scheimd -- soak --minutes 1 --seed 11
 
 # The API against its own OpenAPI document (PyPI schemathesis, in a venv under target/).
 ./scripts/schemathesis.sh

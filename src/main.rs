@@ -36,6 +36,20 @@ enum Command {
     },
     /// Speed and memory figures of the daemon on the built-in simulated rig, as JSON.
     BenchDaemon,
+    /// The built-in rig under random faults, sweeps back to back; checks exactly-once moves,
+    /// frame labels against the simulator's truth, fault events, terminal sweeps and memory.
+    /// Prints a JSON report; fails when a check fails.
+    Soak {
+        /// How long to run.
+        #[arg(long, default_value_t = 1.0)]
+        minutes: f64,
+        /// Seeds the choice and timing of the faults.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The stage's clock against the wall's (moves run this many times faster).
+        #[arg(long, default_value_t = 4.0)]
+        time_scale: f64,
+    },
     /// Validate a TOML config and explain what it configures.
     CheckConfig {
         /// The config file (config/sim.toml is the built-in simulated rig).
@@ -100,6 +114,38 @@ fn print_json<T: serde::Serialize>(value: &T, pretty: bool) -> Result<(), ApiErr
     .map_err(|e| ApiError::malformed(format!("cannot encode the response: {e}"), None))?;
     println!("{text}");
     Ok(())
+}
+
+/// `scheimd soak`: the report on stdout; a failed check fails the command.
+fn soak(minutes: f64, seed: u64, time_scale: f64) -> Result<(), ApiError> {
+    if !(minutes.is_finite() && minutes > 0.0 && minutes <= 24.0 * 60.0) {
+        return Err(ApiError::invalid_field("minutes", "must be in (0, 1440]"));
+    }
+    if !(time_scale.is_finite() && (0.1..=20.0).contains(&time_scale)) {
+        return Err(ApiError::invalid_field(
+            "time_scale",
+            "must be in [0.1, 20]",
+        ));
+    }
+    let options = scheimd::soak::SoakOptions {
+        minutes,
+        seed,
+        time_scale,
+        ..Default::default()
+    };
+    let report = scheimd::soak::run(&options)
+        .map_err(|e| ApiError::problem(500, "soak", "The soak could not run", e))?;
+    print_json(&report, true)?;
+    if report["ok"] == true {
+        Ok(())
+    } else {
+        Err(ApiError::problem(
+            500,
+            "soak",
+            "A soak check failed",
+            report["failures"].to_string(),
+        ))
+    }
 }
 
 /// The CLI computes; only `scheimd serve` moves a rig.
@@ -237,6 +283,11 @@ fn main() -> ExitCode {
         Command::BenchDaemon => scheimd::bench_daemon::run()
             .map_err(|e| ApiError::problem(500, "bench", "The benchmark failed", e))
             .and_then(|v| print_json(&v, true)),
+        Command::Soak {
+            minutes,
+            seed,
+            time_scale,
+        } => soak(minutes, seed, time_scale),
         Command::CheckConfig { file } => match scheimd::config::Config::load(&file) {
             Ok(c) => {
                 print!("{}", c.explain());

@@ -27,7 +27,7 @@ pub const REPLAY_CHUNK: usize = 64;
 pub struct Event {
     /// Strictly increasing from 1 for the life of the daemon.
     pub id: u64,
-    /// "stage", "operation", "sweep", "fault", "lease", "camera".
+    /// "stage", "operation", "sweep", "fault", "link", "lease", "camera".
     pub kind: String,
     pub host_time_ms: u64,
     pub data: serde_json::Value,

@@ -43,6 +43,9 @@ pub struct Operation {
 /// Operations kept for `GET /v1/operations/{id}`.
 const OPERATIONS_KEPT: usize = 1000;
 
+/// How often the link's retransmissions and damaged frames are reported ("link" events).
+const LINK_REPORT_PERIOD: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// Why a running sweep is told to stop: `DELETE /v1/sweeps/{id}`, a stop or an emergency stop
 /// end it as cancelled, the daemon stopping (SIGTERM) as interrupted; the manifest's
 /// `stopped_by` names which.
@@ -87,6 +90,9 @@ pub struct Acquisition {
     viewer_gate: Arc<tokio::sync::Mutex<()>>,
     /// Set, under the sweeps lock, while the camera is being reconfigured: no sweep starts then.
     camera_busy: Arc<std::sync::atomic::AtomicBool>,
+    /// The last capture failed for something other than a lost frame (the camera is gone,
+    /// stopped or silent): cleared, with a "camera" event, by the next good frame.
+    camera_failing: Arc<std::sync::atomic::AtomicBool>,
 }
 
 /// A frame and when it was captured.
@@ -140,6 +146,7 @@ impl Acquisition {
             last_frame: Arc::default(),
             viewer_gate: Arc::default(),
             camera_busy: Arc::default(),
+            camera_failing: Arc::default(),
         };
         for id in interrupted {
             tracing::warn!(sweep = %id, "sweep was interrupted by a restart");
@@ -153,7 +160,8 @@ impl Acquisition {
     }
 
     /// Publishes a "stage" event whenever the link, the faults, or an axis's state, homing or
-    /// trust change (positions alone are not events: `GET /v1/status` has them).
+    /// trust change (positions alone are not events: `GET /v1/status` has them), and a "link"
+    /// event each period in which frames were sent again or arrived damaged.
     fn spawn_stage_watch(&self) {
         let mut rx = self.stage.subscribe();
         let events = self.events.clone();
@@ -170,15 +178,37 @@ impl Acquisition {
                 })
             };
             let mut last = serde_json::Value::Null;
+            let mut tick = tokio::time::interval(LINK_REPORT_PERIOD);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let mut reported = rx.borrow().link;
             loop {
-                let now = summary(&rx.borrow_and_update());
+                let status = rx.borrow_and_update().clone();
+                let now = summary(&status);
                 if now != last {
                     let fault = now["faults"] != 0 && now["faults"] != last["faults"];
                     events.publish(if fault { "fault" } else { "stage" }, now.clone());
                     last = now;
                 }
-                if rx.changed().await.is_err() {
-                    return;
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() {
+                        return;
+                    },
+                    _ = tick.tick() => {
+                        // A damaged or lossy link is a fault too, though the protocol hides
+                        // it: said at most once a period, with what happened in it.
+                        let link = rx.borrow().link;
+                        let retransmits = link.retransmits.saturating_sub(reported.retransmits);
+                        let bad_frames = link.bad_frames.saturating_sub(reported.bad_frames);
+                        if retransmits > 0 || bad_frames > 0 {
+                            events.publish("link", serde_json::json!({
+                                "retransmits": retransmits, "bad_frames": bad_frames,
+                                "period_s": LINK_REPORT_PERIOD.as_secs_f64(),
+                                "retransmits_total": link.retransmits,
+                                "bad_frames_total": link.bad_frames,
+                            }));
+                        }
+                        reported = link;
+                    }
                 }
             }
         });

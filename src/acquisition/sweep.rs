@@ -344,8 +344,17 @@ impl Acquisition {
             })
             .await
             .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())));
+            // Every camera fault is an event: a lost frame (retried), and a camera that stops
+            // answering, once, until a frame comes again.
             match r {
                 Ok(f) => {
+                    if self
+                        .camera_failing
+                        .swap(false, std::sync::atomic::Ordering::SeqCst)
+                    {
+                        self.events
+                            .publish("camera", serde_json::json!({ "delivering": true }));
+                    }
                     let f = std::sync::Arc::new(f);
                     self.show(&f);
                     return Ok(f);
@@ -353,9 +362,24 @@ impl Acquisition {
                 Err(e @ (CameraError::Dropped { .. } | CameraError::Incomplete { .. })) => {
                     Metrics::inc(&self.metrics.frames_retried);
                     tracing::warn!("capture retried: {e}");
+                    self.events.publish(
+                        "camera",
+                        serde_json::json!({ "frame_lost": e.to_string(), "retrying": true }),
+                    );
                     last = e;
                 }
-                Err(e) => return Err(e),
+                Err(e) => {
+                    if !self
+                        .camera_failing
+                        .swap(true, std::sync::atomic::Ordering::SeqCst)
+                    {
+                        self.events.publish(
+                            "camera",
+                            serde_json::json!({ "delivering": false, "error": e.to_string() }),
+                        );
+                    }
+                    return Err(e);
+                }
             }
         }
         Err(last)

@@ -11,7 +11,7 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
     let m = &st.acq.metrics;
     let s = st.acq.stage.status();
     let c = |counter: &std::sync::atomic::AtomicU64| Metrics::get(counter) as f64;
-    let rows: [(&str, &str, &str, f64); 21] = [
+    let rows: [(&str, &str, &str, f64); 23] = [
         (
             "scheimd_http_requests_total",
             "counter",
@@ -101,6 +101,18 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
             "counter",
             "Protocol frames received damaged.",
             s.link.bad_frames as f64,
+        ),
+        (
+            "scheimd_stage_moves_sent_total",
+            "counter",
+            "Move requests handed to the stage link.",
+            s.link.moves_sent as f64,
+        ),
+        (
+            "scheimd_stage_moves_acknowledged_total",
+            "counter",
+            "Move requests the device accepted.",
+            s.link.moves_acknowledged as f64,
         ),
         (
             "scheimd_stage_bytes_sent_total",

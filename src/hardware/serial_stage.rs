@@ -284,6 +284,9 @@ struct AxisRuntime {
     move_id: u16,
     deadline: Option<Instant>,
     settle_until: Option<Instant>,
+    /// When the move's profile ends: past it with no MotionDone, the event may have been lost
+    /// and the link is asked for it at once (`Host::probe_events`).
+    motion_due: Option<Instant>,
     /// When homing last completed: position reports requested before then are stale.
     homed_at: Option<Instant>,
 }
@@ -304,8 +307,14 @@ struct Driver {
     next_move_id: u16,
     /// What each in-flight request is for (operation, axis) and when it was queued.
     requests: HashMap<RequestId, (Option<usize>, usize, Instant)>,
+    /// The requests in `requests` that are moves, for the exactly-once counters.
+    move_requests: std::collections::HashSet<RequestId>,
+    moves_sent: u64,
+    moves_acknowledged: u64,
     stop_replies: Vec<(RequestId, oneshot::Sender<Result<(), StageError>>)>,
     last_poll: Instant,
+    /// When the last move or homing was asked for: position reads wait for a pause in motion.
+    last_motion: Instant,
     first_connection: bool,
     /// Per axis: the next position report may clear `needs_home` from the device's own homed
     /// flag (only right after the first connection).
@@ -349,6 +358,7 @@ impl Driver {
                     move_id: 0,
                     deadline: None,
                     settle_until: None,
+                    motion_due: None,
                     homed_at: None,
                 })
                 .collect(),
@@ -362,8 +372,12 @@ impl Driver {
             next_op: 1,
             next_move_id: 1,
             requests: HashMap::new(),
+            move_requests: Default::default(),
+            moves_sent: 0,
+            moves_acknowledged: 0,
             stop_replies: Vec::new(),
             last_poll: started,
+            last_motion: started,
             first_connection: true,
             trust_homed: Vec::new(),
             dirty: true,
@@ -421,10 +435,14 @@ impl Driver {
                 self.host_event(e, now);
             }
             self.check_deadlines(now);
-            // Position reads fill idle time only: they never queue ahead of a move.
+            // Position reads fill idle time only: they never queue ahead of a move, and wait
+            // for a pause in motion (between the moves of a sweep, five reads in the window
+            // would hold the next move back behind them; on a lossy line, for many timeouts).
+            let paused = now.duration_since(self.last_motion) >= self.options.position_poll;
             let idle = self.ops.is_empty() && self.host.queued() == 0;
             if self.status.link_up
                 && idle
+                && paused
                 && now.duration_since(self.last_poll) >= self.options.position_poll
             {
                 self.last_poll = now;
@@ -483,6 +501,7 @@ impl Driver {
         while let Some(e) = self.host.poll_event() {
             if let HostEvent::Failed { id, .. } = e {
                 self.requests.remove(&id);
+                self.move_requests.remove(&id);
             }
         }
     }
@@ -512,10 +531,14 @@ impl Driver {
             let _ = r.send(Err(error.clone()));
         }
         self.requests.clear();
+        self.move_requests.clear();
         self.dirty = true;
     }
 
     fn command(&mut self, cmd: Command, now: Instant) {
+        if matches!(cmd, Command::Move { .. } | Command::Home { .. }) {
+            self.last_motion = now;
+        }
         match cmd {
             Command::Move { targets, reply } => {
                 if !self.status.link_up {
@@ -553,6 +576,9 @@ impl Driver {
                         + 2.0
                         + a.config.settle_ms as f64 / 1e3;
                     a.deadline = Some(now + Duration::from_secs_f64(budget));
+                    // The profile's time, and a millisecond for the device's step loop.
+                    a.motion_due =
+                        Some(now + Duration::from_secs_f64(a.config.move_time_s(distance) + 1e-3));
                     a.op = Some(op);
                     a.move_id = move_id;
                     a.settle_until = None;
@@ -586,6 +612,8 @@ impl Driver {
                     a.deadline = Some(now + Duration::from_secs_f64(budget));
                     a.op = Some(op);
                     a.move_id = move_id;
+                    // A homing's length is unknown: the heartbeat finds a lost HomingDone.
+                    a.motion_due = None;
                     a.status.state = MoveState::Accepted;
                     let request = Request::Home {
                         move_id,
@@ -650,8 +678,13 @@ impl Driver {
     }
 
     fn send(&mut self, request: Request, op: Option<usize>, axis: usize) {
+        let is_move = matches!(request, Request::Move { .. });
         match self.host.send(request) {
             Ok(id) => {
+                if is_move {
+                    self.moves_sent += 1;
+                    self.move_requests.insert(id);
+                }
                 self.requests.insert(id, (op, axis, Instant::now()));
             }
             Err(_) => {
@@ -804,6 +837,7 @@ impl Driver {
                 }
             }
             HostEvent::Failed { id, reason, .. } => {
+                self.move_requests.remove(&id);
                 if let Some((Some(op), i, _)) = self.requests.remove(&id) {
                     let error = match reason {
                         FailReason::DeviceReset => StageError::DeviceReset,
@@ -931,6 +965,10 @@ impl Driver {
             DeviceMessage::Ack {
                 status: Status::Ok, ..
             } => {
+                if self.move_requests.remove(&id) {
+                    self.moves_acknowledged += 1;
+                    self.dirty = true;
+                }
                 let a = &mut self.axes[i];
                 if op.is_some() && a.op == op {
                     a.status.state = if matches!(a.status.state, MoveState::Accepted)
@@ -1031,6 +1069,13 @@ impl Driver {
     }
 
     fn check_deadlines(&mut self, now: Instant) {
+        let overdue = self.axes.iter().any(|a| {
+            a.op.is_some() && a.settle_until.is_none() && a.motion_due.is_some_and(|t| now >= t)
+        });
+        if overdue {
+            let t = self.now_us();
+            self.host.probe_events(t);
+        }
         for i in 0..self.axes.len() {
             let a = &self.axes[i];
             if a.settle_until.is_some_and(|t| now >= t) {
@@ -1062,6 +1107,8 @@ impl Driver {
             payload_bytes_received: h.payload_bytes_received,
             retransmits: h.retransmits,
             bad_frames: h.bad_frames,
+            moves_sent: self.moves_sent,
+            moves_acknowledged: self.moves_acknowledged,
         };
         let s = self.status.clone();
         self.status_tx.send_replace(s);

@@ -45,6 +45,35 @@ pub struct CameraFaults {
     pub disconnected: AtomicBool,
 }
 
+/// How many exposures the [`ExposureLog`] keeps (the soak checks each sweep as it ends).
+pub const EXPOSURES_KEPT: usize = 4096;
+
+/// The simulator's truth of where the axes were when each frame was exposed, by camera
+/// sequence number: what a test compares a manifest's labels with. The daemon never reads it.
+#[derive(Debug, Default)]
+pub struct ExposureLog {
+    entries: std::sync::Mutex<std::collections::VecDeque<(u64, Pose)>>,
+}
+
+impl ExposureLog {
+    fn record(&self, sequence: u64, pose: Pose) {
+        let mut e = self.entries.lock().unwrap_or_else(|e| e.into_inner());
+        if e.len() >= EXPOSURES_KEPT {
+            e.pop_front();
+        }
+        e.push_back((sequence, pose));
+    }
+
+    /// The true pose of frame `sequence`, while it is among the newest [`EXPOSURES_KEPT`].
+    pub fn pose(&self, sequence: u64) -> Option<Pose> {
+        let e = self.entries.lock().unwrap_or_else(|e| e.into_inner());
+        e.iter()
+            .rev()
+            .find(|(s, _)| *s == sequence)
+            .map(|(_, p)| *p)
+    }
+}
+
 /// Readout time per sensor row (us): a 60 frames/s class 1280 x 1024 sensor reads a full
 /// frame in 16 ms. The simulated camera delivers a frame exposure + rows x this after it
 /// starts, as such a sensor would.
@@ -64,6 +93,7 @@ pub struct SimCamera {
     /// Keeps the render buffers from frame to frame.
     renderer: FastRenderer,
     pub faults: Arc<CameraFaults>,
+    pub exposures: Arc<ExposureLog>,
 }
 
 impl SimCamera {
@@ -92,6 +122,7 @@ impl SimCamera {
             rng: 0x5EED,
             renderer: FastRenderer::default(),
             faults: Arc::new(CameraFaults::default()),
+            exposures: Arc::default(),
         }
     }
 
@@ -102,8 +133,7 @@ impl SimCamera {
         ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
     }
 
-    fn render(&mut self) -> FrameImage {
-        let pose = (self.pose)();
+    fn render(&mut self, pose: &Pose) -> FrameImage {
         let l = self.lens;
         let rig = OpticalRig::new(
             ThickLens::from_pupils(
@@ -224,7 +254,8 @@ impl Camera for SimCamera {
         // before a real sensor would have exposed and read it out, so sweeps take their
         // physical time.
         let exposing = Instant::now();
-        let image = self.render();
+        let pose = (self.pose)();
+        let image = self.render(&pose);
         let readout_us = self.settings.roi.height as f64 * LINE_TIME_US;
         let physical = Duration::from_secs_f64((self.settings.exposure_us + readout_us) * 1e-6);
         if let Some(rest) = physical.checked_sub(exposing.elapsed()) {
@@ -232,6 +263,7 @@ impl Camera for SimCamera {
         }
         self.sequence += 1;
         let sequence = self.sequence;
+        self.exposures.record(sequence, pose);
         let drop_rate = *self
             .faults
             .drop_rate

@@ -156,6 +156,14 @@ pub struct LinkCounters {
     pub payload_bytes_received: u64,
     pub retransmits: u64,
     pub bad_frames: u64,
+    /// Move requests handed to the link (not homes). With the device's own count of moves it
+    /// started, `moves_acknowledged <= started <= moves_sent` is exactly-once: a lost move
+    /// would break the first, a doubled one the second.
+    #[serde(default)]
+    pub moves_sent: u64,
+    /// Move requests the device acknowledged with `Ok`.
+    #[serde(default)]
+    pub moves_acknowledged: u64,
 }
 
 /// Final positions of a completed move or homing.

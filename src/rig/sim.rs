@@ -6,7 +6,7 @@ use crate::acquisition::storage::SweepStore;
 use crate::acquisition::Acquisition;
 use crate::api::{AppState, Security};
 use crate::hardware::serial_stage::SerialOptions;
-use crate::hardware::sim_camera::{CameraFaults, SimCamera};
+use crate::hardware::sim_camera::{CameraFaults, ExposureLog, SimCamera};
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
 use crate::optics::{Lens, Pose, SensorGrid};
@@ -60,6 +60,12 @@ pub struct SimRigOptions {
     pub token: Option<String>,
     /// Host names besides the daemon's addresses (`http.allowed_hosts`).
     pub allowed_hosts: Vec<String>,
+    /// The stage's clock against the wall's (the soak runs motion faster than life).
+    pub time_scale: f64,
+    /// A path for the daemon to open that follows the stage's current pty, as a
+    /// `/dev/serial/by-id` link follows an adapter: with it the stage can be unplugged and
+    /// plugged back (`InProcessStage::control("unplug MS")`).
+    pub link: Option<PathBuf>,
 }
 
 impl SimRigOptions {
@@ -76,6 +82,8 @@ impl SimRigOptions {
             },
             token: None,
             allowed_hosts: Vec::new(),
+            time_scale: 1.0,
+            link: None,
         }
     }
 
@@ -97,6 +105,8 @@ pub struct SimRig {
     pub state: AppState,
     /// The simulated camera's fault injection (dropped frames, unplugging).
     pub camera_faults: Arc<CameraFaults>,
+    /// The true pose at each exposure, by camera sequence (never shown to the daemon).
+    pub exposures: Arc<ExposureLog>,
 }
 
 impl SimRig {
@@ -118,8 +128,8 @@ impl SimRig {
             corrupt_rate: 0.0,
             latency_ms: 0.0,
             seed: 1,
-            time_scale: 1.0,
-            link: None,
+            time_scale: options.time_scale,
+            link: options.link.clone(),
             control: None,
         })?;
         let config = sim_rig_axes();
@@ -143,6 +153,7 @@ impl SimRig {
         let sensor = options.sensor;
         let camera = SimCamera::new(sim_lens(), sensor, options.scene, pose);
         let camera_faults = camera.faults.clone();
+        let exposures = camera.exposures.clone();
         let grid = SensorGrid {
             pixel_pitch_um: sensor.pixel_pitch_um,
             width_px: sensor.width_px,
@@ -156,6 +167,7 @@ impl SimRig {
             stage_sim,
             state,
             camera_faults,
+            exposures,
         })
     }
 }

@@ -250,6 +250,9 @@ pub struct StageSim {
     to_host: FaultyWire,
     started: Instant,
     boot_us: u64,
+    /// Moves started per axis in the boots before this one (the firmware's count restarts at a
+    /// reset): with the current boot's, every move the device ever executed.
+    moves_before: Vec<u64>,
 }
 
 impl StageSim {
@@ -269,6 +272,7 @@ impl StageSim {
             rng,
             started: Instant::now(),
             boot_us: 0,
+            moves_before: vec![0; options.axes.len()],
             options,
         }
     }
@@ -287,6 +291,13 @@ impl StageSim {
             boot_nonce: nonce,
         });
         let physical: Vec<f64> = self.firmware.axes.iter().map(|a| a.physical()).collect();
+        for (total, n) in self
+            .moves_before
+            .iter_mut()
+            .zip(&self.firmware.moves_started)
+        {
+            *total += n;
+        }
         self.firmware = SimFirmware::new(&self.options.axes, &physical);
         self.boot_us = self.sim_us(now);
     }
@@ -301,6 +312,8 @@ impl StageSim {
                 serde_json::json!({
                     "name": a.spec.name,
                     "moves_started": self.firmware.moves_started.get(i).copied().unwrap_or(0),
+                    "moves_started_total": self.firmware.moves_started.get(i).copied().unwrap_or(0)
+                        + self.moves_before.get(i).copied().unwrap_or(0),
                     "physical_steps": a.physical(),
                     "measured_steps": a.measured(),
                     "homed": a.homed,
@@ -546,9 +559,18 @@ pub struct InProcessStage {
 }
 
 impl InProcessStage {
+    /// Starts the simulator's thread. With `options.link` the daemon is to open that path: it
+    /// follows the current pty, so the stage can be unplugged (`unplug MS`) and comes back there,
+    /// as a `/dev/serial/by-id` link does; without it, `path` is the pty itself.
     pub fn start(options: SimOptions) -> io::Result<InProcessStage> {
-        let pty = Pty::open()?;
-        let path = pty.path.clone();
+        let first = Pty::open()?;
+        let path = match &options.link {
+            Some(link) => {
+                point_link(link, &first.path)?;
+                link.clone()
+            }
+            None => first.path.clone(),
+        };
         let truth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
         let stop = std::sync::Arc::new(AtomicBool::new(false));
         let commands = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Queued>::new()));
@@ -557,15 +579,17 @@ impl InProcessStage {
             .name("scheim-sim-stage".into())
             .spawn(move || {
                 let mut sim = StageSim::new(options.clone());
+                let mut pty = Some(first);
+                let mut replug_at: Option<Instant> = None;
                 let mut last = Instant::now();
                 let mut buf = [0u8; 4096];
-                let mut unplug = None;
                 while !s.load(Ordering::SeqCst) {
                     let now = Instant::now();
                     let queued: Vec<Queued> = c
                         .lock()
                         .map(|mut q| q.drain(..).collect())
                         .unwrap_or_default();
+                    let mut unplug = None;
                     for (line, reply) in queued {
                         let answer = sim.command(&line, now, &mut unplug);
                         if let Some(r) = reply {
@@ -575,18 +599,49 @@ impl InProcessStage {
                     let dt = now.duration_since(last).as_secs_f64() * options.time_scale;
                     last = now;
                     let mut from_host = Vec::new();
-                    while let Ok(n) = pty.read(&mut buf) {
-                        if n == 0 {
-                            break;
+                    if let Some(p) = &pty {
+                        while let Ok(n) = p.read(&mut buf) {
+                            if n == 0 {
+                                break;
+                            }
+                            from_host.extend_from_slice(&buf[..n]);
                         }
-                        from_host.extend_from_slice(&buf[..n]);
                     }
                     let out = sim.step(now, &from_host, dt);
-                    pty.write(&out);
+                    if let Some(p) = &pty {
+                        p.write(&out);
+                    }
                     if let Ok(mut guard) = t.lock() {
                         *guard = sim.firmware.axes.iter().map(|a| a.physical()).collect();
                     }
-                    pty.wait_readable(Duration::from_micros(500));
+                    match (unplug, &options.link) {
+                        // The adapter vanishes: the pty closes, the link goes with it.
+                        (Some(d), Some(link)) => {
+                            pty = None;
+                            sim.to_device.clear();
+                            sim.to_host.clear();
+                            let _ = std::fs::remove_file(link);
+                            replug_at = Some(now + d);
+                        }
+                        (Some(_), None) => {}
+                        (None, _) => {}
+                    }
+                    if replug_at.is_some_and(|at| now >= at) {
+                        replug_at = None;
+                        if let Ok(p) = Pty::open() {
+                            if let Some(link) = &options.link {
+                                let _ = point_link(link, &p.path);
+                            }
+                            pty = Some(p);
+                        }
+                    }
+                    match &pty {
+                        Some(p) => p.wait_readable(Duration::from_micros(500)),
+                        None => std::thread::sleep(Duration::from_micros(500)),
+                    }
+                }
+                if let Some(link) = &options.link {
+                    let _ = std::fs::remove_file(link);
                 }
             })?;
         Ok(InProcessStage {
@@ -604,8 +659,8 @@ impl InProcessStage {
     }
 
     /// Injects a fault as the control socket would (`reset`, `stall N`, `unstall N`,
-    /// `drop-rate P`, `corrupt-rate P`, `latency-ms MS`); carried out at the next step. The
-    /// in-process pty cannot be unplugged.
+    /// `drop-rate P`, `corrupt-rate P`, `latency-ms MS`, and `unplug MS` when started with a
+    /// link); carried out at the next step.
     pub fn control(&self, line: &str) {
         if let Ok(mut q) = self.commands.lock() {
             q.push((line.to_string(), None));
@@ -623,19 +678,24 @@ impl InProcessStage {
         rx.recv_timeout(Duration::from_secs(5)).ok()
     }
 
-    /// Moves the device started, per axis (from `truth`).
+    /// Moves the device started, per axis, in this boot (from `truth`).
     pub fn moves_started(&self) -> Vec<u64> {
+        self.truth_counts("moves_started")
+    }
+
+    /// Moves the device started, per axis, in every boot.
+    pub fn moves_started_total(&self) -> Vec<u64> {
+        self.truth_counts("moves_started_total")
+    }
+
+    fn truth_counts(&self, key: &str) -> Vec<u64> {
         let truth: serde_json::Value = self
             .query("truth")
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or_default();
         truth["axes"]
             .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|x| x["moves_started"].as_u64().unwrap_or(0))
-                    .collect()
-            })
+            .map(|a| a.iter().map(|x| x[key].as_u64().unwrap_or(0)).collect())
             .unwrap_or_default()
     }
 
