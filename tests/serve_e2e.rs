@@ -114,6 +114,17 @@ fn api_end_to_end_on_the_simulated_rig() {
             assert_eq!(json(&resp)["field"], f, "{body}");
         }
     }
+    // An empty move is the whole body's fault: no field (not an empty one), and the detail
+    // lists what may be named (found by the api_body fuzz target).
+    let (_, _, resp) = http(addr, "POST", "/v1/stage/move", "{}");
+    let doc = json(&resp);
+    assert!(doc.get("field").is_none(), "{doc}");
+    assert!(
+        doc["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("sensor_distance_mm")),
+        "{doc}"
+    );
     let (code, _, _) = http(addr, "POST", "/v1/optics/focus", r#"{"lens": {}}"#);
     assert_eq!(code, 400);
     std::thread::sleep(Duration::from_millis(200));

@@ -120,10 +120,24 @@ impl AxisTargets {
     pub fn validate(&self, rig: &RigAxes, prefix: &str) -> Result<Validated, ApiError> {
         let v = self.validate_partial(rig, prefix)?;
         if v.0.is_empty() {
-            return Err(ApiError::invalid_field(
-                prefix,
-                "name at least one axis target",
-            ));
+            let detail = format!(
+                "name at least one axis target: {}",
+                Axis::ALL
+                    .map(|a| format!("{}_{}", a.name(), a.external_unit()))
+                    .join(", ")
+            );
+            // At the top level the body as a whole is at fault: no field to name (an empty
+            // `field` would read as a field called "").
+            return Err(if prefix.is_empty() {
+                ApiError::problem(
+                    422,
+                    "no-targets",
+                    "The request names no axis target",
+                    detail,
+                )
+            } else {
+                ApiError::invalid_field(prefix, detail)
+            });
         }
         Ok(v)
     }
