@@ -6,12 +6,11 @@
 //! frame's record reports it.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::loopback::{rss_kib, Conn};
+use crate::loopback::{rss_kib, serve_on_loopback, Conn};
 use crate::rig::{SimRig, SimRigOptions};
-use crate::serve::{serve, ServeLimits};
 use serde_json::{json, Value};
 use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 fn io(e: std::io::Error) -> String {
@@ -59,22 +58,7 @@ pub fn run() -> Result<Value, String> {
     let rig = rt
         .block_on(async { SimRig::start(SimRigOptions::new(&storage)) })
         .map_err(io)?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    let state = rig.state.clone();
-    rt.spawn(async move {
-        let _ = serve(
-            state,
-            SocketAddr::from(([127, 0, 0, 1], 0)),
-            ServeLimits::default(),
-            |a| {
-                let _ = tx.send(a);
-            },
-        )
-        .await;
-    });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(5))
-        .map_err(|e| e.to_string())?;
+    let addr = serve_on_loopback(&rt, rig.state.clone())?;
     let mut c = Conn::open(addr).map_err(io)?;
     wait(&mut c, "/v1/status", "stage", |s| s["link_up"] == true)?;
     let home = c.json("POST", "/v1/stage/home", "").map_err(io)?;

@@ -16,10 +16,9 @@
 //! The report is JSON; `ok` is false (and the command fails) when any check fails.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::loopback::{rss_kib, Conn};
+use crate::loopback::{rss_kib, serve_on_loopback, Conn};
 use crate::optics::Axis;
 use crate::rig::{SimRig, SimRigOptions};
-use crate::serve::{serve, ServeLimits};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -521,22 +520,7 @@ pub fn run(options: &SoakOptions) -> Result<Value, String> {
         camera: camera_faults,
         exposures,
     };
-    let (tx, rx) = mpsc::channel();
-    let served = state.clone();
-    rt.spawn(async move {
-        let _ = serve(
-            served,
-            SocketAddr::from(([127, 0, 0, 1], 0)),
-            ServeLimits::default(),
-            |a| {
-                let _ = tx.send(a);
-            },
-        )
-        .await;
-    });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(5))
-        .map_err(|e| e.to_string())?;
+    let addr = serve_on_loopback(&rt, state.clone())?;
 
     let done = Arc::new(AtomicBool::new(false));
     let (signal_tx, signal_rx) = mpsc::channel();

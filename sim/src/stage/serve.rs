@@ -214,6 +214,34 @@ impl Pty {
     }
 }
 
+/// The adapter vanishes: the pty closes, the bytes on the wire are lost, the link path goes.
+fn unplug_adapter(sim: &mut StageSim, pty: &mut Option<Pty>, link: Option<&Path>) {
+    *pty = None;
+    sim.to_device.clear();
+    sim.to_host.clear();
+    if let Some(link) = link {
+        let _ = std::fs::remove_file(link);
+    }
+}
+
+/// Plugged back in: a new pty, and the link path pointing at it.
+fn replug_adapter(link: Option<&Path>) -> io::Result<Pty> {
+    let p = Pty::open()?;
+    if let Some(link) = link {
+        point_link(link, &p.path)?;
+    }
+    Ok(p)
+}
+
+/// Waits for host bytes (or 0.5 ms for the physics), so a request is answered as soon as it
+/// arrives rather than at the next tick.
+fn wait_for_host(pty: &Option<Pty>) {
+    match pty {
+        Some(p) => p.wait_readable(Duration::from_micros(500)),
+        None => std::thread::sleep(Duration::from_micros(500)),
+    }
+}
+
 fn point_link(link: &Path, target: &Path) -> io::Result<()> {
     let tmp = link.with_extension("tmp-link");
     let _ = std::fs::remove_file(&tmp);
@@ -507,31 +535,17 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
             }
         });
         if let Some(d) = unplug {
-            // The adapter vanishes: the pty closes, the link path goes with it.
-            pty = None;
-            sim.to_device.clear();
-            sim.to_host.clear();
-            if let Some(link) = &options.link {
-                let _ = std::fs::remove_file(link);
-            }
+            unplug_adapter(&mut sim, &mut pty, options.link.as_deref());
             replug_at = Some(now + d);
         }
         if replug_at.is_some_and(|t| now >= t) {
             replug_at = None;
-            let p = Pty::open()?;
-            if let Some(link) = &options.link {
-                point_link(link, &p.path)?;
-            }
+            let p = replug_adapter(options.link.as_deref())?;
             writeln!(out, "port: {}", p.path.display())?;
             out.flush()?;
             pty = Some(p);
         }
-        // Wait for host bytes (or 0.5 ms for the physics), so a request is answered as soon as
-        // it arrives rather than at the next tick.
-        match &pty {
-            Some(p) => p.wait_readable(Duration::from_micros(500)),
-            None => std::thread::sleep(Duration::from_micros(500)),
-        }
+        wait_for_host(&pty);
     }
     if let Some(link) = &options.link {
         let _ = std::fs::remove_file(link);
@@ -614,31 +628,20 @@ impl InProcessStage {
                     if let Ok(mut guard) = t.lock() {
                         *guard = sim.firmware.axes.iter().map(|a| a.physical()).collect();
                     }
-                    match (unplug, &options.link) {
-                        // The adapter vanishes: the pty closes, the link goes with it.
-                        (Some(d), Some(link)) => {
-                            pty = None;
-                            sim.to_device.clear();
-                            sim.to_host.clear();
-                            let _ = std::fs::remove_file(link);
-                            replug_at = Some(now + d);
-                        }
-                        (Some(_), None) => {}
-                        (None, _) => {}
+                    // Without a link path the daemon could not find the new pty: no unplug.
+                    if let (Some(d), Some(_)) = (unplug, &options.link) {
+                        unplug_adapter(&mut sim, &mut pty, options.link.as_deref());
+                        replug_at = Some(now + d);
                     }
                     if replug_at.is_some_and(|at| now >= at) {
                         replug_at = None;
-                        if let Ok(p) = Pty::open() {
-                            if let Some(link) = &options.link {
-                                let _ = point_link(link, &p.path);
-                            }
-                            pty = Some(p);
+                        match replug_adapter(options.link.as_deref()) {
+                            Ok(p) => pty = Some(p),
+                            // Try again shortly, as a re-enumerating adapter would.
+                            Err(_) => replug_at = Some(now + Duration::from_millis(100)),
                         }
                     }
-                    match &pty {
-                        Some(p) => p.wait_readable(Duration::from_micros(500)),
-                        None => std::thread::sleep(Duration::from_micros(500)),
-                    }
+                    wait_for_host(&pty);
                 }
                 if let Some(link) = &options.link {
                     let _ = std::fs::remove_file(link);
