@@ -9,6 +9,15 @@ use crate::ring::{ByteQueue, Ring};
 use crate::WINDOW;
 
 /// Timing (PROTOCOL.md, "Timing").
+/// Requests that may wait for the window.
+const QUEUE: usize = 32;
+/// Events the host holds for its caller.
+const EVENTS: usize = 128;
+/// Room the event ring keeps for what it must never drop: the answer (`Response` or `Failed`)
+/// owed to every request queued or in flight, and a few link changes. Heartbeats and device
+/// events stop short of it (see [`Host::has_room_for_news`]).
+const EVENTS_RESERVED: usize = QUEUE + WINDOW + 4;
+
 #[derive(Debug, Clone, Copy)]
 pub struct HostConfig {
     /// A Ping is sent this often.
@@ -148,6 +157,12 @@ pub struct HostStats {
     pub replays: u64,
     /// GetEvents sent or resent by [`Host::probe_events`].
     pub probes: u64,
+    /// Heartbeats not reported because the caller had not taken its events (the next one
+    /// follows in a heartbeat period).
+    pub heartbeats_dropped: u64,
+    /// Device events left with the device because the caller had not taken its events; they
+    /// are asked for again (`GetEvents`) once there is room, so none is lost.
+    pub events_deferred: u64,
 }
 
 #[derive(Debug)]
@@ -156,7 +171,7 @@ pub struct Host {
     state: LinkState,
     next_seq: u8,
     window: [Option<Slot>; WINDOW],
-    queue: Ring<(RequestId, Request), 32>,
+    queue: Ring<(RequestId, Request), QUEUE>,
     next_id: u32,
     srtt_us: Option<f64>,
     rttvar_us: f64,
@@ -173,7 +188,7 @@ pub struct Host {
     /// A GetEvents is in flight.
     replay_pending: bool,
     decoder: FrameDecoder,
-    events: Ring<HostEvent, 128>,
+    events: Ring<HostEvent, EVENTS>,
     tx: ByteQueue<2048>,
     pub stats: HostStats,
 }
@@ -569,10 +584,14 @@ impl Host {
                         self.device_reset(now_us, Some(boot_nonce));
                         return;
                     }
-                    self.events.push_overwrite(HostEvent::Heartbeat {
-                        device_time_us,
-                        faults,
-                    });
+                    if self.has_room_for_news() {
+                        self.events.push_overwrite(HostEvent::Heartbeat {
+                            device_time_us,
+                            faults,
+                        });
+                    } else {
+                        self.stats.heartbeats_dropped += 1;
+                    }
                     self.check_events_behind(now_us, next_event);
                 }
             }
@@ -646,7 +665,11 @@ impl Host {
             return;
         };
         let ahead = e.seq.wrapping_sub(expected) as i16;
-        if ahead == 0 {
+        if ahead == 0 && !self.has_room_for_news() {
+            // The caller has not taken its events: not accepted now. The device keeps it, and
+            // the next Pong, showing the device ahead, asks for it again.
+            self.stats.events_deferred += 1;
+        } else if ahead == 0 {
             self.deliver(e);
         } else if ahead > 0 {
             // A gap: an earlier event was lost. Keep this one for later and ask for a replay
@@ -665,6 +688,16 @@ impl Host {
         self.events.push_overwrite(HostEvent::DeviceEvent(e));
         let mut next = e.seq.wrapping_add(1);
         loop {
+            if !self.has_room_for_news() {
+                // No room: the events held past this point wait too. Dropping the next one
+                // keeps `reorder[i]` the event `i + 1` past the next expected one; the device
+                // still has it, and a replay brings it back.
+                if self.reorder[0].take().is_some() {
+                    self.stats.events_deferred += 1;
+                }
+                self.reorder.rotate_left(1);
+                break;
+            }
             let first = self.reorder[0].take();
             self.reorder.rotate_left(1);
             match first {
@@ -676,6 +709,14 @@ impl Host {
             }
         }
         self.next_event = Some(next);
+    }
+
+    /// Whether a heartbeat or a device event may be added to the event ring without eating
+    /// into the room kept for answers ([`EVENTS_RESERVED`]). An answer dropped there would
+    /// leave its caller waiting for ever (`push_overwrite` drops the oldest entry, which could
+    /// be a `Failed`).
+    fn has_room_for_news(&self) -> bool {
+        self.events.len() + EVENTS_RESERVED < EVENTS
     }
 
     fn check_events_behind(&mut self, now_us: u64, device_next: u16) {
