@@ -44,11 +44,8 @@ impl Link {
             if self.now >= self.host.poll_timeout() {
                 self.host.handle_timeout(self.now);
             }
-            while poll {
-                match self.host.poll_event() {
-                    Some(e) => out.push(e),
-                    None => break,
-                }
+            if poll {
+                out.extend(std::iter::from_fn(|| self.host.poll_event()));
             }
         }
         out
