@@ -351,7 +351,12 @@ struct SweepTally {
     unverified: u64,
     worst_label_error_steps: f64,
     refused: u64,
+    /// The first few mislabelled frames, in full, for the report.
+    mislabelled_frames: Vec<Value>,
 }
+
+/// How many mislabelled frames the report describes.
+const MISLABELLED_REPORTED: usize = 10;
 
 /// The one place the soak's requests could fail: named errors, never a panic.
 fn io(e: std::io::Error) -> String {
@@ -423,16 +428,29 @@ fn check_frames(
             continue;
         };
         let mut worst = 0.0f64;
+        let mut wrong = Vec::new();
         for (&axis, &per_unit) in &steps {
             let Some(labelled) = f["measured"][axis.to_string()].as_f64() else {
                 continue;
             };
             let truth = axis.to_external(pose.get(axis));
-            worst = worst.max((truth - labelled).abs() * per_unit);
+            let error = (truth - labelled).abs() * per_unit;
+            worst = worst.max(error);
+            if error > 2.0 {
+                wrong.push(json!({ "axis": axis.to_string(), "labelled": labelled, "truth": truth }));
+            }
         }
         t.worst_label_error_steps = t.worst_label_error_steps.max(worst);
         if worst > 2.0 {
             t.mislabelled += 1;
+            if t.mislabelled_frames.len() < MISLABELLED_REPORTED {
+                t.mislabelled_frames.push(json!({
+                    "sweep": manifest["id"], "kind": manifest["kind"], "state": manifest["state"],
+                    "index": f["index"], "camera_sequence": f["camera_sequence"],
+                    "host_time_ms": f["host_time_ms"], "settled_ms": f["settled_ms"],
+                    "setpoints": f["setpoints"], "wrong": wrong,
+                }));
+            }
         }
     }
 }
@@ -560,9 +578,11 @@ pub fn run(options: &SoakOptions) -> Result<Value, String> {
     let mut rng = Rng(options.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
     let mut tally: BTreeMap<Fault, FaultTally> = BTreeMap::new();
     let mut missed_events = 0u64;
+    let mut fault_log: Vec<(u64, &str)> = Vec::new();
     std::thread::sleep(Duration::from_secs(3).min(until.saturating_duration_since(Instant::now())));
     while Instant::now() + Duration::from_secs(5) < until {
         let fault = rng.pick(&FAULTS);
+        fault_log.push((crate::hardware::host_time_ms(), fault.name()));
         let t = inject(fault, &handles, &signal_rx, &mut rng);
         let e = tally.entry(fault).or_default();
         e.injected += t.injected;
@@ -621,6 +641,22 @@ pub fn run(options: &SoakOptions) -> Result<Value, String> {
     let unsurfaced: u64 = tally.values().map(|t| t.injected - t.surfaced).sum();
     let unrecovered: u64 = tally.values().map(|t| t.recoverable - t.recovered).sum();
     let sweeps_run: u64 = sweeps.by_state.values().sum();
+    // Each mislabelled frame with the faults injected in the 10 s before it.
+    let mislabelled_frames: Vec<Value> = sweeps
+        .mislabelled_frames
+        .iter()
+        .map(|f| {
+            let at = f["host_time_ms"].as_u64().unwrap_or(0);
+            let before: Vec<Value> = fault_log
+                .iter()
+                .filter(|(t, _)| *t <= at && at - *t <= 10_000)
+                .map(|(t, name)| json!({ "fault": name, "ms_before": at - t }))
+                .collect();
+            let mut f = f.clone();
+            f["faults_before"] = Value::Array(before);
+            f
+        })
+        .collect();
     let terminal = sweeps.by_state.get("running").copied().unwrap_or(0) == 0;
     let memory_flat = rss_end <= rss_start + rss_start / 4 + 16 * 1024;
     let exactly_once = acknowledged <= started_on_device && started_on_device <= sent;
@@ -666,7 +702,8 @@ pub fn run(options: &SoakOptions) -> Result<Value, String> {
                     "refused_at_start": sweeps.refused },
         "frames": { "stored": sweeps.frames, "mislabelled": sweeps.mislabelled,
                     "unverified": sweeps.unverified,
-                    "worst_label_error_steps": sweeps.worst_label_error_steps },
+                    "worst_label_error_steps": sweeps.worst_label_error_steps,
+                    "mislabelled_frames": mislabelled_frames },
         "rss_kib": { "after_first_sweep": rss_start, "end": rss_end,
                      "every_15_s": trace },
         "link": link,
