@@ -437,7 +437,9 @@ fn check_frames(
             let error = (truth - labelled).abs() * per_unit;
             worst = worst.max(error);
             if error > 2.0 {
-                wrong.push(json!({ "axis": axis.to_string(), "labelled": labelled, "truth": truth }));
+                wrong.push(
+                    json!({ "axis": axis.to_string(), "labelled": labelled, "truth": truth }),
+                );
             }
         }
         t.worst_label_error_steps = t.worst_label_error_steps.max(worst);
