@@ -289,6 +289,11 @@ struct AxisRuntime {
     motion_due: Option<Instant>,
     /// When homing last completed: position reports requested before then are stale.
     homed_at: Option<Instant>,
+    /// Since when the driver knows this axis's position from something newer than a report
+    /// asked for earlier: a move or homing issued, a device event. A position report asked
+    /// for before then describes the past (on a lossy line it may be a cached answer to a
+    /// retransmitted request, arriving after the move's MotionDone) and must not overwrite it.
+    known_since: Option<Instant>,
 }
 
 struct Driver {
@@ -360,6 +365,7 @@ impl Driver {
                     settle_until: None,
                     motion_due: None,
                     homed_at: None,
+                    known_since: None,
                 })
                 .collect(),
             commands,
@@ -565,6 +571,7 @@ impl Driver {
                     let steps = self.axes[i].config.to_steps(value);
                     let move_id = self.next_move_id();
                     let a = &mut self.axes[i];
+                    a.known_since = Some(now);
                     let distance = (value - a.status.measured).abs();
                     let distance = if distance.is_finite() {
                         distance
@@ -614,6 +621,7 @@ impl Driver {
                     a.move_id = move_id;
                     // A homing's length is unknown: the heartbeat finds a lost HomingDone.
                     a.motion_due = None;
+                    a.known_since = Some(now);
                     a.status.state = MoveState::Accepted;
                     let request = Request::Home {
                         move_id,
@@ -876,6 +884,10 @@ impl Driver {
                 ..
             } => {
                 let a = &mut self.axes[i];
+                if a.known_since.is_some_and(|t| asked < t) {
+                    // Older than what the driver already knows (see `known_since`).
+                    return;
+                }
                 a.status.measured = a.config.to_units(measured);
                 if a.op.is_none() {
                     a.status.setpoint = a.config.to_units(setpoint);
@@ -1008,6 +1020,7 @@ impl Driver {
         let a = &mut self.axes[i];
         let ours = a.op.is_some() && a.move_id == ev.move_id;
         a.status.measured = a.config.to_units(ev.position);
+        a.known_since = Some(now);
         a.status.host_time_ms = super::host_time_ms();
         self.dirty = true;
         match ev.kind {
