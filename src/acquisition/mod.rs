@@ -93,7 +93,17 @@ pub struct Acquisition {
     /// The last capture failed for something other than a lost frame (the camera is gone,
     /// stopped or silent): cleared, with a "camera" event, by the next good frame.
     camera_failing: Arc<std::sync::atomic::AtomicBool>,
+    /// The camera's description and its settings as last applied, kept apart from the camera:
+    /// its lock is held for a whole frame, and `GET /v1/status` must not wait a readout for
+    /// them (nor block a runtime worker doing so). Written only by `configure_camera`.
+    camera_view: Arc<Mutex<CameraView>>,
 }
+
+/// What [`Acquisition::camera_view`] answers.
+pub type CameraView = (
+    crate::hardware::camera::CameraInfo,
+    crate::hardware::camera::CameraSettings,
+);
 
 /// A frame and when it was captured.
 type Captured = (std::time::Instant, Arc<Frame>);
@@ -129,6 +139,7 @@ impl Acquisition {
         for _ in &interrupted {
             Metrics::inc(&metrics.sweeps_interrupted);
         }
+        let view = (camera.info(), camera.settings());
         let acq = Acquisition {
             stage,
             camera: Arc::new(Mutex::new(camera)),
@@ -147,6 +158,7 @@ impl Acquisition {
             viewer_gate: Arc::default(),
             camera_busy: Arc::default(),
             camera_failing: Arc::default(),
+            camera_view: Arc::new(Mutex::new(view)),
         };
         for id in interrupted {
             tracing::warn!(sweep = %id, "sweep was interrupted by a restart");
@@ -437,14 +449,24 @@ impl Acquisition {
             let info = c.info();
             crate::hardware::camera::validate_settings(&settings, info.width_px, info.height_px)?;
             c.configure(&settings)?;
-            Ok::<_, CameraError>(c.settings())
+            Ok::<_, CameraError>((c.info(), c.settings()))
         })
         .await
         .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())))
         .map_err(ConfigureError::Camera)?;
+        let (info, applied) = applied;
+        *self.camera_view.lock().unwrap_or_else(|e| e.into_inner()) = (info, applied);
         self.events
             .publish("camera", serde_json::json!({ "settings": applied }));
         Ok(applied)
+    }
+
+    /// The camera's description and settings, without waiting for the camera.
+    pub fn camera_view(&self) -> CameraView {
+        self.camera_view
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// Whether the camera is being reconfigured (a sweep waits).

@@ -21,8 +21,7 @@ use std::sync::Arc;
 pub const MAX_FRAME_PIXELS: u64 = 64 << 20;
 
 pub async fn get_settings(State(st): State<AppState>) -> Json<CameraSettings> {
-    let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
-    Json(c.settings())
+    Json(st.acq.camera_view().1)
 }
 
 pub async fn put_settings(

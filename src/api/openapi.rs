@@ -285,8 +285,7 @@ pub async fn document(State(st): State<AppState>) -> Json<Value> {
         .map(|a| (a, st.acq.stage.soft_limits(a)))
         .collect();
     let sensor_px = {
-        let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
-        let i = c.info();
+        let (i, _) = st.acq.camera_view();
         (i.width_px, i.height_px)
     };
     Json(generate_for(Some(&RigFacts { axes, sensor_px })))

@@ -27,10 +27,7 @@ pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
         .and_then(|p| Imaging::new(&st.acq.lens, &p).ok())
         .and_then(|im| im.plane_of_sharp_focus())
         .map(|p| p.api_spec());
-    let (camera, camera_settings) = {
-        let c = st.acq.camera.lock().unwrap_or_else(|e| e.into_inner());
-        (c.info(), c.settings())
-    };
+    let (camera, camera_settings) = st.acq.camera_view();
     Json(StatusResponse {
         stage,
         plane_of_sharp_focus: plane,
