@@ -298,12 +298,25 @@ fn inject(fault: Fault, rig: &Handles, rx: &mpsc::Receiver<Signal>, rng: &mut Rn
             rig.stage.control(&format!("unstall {axis}"));
         }
         Fault::CorruptionBurst => {
+            let corrupted = || {
+                rig.stage
+                    .query("stats")
+                    .and_then(|j| serde_json::from_str::<Value>(&j).ok())
+                    .and_then(|v| v["bytes_corrupted"].as_u64())
+            };
+            let before = corrupted();
             let p = rng.uniform(0.005, 0.05);
             rig.stage.control(&format!("corrupt-rate {p:.4}"));
             std::thread::sleep(Duration::from_secs_f64(rng.uniform(0.5, 2.0)));
             rig.stage.control("corrupt-rate 0");
-            // Reported once a second.
-            t.surfaced = seen(wait_signal(rx, Signal::LinkDamaged, Duration::from_secs(3)));
+            // A short, light burst on a quiet link can hit no byte at all (the simulator says
+            // so): then nothing was injected and nothing is owed an event.
+            if before.is_some() && corrupted() == before {
+                t.injected = 0;
+            } else {
+                // Reported once a second.
+                t.surfaced = seen(wait_signal(rx, Signal::LinkDamaged, Duration::from_secs(3)));
+            }
         }
         Fault::CameraDrop => {
             set_drop_rate(rig, rng.uniform(0.1, 0.4));
