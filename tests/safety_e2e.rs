@@ -458,3 +458,29 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
     let m = wait_sweep(addr, &id, Duration::from_secs(120));
     assert_eq!(m["state"], "completed", "{m}");
 }
+
+/// A capture holds the camera's lock for a whole frame (and a camera that hangs holds it for
+/// its timeout): what clients poll must not wait for it. The test holds the lock itself.
+#[test]
+fn status_and_camera_settings_do_not_wait_for_the_camera() {
+    let storage = temp_storage("camera-lock");
+    let s = serve_rig(SimRigOptions::new(&storage));
+    let camera = s.rig.state.acq.camera.clone();
+    let held = camera.lock().unwrap_or_else(|e| e.into_inner());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let addr = s.addr;
+    std::thread::spawn(move || {
+        for path in ["/v1/status", "/v1/camera/settings", "/v1/openapi.json"] {
+            let _ = tx.send((path, http(addr, "GET", path, "").status));
+        }
+    });
+    for _ in 0..3 {
+        let answer = rx.recv_timeout(Duration::from_secs(5));
+        assert!(
+            matches!(answer, Ok((_, 200))),
+            "{answer:?} while the camera is busy"
+        );
+    }
+    drop(held);
+    let _ = std::fs::remove_dir_all(storage);
+}
