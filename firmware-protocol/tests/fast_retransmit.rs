@@ -11,19 +11,19 @@ use firmware_protocol::frame::{encode_frame, FrameDecoder, Header};
 use firmware_protocol::host::{Host, HostConfig, HostEvent};
 use firmware_protocol::message::{DeviceMessage, Request};
 
-const SPEC: &str = include_str!("../PROTOCOL.md");
-
+/// The bytes of the spec's vector whose line starts with `line_start` (direction and the
+/// first bytes).
 fn hex(line_start: &str) -> Vec<u8> {
-    let line = SPEC
-        .lines()
-        .find(|l| l.starts_with(line_start))
-        .unwrap_or_else(|| panic!("no vector starting {line_start:?} in PROTOCOL.md"));
-    let bytes = line.split('|').next().unwrap_or_default();
-    bytes
-        .split_whitespace()
-        .skip(1)
-        .map(|w| u8::from_str_radix(w, 16).expect("hex"))
-        .collect()
+    let want: Vec<&str> = line_start.split_whitespace().collect();
+    common::spec_vectors()
+        .into_iter()
+        .find(|v| {
+            let dir = if v.host_to_device { "h2d" } else { "d2h" };
+            let have: Vec<String> = v.bytes.iter().map(|b| format!("{b:02x}")).collect();
+            want[0] == dir && want[1..].iter().zip(&have).all(|(w, h)| w == h)
+        })
+        .unwrap_or_else(|| panic!("no vector starting {line_start:?} in PROTOCOL.md"))
+        .bytes
 }
 
 fn device() -> Device {
@@ -116,6 +116,19 @@ impl Bench {
         b
     }
 
+    /// Queues Moves `0..n` (axis 0).
+    fn send_moves(&mut self, n: u16) {
+        for id in 0..n {
+            self.host
+                .send(Request::Move {
+                    move_id: id,
+                    axis: 0,
+                    target: 10,
+                })
+                .expect("room in the queue");
+        }
+    }
+
     /// One 500 us step; `keep` decides, per frame the host sends now, whether it arrives.
     /// Returns the frames the host sent in this step.
     fn step(&mut self, mut keep: impl FnMut(&(Header, Vec<u8>)) -> bool) -> Vec<(Header, Vec<u8>)> {
@@ -176,15 +189,7 @@ fn move_id(f: &(Header, Vec<u8>)) -> Option<u16> {
 /// the bench for its counters.
 fn lose_the_first_of_three(config: HostConfig) -> (Bench, u64, Vec<(u64, u16)>) {
     let mut b = Bench::new(config);
-    for id in 0..3 {
-        b.host
-            .send(Request::Move {
-                move_id: id,
-                axis: 0,
-                target: 10,
-            })
-            .unwrap();
-    }
+    b.send_moves(3);
     let t0 = b.now + 500;
     let sent = b.step(|f| move_id(f) != Some(0));
     let ids: Vec<_> = sent.iter().filter_map(move_id).collect();
@@ -239,15 +244,7 @@ fn without_fast_retransmission_the_same_loss_waits_for_the_timeout() {
 #[test]
 fn an_acknowledgement_past_an_unanswered_request_resends_it() {
     let mut b = Bench::new(HostConfig::default());
-    for id in 0..2 {
-        b.host
-            .send(Request::Move {
-                move_id: id,
-                axis: 0,
-                target: 10,
-            })
-            .unwrap();
-    }
+    b.send_moves(2);
     let t0 = b.now + 500;
     b.step(|_| true);
     // Both arrive and execute; the answer to the first is lost on its way back.

@@ -4,6 +4,7 @@
 
 #[path = "../fuzz/checks/decode.rs"]
 mod checks;
+mod common;
 
 use std::path::Path;
 
@@ -25,22 +26,10 @@ fn the_committed_corpus_passes_the_fuzz_check() {
 
 #[test]
 fn every_spec_vector_passes_the_fuzz_check_alone_and_together() {
-    let spec = include_str!("../PROTOCOL.md");
-    let block = spec
-        .split("```vectors")
-        .nth(1)
-        .and_then(|rest| rest.split("```").next())
-        .expect("a vectors block");
     let mut all = Vec::new();
-    for line in block.lines().filter(|l| !l.trim().is_empty()) {
-        let hex = line.split('|').next().unwrap_or_default();
-        let frame: Vec<u8> = hex
-            .split_whitespace()
-            .skip(1)
-            .map(|w| u8::from_str_radix(w, 16).expect("hex"))
-            .collect();
-        checks::check(&frame);
-        all.extend(frame);
+    for v in common::spec_vectors() {
+        checks::check(&v.bytes);
+        all.extend(v.bytes);
     }
     checks::check(&all);
 }

@@ -4,40 +4,9 @@
 use firmware_protocol::frame::{encode_frame, FrameDecoder, Header};
 use firmware_protocol::message::{DeviceMessage, Request};
 
-const SPEC: &str = include_str!("../PROTOCOL.md");
+mod common;
 
-struct Vector {
-    host_to_device: bool,
-    bytes: Vec<u8>,
-    header: String,
-    message: String,
-}
-
-fn vectors() -> Vec<Vector> {
-    let block = SPEC
-        .split("```vectors")
-        .nth(1)
-        .and_then(|rest| rest.split("```").next())
-        .expect("a vectors block in PROTOCOL.md");
-    block
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|line| {
-            let mut parts = line.split('|').map(str::trim);
-            let hex = parts.next().unwrap();
-            let header = parts.next().unwrap().to_string();
-            let message = parts.next().unwrap().to_string();
-            let mut words = hex.split_whitespace();
-            let dir = words.next().unwrap();
-            Vector {
-                host_to_device: dir == "h2d",
-                bytes: words.map(|w| u8::from_str_radix(w, 16).unwrap()).collect(),
-                header,
-                message,
-            }
-        })
-        .collect()
-}
+use common::{spec_vectors as vectors, SPEC};
 
 fn describe(h: &Header, host_to_device: bool) -> String {
     if host_to_device {

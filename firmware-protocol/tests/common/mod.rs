@@ -202,3 +202,40 @@ pub fn run(commands: u16, seed: u64, line: Line, config: HostConfig) -> Outcome 
         srtt_us: host.srtt_us(),
     }
 }
+
+/// PROTOCOL.md, which the tests read their vectors from.
+pub const SPEC: &str = include_str!("../../PROTOCOL.md");
+
+/// One line of the spec's ```vectors block: direction, bytes, and the two descriptions.
+pub struct SpecVector {
+    pub host_to_device: bool,
+    pub bytes: Vec<u8>,
+    pub header: String,
+    pub message: String,
+}
+
+/// Every vector in PROTOCOL.md, in order.
+pub fn spec_vectors() -> Vec<SpecVector> {
+    let block = SPEC
+        .split("```vectors")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("a vectors block in PROTOCOL.md");
+    block
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|line| {
+            let mut parts = line.split('|').map(str::trim);
+            let mut words = parts.next().unwrap_or_default().split_whitespace();
+            let host_to_device = words.next() == Some("h2d");
+            SpecVector {
+                host_to_device,
+                bytes: words
+                    .map(|w| u8::from_str_radix(w, 16).expect("hex in a vector"))
+                    .collect(),
+                header: parts.next().unwrap_or_default().to_string(),
+                message: parts.next().unwrap_or_default().to_string(),
+            }
+        })
+        .collect()
+}
