@@ -6,8 +6,9 @@
 //! frame's record reports it.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::loopback::{rss_kib, serve_on_loopback, Conn};
+use crate::loopback::{rss_kib, Conn};
 use crate::rig::{SimRig, SimRigOptions};
+use crate::serve::{serve_on_loopback, ServeLimits};
 use serde_json::{json, Value};
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -58,7 +59,7 @@ pub fn run() -> Result<Value, String> {
     let rig = rt
         .block_on(async { SimRig::start(SimRigOptions::new(&storage)) })
         .map_err(io)?;
-    let addr = serve_on_loopback(&rt, rig.state.clone())?;
+    let addr = serve_on_loopback(&rt, rig.state.clone(), ServeLimits::default())?;
     let mut c = Conn::open(addr).map_err(io)?;
     wait(&mut c, "/v1/status", "stage", |s| s["link_up"] == true)?;
     let home = c.json("POST", "/v1/stage/home", "").map_err(io)?;

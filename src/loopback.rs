@@ -1,9 +1,7 @@
-//! What the daemon's own loopback tools (`bench-daemon`, `soak`) share: the API served on an
-//! ephemeral loopback port, a minimal HTTP/1.1 client (keep-alive requests with a
-//! Content-Length body), and the process's resident memory.
+//! What the daemon's own loopback tools (`bench-daemon`, `soak`) share: a minimal HTTP/1.1
+//! client (keep-alive requests with a Content-Length body), and the process's resident memory.
+//! They serve the API with [`crate::serve::serve_on_loopback`].
 
-use crate::api::AppState;
-use crate::serve::{serve, ServeLimits};
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -77,22 +75,4 @@ pub fn rss_kib() -> u64 {
                 .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
         })
         .unwrap_or(0)
-}
-
-/// Serves `state` on 127.0.0.1 at a port the system picks, on `rt`; returns the address once
-/// the listener is bound.
-pub fn serve_on_loopback(
-    rt: &tokio::runtime::Runtime,
-    state: AppState,
-) -> Result<SocketAddr, String> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    rt.spawn(async move {
-        let addr = SocketAddr::from(([127, 0, 0, 1], 0));
-        let _ = serve(state, addr, ServeLimits::default(), |a| {
-            let _ = tx.send(a);
-        })
-        .await;
-    });
-    rx.recv_timeout(Duration::from_secs(5))
-        .map_err(|e| format!("the API did not bind: {e}"))
 }

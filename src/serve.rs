@@ -164,6 +164,26 @@ pub async fn serve(
     Ok(())
 }
 
+/// Serves `state` on 127.0.0.1 at a port the system picks, on `rt`; returns the address once
+/// the listener is bound. (The soak, bench-daemon, the tests and the fuzz target serve the
+/// built-in rig this way.)
+pub fn serve_on_loopback(
+    rt: &tokio::runtime::Runtime,
+    state: AppState,
+    limits: ServeLimits,
+) -> Result<std::net::SocketAddr, String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    rt.spawn(async move {
+        let addr = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+        let _ = serve(state, addr, limits, |a| {
+            let _ = tx.send(a);
+        })
+        .await;
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(5))
+        .map_err(|e| format!("the API did not bind: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

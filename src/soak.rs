@@ -16,9 +16,10 @@
 //! The report is JSON; `ok` is false (and the command fails) when any check fails.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::loopback::{rss_kib, serve_on_loopback, Conn};
+use crate::loopback::{rss_kib, Conn};
 use crate::optics::Axis;
 use crate::rig::{SimRig, SimRigOptions};
+use crate::serve::{serve_on_loopback, ServeLimits};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -553,7 +554,7 @@ pub fn run(options: &SoakOptions) -> Result<Value, String> {
         camera: camera_faults,
         exposures,
     };
-    let addr = serve_on_loopback(&rt, state.clone())?;
+    let addr = serve_on_loopback(&rt, state.clone(), ServeLimits::default())?;
 
     let done = Arc::new(AtomicBool::new(false));
     let (signal_tx, signal_rx) = mpsc::channel();

@@ -44,16 +44,8 @@ fn with_a_token_mutating_calls_need_it_and_reads_do_not() {
     let rig = rt
         .block_on(async { scheimd::rig::SimRig::start(options) })
         .unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let state = rig.state.clone();
-    rt.spawn(async move {
-        let limits = scheimd::serve::ServeLimits::default();
-        let _ = scheimd::serve::serve(state, "127.0.0.1:0".parse().unwrap(), limits, |a| {
-            let _ = tx.send(a);
-        })
-        .await;
-    });
-    let addr = rx.recv_timeout(std::time::Duration::from_secs(5)).unwrap();
+    let limits = scheimd::serve::ServeLimits::default();
+    let addr = scheimd::serve::serve_on_loopback(&rt, rig.state.clone(), limits).unwrap();
     assert_eq!(http(addr, "GET", "/v1/status", "").status, 200);
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
     while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {

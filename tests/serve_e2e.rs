@@ -3,7 +3,7 @@
 //! names the field and leaves the rig unmoved.
 
 use scheimd::rig::{SimRig, SimRigOptions};
-use scheimd::serve::{serve, ServeLimits};
+use scheimd::serve::{serve_on_loopback, ServeLimits};
 use serde_json::Value;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -29,18 +29,7 @@ fn api_end_to_end_on_the_simulated_rig() {
     let rig = rt
         .block_on(async { SimRig::start(SimRigOptions::new(&storage)) })
         .unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let state = rig.state.clone();
-    rt.spawn(async move {
-        let _ = serve(
-            state,
-            "127.0.0.1:0".parse().unwrap(),
-            ServeLimits::default(),
-            |a| tx.send(a).unwrap(),
-        )
-        .await;
-    });
-    let addr = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+    let addr = serve_on_loopback(&rt, rig.state.clone(), ServeLimits::default()).unwrap();
 
     // Status, once the link is up.
     let deadline = Instant::now() + Duration::from_secs(5);

@@ -7,7 +7,7 @@
 mod checks;
 
 use scheimd::rig::{SimRig, SimRigOptions};
-use scheimd::serve::{serve, ServeLimits};
+use scheimd::serve::{serve_on_loopback, ServeLimits};
 use std::net::SocketAddr;
 use std::sync::OnceLock;
 use std::time::Duration;
@@ -28,16 +28,8 @@ fn served() -> &'static Served {
             ..SimRigOptions::new(&storage)
         };
         let rig = rt.block_on(async { SimRig::start(options) }).expect("rig");
-        let (tx, rx) = std::sync::mpsc::channel();
-        let state = rig.state.clone();
-        rt.spawn(async move {
-            let addr = "127.0.0.1:0".parse().expect("addr");
-            let _ = serve(state, addr, ServeLimits::default(), move |a| {
-                let _ = tx.send(a);
-            })
-            .await;
-        });
-        let addr = rx.recv_timeout(Duration::from_secs(5)).expect("bound");
+        let addr = serve_on_loopback(&rt, rig.state.clone(), ServeLimits::default())
+            .expect("bound");
         std::thread::sleep(Duration::from_millis(500));
         // Homed, so that moves reach the motion code rather than stop at "needs home".
         let _ = checks::send(addr, "POST", "/v1/stage/home", b"");

@@ -2,7 +2,7 @@
 #![allow(dead_code)]
 
 use scheimd::rig::{SimRig, SimRigOptions};
-use scheimd::serve::{serve, ServeLimits};
+use scheimd::serve::{serve_on_loopback, ServeLimits};
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
@@ -141,15 +141,7 @@ pub fn serve_rig(options: SimRigOptions) -> Served {
 pub fn serve_rig_with(options: SimRigOptions, limits: ServeLimits) -> Served {
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let rig = rt.block_on(async { SimRig::start(options) }).expect("rig");
-    let (tx, rx) = std::sync::mpsc::channel();
-    let state = rig.state.clone();
-    rt.spawn(async move {
-        let _ = serve(state, "127.0.0.1:0".parse().expect("addr"), limits, |a| {
-            let _ = tx.send(a);
-        })
-        .await;
-    });
-    let addr = rx.recv_timeout(Duration::from_secs(5)).expect("bound");
+    let addr = serve_on_loopback(&rt, rig.state.clone(), limits).expect("bound");
     let deadline = Instant::now() + Duration::from_secs(10);
     while http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"] != true {
         assert!(Instant::now() < deadline, "link never came up");
