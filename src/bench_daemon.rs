@@ -6,7 +6,7 @@
 //! frame's record reports it.
 
 use crate::hardware::sim_rig::sim_rig_axes;
-use crate::loopback::{rss_kib, Conn};
+use crate::loopback::{clock_ticks_per_s, rss_kib, thread_cpu_ticks, Conn};
 use crate::rig::{SimRig, SimRigOptions};
 use crate::serve::{serve_on_loopback, ServeLimits};
 use serde_json::{json, Value};
@@ -65,6 +65,15 @@ pub fn run() -> Result<Value, String> {
     let home = c.json("POST", "/v1/stage/home", "").map_err(io)?;
     let op = home["url"].as_str().ok_or("home refused")?.to_string();
     wait(&mut c, &op, "state", |s| s != "running")?;
+
+    // 0. The stage driver idle: linked and homed, nothing asked of it, no client.
+    std::thread::sleep(Duration::from_secs(1));
+    let idle_window = Duration::from_secs(5);
+    let before = thread_cpu_ticks("scheimd-stage").ok_or("no scheimd-stage thread")?;
+    std::thread::sleep(idle_window);
+    let after = thread_cpu_ticks("scheimd-stage").ok_or("no scheimd-stage thread")?;
+    let idle_percent =
+        100.0 * (after - before) as f64 / clock_ticks_per_s() / idle_window.as_secs_f64();
 
     // 1. A focal sweep: 41 frames, 0.25 mm apart, exposure 10 ms.
     let settings = c.json("GET", "/v1/camera/settings", "").map_err(io)?;
@@ -207,6 +216,11 @@ pub fn run() -> Result<Value, String> {
             "readout_s_in_bound": bound - bound_without_readout,
             "overhead_vs_bound_without_readout": wall / bound_without_readout - 1.0,
             "wall_s_with_20_live_viewers": wall_watched,
+        },
+        "stage_driver_idle": {
+            "percent_of_one_core": idle_percent,
+            "window_s": idle_window.as_secs_f64(),
+            "resolution_percent": 100.0 / clock_ticks_per_s() / idle_window.as_secs_f64(),
         },
         "status_requests_per_s": { "one_client": rps_1, "four_clients": rps_4 },
         "frame_download_mb_per_s": mb_s,

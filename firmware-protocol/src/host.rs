@@ -757,9 +757,15 @@ impl Host {
         self.rto_us = (rto as u64).clamp(self.config.rto_min_us, self.config.rto_max_us);
     }
 
-    /// The next time `handle_timeout` must be called.
+    /// The next time `handle_timeout` must be called. Once the link's loss is reported its
+    /// timer is spent (until the device is heard again): only the sync's retransmissions are
+    /// due, so a caller sleeping until this time does not spin beside a silent device.
     pub fn poll_timeout(&self) -> u64 {
-        let mut t = self.last_rx_us + self.config.link_timeout_us;
+        let mut t = if self.link_lost_reported {
+            u64::MAX
+        } else {
+            self.last_rx_us + self.config.link_timeout_us
+        };
         if self.state == LinkState::Up {
             t = t.min(self.last_ping_us + self.config.heartbeat_us);
         }

@@ -14,7 +14,6 @@ pub mod sweep;
 
 use crate::hardware::camera::{Camera, CameraError, Frame};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
-use crate::hardware::SerialStage;
 use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, SensorGrid};
 use events::EventBus;
 use lease::MotionLease;
@@ -69,7 +68,7 @@ pub enum MotionBusy {
 
 #[derive(Clone)]
 pub struct Acquisition {
-    pub stage: SerialStage,
+    pub stage: Arc<dyn Stage>,
     pub camera: Arc<Mutex<Box<dyn Camera>>>,
     pub lens: Lens,
     /// The camera's sensor as the optics sees it.
@@ -128,7 +127,7 @@ impl Acquisition {
     /// Starts the controller: recovers the store, and begins logging the stage's state changes
     /// as events. Call inside a tokio runtime.
     pub fn new(
-        stage: SerialStage,
+        stage: Arc<dyn Stage>,
         camera: Box<dyn Camera>,
         lens: Lens,
         sensor: SensorGrid,

@@ -7,7 +7,6 @@ use super::metrics::Metrics;
 use super::storage::{write_atomic, FrameRecord, Manifest, SweepState};
 use super::{measured_pose, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
-use crate::hardware::stage::Stage;
 use crate::hardware::{host_time_ms, FrameImage};
 use crate::optics::blur::blur_diameter_mm;
 use crate::optics::{Axis, Imaging};

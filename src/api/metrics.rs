@@ -2,7 +2,6 @@
 
 use super::state::AppState;
 use crate::acquisition::metrics::Metrics;
-use crate::hardware::stage::Stage;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};

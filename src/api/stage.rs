@@ -8,7 +8,6 @@ use super::json::{JsonBody, OptionalJsonBody};
 use super::state::AppState;
 use super::targets::{accepted, AxisTargets, RigAxes};
 use crate::acquisition::Operation;
-use crate::hardware::stage::Stage;
 use crate::optics::Axis;
 use axum::extract::{Path, State};
 use axum::response::Response;

@@ -2,7 +2,7 @@
 
 use super::state::AppState;
 use crate::acquisition::measured_pose;
-use crate::hardware::stage::{Stage, StageStatus};
+use crate::hardware::stage::StageStatus;
 use crate::optics::Imaging;
 use axum::extract::State;
 use axum::Json;

@@ -11,7 +11,7 @@ use super::targets::{AxisTargets, RigAxes};
 use crate::acquisition::storage::{Manifest, SweepState};
 use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
-use crate::hardware::stage::{Stage, StageError};
+use crate::hardware::stage::StageError;
 use crate::optics::volume::SweepKind;
 use crate::optics::{Axis, AxisLimits, Pose};
 use axum::extract::{Path, State};

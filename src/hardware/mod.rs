@@ -4,6 +4,7 @@
 #[cfg(feature = "aravis")]
 pub mod aravis_camera;
 pub mod camera;
+pub mod motion;
 pub mod serial_stage;
 pub mod sim_camera;
 pub mod sim_rig;
@@ -18,7 +19,7 @@ pub use serial_stage::SerialStage;
 pub use sim_camera::SimCamera;
 pub use stage::{
     AxisConfig, AxisStatus, DeviceAxis, DeviceInfo, MoveReport, MoveState, Stage, StageError,
-    StageStatus,
+    StageFuture, StageStatus,
 };
 
 /// Host clock for the `host_time_ms` of positions and frames: ms since the Unix epoch.

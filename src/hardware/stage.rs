@@ -5,6 +5,7 @@
 use crate::optics::Axis;
 use serde::{Deserialize, Serialize};
 use std::future::Future;
+use std::pin::Pin;
 use thiserror::Error;
 use tokio::sync::watch;
 
@@ -207,25 +208,35 @@ pub enum StageError {
     ConfigMismatch { axis: Axis, detail: String },
 }
 
+/// What the async calls of a [`Stage`] return: boxed, so that the controller can hold any
+/// backend as `Arc<dyn Stage>`.
+pub type StageFuture<'a, T> = Pin<Box<dyn Future<Output = Result<T, StageError>> + Send + 'a>>;
+
 /// The motor stages. Every call that moves returns when the motion is over: settled, or failed
 /// with the reason.
 pub trait Stage: Send + Sync {
+    /// The configured axes (their soft limits, units and speeds).
+    fn axes(&self) -> &[AxisConfig];
+    /// The configured soft limits of an axis (degrees or mm).
+    fn soft_limits(&self, axis: Axis) -> Option<(f64, f64)> {
+        self.axes()
+            .iter()
+            .find(|c| c.axis == axis)
+            .map(|c| (c.soft_min, c.soft_max))
+    }
     /// The device and its axes, once the link is up and every axis has been described.
-    fn identify(&self) -> impl Future<Output = Result<DeviceInfo, StageError>> + Send;
+    fn identify(&self) -> StageFuture<'_, DeviceInfo>;
     /// Homes the axes; afterwards they are trusted again.
-    fn home(&self, axes: &[Axis]) -> impl Future<Output = Result<MoveReport, StageError>> + Send;
+    fn home<'a>(&'a self, axes: &'a [Axis]) -> StageFuture<'a, MoveReport>;
     /// Moves the given axes to absolute positions (degrees or mm), all at once.
-    fn move_to(
-        &self,
-        targets: &[(Axis, f64)],
-    ) -> impl Future<Output = Result<MoveReport, StageError>> + Send;
+    fn move_to<'a>(&'a self, targets: &'a [(Axis, f64)]) -> StageFuture<'a, MoveReport>;
     /// Decelerated stop of every axis.
-    fn stop(&self) -> impl Future<Output = Result<(), StageError>> + Send;
+    fn stop(&self) -> StageFuture<'_, ()>;
     /// Immediate stop, no handshake; the axes need homing afterwards.
     fn emergency_stop(&self);
     /// Clears the device's latched faults (an emergency stop, a stall, a limit, a host
     /// timeout) so that it accepts homing again; the axes still need homing.
-    fn clear_faults(&self) -> impl Future<Output = Result<(), StageError>> + Send;
+    fn clear_faults(&self) -> StageFuture<'_, ()>;
     fn status(&self) -> StageStatus;
     fn subscribe(&self) -> watch::Receiver<StageStatus>;
 }

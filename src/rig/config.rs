@@ -89,7 +89,7 @@ pub fn from_config(
         .configure(&settings)
         .map_err(|e| format!("camera.{e}"))?;
     let store = SweepStore::open(storage).map_err(|e| format!("storage.dir: {e}"))?;
-    let acq = Acquisition::new(stage, camera, config.lens, config.sensor, store)
+    let acq = Acquisition::new(Arc::new(stage), camera, config.lens, config.sensor, store)
         .map_err(|e| format!("storage.dir: {e}"))?;
     let security = Security {
         token: token.as_deref().map(Arc::from),

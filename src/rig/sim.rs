@@ -161,7 +161,7 @@ impl SimRig {
             pivot_px: None,
         };
         let store = SweepStore::open(&options.storage)?;
-        let acq = Acquisition::new(stage, Box::new(camera), sim_lens(), grid, store)?;
+        let acq = Acquisition::new(Arc::new(stage), Box::new(camera), sim_lens(), grid, store)?;
         let state = AppState::new(acq, security);
         Ok(SimRig {
             stage_sim,
