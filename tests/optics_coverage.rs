@@ -221,7 +221,7 @@ fn the_reported_uncovered_volume_matches_a_fine_estimate() {
         Axis::SensorDistance,
         scheimd::optics::AxisLimits {
             min: 150.0,
-            max: 163.3,
+            max: 160.5,
         },
     );
     req.pose.sensor_distance_mm = 160.0;
