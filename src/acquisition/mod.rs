@@ -25,18 +25,42 @@ use std::sync::{Arc, Mutex};
 use storage::SweepStore;
 use tokio::sync::watch;
 
+/// What an operation does: a move or a homing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OperationKind {
+    Move,
+    Home,
+}
+
+/// Where an operation is: running, then succeeded or failed (with the error).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OperationState {
+    Running,
+    Succeeded,
+    Failed,
+}
+
 /// A long operation (move or homing) and how it ended.
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Operation {
     pub id: u64,
-    pub kind: String,
-    /// "running", "succeeded" or "failed".
-    pub state: String,
+    pub kind: OperationKind,
+    pub state: OperationState,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     /// The stage error's kind when it failed ("needs_home", "link_down", ...).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error_kind: Option<String>,
+}
+
+/// Locks a mutex whether or not a panic poisoned it. Every critical section on the
+/// controller's locks is one insert, remove, swap or clone, so the data behind a poisoned lock
+/// is still whole; reading such a lock as empty would be worse than using it ("no sweep
+/// running" would let a move start beside a sweep, and a stop would not reach the sweep).
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Operations kept for `GET /v1/operations/{id}`.
@@ -225,9 +249,9 @@ impl Acquisition {
         });
     }
 
-    pub fn begin_operation(&self, kind: &str) -> u64 {
+    fn begin_operation(&self, kind: OperationKind) -> u64 {
         let id = self.next_op.fetch_add(1, Ordering::SeqCst);
-        let mut ops = self.ops.lock().unwrap_or_else(|e| e.into_inner());
+        let mut ops = lock(&self.ops);
         while ops.len() >= OPERATIONS_KEPT {
             let Some(oldest) = ops.keys().next().copied() else {
                 break;
@@ -238,8 +262,8 @@ impl Acquisition {
             id,
             Operation {
                 id,
-                kind: kind.into(),
-                state: "running".into(),
+                kind,
+                state: OperationState::Running,
                 error: None,
                 error_kind: None,
             },
@@ -252,15 +276,15 @@ impl Acquisition {
         id
     }
 
-    pub fn finish_operation(&self, id: u64, result: Result<(), StageError>) {
-        let mut ops = self.ops.lock().unwrap_or_else(|e| e.into_inner());
+    fn finish_operation(&self, id: u64, result: Result<(), StageError>) {
+        let mut ops = lock(&self.ops);
         let Some(op) = ops.get_mut(&id) else {
             return;
         };
         match result {
-            Ok(()) => op.state = "succeeded".into(),
+            Ok(()) => op.state = OperationState::Succeeded,
             Err(e) => {
-                op.state = "failed".into();
+                op.state = OperationState::Failed;
                 op.error = Some(e.to_string());
                 op.error_kind = Some(stage_error_kind(&e).into());
             }
@@ -271,33 +295,30 @@ impl Acquisition {
     }
 
     pub fn operation(&self, id: u64) -> Option<Operation> {
-        self.ops.lock().ok()?.get(&id).cloned()
+        lock(&self.ops).get(&id).cloned()
     }
 
     pub fn running_operations(&self) -> usize {
-        let ops = self
-            .ops
-            .lock()
-            .map(|o| o.values().filter(|o| o.state == "running").count());
-        ops.unwrap_or(0) + self.running_sweeps().len()
+        let moves = lock(&self.ops)
+            .values()
+            .filter(|o| o.state == OperationState::Running)
+            .count();
+        moves + self.running_sweeps().len()
     }
 
     pub fn running_sweeps(&self) -> Vec<String> {
-        self.sweeps
-            .lock()
-            .map(|s| s.keys().cloned().collect())
-            .unwrap_or_default()
+        lock(&self.sweeps).keys().cloned().collect()
     }
 
     /// Moves the rig (an operation); the targets were validated by the caller. Refused while a
     /// sweep runs: it owns the motion (checked under the lock that registers sweeps, so a
     /// sweep cannot start between the check and the move).
     pub fn start_move(&self, targets: Vec<(Axis, f64)>) -> Result<u64, MotionBusy> {
-        let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+        let running = lock(&self.sweeps);
         if let Some(id) = running.keys().next() {
             return Err(MotionBusy::Sweep(id.clone()));
         }
-        let id = self.begin_operation("move");
+        let id = self.begin_operation(OperationKind::Move);
         drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
@@ -309,11 +330,11 @@ impl Acquisition {
 
     /// Homes the axes (an operation); refused while a sweep runs, as a move is.
     pub fn start_home(&self, axes: Vec<Axis>) -> Result<u64, MotionBusy> {
-        let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+        let running = lock(&self.sweeps);
         if let Some(id) = running.keys().next() {
             return Err(MotionBusy::Sweep(id.clone()));
         }
-        let id = self.begin_operation("home");
+        let id = self.begin_operation(OperationKind::Home);
         drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
@@ -325,17 +346,15 @@ impl Acquisition {
 
     /// The first move or homing still running.
     pub(crate) fn running_operation(&self) -> Option<u64> {
-        let ops = self.ops.lock().unwrap_or_else(|e| e.into_inner());
-        ops.values().find(|o| o.state == "running").map(|o| o.id)
+        let ops = lock(&self.ops);
+        ops.values()
+            .find(|o| o.state == OperationState::Running)
+            .map(|o| o.id)
     }
 
     /// Tells the running sweep (if any) to end, for `reason`.
     fn end_sweeps(&self, reason: StopReason) {
-        let senders: Vec<_> = self
-            .sweeps
-            .lock()
-            .map(|s| s.values().cloned().collect())
-            .unwrap_or_default();
+        let senders: Vec<_> = lock(&self.sweeps).values().cloned().collect();
         for tx in senders {
             let _ = tx.send(Some(reason));
         }
@@ -384,9 +403,7 @@ impl Acquisition {
 
     pub(crate) fn show(&self, shared: &Arc<Frame>) {
         let shared = shared.clone();
-        if let Ok(mut last) = self.last_frame.lock() {
-            *last = Some((std::time::Instant::now(), shared.clone()));
-        }
+        *lock(&self.last_frame) = Some((std::time::Instant::now(), shared.clone()));
         if self.latest.receiver_count() > 0 {
             self.latest.send_replace(Some(shared));
         }
@@ -398,10 +415,9 @@ impl Acquisition {
     pub async fn frame_for_viewer(&self) -> Result<(Arc<Frame>, FrameSource), CameraError> {
         let asked = std::time::Instant::now();
         let newest = || {
-            self.last_frame
-                .lock()
-                .ok()
-                .and_then(|l| l.as_ref().map(|(at, f)| (*at, f.clone())))
+            lock(&self.last_frame)
+                .as_ref()
+                .map(|(at, f)| (*at, f.clone()))
         };
         if !self.running_sweeps().is_empty() {
             return newest()
@@ -429,7 +445,7 @@ impl Acquisition {
         settings: crate::hardware::camera::CameraSettings,
     ) -> Result<crate::hardware::camera::CameraSettings, ConfigureError> {
         {
-            let running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+            let running = lock(&self.sweeps);
             if let Some(id) = running.keys().next() {
                 return Err(ConfigureError::Busy(MotionBusy::Sweep(id.clone())));
             }
@@ -454,7 +470,7 @@ impl Acquisition {
         .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())))
         .map_err(ConfigureError::Camera)?;
         let (info, applied) = applied;
-        *self.camera_view.lock().unwrap_or_else(|e| e.into_inner()) = (info, applied);
+        *lock(&self.camera_view) = (info, applied);
         self.events
             .publish("camera", serde_json::json!({ "settings": applied }));
         Ok(applied)
@@ -462,10 +478,7 @@ impl Acquisition {
 
     /// The camera's description and settings, without waiting for the camera.
     pub fn camera_view(&self) -> CameraView {
-        self.camera_view
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clone()
+        lock(&self.camera_view).clone()
     }
 
     /// Whether the camera is being reconfigured (a sweep waits).
@@ -498,11 +511,7 @@ impl Acquisition {
         {
             tracing::warn!("the stage did not answer the stop");
         }
-        let tasks: Vec<_> = self
-            .sweep_tasks
-            .lock()
-            .map(|mut t| t.drain(..).collect())
-            .unwrap_or_default();
+        let tasks: Vec<_> = lock(&self.sweep_tasks).drain(..).collect();
         for t in tasks {
             if tokio::time::timeout_at(deadline, t).await.is_err() {
                 tracing::warn!("a sweep did not end within the shutdown budget");
@@ -547,5 +556,37 @@ pub fn stage_error_kind(e: &StageError) -> &'static str {
         StageError::Busy { .. } => "busy",
         StageError::Shutdown => "shutdown",
         StageError::ConfigMismatch { .. } => "config_mismatch",
+    }
+}
+
+#[cfg(test)]
+mod lock_tests {
+    use super::*;
+
+    /// A panic while the sweeps lock was held used to read as "no sweep running" (and an
+    /// emergency stop would not have reached the sweep).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_poisoned_sweeps_lock_still_shows_the_running_sweep() {
+        let dir = std::env::temp_dir().join(format!("scheimd-poison-{}", std::process::id()));
+        let rig = crate::rig::SimRig::start(crate::rig::SimRigOptions::new(&dir)).expect("rig");
+        let acq = rig.state.acq.clone();
+        let (tx, mut rx) = watch::channel(None);
+        lock(&acq.sweeps).insert("s1".to_string(), tx);
+        let sweeps = acq.sweeps.clone();
+        let _ = std::thread::spawn(move || {
+            let _held = sweeps.lock();
+            panic!("poisons the sweeps lock (expected in this test)");
+        })
+        .join();
+        assert!(acq.sweeps.is_poisoned());
+        assert_eq!(acq.running_sweeps(), vec!["s1".to_string()]);
+        assert_eq!(acq.running_operations(), 1);
+        assert!(acq.cancel_sweep("s1"), "the cancel did not reach the sweep");
+        assert_eq!(*rx.borrow_and_update(), Some(StopReason::Cancel));
+        assert!(matches!(
+            acq.start_move(vec![(Axis::LensTilt, 1.0)]),
+            Err(MotionBusy::Sweep(_))
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

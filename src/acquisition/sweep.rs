@@ -5,7 +5,7 @@
 
 use super::metrics::Metrics;
 use super::storage::{write_atomic, FrameRecord, Manifest, SweepState};
-use super::{measured_pose, Acquisition, StopReason};
+use super::{lock, measured_pose, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
 use crate::hardware::{host_time_ms, FrameImage};
 use crate::optics::blur::blur_diameter_mm;
@@ -131,7 +131,7 @@ impl Acquisition {
         let (tx, rx) = watch::channel(None);
         {
             // One lock decides who owns the motion: no second sweep, no sweep over a move.
-            let mut running = self.sweeps.lock().unwrap_or_else(|e| e.into_inner());
+            let mut running = lock(&self.sweeps);
             if let Some(other) = running.keys().next() {
                 return Err(StartError::Busy(other.clone()));
             }
@@ -151,16 +151,15 @@ impl Acquisition {
         );
         let acq = self.clone();
         let task = tokio::spawn(async move { acq.run_sweep(manifest, plan, rx).await });
-        if let Ok(mut t) = self.sweep_tasks.lock() {
-            t.retain(|h| !h.is_finished());
-            t.push(task);
-        }
+        let mut tasks = lock(&self.sweep_tasks);
+        tasks.retain(|h| !h.is_finished());
+        tasks.push(task);
         Ok(id)
     }
 
     /// Asks a running sweep to stop; false when it is not running.
     pub fn cancel_sweep(&self, id: &str) -> bool {
-        let tx = self.sweeps.lock().ok().and_then(|s| s.get(id).cloned());
+        let tx = lock(&self.sweeps).get(id).cloned();
         tx.is_some_and(|tx| tx.send(Some(StopReason::Cancel)).is_ok())
     }
 
@@ -295,9 +294,7 @@ impl Acquisition {
             Ok(()) => self.store.finish(&manifest.id),
             Err(e) => tracing::error!(sweep = %manifest.id, "cannot save the final manifest: {e}"),
         }
-        if let Ok(mut s) = self.sweeps.lock() {
-            s.remove(&manifest.id);
-        }
+        lock(&self.sweeps).remove(&manifest.id);
         tracing::info!(sweep = %manifest.id, state = ?manifest.state, frames = manifest.frames.len(), "sweep ended");
         self.events.publish(
             "sweep",
