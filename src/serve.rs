@@ -100,7 +100,7 @@ pub async fn serve(
         });
     }
     let acq = state.acq.clone();
-    let metrics = acq.metrics.clone();
+    let metrics = acq.metrics().clone();
     let app = router(state);
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     let graceful = GracefulShutdown::new();

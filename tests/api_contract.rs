@@ -5,6 +5,7 @@ mod common;
 
 use common::*;
 use scheimd::rig::SimRigOptions;
+use std::time::Duration;
 
 #[test]
 fn every_documented_operation_is_routed() {
@@ -187,4 +188,110 @@ fn binding_off_loopback_without_a_token_is_refused() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("http.token"));
+}
+
+/// Every kind of event the daemon sends, checked against the `Event` schema the document gives
+/// for `/v1/events`: a lease taken and given back, a move, camera settings, a sweep stored and
+/// deleted, a lossy link, a lost frame, an emergency stop and the clear.
+#[test]
+fn every_event_kind_matches_the_documents_event_schema() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("event-schema")));
+    let addr = s.addr;
+    let doc = http(addr, "GET", "/v1/openapi.json", "").json();
+    let schema = doc["paths"]["/v1/events"]["get"]["responses"]["200"]["content"]
+        ["text/event-stream"]["x-event-data"]
+        .clone();
+    assert!(
+        !schema.is_null(),
+        "the document gives no schema for an event"
+    );
+    let lease = http(
+        addr,
+        "POST",
+        "/v1/lease",
+        r#"{"holder": "contract", "ttl_s": 30}"#,
+    );
+    assert_eq!(lease.status, 201);
+    let lease_id = lease.json()["id"].as_str().expect("lease id").to_string();
+    let moved = request(
+        addr,
+        "POST",
+        "/v1/stage/move",
+        &[
+            ("Motion-Lease", lease_id.as_str()),
+            ("Content-Type", "application/json"),
+        ],
+        r#"{"sensor_distance_mm": 158.0}"#,
+    );
+    assert_eq!(
+        moved.status,
+        202,
+        "{}",
+        String::from_utf8_lossy(&moved.body)
+    );
+    wait_op(addr, moved.json()["url"].as_str().expect("url"));
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/lease/{lease_id}"), "").status,
+        204
+    );
+    let settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    assert_eq!(
+        http(addr, "PUT", "/v1/camera/settings", &settings.to_string()).status,
+        200
+    );
+    // Frames lost by the camera (a viewer's capture, retried, then refused), then a lossy
+    // link while a sweep runs.
+    let drop = |p: f64| {
+        *s.rig
+            .camera_faults
+            .drop_rate
+            .lock()
+            .unwrap_or_else(|e| e.into_inner()) = p;
+    };
+    drop(1.0);
+    assert!(http(addr, "GET", "/v1/camera/frame", "").status >= 500);
+    drop(0.0);
+    s.rig.stage_sim.control("drop-rate 0.02");
+    let body = r#"{"poses": [{"sensor_distance_mm": 159.0}, {"sensor_distance_mm": 160.0}], "format": "png"}"#;
+    let r = http(addr, "POST", "/v1/sweeps", body);
+    assert_eq!(r.status, 202);
+    let id = r.json()["id"].as_str().expect("id").to_string();
+    wait_sweep(addr, &id, Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(1200));
+    s.rig.stage_sim.control("drop-rate 0");
+    assert_eq!(
+        http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "").status,
+        204
+    );
+    assert_eq!(
+        http(addr, "POST", "/v1/stage/emergency-stop", "").status,
+        200
+    );
+    assert!(http(addr, "POST", "/v1/stage/clear-faults", "").status < 300);
+    std::thread::sleep(Duration::from_millis(300));
+
+    let events = read_events(addr, None);
+    let mut kinds = std::collections::BTreeSet::new();
+    for (id, kind, data) in &events {
+        if let Err(e) = conforms(&doc, &schema, data, "event") {
+            panic!("event {id} ({kind}) does not match the document: {e}\n{data}");
+        }
+        assert_eq!(data["kind"], kind.as_str(), "the SSE name is the kind");
+        kinds.insert(kind.clone());
+    }
+    for want in [
+        "stage",
+        "fault",
+        "operation",
+        "sweep",
+        "link",
+        "lease",
+        "camera",
+    ] {
+        assert!(kinds.contains(want), "no {want} event among {kinds:?}");
+    }
+    // And a shape the document does not allow is refused by the same check.
+    let forged =
+        serde_json::json!({"id": 1, "host_time_ms": 0, "kind": "sweep", "data": {"id": "x"}});
+    assert!(conforms(&doc, &schema, &forged, "forged").is_err());
 }

@@ -460,27 +460,34 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
 }
 
 /// A capture holds the camera's lock for a whole frame (and a camera that hangs holds it for
-/// its timeout): what clients poll must not wait for it. The test holds the lock itself.
+/// its timeout): what clients poll must not wait for it. An 8 s exposure holds it here.
 #[test]
 fn status_and_camera_settings_do_not_wait_for_the_camera() {
     let storage = temp_storage("camera-lock");
     let s = serve_rig(SimRigOptions::new(&storage));
-    let camera = s.rig.state.acq.camera.clone();
-    let held = camera.lock().unwrap_or_else(|e| e.into_inner());
-    let (tx, rx) = std::sync::mpsc::channel();
     let addr = s.addr;
+    let mut settings = http(addr, "GET", "/v1/camera/settings", "").json();
+    settings["exposure_us"] = serde_json::json!(8_000_000.0);
+    assert_eq!(
+        http(addr, "PUT", "/v1/camera/settings", &settings.to_string()).status,
+        200
+    );
+    let capture = std::thread::spawn(move || http(addr, "GET", "/v1/camera/frame", "").status);
+    std::thread::sleep(Duration::from_millis(500));
+    let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         for path in ["/v1/status", "/v1/camera/settings", "/v1/openapi.json"] {
             let _ = tx.send((path, http(addr, "GET", path, "").status));
         }
     });
     for _ in 0..3 {
-        let answer = rx.recv_timeout(Duration::from_secs(5));
+        // Well before the exposure ends (8 s after the capture began).
+        let answer = rx.recv_timeout(Duration::from_secs(4));
         assert!(
             matches!(answer, Ok((_, 200))),
             "{answer:?} while the camera is busy"
         );
     }
-    drop(held);
+    assert_eq!(capture.join().expect("capture"), 200);
     let _ = std::fs::remove_dir_all(storage);
 }

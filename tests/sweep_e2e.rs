@@ -417,7 +417,7 @@ fn a_cancelled_sweep_stops_the_rig_and_keeps_its_frames() {
         http(addr, "DELETE", &format!("/v1/sweeps/{id}"), "").status,
         404
     );
-    assert!(!std::path::Path::new(&s.rig.state.acq.store.root().join(&id)).exists());
+    assert!(!std::path::Path::new(&s.rig.state.acq.store().root().join(&id)).exists());
 }
 
 #[test]
@@ -668,47 +668,7 @@ fn events_replay_from_last_event_id_and_metrics_count() {
         "completed"
     );
     // Read the stream for a moment: every event so far, replayed, ids increasing.
-    let read_events = |last: Option<u64>| -> Vec<(u64, String, Value)> {
-        use std::io::{Read, Write};
-        let mut sock = std::net::TcpStream::connect(addr).unwrap();
-        sock.set_read_timeout(Some(Duration::from_millis(700)))
-            .unwrap();
-        let extra = last
-            .map(|l| format!("Last-Event-ID: {l}\r\n"))
-            .unwrap_or_default();
-        write!(
-            sock,
-            "GET /v1/events HTTP/1.1\r\nHost: {addr}\r\n{extra}\r\n"
-        )
-        .unwrap();
-        let mut raw = Vec::new();
-        let mut buf = [0u8; 65536];
-        while let Ok(n) = sock.read(&mut buf) {
-            if n == 0 {
-                break;
-            }
-            raw.extend_from_slice(&buf[..n]);
-        }
-        let text = String::from_utf8_lossy(&raw).to_string();
-        let mut out = Vec::new();
-        let (mut cur_id, mut kind) = (None, String::new());
-        for line in text.lines() {
-            if let Some(v) = line.strip_prefix("id: ") {
-                cur_id = v.trim().parse().ok();
-            } else if let Some(v) = line.strip_prefix("event: ") {
-                kind = v.trim().to_string();
-            } else if let Some(v) = line.strip_prefix("data: ") {
-                if let Some(i) = cur_id.take() {
-                    out.push((
-                        i,
-                        kind.clone(),
-                        serde_json::from_str(v).unwrap_or(Value::Null),
-                    ));
-                }
-            }
-        }
-        out
-    };
+    let read_events = |last: Option<u64>| read_events(addr, last);
     let all = read_events(None);
     assert!(all.windows(2).all(|w| w[0].0 < w[1].0));
     let done = all

@@ -8,6 +8,7 @@
 //! replay is read from the log a chunk at a time as the client consumes it: a client costs a
 //! chunk of memory, not a copy of the log.
 
+use super::event_body::EventBody;
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
@@ -23,14 +24,14 @@ pub const REPLAY_CAP: u64 = 1024;
 /// Events read from the log at a time for a replay.
 pub const REPLAY_CHUNK: usize = 64;
 
+/// One event: its id and time, its kind and its data ([`EventBody`]).
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Event {
     /// Strictly increasing from 1 for the life of the daemon.
     pub id: u64,
-    /// "stage", "operation", "sweep", "fault", "link", "lease", "camera".
-    pub kind: String,
     pub host_time_ms: u64,
-    pub data: serde_json::Value,
+    #[serde(flatten)]
+    pub body: EventBody,
 }
 
 struct Log {
@@ -95,13 +96,12 @@ impl EventBus {
     }
 
     /// Records an event and sends it to the live subscribers; returns its id.
-    pub fn publish(&self, kind: &str, data: serde_json::Value) -> u64 {
+    pub fn publish(&self, body: EventBody) -> u64 {
         let mut log = self.lock();
         let event = Event {
             id: log.next_id,
-            kind: kind.into(),
             host_time_ms: crate::hardware::host_time_ms(),
-            data,
+            body,
         };
         log.next_id += 1;
         if log.events.len() == RETAINED {
@@ -177,6 +177,13 @@ impl Subscription {
 mod tests {
     use super::*;
 
+    fn news() -> EventBody {
+        EventBody::Lease(crate::acquisition::event_body::LeaseNews {
+            holder: None,
+            state: crate::acquisition::event_body::LeaseState::Free,
+        })
+    }
+
     fn replay_all(sub: &mut Subscription) -> Vec<u64> {
         let mut out = Vec::new();
         loop {
@@ -192,12 +199,12 @@ mod tests {
     #[tokio::test]
     async fn replay_then_live_without_gaps_or_repeats() {
         let bus = EventBus::new();
-        for i in 0..5 {
-            bus.publish("test", serde_json::json!({ "i": i }));
+        for _ in 0..5 {
+            bus.publish(news());
         }
         let mut sub = bus.subscribe(Some(2));
         assert_eq!(sub.resume, Resume::Whole);
-        bus.publish("test", serde_json::json!({}));
+        bus.publish(news());
         assert_eq!(replay_all(&mut sub), vec![3, 4, 5]);
         assert_eq!(sub.live.recv().await.map(|e| e.id).ok(), Some(6));
     }
@@ -206,7 +213,7 @@ mod tests {
     fn a_client_that_missed_too_much_is_told_and_replayed_at_most_the_cap() {
         let bus = EventBus::new();
         for _ in 0..RETAINED + 10 {
-            bus.publish("test", serde_json::Value::Null);
+            bus.publish(news());
         }
         let mut sub = bus.subscribe(Some(3));
         assert_eq!(sub.resume, Resume::Gap);
@@ -230,14 +237,14 @@ mod tests {
     fn a_slow_reader_whose_replay_was_overwritten_is_told() {
         let bus = EventBus::new();
         for _ in 0..10 {
-            bus.publish("test", serde_json::Value::Null);
+            bus.publish(news());
         }
         let mut sub = bus.subscribe(Some(0));
         let first = sub.next_replay().unwrap();
         assert_eq!(first.len(), 10);
         let mut sub = bus.subscribe(Some(0));
         for _ in 0..RETAINED {
-            bus.publish("test", serde_json::Value::Null);
+            bus.publish(news());
         }
         assert!(sub.next_replay().is_err());
     }

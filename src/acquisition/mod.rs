@@ -6,6 +6,7 @@
 //! mutex (each capture holds it for one frame), and each sweep is a task of its own that stops
 //! on a watch channel.
 
+pub mod event_body;
 pub mod events;
 pub mod lease;
 pub mod metrics;
@@ -15,6 +16,7 @@ pub mod sweep;
 use crate::hardware::camera::{Camera, CameraError, Frame};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
 use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, SensorGrid};
+use event_body::{CameraNews, EventBody, LinkNews, StageNews, StageSummary, SweepNews};
 use events::EventBus;
 use lease::MotionLease;
 use metrics::Metrics;
@@ -43,7 +45,7 @@ pub enum OperationState {
 }
 
 /// A long operation (move or homing) and how it ended.
-#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Operation {
     pub id: u64,
     pub kind: OperationKind,
@@ -81,6 +83,28 @@ pub const SHUTDOWN_BUDGET: std::time::Duration = std::time::Duration::from_secs(
 /// How long a stop waits for the device's answer before it is reported as unanswered.
 const STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
+/// Axis targets checked against this rig: its axes, each once, finite, inside the soft limits.
+/// What a move takes, so that nothing unchecked reaches the stage. Made by the API's
+/// validation (`api::targets`), which names the field of any target it refuses; the stage
+/// checks the limits again before a byte is sent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Validated(Vec<(Axis, f64)>);
+
+impl Validated {
+    /// For the validation that did the checks above.
+    pub(crate) fn checked(targets: Vec<(Axis, f64)>) -> Validated {
+        Validated(targets)
+    }
+
+    pub fn targets(&self) -> &[(Axis, f64)] {
+        &self.0
+    }
+
+    pub fn into_inner(self) -> Vec<(Axis, f64)> {
+        self.0
+    }
+}
+
 /// Motion refused because something else owns it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum MotionBusy {
@@ -92,15 +116,15 @@ pub enum MotionBusy {
 
 #[derive(Clone)]
 pub struct Acquisition {
-    pub stage: Arc<dyn Stage>,
-    pub camera: Arc<Mutex<Box<dyn Camera>>>,
-    pub lens: Lens,
+    stage: Arc<dyn Stage>,
+    camera: Arc<Mutex<Box<dyn Camera>>>,
+    lens: Lens,
     /// The camera's sensor as the optics sees it.
-    pub sensor: SensorGrid,
-    pub store: SweepStore,
-    pub events: EventBus,
-    pub lease: MotionLease,
-    pub metrics: Arc<Metrics>,
+    sensor: SensorGrid,
+    store: SweepStore,
+    events: EventBus,
+    lease: MotionLease,
+    metrics: Arc<Metrics>,
     ops: Arc<Mutex<BTreeMap<u64, Operation>>>,
     next_op: Arc<AtomicU64>,
     sweeps: Arc<Mutex<HashMap<String, watch::Sender<Option<StopReason>>>>>,
@@ -185,13 +209,45 @@ impl Acquisition {
         };
         for id in interrupted {
             tracing::warn!(sweep = %id, "sweep was interrupted by a restart");
-            acq.events.publish(
-                "sweep",
-                serde_json::json!({ "id": id, "state": "interrupted", "recovered": true }),
-            );
+            acq.events.publish(EventBody::Sweep(SweepNews::Recovered {
+                id,
+                state: storage::SweepState::Interrupted,
+                recovered: true,
+            }));
         }
         acq.spawn_stage_watch();
         Ok(acq)
+    }
+
+    /// The motor stages. Moves go through [`Acquisition::start_move`] and the sweeps, which
+    /// hold the one-motion rule; this is for status and the stops.
+    pub fn stage(&self) -> &dyn Stage {
+        self.stage.as_ref()
+    }
+
+    pub fn lens(&self) -> Lens {
+        self.lens
+    }
+
+    /// The camera's sensor as the optics sees it.
+    pub fn sensor(&self) -> SensorGrid {
+        self.sensor
+    }
+
+    pub fn store(&self) -> &SweepStore {
+        &self.store
+    }
+
+    pub fn events(&self) -> &EventBus {
+        &self.events
+    }
+
+    pub fn lease(&self) -> &MotionLease {
+        &self.lease
+    }
+
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
     }
 
     /// Publishes a "stage" event whenever the link, the faults, or an axis's state, homing or
@@ -201,28 +257,23 @@ impl Acquisition {
         let mut rx = self.stage.subscribe();
         let events = self.events.clone();
         tokio::spawn(async move {
-            let summary = |s: &StageStatus| {
-                serde_json::json!({
-                    "link_up": s.link_up,
-                    "faults": s.faults,
-                    "resets": s.resets,
-                    "axes": s.axes.iter().map(|a| serde_json::json!({
-                        "axis": a.axis, "state": a.state, "homed": a.homed,
-                        "needs_home": a.needs_home,
-                    })).collect::<Vec<_>>(),
-                })
-            };
-            let mut last = serde_json::Value::Null;
+            let mut last: Option<StageSummary> = None;
             let mut tick = tokio::time::interval(LINK_REPORT_PERIOD);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             let mut reported = rx.borrow().link;
             loop {
                 let status = rx.borrow_and_update().clone();
-                let now = summary(&status);
-                if now != last {
-                    let fault = now["faults"] != 0 && now["faults"] != last["faults"];
-                    events.publish(if fault { "fault" } else { "stage" }, now.clone());
-                    last = now;
+                let now = StageSummary::of(&status);
+                if last.as_ref() != Some(&now) {
+                    let fault =
+                        now.faults != 0 && last.as_ref().is_none_or(|l| l.faults != now.faults);
+                    let news = StageNews::Summary(now.clone());
+                    events.publish(if fault {
+                        EventBody::Fault(news)
+                    } else {
+                        EventBody::Stage(news)
+                    });
+                    last = Some(now);
                 }
                 tokio::select! {
                     changed = rx.changed() => if changed.is_err() {
@@ -235,11 +286,12 @@ impl Acquisition {
                         let retransmits = link.retransmits.saturating_sub(reported.retransmits);
                         let bad_frames = link.bad_frames.saturating_sub(reported.bad_frames);
                         if retransmits > 0 || bad_frames > 0 {
-                            events.publish("link", serde_json::json!({
-                                "retransmits": retransmits, "bad_frames": bad_frames,
-                                "period_s": LINK_REPORT_PERIOD.as_secs_f64(),
-                                "retransmits_total": link.retransmits,
-                                "bad_frames_total": link.bad_frames,
+                            events.publish(EventBody::Link(LinkNews {
+                                retransmits,
+                                bad_frames,
+                                period_s: LINK_REPORT_PERIOD.as_secs_f64(),
+                                retransmits_total: link.retransmits,
+                                bad_frames_total: link.bad_frames,
                             }));
                         }
                         reported = link;
@@ -269,10 +321,13 @@ impl Acquisition {
             },
         );
         drop(ops);
-        self.events.publish(
-            "operation",
-            serde_json::json!({ "id": id, "kind": kind, "state": "running" }),
-        );
+        self.events.publish(EventBody::Operation(Operation {
+            id,
+            kind,
+            state: OperationState::Running,
+            error: None,
+            error_kind: None,
+        }));
         id
     }
 
@@ -289,9 +344,9 @@ impl Acquisition {
                 op.error_kind = Some(stage_error_kind(&e).into());
             }
         }
-        let event = serde_json::to_value(&*op).unwrap_or_default();
+        let event = EventBody::Operation(op.clone());
         drop(ops);
-        self.events.publish("operation", event);
+        self.events.publish(event);
     }
 
     pub fn operation(&self, id: u64) -> Option<Operation> {
@@ -313,7 +368,7 @@ impl Acquisition {
     /// Moves the rig (an operation); the targets were validated by the caller. Refused while a
     /// sweep runs: it owns the motion (checked under the lock that registers sweeps, so a
     /// sweep cannot start between the check and the move).
-    pub fn start_move(&self, targets: Vec<(Axis, f64)>) -> Result<u64, MotionBusy> {
+    pub fn start_move(&self, targets: Validated) -> Result<u64, MotionBusy> {
         let running = lock(&self.sweeps);
         if let Some(id) = running.keys().next() {
             return Err(MotionBusy::Sweep(id.clone()));
@@ -322,7 +377,7 @@ impl Acquisition {
         drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
-            let r = acq.stage.move_to(&targets).await.map(|_| ());
+            let r = acq.stage.move_to(targets.targets()).await.map(|_| ());
             acq.finish_operation(id, r);
         });
         Ok(id)
@@ -376,7 +431,9 @@ impl Acquisition {
         self.stage.emergency_stop();
         self.end_sweeps(StopReason::EmergencyStop);
         self.events
-            .publish("fault", serde_json::json!({ "emergency_stop": true }));
+            .publish(EventBody::Fault(StageNews::EmergencyStop {
+                emergency_stop: true,
+            }));
         tracing::warn!("emergency stop");
     }
 
@@ -391,7 +448,9 @@ impl Acquisition {
             .unwrap_or(Err(StageError::LinkDown));
         r.map_err(ClearError::Stage)?;
         self.events
-            .publish("stage", serde_json::json!({ "faults_cleared": true }));
+            .publish(EventBody::Stage(StageNews::FaultsCleared {
+                faults_cleared: true,
+            }));
         tracing::info!("faults cleared");
         Ok(())
     }
@@ -471,8 +530,9 @@ impl Acquisition {
         .map_err(ConfigureError::Camera)?;
         let (info, applied) = applied;
         *lock(&self.camera_view) = (info, applied);
-        self.events
-            .publish("camera", serde_json::json!({ "settings": applied }));
+        self.events.publish(EventBody::Camera(CameraNews::Settings {
+            settings: applied,
+        }));
         Ok(applied)
     }
 
@@ -584,7 +644,7 @@ mod lock_tests {
         assert!(acq.cancel_sweep("s1"), "the cancel did not reach the sweep");
         assert_eq!(*rx.borrow_and_update(), Some(StopReason::Cancel));
         assert!(matches!(
-            acq.start_move(vec![(Axis::LensTilt, 1.0)]),
+            acq.start_move(Validated::checked(vec![(Axis::LensTilt, 1.0)])),
             Err(MotionBusy::Sweep(_))
         ));
         let _ = std::fs::remove_dir_all(&dir);

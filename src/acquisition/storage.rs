@@ -89,13 +89,11 @@ pub struct FrameRecord {
 pub struct Manifest {
     pub id: String,
     pub state: SweepState,
-    /// "explicit", "scan", "focal" or "tilt".
-    pub kind: String,
+    pub kind: SweepOrigin,
     pub created_ms: u64,
     pub finished_ms: Option<u64>,
     pub planned_frames: usize,
-    /// "tiff" or "png".
-    pub format: String,
+    pub format: FrameFormat,
     pub targets_mm: Vec<[f64; 3]>,
     pub coc_um: f64,
     /// The planned setpoints of every frame, in order.
@@ -105,6 +103,44 @@ pub struct Manifest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_by: Option<StoppedBy>,
     pub frames: Vec<FrameRecord>,
+}
+
+/// Where a sweep's frames came from: explicit poses, a scan of one axis, or a volume's planned
+/// focal or tilt sweep.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SweepOrigin {
+    Explicit,
+    Scan,
+    Focal,
+    Tilt,
+}
+
+impl From<crate::optics::volume::SweepKind> for SweepOrigin {
+    fn from(kind: crate::optics::volume::SweepKind) -> SweepOrigin {
+        match kind {
+            crate::optics::volume::SweepKind::Focal => SweepOrigin::Focal,
+            crate::optics::volume::SweepKind::Tilt => SweepOrigin::Tilt,
+        }
+    }
+}
+
+/// How frames are stored or sent: TIFF (16-bit frames keep their depth) or PNG.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameFormat {
+    Tiff,
+    Png,
+}
+
+impl FrameFormat {
+    /// The file name extension (and the `format` word in the API).
+    pub fn extension(self) -> &'static str {
+        match self {
+            FrameFormat::Tiff => "tiff",
+            FrameFormat::Png => "png",
+        }
+    }
 }
 
 /// What ended a sweep before its last frame.
@@ -373,11 +409,11 @@ mod tests {
         Manifest {
             id: id.into(),
             state: SweepState::Running,
-            kind: "explicit".into(),
+            kind: SweepOrigin::Explicit,
             created_ms: 1,
             finished_ms: None,
             planned_frames: 2,
-            format: "png".into(),
+            format: FrameFormat::Png,
             targets_mm: vec![],
             coc_um: 20.0,
             plan: vec![],

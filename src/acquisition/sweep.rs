@@ -3,8 +3,9 @@
 //! is under way (they cannot blur it: the exposure is over); the manifest is rewritten after
 //! every stored frame, so a crash loses at most the frame in flight.
 
+use super::event_body::{CameraNews, EventBody, SweepNews};
 use super::metrics::Metrics;
-use super::storage::{write_atomic, FrameRecord, Manifest, SweepState};
+use super::storage::{write_atomic, FrameRecord, Manifest, SweepOrigin, SweepState};
 use super::{lock, measured_pose, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
 use crate::hardware::{host_time_ms, FrameImage};
@@ -21,26 +22,13 @@ pub const MAX_FRAMES: usize = 2000;
 /// Captures tried per frame before the sweep fails (a dropped or incomplete frame is retried).
 const CAPTURE_TRIES: usize = 5;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum FrameFormat {
-    Tiff,
-    Png,
-}
-
-impl FrameFormat {
-    pub fn extension(self) -> &'static str {
-        match self {
-            FrameFormat::Tiff => "tiff",
-            FrameFormat::Png => "png",
-        }
-    }
-}
+pub use super::storage::FrameFormat;
 
 /// A validated sweep: setpoints per frame (degrees or mm, axes of this rig, inside the soft
 /// limits), and optionally points whose coverage the manifest should record.
 #[derive(Debug, Clone)]
 pub struct SweepPlan {
-    pub kind: String,
+    pub kind: SweepOrigin,
     pub frames: Vec<Vec<(Axis, f64)>>,
     pub targets_mm: Vec<[f64; 3]>,
     pub coc_um: f64,
@@ -96,11 +84,11 @@ impl Acquisition {
         let manifest = Manifest {
             id: id.clone(),
             state: SweepState::Running,
-            kind: plan.kind.clone(),
+            kind: plan.kind,
             created_ms: created,
             finished_ms: None,
             planned_frames: plan.frames.len(),
-            format: plan.format.extension().into(),
+            format: plan.format,
             targets_mm: plan.targets_mm.clone(),
             coc_um: plan.coc_um,
             plan: plan
@@ -145,10 +133,11 @@ impl Acquisition {
             running.insert(id.clone(), tx);
         }
         Metrics::inc(&self.metrics.sweeps_started);
-        self.events.publish(
-            "sweep",
-            serde_json::json!({ "id": id, "state": "running", "planned_frames": plan.frames.len() }),
-        );
+        self.events.publish(EventBody::Sweep(SweepNews::Started {
+            id: id.clone(),
+            state: SweepState::Running,
+            planned_frames: plan.frames.len(),
+        }));
         let acq = self.clone();
         let task = tokio::spawn(async move { acq.run_sweep(manifest, plan, rx).await });
         let mut tasks = lock(&self.sweep_tasks);
@@ -296,14 +285,14 @@ impl Acquisition {
         }
         lock(&self.sweeps).remove(&manifest.id);
         tracing::info!(sweep = %manifest.id, state = ?manifest.state, frames = manifest.frames.len(), "sweep ended");
-        self.events.publish(
-            "sweep",
-            serde_json::json!({
-                "id": manifest.id, "state": manifest.state, "frames": manifest.frames.len(),
-                "planned_frames": manifest.planned_frames, "error": manifest.error,
-                "stopped_by": manifest.stopped_by,
-            }),
-        );
+        self.events.publish(EventBody::Sweep(SweepNews::Ended {
+            id: manifest.id.clone(),
+            state: manifest.state,
+            frames: manifest.frames.len(),
+            planned_frames: manifest.planned_frames,
+            error: manifest.error.clone(),
+            stopped_by: manifest.stopped_by,
+        }));
     }
 
     /// Waits for a frame's write and lists it in the manifest (rewritten atomically).
@@ -318,13 +307,12 @@ impl Acquisition {
             .save(manifest)
             .map_err(|e| format!("manifest: {e}"))?;
         Metrics::inc(&self.metrics.frames_stored);
-        self.events.publish(
-            "sweep",
-            serde_json::json!({
-                "id": manifest.id, "state": "running", "frames": manifest.frames.len(),
-                "planned_frames": manifest.planned_frames,
-            }),
-        );
+        self.events.publish(EventBody::Sweep(SweepNews::Progress {
+            id: manifest.id.clone(),
+            state: SweepState::Running,
+            frames: manifest.frames.len(),
+            planned_frames: manifest.planned_frames,
+        }));
         Ok(())
     }
 
@@ -349,7 +337,9 @@ impl Acquisition {
                         .swap(false, std::sync::atomic::Ordering::SeqCst)
                     {
                         self.events
-                            .publish("camera", serde_json::json!({ "delivering": true }));
+                            .publish(EventBody::Camera(CameraNews::Delivering {
+                                delivering: true,
+                            }));
                     }
                     let f = std::sync::Arc::new(f);
                     self.show(&f);
@@ -358,10 +348,11 @@ impl Acquisition {
                 Err(e @ (CameraError::Dropped { .. } | CameraError::Incomplete { .. })) => {
                     Metrics::inc(&self.metrics.frames_retried);
                     tracing::warn!("capture retried: {e}");
-                    self.events.publish(
-                        "camera",
-                        serde_json::json!({ "frame_lost": e.to_string(), "retrying": true }),
-                    );
+                    self.events
+                        .publish(EventBody::Camera(CameraNews::FrameLost {
+                            frame_lost: e.to_string(),
+                            retrying: true,
+                        }));
                     last = e;
                 }
                 Err(e) => {
@@ -369,10 +360,10 @@ impl Acquisition {
                         .camera_failing
                         .swap(true, std::sync::atomic::Ordering::SeqCst)
                     {
-                        self.events.publish(
-                            "camera",
-                            serde_json::json!({ "delivering": false, "error": e.to_string() }),
-                        );
+                        self.events.publish(EventBody::Camera(CameraNews::Failing {
+                            delivering: false,
+                            error: e.to_string(),
+                        }));
                     }
                     return Err(e);
                 }

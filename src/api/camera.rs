@@ -52,14 +52,7 @@ pub async fn put_settings(
 pub struct FrameQuery {
     /// `png` (8 or 16 bit) or `tiff` (16-bit frames keep their depth); default by `Accept`,
     /// else PNG.
-    format: Option<FrameFormatName>,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum FrameFormatName {
-    Png,
-    Tiff,
+    format: Option<FrameFormat>,
 }
 
 pub async fn frame(
@@ -72,8 +65,7 @@ pub async fn frame(
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
     let format = match q.format {
-        Some(FrameFormatName::Png) => FrameFormat::Png,
-        Some(FrameFormatName::Tiff) => FrameFormat::Tiff,
+        Some(f) => f,
         None if accept.contains("image/tiff") => FrameFormat::Tiff,
         None => FrameFormat::Png,
     };
@@ -110,7 +102,7 @@ const BOUNDARY: &str = "scheimd-frame";
 
 pub async fn live(State(st): State<AppState>) -> Response {
     let rx = st.live.watch();
-    let metrics = st.acq.metrics.clone();
+    let metrics = st.acq.metrics().clone();
     Metrics::inc(&metrics.live_viewers);
     struct Viewer(Arc<Metrics>);
     impl Drop for Viewer {

@@ -26,7 +26,7 @@ pub struct EventsQuery {
 fn sse(e: &Event) -> SseEvent {
     SseEvent::default()
         .id(e.id.to_string())
-        .event(e.kind.clone())
+        .event(e.body.kind())
         .data(serde_json::to_string(e).unwrap_or_default())
 }
 
@@ -61,7 +61,7 @@ pub async fn events(
                 })?,
         ),
     };
-    let sub = st.acq.events.subscribe(header.or(q.last_event_id));
+    let sub = st.acq.events().subscribe(header.or(q.last_event_id));
     let mut queued = VecDeque::new();
     match sub.resume {
         Resume::Whole => {}

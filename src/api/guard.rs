@@ -98,7 +98,7 @@ fn forbidden(field: &str, detail: impl Into<String>) -> Response {
 /// Layer 2: counts the request, then checks that it names this daemon and, for anything that
 /// changes state, that no other site sent it.
 pub async fn site(State(st): State<AppState>, req: Request, next: Next) -> Response {
-    Metrics::inc(&st.acq.metrics.http_requests);
+    Metrics::inc(&st.acq.metrics().http_requests);
     let hosts = &st.security.hosts;
     let h = req.headers();
     let host = h.get(header::HOST).and_then(|v| v.to_str().ok());
@@ -176,7 +176,7 @@ pub async fn auth(State(st): State<AppState>, req: Request, next: Next) -> Respo
 /// Whether the caller may move the rig now: no lease is held, or it presents the lease's id.
 pub fn lease_allows(st: &AppState, headers: &HeaderMap) -> Result<(), ApiError> {
     let presented = headers.get(LEASE_HEADER).and_then(|v| v.to_str().ok());
-    st.acq.lease.check(presented).map_err(|c| {
+    st.acq.lease().check(presented).map_err(|c| {
         ApiError::problem(
             409,
             "lease-held",

@@ -4,6 +4,7 @@
 use super::error::ApiError;
 use super::json::{JsonBody, OptionalJsonBody};
 use super::state::AppState;
+use crate::acquisition::event_body::{EventBody, LeaseNews, LeaseState};
 use crate::acquisition::lease::{LeaseInfo, MAX_TTL};
 use axum::extract::{Path, State};
 use axum::http::{header, StatusCode};
@@ -51,7 +52,7 @@ fn ttl(ttl_s: Option<f64>) -> Result<Duration, ApiError> {
 }
 
 pub async fn get(State(st): State<AppState>) -> Json<Option<LeaseInfo>> {
-    Json(st.acq.lease.current())
+    Json(st.acq.lease().current())
 }
 
 pub async fn acquire(
@@ -66,12 +67,12 @@ pub async fn acquire(
         ));
     }
     let ttl = ttl(req.ttl_s)?;
-    match st.acq.lease.acquire(&req.holder, ttl) {
+    match st.acq.lease().acquire(&req.holder, ttl) {
         Ok(info) => {
-            st.acq.events.publish(
-                "lease",
-                serde_json::json!({ "holder": info.holder, "state": "held" }),
-            );
+            st.acq.events().publish(EventBody::Lease(LeaseNews {
+                holder: Some(info.holder.clone()),
+                state: LeaseState::Held,
+            }));
             let url = format!("/v1/lease/{}", info.id);
             Ok((StatusCode::CREATED, [(header::LOCATION, url)], Json(info)).into_response())
         }
@@ -91,7 +92,7 @@ pub async fn renew(
 ) -> Result<Json<LeaseInfo>, ApiError> {
     let ttl = ttl(req.and_then(|r| r.ttl_s))?;
     // A lease that lapsed or was given back is no resource any more.
-    st.acq.lease.renew(&id, ttl).map(Json).ok_or_else(|| {
+    st.acq.lease().renew(&id, ttl).map(Json).ok_or_else(|| {
         ApiError::problem(
             404,
             "lease-lapsed",
@@ -105,10 +106,11 @@ pub async fn release(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    if st.acq.lease.release(&id) {
-        st.acq
-            .events
-            .publish("lease", serde_json::json!({ "state": "free" }));
+    if st.acq.lease().release(&id) {
+        st.acq.events().publish(EventBody::Lease(LeaseNews {
+            holder: None,
+            state: LeaseState::Free,
+        }));
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::not_found(format!(

@@ -73,7 +73,7 @@ impl LiveView {
                 };
                 if let Some(f) = frame {
                     if let Ok(Some(j)) = tokio::task::spawn_blocking(move || jpeg(&f.image)).await {
-                        Metrics::inc(&me.acq.metrics.live_frames);
+                        Metrics::inc(&me.acq.metrics().live_frames);
                         me.tx.send_replace(Some(j));
                     }
                 }

@@ -7,8 +7,8 @@ use axum::http::header;
 use axum::response::{IntoResponse, Response};
 
 pub async fn metrics(State(st): State<AppState>) -> Response {
-    let m = &st.acq.metrics;
-    let s = st.acq.stage.status();
+    let m = &st.acq.metrics();
+    let s = st.acq.stage().status();
     let c = |counter: &std::sync::atomic::AtomicU64| Metrics::get(counter) as f64;
     let rows: [(&str, &str, &str, f64); 23] = [
         (
@@ -141,7 +141,7 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
             "scheimd_events_last_id",
             "counter",
             "Id of the newest event.",
-            st.acq.events.last_id() as f64,
+            st.acq.events().last_id() as f64,
         ),
         (
             "scheimd_http_connections_refused_total",

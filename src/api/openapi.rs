@@ -90,6 +90,11 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
                     }
                 };
                 entry["content"][media] = json!({ "schema": schema });
+                // A stream of server-sent events: the schema of each event's `data` (the
+                // stream itself is text; OpenAPI 3.2 would call this `itemSchema`).
+                if let ("text/event-stream", Some(f)) = (media, r.response) {
+                    entry["content"][media]["x-event-data"] = f(&mut generator).to_value();
+                }
             }
         }
         for l in r.links.iter() {
@@ -282,7 +287,7 @@ pub async fn document(State(st): State<AppState>) -> Json<Value> {
         .acq
         .axes()
         .into_iter()
-        .map(|a| (a, st.acq.stage.soft_limits(a)))
+        .map(|a| (a, st.acq.stage().soft_limits(a)))
         .collect();
     let sensor_px = {
         let (i, _) = st.acq.camera_view();

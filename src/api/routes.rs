@@ -360,6 +360,7 @@ pub fn routes() -> Vec<Route> {
             ok: &[(200, Some("text/event-stream"))],
             stream: true,
             query: schema!(events::EventsQuery),
+            response: schema!(crate::acquisition::events::Event),
             ..base(Method::GET, "/v1/events", "get_events", "Server-sent events (state changes, progress, faults), resumable with Last-Event-ID", || get(events::events))
         },
         Route {

@@ -54,20 +54,17 @@ pub async fn move_to(
     // Everything that can be refused is refused now, before an operation exists: a target that
     // is no axis of this rig or outside its soft limits, an axis that must be homed first.
     let targets = body.value.validate(&RigAxes::of(&st.acq), "")?;
-    let status = st.acq.stage.status();
+    let status = st.acq.stage().status();
     if let Some(a) = status
         .axes
         .iter()
-        .find(|a| a.needs_home && targets.0.iter().any(|(t, _)| *t == a.axis))
+        .find(|a| a.needs_home && targets.targets().iter().any(|(t, _)| *t == a.axis))
     {
         return Err(stage_problem(
             &crate::hardware::stage::StageError::NeedsHome { axis: a.axis },
         ));
     }
-    let id = st
-        .acq
-        .start_move(targets.into_inner())
-        .map_err(|e| motion_busy(&e))?;
+    let id = st.acq.start_move(targets).map_err(|e| motion_busy(&e))?;
     Ok(accepted(id))
 }
 
@@ -106,11 +103,11 @@ pub struct Cleared {
 }
 
 pub async fn clear_faults(State(st): State<AppState>) -> Result<Json<Cleared>, ApiError> {
-    let faults_before = st.acq.stage.status().faults;
+    let faults_before = st.acq.stage().status().faults;
     st.acq.clear_faults().await.map_err(|e| clear_problem(&e))?;
     let needs_home = st
         .acq
-        .stage
+        .stage()
         .status()
         .axes
         .iter()

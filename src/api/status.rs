@@ -22,9 +22,9 @@ pub struct StatusResponse {
 }
 
 pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
-    let stage = st.acq.stage.status();
+    let stage = st.acq.stage().status();
     let plane = measured_pose(&stage)
-        .and_then(|p| Imaging::new(&st.acq.lens, &p).ok())
+        .and_then(|p| Imaging::new(&st.acq.lens(), &p).ok())
         .and_then(|im| im.plane_of_sharp_focus())
         .map(|p| p.api_spec());
     let (camera, camera_settings) = st.acq.camera_view();
@@ -35,7 +35,7 @@ pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
         camera_settings,
         operations_running: st.acq.running_operations(),
         sweeps_running: st.acq.running_sweeps(),
-        lease: st.acq.lease.current(),
-        last_event_id: st.acq.events.last_id(),
+        lease: st.acq.lease().current(),
+        last_event_id: st.acq.events().last_id(),
     })
 }

@@ -4,11 +4,12 @@
 
 use super::error::{stage_problem, ApiError};
 use super::json::JsonBody;
-use super::optics::{self as optics_api, VolumeRequest, VolumeSpec};
+use super::optics::{self as optics_api, ShorterSweep, VolumeRequest, VolumeSpec};
 use super::present;
 use super::state::{blocking, AppState};
-use super::targets::{AxisTargets, RigAxes};
-use crate::acquisition::storage::{Manifest, SweepState};
+use super::targets::{AxisTargets, RigAxes, Validated};
+use crate::acquisition::event_body::{Deleted, EventBody, SweepNews};
+use crate::acquisition::storage::{Manifest, SweepOrigin, SweepState};
 use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, MAX_FRAMES};
 use crate::acquisition::{measured_pose, Acquisition};
 use crate::hardware::stage::StageError;
@@ -39,8 +40,7 @@ pub struct SweepRequest {
     pub volume: Option<VolumeSweepSpec>,
     /// `tiff` (default; 16-bit frames keep their depth) or `png`.
     #[serde(default, deserialize_with = "present::value")]
-    #[schemars(with = "StoredFormat")]
-    pub format: Option<StoredFormat>,
+    pub format: Option<FrameFormat>,
     /// Points (mm, {C}) whose coverage each frame's record lists (`covers_targets`).
     #[serde(default, deserialize_with = "present::value")]
     #[schemars(with = "Vec<[f64; 3]>", length(max = 10_000), inner(inner(range(min = -1e7, max = 1e7))))]
@@ -89,14 +89,6 @@ pub struct VolumeSweepSpec {
     pub overlap: Option<f64>,
 }
 
-/// How frames are stored.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum StoredFormat {
-    Tiff,
-    Png,
-}
-
 /// Which of a volume's planned sweeps to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
@@ -111,10 +103,7 @@ pub enum SweepChoice {
 
 /// Turns a request into a validated plan for `acq`'s rig.
 pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError> {
-    let format = match req.format {
-        None | Some(StoredFormat::Tiff) => FrameFormat::Tiff,
-        Some(StoredFormat::Png) => FrameFormat::Png,
-    };
+    let format = req.format.unwrap_or(FrameFormat::Tiff);
     let given = [
         req.poses.is_some(),
         req.scan.is_some(),
@@ -151,9 +140,12 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
         let frames = poses
             .iter()
             .enumerate()
-            .map(|(i, p)| p.validate(&rig, &format!("poses[{i}]")).map(|v| v.0))
+            .map(|(i, p)| {
+                p.validate(&rig, &format!("poses[{i}]"))
+                    .map(Validated::into_inner)
+            })
             .collect::<Result<Vec<_>, _>>()?;
-        ("explicit".to_string(), frames)
+        (SweepOrigin::Explicit, frames)
     } else if let Some(scan) = req.scan {
         let bound = |field: &str, v: f64| {
             crate::optics::wire::within(field, v, -1e6, 1e6).map_err(ApiError::from)
@@ -178,7 +170,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
             ));
         }
         let base = match &scan.base {
-            Some(b) => b.validate_partial(&rig, "scan.base")?.0,
+            Some(b) => b.validate_partial(&rig, "scan.base")?.into_inner(),
             None => Vec::new(),
         };
         let field = "scan.axis".to_string();
@@ -192,9 +184,9 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
                 .collect();
             f.push((scan.axis, v));
             let one = AxisTargets::from_pairs(&f);
-            frames.push(one.validate(&rig, &field)?.0);
+            frames.push(one.validate(&rig, &field)?.into_inner());
         }
-        ("scan".to_string(), frames)
+        (SweepOrigin::Scan, frames)
     } else if let Some(vol) = req.volume {
         coc_um = coc_um.or(Some(vol.coc_um));
         plan_from_volume(acq, &rig, vol)?
@@ -222,12 +214,12 @@ pub fn volume_request(
     grid: Option<[usize; 3]>,
     overlap: Option<f64>,
 ) -> VolumeRequest {
-    let status = acq.stage.status();
+    let status = acq.stage().status();
     let axes: Vec<Axis> = status.axes.iter().map(|a| a.axis).collect();
     let limits: BTreeMap<Axis, AxisLimits> = axes
         .iter()
         .filter_map(|a| {
-            acq.stage
+            acq.stage()
                 .soft_limits(*a)
                 .map(|(min, max)| (*a, AxisLimits { min, max }))
         })
@@ -239,8 +231,8 @@ pub fn volume_request(
         Pose::fronto_parallel(mid)
     });
     VolumeRequest {
-        lens: acq.lens,
-        sensor: acq.sensor,
+        lens: acq.lens(),
+        sensor: acq.sensor(),
         pose,
         volume,
         coc_um,
@@ -263,7 +255,7 @@ fn plan_from_volume(
     acq: &Acquisition,
     rig: &RigAxes,
     vol: VolumeSweepSpec,
-) -> Result<(String, Frames), ApiError> {
+) -> Result<(SweepOrigin, Frames), ApiError> {
     let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid, vol.overlap);
     let resp = optics_api::volume(&request).map_err(|mut e| {
         if let Some(f) = &e.field {
@@ -274,9 +266,11 @@ fn plan_from_volume(
     let sweep = match vol.sweep.unwrap_or(SweepChoice::Shorter) {
         SweepChoice::Tilt => resp.tilt_sweep,
         SweepChoice::Focal => resp.focal_sweep,
-        SweepChoice::Shorter => match resp.shorter_sweep.as_str() {
-            "focal" | "single_pose" => resp.focal_sweep.or(resp.tilt_sweep),
-            _ => resp.tilt_sweep.or(resp.focal_sweep),
+        SweepChoice::Shorter => match resp.shorter_sweep {
+            ShorterSweep::Focal | ShorterSweep::SinglePose => resp.focal_sweep.or(resp.tilt_sweep),
+            ShorterSweep::Tilt | ShorterSweep::Equal | ShorterSweep::None => {
+                resp.tilt_sweep.or(resp.focal_sweep)
+            }
         },
     };
     let Some(sweep) = sweep else {
@@ -310,14 +304,10 @@ fn plan_from_volume(
                 .collect();
             AxisTargets::from_pairs(&pairs)
                 .validate(rig, &format!("volume (planned frame {i})"))
-                .map(|v| v.0)
+                .map(Validated::into_inner)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let kind = match sweep.kind {
-        SweepKind::Focal => "focal",
-        SweepKind::Tilt => "tilt",
-    };
-    Ok((kind.to_string(), frames))
+    Ok((sweep.kind.into(), frames))
 }
 
 /// One line of `GET /v1/sweeps`.
@@ -326,7 +316,8 @@ pub struct SweepSummary {
     pub id: String,
     /// Null when the manifest cannot be read (`error` says why).
     pub state: Option<SweepState>,
-    pub kind: String,
+    /// Null when the manifest cannot be read.
+    pub kind: Option<SweepOrigin>,
     pub planned_frames: usize,
     /// Frames stored so far.
     pub frames: usize,
@@ -348,7 +339,7 @@ pub fn summary(m: &Manifest) -> SweepSummary {
     SweepSummary {
         id: m.id.clone(),
         state: Some(m.state),
-        kind: m.kind.clone(),
+        kind: Some(m.kind),
         planned_frames: m.planned_frames,
         frames: m.frames.len(),
         created_ms: m.created_ms,
@@ -364,7 +355,7 @@ fn storage_problem(id: &str, e: std::io::Error) -> ApiError {
 }
 
 pub async fn list(State(st): State<AppState>) -> Result<Json<Vec<SweepSummary>>, ApiError> {
-    let store = st.acq.store.clone();
+    let store = st.acq.store().clone();
     let list = blocking("Listing sweeps", move || store.list()).await?;
     Ok(Json(
         list.into_iter()
@@ -374,7 +365,7 @@ pub async fn list(State(st): State<AppState>) -> Result<Json<Vec<SweepSummary>>,
                     url: format!("/v1/sweeps/{id}"),
                     id,
                     state: None,
-                    kind: String::new(),
+                    kind: None,
                     planned_frames: 0,
                     frames: 0,
                     created_ms: 0,
@@ -397,7 +388,7 @@ pub async fn create(
     let req = body.value;
     let plan = blocking("The planner", move || plan(&acq, req)).await??;
     // A sweep whose axes must be homed first would fail at its first move: refuse it now.
-    let status = st.acq.stage.status();
+    let status = st.acq.stage().status();
     let moving: std::collections::BTreeSet<Axis> =
         plan.frames.iter().flatten().map(|(a, _)| *a).collect();
     if let Some(a) = status
@@ -447,7 +438,7 @@ pub async fn create(
 }
 
 async fn manifest(st: &AppState, id: String) -> Result<Manifest, ApiError> {
-    let store = st.acq.store.clone();
+    let store = st.acq.store().clone();
     let key = id.clone();
     blocking("Reading a manifest", move || store.load(&key))
         .await?
@@ -485,13 +476,16 @@ pub async fn delete(
     if st.acq.running_sweeps().contains(&id) {
         return Err(ApiError::sweep_running(&id));
     }
-    let store = st.acq.store.clone();
+    let store = st.acq.store().clone();
     let key = id.clone();
     match blocking("Removing a sweep", move || store.remove(&key)).await? {
         Ok(true) => {
             st.acq
-                .events
-                .publish("sweep", serde_json::json!({ "id": id, "state": "deleted" }));
+                .events()
+                .publish(EventBody::Sweep(SweepNews::Deleted {
+                    id,
+                    state: Deleted::Deleted,
+                }));
             Ok(StatusCode::NO_CONTENT)
         }
         Ok(false) => Err(ApiError::sweep_running(&id)),
@@ -506,7 +500,7 @@ pub async fn frame(
     State(st): State<AppState>,
     Path((id, index)): Path<(String, usize)>,
 ) -> Result<Response, ApiError> {
-    let store = st.acq.store.clone();
+    let store = st.acq.store().clone();
     let key = id.clone();
     let found = blocking("Reading a frame", move || {
         let Some((path, rec)) = store.frame_path(&key, index)? else {

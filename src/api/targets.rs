@@ -63,22 +63,13 @@ impl RigAxes {
         RigAxes(
             acq.axes()
                 .into_iter()
-                .map(|a| (a, acq.stage.soft_limits(a)))
+                .map(|a| (a, acq.stage().soft_limits(a)))
                 .collect(),
         )
     }
 }
 
-/// Targets that passed [`AxisTargets::validate`]: finite, axes of this rig, inside the soft
-/// limits.
-#[derive(Debug, Clone)]
-pub struct Validated(pub Vec<(Axis, f64)>);
-
-impl Validated {
-    pub fn into_inner(self) -> Vec<(Axis, f64)> {
-        self.0
-    }
-}
+pub use crate::acquisition::Validated;
 
 impl AxisTargets {
     pub fn from_pairs(pairs: &[(Axis, f64)]) -> AxisTargets {
@@ -119,7 +110,7 @@ impl AxisTargets {
     /// At least one target, each valid for the rig; `prefix` leads the field names.
     pub fn validate(&self, rig: &RigAxes, prefix: &str) -> Result<Validated, ApiError> {
         let v = self.validate_partial(rig, prefix)?;
-        if v.0.is_empty() {
+        if v.targets().is_empty() {
             let detail = format!(
                 "name at least one axis target: {}",
                 Axis::ALL
@@ -175,7 +166,7 @@ impl AxisTargets {
                 }
             }
         }
-        Ok(Validated(pairs))
+        Ok(Validated::checked(pairs))
     }
 }
 

@@ -373,3 +373,140 @@ pub fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) -> Vec<u64> {
     }
     seqs
 }
+
+/// The events `/v1/events` sends within 700 ms of connecting (resuming after `last` when
+/// given): (id, SSE event name, the data as JSON) each.
+#[allow(dead_code)]
+pub fn read_events(addr: SocketAddr, last: Option<u64>) -> Vec<(u64, String, Value)> {
+    use std::io::{Read, Write};
+    let mut sock = std::net::TcpStream::connect(addr).expect("connect");
+    sock.set_read_timeout(Some(Duration::from_millis(700)))
+        .expect("timeout");
+    let extra = last
+        .map(|l| format!("Last-Event-ID: {l}\r\n"))
+        .unwrap_or_default();
+    write!(
+        sock,
+        "GET /v1/events HTTP/1.1\r\nHost: {addr}\r\n{extra}\r\n"
+    )
+    .expect("write");
+    let mut raw = Vec::new();
+    let mut buf = [0u8; 65536];
+    while let Ok(n) = sock.read(&mut buf) {
+        if n == 0 {
+            break;
+        }
+        raw.extend_from_slice(&buf[..n]);
+    }
+    let text = String::from_utf8_lossy(&raw).to_string();
+    let mut out = Vec::new();
+    let (mut cur_id, mut kind) = (None, String::new());
+    for line in text.lines() {
+        if let Some(v) = line.strip_prefix("id: ") {
+            cur_id = v.trim().parse().ok();
+        } else if let Some(v) = line.strip_prefix("event: ") {
+            kind = v.trim().to_string();
+        } else if let Some(v) = line.strip_prefix("data: ") {
+            if let Some(i) = cur_id.take() {
+                out.push((
+                    i,
+                    kind.clone(),
+                    serde_json::from_str(v).unwrap_or(Value::Null),
+                ));
+            }
+        }
+    }
+    out
+}
+
+/// Checks `v` against a JSON Schema of the OpenAPI document `doc`, for the keywords the
+/// daemon's schemas use (`$ref` into the components, `oneOf`, `anyOf`, `allOf`, `const`,
+/// `enum`, `type`, `properties`, `required`, `items`, `minimum`); `Err` names where and why.
+#[allow(dead_code)]
+pub fn conforms(doc: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
+    if let Some(r) = schema["$ref"].as_str() {
+        let name = r.trim_start_matches("#/components/schemas/");
+        let target = &doc["components"]["schemas"][name];
+        if target.is_null() {
+            return Err(format!("{at}: no schema {r}"));
+        }
+        return conforms(doc, target, v, at);
+    }
+    if let Some(c) = schema.get("const") {
+        if c != v {
+            return Err(format!("{at}: {v} is not {c}"));
+        }
+    }
+    if let Some(e) = schema["enum"].as_array() {
+        if !e.contains(v) {
+            return Err(format!("{at}: {v} is not one of {e:?}"));
+        }
+    }
+    if let Some(t) = schema.get("type") {
+        let types: Vec<&str> = match t {
+            Value::String(s) => vec![s.as_str()],
+            Value::Array(a) => a.iter().filter_map(|x| x.as_str()).collect(),
+            _ => vec![],
+        };
+        let is = |t: &str| match t {
+            "null" => v.is_null(),
+            "boolean" => v.is_boolean(),
+            "integer" => v.is_i64() || v.is_u64(),
+            "number" => v.is_number(),
+            "string" => v.is_string(),
+            "array" => v.is_array(),
+            "object" => v.is_object(),
+            _ => false,
+        };
+        if !types.iter().any(|t| is(t)) {
+            return Err(format!("{at}: {v} is not of type {t}"));
+        }
+    }
+    if let (Some(min), Some(x)) = (schema["minimum"].as_f64(), v.as_f64()) {
+        if x < min {
+            return Err(format!("{at}: {x} < {min}"));
+        }
+    }
+    if let Some(obj) = v.as_object() {
+        for r in schema["required"].as_array().into_iter().flatten() {
+            let key = r.as_str().unwrap_or_default();
+            if !obj.contains_key(key) {
+                return Err(format!("{at}: {key} is missing"));
+            }
+        }
+        if let Some(props) = schema["properties"].as_object() {
+            for (k, s) in props {
+                if let Some(x) = obj.get(k) {
+                    conforms(doc, s, x, &format!("{at}.{k}"))?;
+                }
+            }
+        }
+    }
+    if let (Some(items), Some(arr)) = (schema.get("items"), v.as_array()) {
+        for (i, x) in arr.iter().enumerate() {
+            conforms(doc, items, x, &format!("{at}[{i}]"))?;
+        }
+    }
+    for s in schema["allOf"].as_array().into_iter().flatten() {
+        conforms(doc, s, v, at)?;
+    }
+    if let Some(any) = schema["anyOf"].as_array() {
+        let errors: Vec<String> = any
+            .iter()
+            .filter_map(|s| conforms(doc, s, v, at).err())
+            .collect();
+        if errors.len() == any.len() {
+            return Err(format!("{at}: matches none of anyOf: {errors:?}"));
+        }
+    }
+    if let Some(one) = schema["oneOf"].as_array() {
+        let matched = one
+            .iter()
+            .filter(|s| conforms(doc, s, v, at).is_ok())
+            .count();
+        if matched != 1 {
+            return Err(format!("{at}: {v} matches {matched} of oneOf, not one"));
+        }
+    }
+    Ok(())
+}

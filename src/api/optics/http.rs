@@ -32,10 +32,7 @@ fn apply_pose(st: &AppState, headers: &HeaderMap, pose: &Pose) -> Result<(u64, S
         .map(|a| (a, a.to_external(pose.get(a))))
         .collect();
     let targets = AxisTargets::from_pairs(&pairs).validate(&RigAxes::of(&st.acq), "pose")?;
-    let id = st
-        .acq
-        .start_move(targets.into_inner())
-        .map_err(|e| motion_busy(&e))?;
+    let id = st.acq.start_move(targets).map_err(|e| motion_busy(&e))?;
     Ok((id, format!("/v1/operations/{id}")))
 }
 

@@ -7,6 +7,7 @@ pub mod http;
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
+use crate::optics::solve::SolveMethod;
 use crate::optics::volume::{SweepFigures, SweepKind, IRIS_DIAMETER_MM};
 use crate::optics::{
     plan_volume, solve_focus, Axis, AxisLimits, AxisSet, CaptureVolume, Coverage, FocusProblem,
@@ -114,7 +115,7 @@ pub struct FocusResponse {
     /// focus of `pose`; null when `pose` has no plane of sharp focus to measure against.
     pub residual_mm: Option<f64>,
     pub reachable: bool,
-    pub method: String,
+    pub method: SolveMethod,
     pub at_limit: Vec<Axis>,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
     pub hinge_line: Option<Line>,
@@ -224,9 +225,20 @@ pub struct VolumeResponse {
     pub focal_sweep: Option<SweepResponse>,
     /// Null without both a lens-tilt and a sensor-distance axis.
     pub tilt_sweep: Option<SweepResponse>,
-    /// "single_pose" when one pose covers every point, else the sweep with fewer frames that
-    /// covers the most: "focal", "tilt", or "equal"; "none" when there is no sweep.
-    pub shorter_sweep: String,
+    pub shorter_sweep: ShorterSweep,
+}
+
+/// Which capture the planner prefers: `single_pose` when one pose covers every point, else the
+/// sweep with fewer frames that covers the most (`focal`, `tilt`, or `equal` when they tie);
+/// `none` when there is no sweep.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ShorterSweep {
+    SinglePose,
+    Focal,
+    Tilt,
+    Equal,
+    None,
 }
 
 /// A number JSON can carry, or null (serde_json would write an infinity as null all the same,
@@ -388,10 +400,7 @@ pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
         pose: sol.pose,
         residual_mm: finite_or_null(sol.residual_mm),
         reachable: sol.reachable,
-        method: serde_json::to_value(sol.method)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_owned))
-            .unwrap_or_default(),
+        method: sol.method,
         at_limit: sol.at_limit,
         plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
         hinge_line: im.hinge_line(),
@@ -421,11 +430,11 @@ fn sweep_response(lens: &Lens, s: &SweepPlan) -> SweepResponse {
 }
 
 /// Which sweep to prefer: full coverage first, then fewer frames.
-fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan>) -> String {
+fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan>) -> ShorterSweep {
     if single.volume.uncovered_mm3 <= single.volume.uncovered_tolerance_mm3
         && single.volume.covered_fraction > 0.0
     {
-        return "single_pose".into();
+        return ShorterSweep::SinglePose;
     }
     let key = |s: &SweepPlan| {
         (
@@ -435,13 +444,13 @@ fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan
     };
     match (focal, tilt) {
         (Some(f), Some(t)) => match key(f).cmp(&key(t)) {
-            std::cmp::Ordering::Less => "focal".into(),
-            std::cmp::Ordering::Greater => "tilt".into(),
-            std::cmp::Ordering::Equal => "equal".into(),
+            std::cmp::Ordering::Less => ShorterSweep::Focal,
+            std::cmp::Ordering::Greater => ShorterSweep::Tilt,
+            std::cmp::Ordering::Equal => ShorterSweep::Equal,
         },
-        (Some(_), None) => "focal".into(),
-        (None, Some(_)) => "tilt".into(),
-        (None, None) => "none".into(),
+        (Some(_), None) => ShorterSweep::Focal,
+        (None, Some(_)) => ShorterSweep::Tilt,
+        (None, None) => ShorterSweep::None,
     }
 }
 

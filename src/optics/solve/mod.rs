@@ -29,7 +29,7 @@ use super::lens::Lens;
 use super::plane::Plane;
 use super::pose::{Axis, AxisSet, Limits, Pose, MAX_ROTATION_RAD};
 use nalgebra::{Vector2, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// A pose counts as reaching the plane when no reference point is further than this from the
 /// plane of sharp focus (object side).
@@ -71,23 +71,20 @@ impl FocusTarget {
     }
 }
 
-/// Which method produced a solution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, schemars::JsonSchema)]
+/// Which method produced a solution: `closed_form_sensor` (OPTICS.md Solve A, the sensor
+/// moves), `closed_form_lens` (Solve B, the lens moves), `sensor_follows_lens` (Solve A for
+/// every trial lens orientation, the spare lens angles chosen for framing, else least motion),
+/// `lens_follows_sensor` (Solve B for every trial sensor orientation, likewise),
+/// `least_squares` (the prioritized Gauss-Newton solve: plane, then framing, then motion, for
+/// axis sets without that structure), `unchanged` (nothing to move, or nothing needed moving).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SolveMethod {
-    /// OPTICS.md Solve A (sensor moves).
     ClosedFormSensor,
-    /// OPTICS.md Solve B (lens moves).
     ClosedFormLens,
-    /// Solve A for every trial lens orientation, the spare lens angles chosen for framing and
-    /// least motion.
     SensorFollowsLens,
-    /// Solve B for every trial sensor orientation, the spare sensor angles chosen likewise.
     LensFollowsSensor,
-    /// Prioritized Gauss-Newton (plane, then framing, then motion) for axis sets without that
-    /// structure.
     LeastSquares,
-    /// Nothing to move, or nothing needed moving.
     Unchanged,
 }
 
