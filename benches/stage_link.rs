@@ -139,15 +139,8 @@ fn moves_under_loss(drop: f64, fast_retransmit: bool, n: usize) -> serde_json::V
     let axes = default_axes();
     let start_positions = axes.iter().map(|_| 0.0).collect();
     let sim = InProcessStage::start(SimOptions {
-        axes,
-        start_positions,
-        drop_rate: 0.0,
-        corrupt_rate: 0.0,
-        latency_ms: 0.0,
         seed: 7,
-        time_scale: 1.0,
-        link: None,
-        control: None,
+        ..SimOptions::new(axes, start_positions)
     })
     .expect("simulator");
     let rt = tokio::runtime::Runtime::new().unwrap();

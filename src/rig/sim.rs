@@ -13,7 +13,7 @@ use crate::optics::{Lens, Pose, SensorGrid};
 use scheim_sim::camera::render::SensorSpec;
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
 use scheim_sim::stage::firmware::default_axes;
-use scheim_sim::stage::serve::{InProcessStage, SimOptions};
+use scheim_sim::stage::serve::{off_centre_positions, InProcessStage, SimOptions};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -114,23 +114,11 @@ impl SimRig {
     /// and the controller. Call inside a tokio runtime.
     pub fn start(options: SimRigOptions) -> std::io::Result<SimRig> {
         let axes = default_axes();
-        let start_positions = axes
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                (s.min_steps as f64 + s.max_steps as f64) * 0.5 + 137.0 * (i as f64 + 1.0)
-            })
-            .collect();
+        let start = off_centre_positions(&axes);
         let stage_sim = InProcessStage::start(SimOptions {
-            axes,
-            start_positions,
-            drop_rate: 0.0,
-            corrupt_rate: 0.0,
-            latency_ms: 0.0,
-            seed: 1,
             time_scale: options.time_scale,
             link: options.link.clone(),
-            control: None,
+            ..SimOptions::new(axes, start)
         })?;
         let config = sim_rig_axes();
         let stage = SerialStage::open(SerialOptions::new(stage_sim.path.clone()), config.clone());

@@ -49,6 +49,33 @@ pub struct SimOptions {
     pub control: Option<PathBuf>,
 }
 
+impl SimOptions {
+    /// These axes at these physical positions (steps) on a clean link: no loss, no
+    /// corruption, no latency, seed 1, real time, no stable link path or control socket.
+    pub fn new(axes: Vec<AxisSpec>, start_positions: Vec<f64>) -> SimOptions {
+        SimOptions {
+            axes,
+            start_positions,
+            drop_rate: 0.0,
+            corrupt_rate: 0.0,
+            latency_ms: 0.0,
+            seed: 1,
+            time_scale: 1.0,
+            link: None,
+            control: None,
+        }
+    }
+}
+
+/// Physical start positions (steps) a little off the middle of each axis's travel, each axis
+/// by another amount: nothing sits at its home switch, so a homing has work to do.
+pub fn off_centre_positions(axes: &[AxisSpec]) -> Vec<f64> {
+    axes.iter()
+        .enumerate()
+        .map(|(i, s)| (s.min_steps as f64 + s.max_steps as f64) * 0.5 + 137.0 * (i as f64 + 1.0))
+        .collect()
+}
+
 /// xorshift64*: reproducible fault injection without a dependency.
 #[derive(Debug, Clone)]
 pub struct Rng(u64);

@@ -630,16 +630,20 @@ impl MotionCore {
     fn request_positions(&mut self, now: Instant) {
         for i in 0..self.axes.len() {
             let axis = self.axes[i].config.firmware_axis;
-            if let Ok(id) = self.host.send(Request::GetPosition { axis }) {
-                self.requests.insert(
-                    id,
-                    Pending {
-                        op: None,
-                        axis: i,
-                        asked: now,
-                    },
-                );
-            }
+            self.read(Request::GetPosition { axis }, i, now);
+        }
+    }
+
+    /// Sends a read about axis `i` (no operation waits for it); a full queue skips it, the
+    /// next poll asks again.
+    fn read(&mut self, request: Request, i: usize, now: Instant) {
+        if let Ok(id) = self.host.send(request) {
+            let pending = Pending {
+                op: None,
+                axis: i,
+                asked: now,
+            };
+            self.requests.insert(id, pending);
         }
     }
 

@@ -110,15 +110,8 @@ impl MotionCore {
                     "{}: firmware axis {axis} does not exist (the device has {axis_count})",
                     self.axes[i].config.axis
                 ));
-            } else if let Ok(id) = self.host.send(Request::AxisInfo { axis }) {
-                self.requests.insert(
-                    id,
-                    Pending {
-                        op: None,
-                        axis: i,
-                        asked: now,
-                    },
-                );
+            } else {
+                self.read(Request::AxisInfo { axis }, i, now);
             }
         }
         if self.status.boot_nonce.is_some_and(|n| n != boot_nonce) {

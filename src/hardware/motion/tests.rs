@@ -10,7 +10,7 @@ use crate::hardware::sim_rig::sim_rig_axes;
 use crate::optics::Axis;
 use firmware_protocol::message::EventKind;
 use scheim_sim::stage::firmware::default_axes;
-use scheim_sim::stage::serve::{SimOptions, StageSim};
+use scheim_sim::stage::serve::{off_centre_positions, SimOptions, StageSim};
 
 const TICK: Duration = Duration::from_millis(1);
 
@@ -33,23 +33,10 @@ impl Bench {
 
     fn with_axes(axes: Vec<AxisConfig>) -> Bench {
         let specs = default_axes();
-        let start_positions = specs
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                (s.min_steps as f64 + s.max_steps as f64) * 0.5 + 137.0 * (i as f64 + 1.0)
-            })
-            .collect();
+        let start = off_centre_positions(&specs);
         let sim = StageSim::new(SimOptions {
-            axes: specs,
-            start_positions,
-            drop_rate: 0.0,
-            corrupt_rate: 0.0,
-            latency_ms: 0.0,
             seed: 7,
-            time_scale: 1.0,
-            link: None,
-            control: None,
+            ..SimOptions::new(specs, start)
         });
         let now = Instant::now();
         let mut core = MotionCore::new(
