@@ -132,8 +132,11 @@ pub async fn serve(
                         TowerToHyperService::new(app.clone()),
                     );
                     let conn = graceful.watch(conn);
+                    let open = metrics.clone();
+                    crate::acquisition::metrics::Metrics::inc(&open.connections_open);
                     tokio::spawn(async move {
                         let _ = conn.await;
+                        crate::acquisition::metrics::Metrics::dec(&open.connections_open);
                         drop(slot);
                     });
                 }

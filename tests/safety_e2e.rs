@@ -427,7 +427,14 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
     let mut half = TcpStream::connect(addr).unwrap();
     half.write_all(b"GET /v1/status HTTP/1.1\r\nHost: ")
         .unwrap();
-    std::thread::sleep(Duration::from_millis(100));
+    // Until the daemon has accepted all six (a fixed wait failed on a loaded machine).
+    let open =
+        || scheimd::acquisition::metrics::Metrics::get(&s.rig.state.acq.metrics().connections_open);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while open() < 6 {
+        assert!(std::time::Instant::now() < deadline, "{} accepted", open());
+        std::thread::sleep(Duration::from_millis(5));
+    }
     // The seventh is answered at once: 503, a problem document.
     let mut extra = TcpStream::connect(addr).unwrap();
     extra

@@ -508,3 +508,83 @@ fn out_of_file_descriptors_a_sweep_fails_cleanly_and_the_daemon_recovers() {
     let status = sigterm_and_wait(&mut child, Duration::from_secs(10));
     assert!(status.success(), "{status:?}");
 }
+
+/// A configured port that does not exist yet: the daemon says why it cannot open it (once, not
+/// at every retry), keeps trying, and links up when the port appears, with no restart.
+#[test]
+fn a_missing_stage_port_is_logged_with_its_reason_and_found_when_it_appears() {
+    use std::io::BufRead;
+    let dir = temp_storage("missing-port");
+    std::fs::create_dir_all(&dir).unwrap();
+    let link = dir.join("ttySCHEIM");
+    let cfg = rig_config(&dir, &link, &dir.join("sweeps"), None);
+    let mut daemon = Command::new(env!("CARGO_BIN_EXE_scheimd"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--config"])
+        .arg(&cfg)
+        .env("RUST_LOG", "info")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = daemon.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    let mut stdout = std::io::BufReader::new(daemon.stdout.take().unwrap());
+    let mut first = String::new();
+    stdout.read_line(&mut first).unwrap();
+    std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
+    let addr: std::net::SocketAddr = first
+        .split("http://")
+        .nth(1)
+        .and_then(|r| r.split("/v1/status").next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no address in {first:?}"));
+    let lines_for = |d: Duration| -> Vec<String> {
+        let end = Instant::now() + d;
+        let mut out = Vec::new();
+        while let Some(left) = end.checked_duration_since(Instant::now()) {
+            match rx.recv_timeout(left) {
+                Ok(l) => out.push(l),
+                Err(_) => break,
+            }
+        }
+        out
+    };
+    // Two seconds of retries (every 20 ms doubling to 1 s): one line, with the path and why.
+    let early = lines_for(Duration::from_secs(2));
+    let cannot: Vec<&String> = early
+        .iter()
+        .filter(|l| l.contains("cannot open the stage port"))
+        .collect();
+    assert_eq!(cannot.len(), 1, "{early:#?}");
+    assert!(
+        cannot[0].contains(&link.display().to_string()) && cannot[0].contains("No such file"),
+        "{}",
+        cannot[0]
+    );
+    assert_eq!(
+        http(addr, "GET", "/v1/status", "").json()["stage"]["link_up"],
+        false
+    );
+    // The port appears: found without a restart.
+    let (mut sim, _) = spawn_sim_stage(&dir, &[]);
+    let later = lines_for(Duration::from_secs(3));
+    assert!(
+        later.iter().any(|l| l.contains("stage port open")),
+        "{later:#?}"
+    );
+    home(addr);
+    daemon.kill().unwrap();
+    daemon.wait().unwrap();
+    sim.kill().unwrap();
+    sim.wait().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}

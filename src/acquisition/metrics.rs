@@ -16,11 +16,16 @@ pub struct Metrics {
     pub live_viewers: AtomicU64,
     /// Connections closed at once because the connection limit was reached.
     pub connections_refused: AtomicU64,
+    /// Connections accepted and not yet closed (a gauge).
+    pub connections_open: AtomicU64,
 }
 
 impl Metrics {
     pub fn inc(counter: &AtomicU64) {
         counter.fetch_add(1, Ordering::Relaxed);
+    }
+    pub fn dec(gauge: &AtomicU64) {
+        gauge.fetch_sub(1, Ordering::Relaxed);
     }
     pub fn get(counter: &AtomicU64) -> u64 {
         counter.load(Ordering::Relaxed)

@@ -10,7 +10,7 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
     let m = &st.acq.metrics();
     let s = st.acq.stage().status();
     let c = |counter: &std::sync::atomic::AtomicU64| Metrics::get(counter) as f64;
-    let rows: [(&str, &str, &str, f64); 23] = [
+    let rows: [(&str, &str, &str, f64); 24] = [
         (
             "scheimd_http_requests_total",
             "counter",
@@ -148,6 +148,12 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
             "counter",
             "Connections refused at the connection limit.",
             c(&m.connections_refused),
+        ),
+        (
+            "scheimd_http_connections_open",
+            "gauge",
+            "Connections accepted and not yet closed.",
+            c(&m.connections_open),
         ),
     ];
     let out: String = rows
