@@ -286,3 +286,196 @@ fn a_reused_renderer_leaves_nothing_of_the_previous_frame() {
     assert!(!same(&first.sharp, &fresh.sharp));
     assert!(!same(&first.blur_px, &fresh.blur_px));
 }
+
+/// The disc diameter (px) that best turns `sharp` into `blurred` on the window of half-size
+/// `half` around (cx, cy), searched from `lo` to `hi` in 0.5 % steps; and the RMS difference of
+/// the two images there.
+fn fitted_disc(
+    sharp: &[f32],
+    blurred: &[f32],
+    w: usize,
+    (cx, cy): (usize, usize),
+    half: usize,
+    (lo, hi): (f64, f64),
+) -> f64 {
+    let steps = ((hi / lo).ln() / 0.005f64.ln_1p()).ceil() as usize;
+    let mut best = (f64::INFINITY, lo);
+    for s in 0..=steps {
+        let d = lo * (1.005f64).powi(s as i32);
+        let (kern, r) = disc(d);
+        let n = (2 * r + 1) as usize;
+        let mut sse = 0.0;
+        for y in cy - half..cy + half {
+            for x in cx - half..cx + half {
+                let mut acc = 0.0;
+                for ky in -r..=r {
+                    for kx in -r..=r {
+                        let (sx, sy) = ((x as isize + kx) as usize, (y as isize + ky) as usize);
+                        acc += kern[((ky + r) as usize) * n + (kx + r) as usize]
+                            * sharp[sy * w + sx] as f64;
+                    }
+                }
+                sse += (acc - blurred[y * w + x] as f64).powi(2);
+            }
+        }
+        if sse < best.0 {
+            best = (sse, d);
+        }
+    }
+    best.1
+}
+
+/// The fast renderer's blur measured from its own pixels (the disc that best turns its
+/// all-in-focus image into its render) against the diameter its blur map gives, from half a
+/// pixel to 20 px: it grows with every step of the diameter past 1.13 px (no staircase), and from 2 px it is
+/// within 5 % of the disc. A box whose side was rounded to an odd number of pixels measured
+/// 1.68 / 1.15 / 1.04 / 1.11 times the disc at 2 / 5 / 10 / 20 px and did not change between
+/// 1.25 and 1.5 px.
+#[test]
+fn the_fast_blur_grows_continuously_and_matches_a_disc_of_its_diameter() {
+    let centre = plane_centres()[1];
+    let focused = focus_on(&centre);
+    let w = SENSOR.width_px as usize;
+    let at = |offset_mm: f64| {
+        let mut p = focused;
+        p.sensor_distance_mm += offset_mm;
+        let frame = render_fast(&rig(&p), &SENSOR, &scene());
+        let c = pixel_of(&p, &centre);
+        (frame, c)
+    };
+    let (probe, c) = at(0.1);
+    let per_mm = probe.blur_px[c.1 * w + c.0] as f64 / 0.1;
+    let mut last_rms = -1.0;
+    let mut ratios = Vec::new();
+    // Below 1.13 px the box (of the disc's area) lies inside the pixel: no blur until then.
+    for d in [0.5, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0, 20.0] {
+        let (frame, c) = at(d / per_mm);
+        let map = frame.blur_px[c.1 * w + c.0] as f64;
+        assert!((map - d).abs() < 0.02 * d, "blur map {map} for {d}");
+        let half = 12;
+        let mut sq = 0.0;
+        for y in c.1 - half..c.1 + half {
+            for x in c.0 - half..c.0 + half {
+                sq += (frame.radiance[y * w + x] as f64 - frame.sharp[y * w + x] as f64).powi(2);
+            }
+        }
+        let rms = (sq / (4 * half * half) as f64).sqrt();
+        assert!(
+            rms > last_rms,
+            "{d} px blurs no more than the diameter before it"
+        );
+        last_rms = rms;
+        if d >= 2.0 {
+            let fit = fitted_disc(
+                &frame.sharp,
+                &frame.radiance,
+                w,
+                c,
+                half,
+                (0.6 * d, 1.6 * d),
+            );
+            eprintln!("diameter {d} px: measured {fit:.3} px ({:.3})", fit / d);
+            ratios.push((d, fit / d));
+        }
+    }
+    assert!(
+        ratios.iter().all(|(_, r)| (r - 1.0).abs() < 0.05),
+        "measured over asked: {ratios:?}"
+    );
+}
+
+/// Sub-pixel corner by the gradient-orthogonality condition (as OpenCV's cornerSubPix): near
+/// a corner q, each pixel p's gradient g is orthogonal to p - q, so q solves
+/// (sum w g g^T) q = sum w g g^T p, here with w = 1/|g|; iterated from `start` over a window
+/// of half-size `half`.
+/// Coordinates are continuous pixels (pixel i spans [i, i + 1)).
+fn refine_corner(img: &[f32], w: usize, start: (f64, f64), half: i64) -> (f64, f64) {
+    let mut q = start;
+    for _ in 0..20 {
+        let (cx, cy) = (q.0.floor() as i64, q.1.floor() as i64);
+        let (mut a, mut b, mut c, mut bx, mut by) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for y in cy - half..=cy + half {
+            for x in cx - half..=cx + half {
+                let at = |x: i64, y: i64| img[y as usize * w + x as usize] as f64;
+                let gx = 0.5 * (at(x + 1, y) - at(x - 1, y));
+                let gy = 0.5 * (at(x, y + 1) - at(x, y - 1));
+                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+                // Weighted by 1/|g|: the |g|-weighted centre of an edge's gradient profile
+                // is the edge itself for an area-sampled step (g^2 weights pull it towards
+                // the pixel the edge crosses, by up to 0.06 px).
+                let norm = gx.hypot(gy);
+                if norm < 1e-9 {
+                    continue;
+                }
+                let (gx, gy) = (gx / norm.sqrt(), gy / norm.sqrt());
+                a += gx * gx;
+                b += gx * gy;
+                c += gy * gy;
+                bx += gx * gx * px + gx * gy * py;
+                by += gx * gy * px + gy * gy * py;
+            }
+        }
+        let det = a * c - b * b;
+        let next = ((c * bx - b * by) / det, (a * by - b * bx) / det);
+        let moved = (next.0 - q.0).hypot(next.1 - q.1);
+        q = next;
+        if moved < 1e-4 {
+            break;
+        }
+    }
+    q
+}
+
+/// Chessboard corners found in a sharp render against where the model (scheimd's optics, not
+/// the simulator's tracer) images them: sampling each pixel at its centre snaps edges to the
+/// pixel grid and misplaces the corners by a third of a pixel; averaging 36 points over
+/// each pixel's area puts them within a few hundredths.
+#[test]
+fn chessboard_corners_in_a_supersampled_render_sit_where_the_model_images_them() {
+    use scheim_sim::camera::render::{FastOptions, FastRenderer};
+    let square = 2.0;
+    let centre = Vector3::new(0.37, -0.21, -2000.0);
+    let scene = Scene {
+        background: 0.1,
+        planes: vec![TexturedPlane {
+            center_mm: [centre.x, centre.y, centre.z],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 40.0,
+            height_mm: 40.0,
+            texture: Texture::Checkerboard { square_mm: square },
+        }],
+    };
+    let pose = focus_on(&centre);
+    let im = Imaging::new(&lens(), &pose).unwrap();
+    let pitch = SENSOR.pixel_pitch_um * 1e-3;
+    let w = SENSOR.width_px as usize;
+    let rms_error = |supersample: u32| {
+        let mut renderer = FastRenderer::default();
+        let frame = renderer.render_with(&rig(&pose), &SENSOR, &scene, FastOptions { supersample });
+        let mut sq = 0.0;
+        let mut n = 0;
+        for m in -4..=4 {
+            for k in -4..=4 {
+                let corner = centre + Vector3::new(m as f64 * square, k as f64 * square, 0.0);
+                let p = im.chief_ray_image(&corner).unwrap();
+                let truth = (
+                    p.x / pitch + SENSOR.width_px as f64 / 2.0,
+                    p.y / pitch + SENSOR.height_px as f64 / 2.0,
+                );
+                // Start a little off, as a detector's first guess would be.
+                let found = refine_corner(&frame.radiance, w, (truth.0 + 0.6, truth.1 - 0.4), 4);
+                sq += (found.0 - truth.0).powi(2) + (found.1 - truth.1).powi(2);
+                n += 1;
+            }
+        }
+        (sq / n as f64).sqrt()
+    };
+    let point = rms_error(1);
+    let area = rms_error(6);
+    eprintln!("corner RMS error: {point:.3} px sampled at the centre, {area:.4} px over 6 x 6");
+    assert!(area < 0.02, "{area} px RMS over the pixel's area");
+    assert!(
+        point > 2.0 * area,
+        "{point} vs {area}: the test cannot tell them apart"
+    );
+}

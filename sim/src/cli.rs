@@ -19,7 +19,9 @@ struct Cli {
 enum Command {
     /// Serve the simulated stage firmware on a pty (the default).
     Stage(StageArgs),
-    /// Render one frame of a scene through the exact thick-lens ray tracer.
+    /// Render one frame of a scene through the thick-lens ray tracer: by default the fast
+    /// renderer (one chief ray per pixel, or per subsample with --supersample, the blur as a
+    /// box of the disc's second moment), with --exact N the exact one (N pupil rays a pixel).
     Render(RenderArgs),
     /// Render speed and the fast renderer's error against the exact one, as JSON.
     BenchRender,
@@ -51,6 +53,11 @@ struct RenderArgs {
     /// Render exactly with this many pupil samples a pixel instead of the fast renderer.
     #[arg(long)]
     exact: Option<usize>,
+    /// Fast renderer: K x K chief rays per pixel, spread over its area (1: its centre; 4 to 6
+    /// put sharp edges and chessboard corners within a few hundredths of a pixel of where the
+    /// optics images them, at about K^2 times the ray pass's cost).
+    #[arg(long, default_value_t = 1)]
+    supersample: u32,
 }
 
 #[derive(clap::Args, Clone)]
@@ -141,6 +148,7 @@ pub fn main() -> ExitCode {
                 out: &r.out,
                 truth: r.truth.as_deref(),
                 exact_samples: r.exact,
+                supersample: r.supersample,
             })
         }
         Some(Command::BenchRender) => crate::camera::cli::bench_command(),

@@ -24,7 +24,7 @@ pub const REPLAY_CAP: u64 = 1024;
 /// Events read from the log at a time for a replay.
 pub const REPLAY_CHUNK: usize = 64;
 
-/// One event: its id and time, its kind and its data ([`EventBody`]).
+/// One event: its id and time, its kind and its data (`EventBody`).
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Event {
     /// Strictly increasing from 1 for the life of the daemon.

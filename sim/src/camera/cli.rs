@@ -1,7 +1,7 @@
 //! `scheim-sim render` and `scheim-sim bench-render`.
 
 use super::render::{
-    render_exact, render_exact_region, render_fast, to_digital, FastRenderer, Photometry,
+    render_exact, render_exact_region, to_digital, FastOptions, FastRenderer, Photometry,
     SensorSpec,
 };
 use super::scene::{Scene, Texture, TexturedPlane};
@@ -122,6 +122,8 @@ pub struct RenderArgs<'a> {
     pub out: &'a Path,
     pub truth: Option<&'a Path>,
     pub exact_samples: Option<usize>,
+    /// The fast renderer's K (K x K chief rays per pixel).
+    pub supersample: u32,
 }
 
 /// Renders one frame; writes the frame and, with `truth`, the ground truth: `sharp.png`
@@ -152,7 +154,14 @@ pub fn render_command(a: &RenderArgs) -> Result<(), String> {
     }
     let rig = rig_from(&lens, &pose)?;
     let t0 = Instant::now();
-    let frame = render_fast(&rig, &sensor, &scene);
+    let k = a.supersample;
+    if !(1..=16).contains(&k) {
+        return Err("supersample: 1 to 16 (K x K rays a pixel)".into());
+    }
+    let mut renderer = FastRenderer::default();
+    let frame = renderer
+        .render_with(&rig, &sensor, &scene, FastOptions { supersample: k })
+        .clone();
     let radiance = match a.exact_samples {
         Some(n) => render_exact(&rig, &sensor, &scene, n),
         None => frame.radiance.clone(),
@@ -285,10 +294,29 @@ pub fn bench_command() -> Result<(), String> {
             "blur_px_in_window": blur,
         }));
     }
+    // The optional area sampling's cost at 1280 x 1024 (median of three frames each).
+    let sensor = SensorSpec::default();
+    let mut supersampled = Vec::new();
+    let mut renderer = FastRenderer::default();
+    for k in [1u32, 2, 4, 6] {
+        let mut times: Vec<f64> = (0..3)
+            .map(|_| {
+                let t0 = Instant::now();
+                renderer.render_with(&rig, &sensor, &scene, FastOptions { supersample: k });
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        supersampled.push(serde_json::json!({ "rays_per_pixel": k * k, "ms": times[1] }));
+    }
     println!(
         "{}",
-        serde_json::to_string_pretty(&serde_json::json!({ "single_thread": true, "frames": rows }))
-            .map_err(|e| e.to_string())?
+        serde_json::to_string_pretty(&serde_json::json!({
+            "single_thread": true,
+            "frames": rows,
+            "supersampling_1280x1024": supersampled,
+        }))
+        .map_err(|e| e.to_string())?
     );
     Ok(())
 }

@@ -6,7 +6,8 @@
 //!   reference.
 //! * [`render_fast`]: one chief ray per pixel gives the sharp radiance, the depth and the blur
 //!   diameter (the exit-pupil cone through the point's conjugate, cut by the sensor); the blur is
-//!   then applied as a box of the same area as that disc, through a summed-area table. Per
+//!   then applied as a box with the disc's second moment (side `d sqrt(3) / 2`), continuous in
+//!   its side (fractional edge pixels), through a summed-area table. Per
 //!   plane, the chief-ray hit is a ratio of forms affine in the pixel indices
 //!   (`PlaneForms`), so the hot loop is additions and one reciprocal per pixel, in row passes
 //!   that vectorise. [`FastRenderer`] keeps the buffers between frames. Its error against the
@@ -198,6 +199,24 @@ pub fn render_fast(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rend
 pub struct FastRenderer {
     frame: Rendered,
     sat: Vec<u32>,
+    /// One pass of a supersampled render (kept like the rest).
+    fine: Rendered,
+}
+
+/// Options of the fast renderer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FastOptions {
+    /// Subsamples per pixel along each axis, k: 1 samples each pixel at its centre, so a
+    /// sharp edge snaps to the pixel grid; k > 1 averages k^2 chief rays spread over the
+    /// pixel's area (its radiance, depth and blur), so an edge falls where it is, for about
+    /// k^2 times the cost of the ray pass (`scheim-sim bench-render` states it).
+    pub supersample: u32,
+}
+
+impl Default for FastOptions {
+    fn default() -> Self {
+        FastOptions { supersample: 1 }
+    }
 }
 
 /// `v` as `n` copies of `x`, reusing its allocation.
@@ -214,14 +233,70 @@ impl FastRenderer {
 
     /// Renders into the kept buffers and returns the frame.
     pub fn render(&mut self, rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> &Rendered {
+        self.render_with(rig, sensor, scene, FastOptions::default())
+    }
+
+    /// [`FastRenderer::render`] with options.
+    // The passes add four buffers pixel by pixel: one index reads clearer than a zip of four.
+    #[allow(clippy::needless_range_loop)]
+    pub fn render_with(
+        &mut self,
+        rig: &OpticalRig,
+        sensor: &SensorSpec,
+        scene: &Scene,
+        options: FastOptions,
+    ) -> &Rendered {
         let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
         let mut sat = SummedArea::reuse(w, h, std::mem::take(&mut self.sat));
-        let f = &mut self.frame;
         let background = scene.background as f32;
+        let k = options.supersample.max(1) as usize;
+        let f = &mut self.frame;
         refill(&mut f.sharp, w * h, background);
         refill(&mut f.depth_mm, w * h, f32::NAN);
         refill(&mut f.blur_px, w * h, 0.0);
-        render_fast_rows(rig, sensor, scene, f, &mut sat);
+        if k == 1 {
+            render_fast_rows(rig, sensor, scene, f, Some(&mut sat), (0.0, 0.0));
+        } else {
+            // k^2 passes, each with the pixel grid shifted to one point of a multi-jittered
+            // pattern (Chiu, Shirley and Wang's canonical arrangement): k x k cells, and every
+            // point at a distinct x and a distinct y, so an edge along a pixel row or column
+            // is resolved to 1/k^2 of a pixel rather than 1/k.
+            let g = &mut self.fine;
+            let mut hits = vec![0f32; w * h];
+            f.sharp.fill(0.0);
+            f.depth_mm.fill(0.0);
+            for s in 0..k {
+                for t in 0..k {
+                    let dx = (s as f64 + (t as f64 + 0.5) / k as f64) / k as f64 - 0.5;
+                    let dy = (t as f64 + (s as f64 + 0.5) / k as f64) / k as f64 - 0.5;
+                    refill(&mut g.sharp, w * h, background);
+                    refill(&mut g.depth_mm, w * h, f32::NAN);
+                    refill(&mut g.blur_px, w * h, 0.0);
+                    render_fast_rows(rig, sensor, scene, g, None, (dx, dy));
+                    for q in 0..w * h {
+                        f.sharp[q] += g.sharp[q];
+                        f.blur_px[q] += g.blur_px[q];
+                        if g.depth_mm[q].is_finite() {
+                            f.depth_mm[q] += g.depth_mm[q];
+                            hits[q] += 1.0;
+                        }
+                    }
+                }
+            }
+            let n = (k * k) as f32;
+            for q in 0..w * h {
+                f.sharp[q] /= n;
+                f.blur_px[q] /= n;
+                f.depth_mm[q] = if hits[q] > 0.0 {
+                    f.depth_mm[q] / hits[q]
+                } else {
+                    f32::NAN
+                };
+            }
+            for j in 0..h {
+                sat.push_row(&f.sharp[j * w..(j + 1) * w]);
+            }
+        }
         (f.width, f.height) = (w, h);
         sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
         self.sat = sat.sat;
@@ -230,13 +305,14 @@ impl FastRenderer {
 }
 
 /// The per-row work of [`render_fast`]: fills `out.sharp`, `out.depth_mm`, `out.blur_px`
-/// (already sized and cleared) and the summed-area table.
+/// (already sized and cleared) and the summed-area table, when given.
 fn render_fast_rows(
     rig: &OpticalRig,
     sensor: &SensorSpec,
     scene: &Scene,
     out: &mut Rendered,
-    sat: &mut SummedArea,
+    mut sat: Option<&mut SummedArea>,
+    (offset_x, offset_y): (f64, f64),
 ) {
     let s = setup(rig, scene);
     let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
@@ -248,9 +324,13 @@ fn render_fast_rows(
     let zh = rig.lens.front_principal;
     let zh2 = rig.lens.rear_principal;
     // D(i, j) = pixel - exit pupil centre, lens frame.
-    let d00 = rlt * pixel_center(rig, sensor, 0, 0) - Vector3::new(0.0, 0.0, ez);
+    // D(i, j) = pixel - exit pupil centre, lens frame; the pixel's point shifted by the
+    // offset (in pixels) for a supersampling pass.
     let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
     let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
+    let d00 = rlt * pixel_center(rig, sensor, 0, 0) - Vector3::new(0.0, 0.0, ez)
+        + du * offset_x
+        + dv * offset_y;
     let comp = |k: usize| Affine {
         c0: d00[k],
         ci: du[k],
@@ -346,7 +426,9 @@ fn render_fast_rows(
                 }
             }
         }
-        sat.push_row(sharp_row);
+        if let Some(sat) = sat.as_deref_mut() {
+            sat.push_row(sharp_row);
+        }
         let dz0 = dz.at_row(j);
         let depth_row = &mut depth[row..row + w];
         let blur_row = &mut blur[row..row + w];
@@ -476,32 +558,61 @@ impl SummedArea {
         self.rows_done += 1;
     }
 
-    /// Per-pixel box filter whose area equals the blur disc's (side `d sqrt(pi) / 2`).
+    /// Per-pixel box filter with the blur disc's second moment (a disc of diameter d has
+    /// variance d^2 / 16 along each axis, a box of side s has s^2 / 12: s = d sqrt(3) / 2; a box
+    /// of the disc's area, side d sqrt(pi) / 2, measured 6 % too wide at 2 px), centred on the
+    /// pixel centre and continuous in its side: with `r + 1/2 = n + phi` (n whole), the
+    /// box covers 2n - 1 pixels fully and a fraction `phi` of the ring around them, so its
+    /// integral is `(1-phi)^2 A + phi^2 B + phi (1-phi) (C + D)` over the four whole-pixel
+    /// rectangles with sides 2n - 1 and 2n + 1 (A, B) and the two mixed ones (C, D): 16 reads of
+    /// the table, sharing corners. A box whose side was rounded to an odd number of pixels made
+    /// the blur a staircase in 2 px steps, 68 % too large at 2 px.
     fn box_blur_into(&self, img: &[f32], diameter_px: &[f32], out: &mut Vec<f32>) {
         let (w, h) = (self.width, self.height);
         let stride = w + 1;
         let sat = &self.sat;
-        let half_side = (std::f64::consts::PI.sqrt() / 4.0) as f32;
-        let max_r = (MAX_BOX_SIDE / 2) as f32;
+        let half_side = (3f64.sqrt() / 4.0) as f32;
+        let max_r = (MAX_BOX_SIDE / 2) as f32 - 1.0;
         out.clear();
         out.extend_from_slice(img);
+        // The table at (x, y), clamped to the image (a box past an edge is cut by it).
+        let at = |x: isize, y: isize| -> u32 {
+            let x = x.clamp(0, w as isize) as usize;
+            let y = y.clamp(0, h as isize) as usize;
+            sat[y * stride + x]
+        };
+        let rect = |x0: isize, x1: isize, y0: isize, y1: isize| -> (f32, f32) {
+            let s = at(x1, y1)
+                .wrapping_add(at(x0, y0))
+                .wrapping_sub(at(x0, y1))
+                .wrapping_sub(at(x1, y0));
+            let cx = (x1.clamp(0, w as isize) - x0.clamp(0, w as isize)) as f32;
+            let cy = (y1.clamp(0, h as isize) - y0.clamp(0, h as isize)) as f32;
+            (s as f32, cx * cy)
+        };
         for j in 0..h {
             for i in 0..w {
                 let r = diameter_px[j * w + i] * half_side;
-                // Below half a pixel (and for NaN) the box is the pixel itself.
-                if r.is_nan() || r < 0.5 {
+                // A box inside the pixel averages the pixel itself (and NaN is no blur).
+                if r.is_nan() || r <= 0.5 {
                     continue;
                 }
-                let r = (r + 0.5).min(max_r) as usize;
-                let x0 = i.saturating_sub(r);
-                let x1 = (i + r + 1).min(w);
-                let y0 = j.saturating_sub(r);
-                let y1 = (j + r + 1).min(h);
-                let s = sat[y1 * stride + x1]
-                    .wrapping_add(sat[y0 * stride + x0])
-                    .wrapping_sub(sat[y0 * stride + x1])
-                    .wrapping_sub(sat[y1 * stride + x0]);
-                out[j * w + i] = s as f32 / (SAT_SCALE * ((x1 - x0) * (y1 - y0)) as f32);
+                let t = r.min(max_r) + 0.5;
+                let n = t.floor();
+                let phi = t - n;
+                let n = n as isize;
+                let (ii, jj) = (i as isize, j as isize);
+                // Inner: pixels i-n+1 ..= i+n-1, i.e. table columns i-n+1 .. i+n; outer: one more.
+                let (xi0, xi1, xo0, xo1) = (ii - n + 1, ii + n, ii - n, ii + n + 1);
+                let (yi0, yi1, yo0, yo1) = (jj - n + 1, jj + n, jj - n, jj + n + 1);
+                let (sa, aa) = rect(xi0, xi1, yi0, yi1);
+                let (sb, ab) = rect(xo0, xo1, yo0, yo1);
+                let (sc, ac) = rect(xo0, xo1, yi0, yi1);
+                let (sd, ad) = rect(xi0, xi1, yo0, yo1);
+                let q = 1.0 - phi;
+                let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
+                let area = q * q * aa + phi * phi * ab + phi * q * (ac + ad);
+                out[j * w + i] = sum / (SAT_SCALE * area);
             }
         }
     }
