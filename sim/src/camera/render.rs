@@ -36,9 +36,10 @@ impl Default for SensorSpec {
     }
 }
 
-/// Exposure and the sensor's electronics.
+/// Exposure and the sensor's electronics. Fields left out of a JSON document take their
+/// defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Photometry {
     pub exposure_us: f64,
     /// Analog gain (1 = unity: full well maps to full scale).
@@ -715,4 +716,19 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
             (e * dn_per_e + 0.5).min(max_dn) as u16
         })
         .collect()
+}
+
+#[cfg(test)]
+mod photometry_tests {
+    use super::Photometry;
+
+    #[test]
+    fn a_partial_photometry_document_takes_the_defaults_for_the_rest() {
+        let p: Photometry = serde_json::from_str(r#"{"exposure_us": 2500.0, "bit_depth": 16}"#)
+            .expect("a partial document parses");
+        assert_eq!(p.exposure_us, 2500.0);
+        assert_eq!(p.bit_depth, 16);
+        assert_eq!(p.full_well_e, Photometry::default().full_well_e);
+        assert!(serde_json::from_str::<Photometry>(r#"{"exposure": 1.0}"#).is_err());
+    }
 }
