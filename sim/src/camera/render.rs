@@ -249,12 +249,12 @@ impl FastRenderer {
     ) -> &Rendered {
         let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
         let mut sat = SummedArea::reuse(w, h, std::mem::take(&mut self.sat));
-        let background = scene.background as f32;
         let k = options.supersample.max(1) as usize;
         let f = &mut self.frame;
-        refill(&mut f.sharp, w * h, background);
-        refill(&mut f.depth_mm, w * h, f32::NAN);
-        refill(&mut f.blur_px, w * h, 0.0);
+        // Sized only: each row is cleared as it is rendered (in cache, not in a pass of its own).
+        for v in [&mut f.sharp, &mut f.depth_mm, &mut f.blur_px] {
+            v.resize(w * h, 0.0);
+        }
         if k == 1 {
             render_fast_rows(rig, sensor, scene, f, Some(&mut sat), (0.0, 0.0));
         } else {
@@ -270,9 +270,9 @@ impl FastRenderer {
                 for t in 0..k {
                     let dx = (s as f64 + (t as f64 + 0.5) / k as f64) / k as f64 - 0.5;
                     let dy = (t as f64 + (s as f64 + 0.5) / k as f64) / k as f64 - 0.5;
-                    refill(&mut g.sharp, w * h, background);
-                    refill(&mut g.depth_mm, w * h, f32::NAN);
-                    refill(&mut g.blur_px, w * h, 0.0);
+                    for v in [&mut g.sharp, &mut g.depth_mm, &mut g.blur_px] {
+                        v.resize(w * h, 0.0);
+                    }
                     render_fast_rows(rig, sensor, scene, g, None, (dx, dy));
                     for q in 0..w * h {
                         f.sharp[q] += g.sharp[q];
@@ -408,6 +408,9 @@ fn render_fast_rows(
         }
         let row = j * w;
         let sharp_row = &mut sharp[row..row + w];
+        sharp_row.fill(s.background as f32);
+        depth[row..row + w].fill(f32::NAN);
+        blur[row..row + w].fill(0.0);
         for (k, plane) in s.planes.iter().enumerate() {
             let cache = &mut caches[k];
             let mine = |i: &usize| row_plane[*i] == k as u32;
@@ -574,8 +577,8 @@ impl SummedArea {
         let sat = &self.sat;
         let half_side = (3f64.sqrt() / 4.0) as f32;
         let max_r = (MAX_BOX_SIDE / 2) as f32 - 1.0;
-        out.clear();
-        out.extend_from_slice(img);
+        // Every pixel is written once below (a copy first would be one more pass over the frame).
+        out.resize(w * h, 0.0);
         // The table at (x, y), clamped to the image (a box past an edge is cut by it).
         let at = |x: isize, y: isize| -> u32 {
             let x = x.clamp(0, w as isize) as usize;
@@ -596,21 +599,47 @@ impl SummedArea {
                 let r = diameter_px[j * w + i] * half_side;
                 // A box inside the pixel averages the pixel itself (and NaN is no blur).
                 if r.is_nan() || r <= 0.5 {
+                    out[j * w + i] = img[j * w + i];
                     continue;
                 }
                 let t = r.min(max_r) + 0.5;
                 let n = t.floor();
                 let phi = t - n;
-                let n = n as isize;
-                let (ii, jj) = (i as isize, j as isize);
+                let q = 1.0 - phi;
+                let n = n as usize;
                 // Inner: pixels i-n+1 ..= i+n-1, i.e. table columns i-n+1 .. i+n; outer: one more.
+                if i >= n && j >= n && i + n < w && j + n < h {
+                    // Inside the image: the 4 x 4 table entries directly, the area known.
+                    // Each table row's four entries are read together; with x0 = i - n the
+                    // columns are x0, x0 + 1, x0 + 2n, x0 + 2n + 1.
+                    let x0 = i - n;
+                    let row = |y: usize| {
+                        let r = &sat[y * stride + x0..y * stride + x0 + 2 * n + 2];
+                        [r[0], r[1], r[2 * n], r[2 * n + 1]]
+                    };
+                    let (r0, r1, r2, r3) = (row(j - n), row(j + 1 - n), row(j + n), row(j + n + 1));
+                    let rect = |top: &[u32; 4], bottom: &[u32; 4], c0: usize, c1: usize| {
+                        bottom[c1]
+                            .wrapping_add(top[c0])
+                            .wrapping_sub(top[c1])
+                            .wrapping_sub(bottom[c0]) as f32
+                    };
+                    let sa = rect(&r1, &r2, 1, 2);
+                    let sb = rect(&r0, &r3, 0, 3);
+                    let sc = rect(&r1, &r2, 0, 3);
+                    let sd = rect(&r0, &r3, 1, 2);
+                    let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
+                    let side = 2.0 * t - 1.0;
+                    out[j * w + i] = sum / (SAT_SCALE * side * side);
+                    continue;
+                }
+                let (ii, jj, n) = (i as isize, j as isize, n as isize);
                 let (xi0, xi1, xo0, xo1) = (ii - n + 1, ii + n, ii - n, ii + n + 1);
                 let (yi0, yi1, yo0, yo1) = (jj - n + 1, jj + n, jj - n, jj + n + 1);
                 let (sa, aa) = rect(xi0, xi1, yi0, yi1);
                 let (sb, ab) = rect(xo0, xo1, yo0, yo1);
                 let (sc, ac) = rect(xo0, xo1, yi0, yi1);
                 let (sd, ad) = rect(xi0, xi1, yo0, yo1);
-                let q = 1.0 - phi;
                 let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
                 let area = q * q * aa + phi * phi * ab + phi * q * (ac + ad);
                 out[j * w + i] = sum / (SAT_SCALE * area);
