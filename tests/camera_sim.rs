@@ -27,6 +27,7 @@ const SENSOR: SensorSpec = SensorSpec {
 /// Three textured planes side by side at 1.96, 2.00 and 2.04 m.
 fn scene() -> Scene {
     let plane = |x: f64, z: f64, seed| TexturedPlane {
+        rotation_deg: 0.0,
         center_mm: [x, 0.0, z],
         normal: [0.0, 0.0, 1.0],
         width_mm: 17.0,
@@ -427,24 +428,39 @@ fn refine_corner(img: &[f32], w: usize, start: (f64, f64), half: i64) -> (f64, f
 }
 
 /// Chessboard corners found in a sharp render against where the model (scheimd's optics, not
-/// the simulator's tracer) images them: sampling each pixel at its centre snaps edges to the
-/// pixel grid and misplaces the corners by a third of a pixel; averaging 36 points over
-/// each pixel's area puts them within a few hundredths.
+/// the simulator's tracer) images them, on a calibration board turned 7 degrees in its plane
+/// and tilted 20 degrees away: sampling each pixel at its centre snaps edges to the pixel grid
+/// and misplaces the corners by about 0.3 px; 36 chief rays over each pixel's area put them
+/// within 0.03 px (at 100 rays 0.022 px: what is left is the corner estimator's own error on
+/// slanted edges; on an untilted, unturned board 36 rays measure 0.017 px).
 #[test]
 fn chessboard_corners_in_a_supersampled_render_sit_where_the_model_images_them() {
     use scheim_sim::camera::render::{FastOptions, FastRenderer};
-    let square = 2.0;
+    let (square, cols, rows) = (2.0, 9u32, 6u32);
     let centre = Vector3::new(0.37, -0.21, -2000.0);
+    let tilt = 20f64.to_radians();
+    let rotation = 7f64.to_radians();
+    let normal = Vector3::new(0.0, tilt.sin(), tilt.cos());
     let scene = Scene {
         background: 0.1,
         planes: vec![TexturedPlane {
             center_mm: [centre.x, centre.y, centre.z],
-            normal: [0.0, 0.0, 1.0],
+            normal: [normal.x, normal.y, normal.z],
             width_mm: 40.0,
             height_mm: 40.0,
-            texture: Texture::Checkerboard { square_mm: square },
+            texture: Texture::Chessboard {
+                inner_corners: [cols, rows],
+                square_mm: square,
+            },
+            rotation_deg: rotation.to_degrees(),
         }],
     };
+    // The board's axes in {C} as the scene format documents them: u along the projection of
+    // x onto the plane, v = n x u, both turned about n by the rotation.
+    let u0 = (Vector3::x() - normal * normal.x).normalize();
+    let v0 = normal.cross(&u0);
+    let u = u0 * rotation.cos() + v0 * rotation.sin();
+    let v = v0 * rotation.cos() - u0 * rotation.sin();
     let pose = focus_on(&centre);
     let im = Imaging::new(&lens(), &pose).unwrap();
     let pitch = SENSOR.pixel_pitch_um * 1e-3;
@@ -454,9 +470,11 @@ fn chessboard_corners_in_a_supersampled_render_sit_where_the_model_images_them()
         let frame = renderer.render_with(&rig(&pose), &SENSOR, &scene, FastOptions { supersample });
         let mut sq = 0.0;
         let mut n = 0;
-        for m in -4..=4 {
-            for k in -4..=4 {
-                let corner = centre + Vector3::new(m as f64 * square, k as f64 * square, 0.0);
+        for r in 0..rows {
+            for c in 0..cols {
+                let a = (c as f64 - (cols - 1) as f64 / 2.0) * square;
+                let b = (r as f64 - (rows - 1) as f64 / 2.0) * square;
+                let corner = centre + u * a + v * b;
                 let p = im.chief_ray_image(&corner).unwrap();
                 let truth = (
                     p.x / pitch + SENSOR.width_px as f64 / 2.0,
@@ -473,7 +491,7 @@ fn chessboard_corners_in_a_supersampled_render_sit_where_the_model_images_them()
     let point = rms_error(1);
     let area = rms_error(6);
     eprintln!("corner RMS error: {point:.3} px sampled at the centre, {area:.4} px over 6 x 6");
-    assert!(area < 0.02, "{area} px RMS over the pixel's area");
+    assert!(area < 0.03, "{area} px RMS over the pixel's area");
     assert!(
         point > 2.0 * area,
         "{point} vs {area}: the test cannot tell them apart"

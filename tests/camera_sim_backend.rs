@@ -24,6 +24,7 @@ fn camera() -> SimCamera {
     let scene = Scene {
         background: 0.1,
         planes: vec![TexturedPlane {
+            rotation_deg: 0.0,
             center_mm: [0.0, 0.0, -2000.0],
             normal: [0.0, 0.0, 1.0],
             width_mm: 500.0,

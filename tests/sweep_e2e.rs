@@ -37,6 +37,7 @@ fn plates(centers: &[[f64; 3]], seed: u64) -> Scene {
             .iter()
             .enumerate()
             .map(|(i, t)| TexturedPlane {
+                rotation_deg: 0.0,
                 center_mm: *t,
                 normal: [0.0, 0.0, 1.0],
                 width_mm: 3.6,

@@ -28,6 +28,7 @@ pub fn sim_scene() -> Scene {
         background: 0.1,
         planes: vec![
             TexturedPlane {
+                rotation_deg: 0.0,
                 center_mm: [0.0, 0.0, -2000.0],
                 normal: [0.0, 0.0, 1.0],
                 width_mm: 30.0,
@@ -39,6 +40,7 @@ pub fn sim_scene() -> Scene {
                 },
             },
             TexturedPlane {
+                rotation_deg: 0.0,
                 center_mm: [0.0, 0.0, -2100.0],
                 normal: [0.0, 0.0, 1.0],
                 width_mm: 300.0,

@@ -231,6 +231,7 @@ pub fn bench_command() -> Result<(), String> {
     let scene = Scene {
         background: 0.1,
         planes: vec![TexturedPlane {
+            rotation_deg: 0.0,
             center_mm: [0.0, 0.0, -2000.0],
             normal: [0.0, -0.5, 1.0],
             width_mm: 400.0,

@@ -28,6 +28,11 @@ pub struct TexturedPlane {
     pub width_mm: f64,
     pub height_mm: f64,
     pub texture: Texture,
+    /// The rectangle and its texture turned about the normal by this angle (degrees,
+    /// counter-clockwise seen from the camera side), so that a target's edges need not lie
+    /// along the pixel rows.
+    #[serde(default)]
+    pub rotation_deg: f64,
 }
 
 fn default_normal() -> [f64; 3] {
@@ -46,8 +51,24 @@ pub enum Texture {
         #[serde(default)]
         seed: u64,
     },
+    /// An endless checkerboard of squares of `square_mm` (a corner at the plane's centre).
     Checkerboard {
         square_mm: f64,
+    },
+    /// A calibration chessboard: `inner_corners` [columns, rows] inner corners, so one more
+    /// square each way, of `square_mm`, centred on the plane; the rest of the plane is a white
+    /// margin. Inner corner (c, r) lies at plane coordinates
+    /// `((c - (columns - 1) / 2) square_mm, (r - (rows - 1) / 2) square_mm)`; the square
+    /// whose top-left corner (lowest u and v) is the board's is black.
+    Chessboard {
+        inner_corners: [u32; 2],
+        square_mm: f64,
+    },
+    /// A slanted edge (ISO 12233): dark where `u sin(angle) - v cos(angle) > 0`, white
+    /// elsewhere: an edge through the centre at `angle_deg` from the plane's u axis.
+    SlantedEdge {
+        #[serde(default = "slant_deg")]
+        angle_deg: f64,
     },
     /// Smooth random texture with features of about `feature_mm`.
     Random {
@@ -62,6 +83,10 @@ pub enum Texture {
     Uniform {
         radiance: f64,
     },
+}
+
+fn slant_deg() -> f64 {
+    5.0
 }
 
 fn iris_d() -> f64 {
@@ -219,6 +244,31 @@ impl Texture {
                     0.2
                 }
             }
+            Texture::Chessboard {
+                inner_corners: [cols, rows],
+                square_mm,
+            } => {
+                // Squares counted from the board's lowest corner.
+                let (nu, nv) = ((cols + 1) as f64, (rows + 1) as f64);
+                let x = u / square_mm + 0.5 * nu;
+                let y = v / square_mm + 0.5 * nv;
+                if x < 0.0 || y < 0.0 || x >= nu || y >= nv {
+                    return 0.8;
+                }
+                if (fast_floor(x) as i64 + fast_floor(y) as i64) % 2 == 0 {
+                    0.2
+                } else {
+                    0.8
+                }
+            }
+            Texture::SlantedEdge { angle_deg } => {
+                let (sin, cos) = angle_deg.to_radians().sin_cos();
+                if u * sin - v * cos > 0.0 {
+                    0.2
+                } else {
+                    0.8
+                }
+            }
             Texture::Random { feature_mm, seed } => {
                 let k = *cache.inv_feature.get_or_insert(FRAC_SCALE / feature_mm);
                 random_texture((u * k) as i64, (v * k) as i64, seed, &mut cache.cells)
@@ -302,8 +352,12 @@ impl PreparedPlane {
         } else {
             Vector3::y()
         };
-        let u = (helper - n * n.dot(&helper)).normalize();
-        let v = n.cross(&u);
+        let u0 = (helper - n * n.dot(&helper)).normalize();
+        let v0 = n.cross(&u0);
+        // Turned about the normal: u towards v by the rotation.
+        let (sin, cos) = p.rotation_deg.to_radians().sin_cos();
+        let u = u0 * cos + v0 * sin;
+        let v = v0 * cos - u0 * sin;
         PreparedPlane {
             center: Vector3::from(p.center_mm),
             normal: n,
@@ -329,5 +383,51 @@ impl PreparedPlane {
         let q = origin + dir * t - self.center;
         let (a, b) = (q.dot(&self.u), q.dot(&self.v));
         (a.abs() <= self.half_w && b.abs() <= self.half_h).then_some((t, a, b))
+    }
+}
+
+#[cfg(test)]
+mod target_tests {
+    use super::*;
+
+    #[test]
+    fn a_chessboard_is_centred_black_at_its_first_square_and_white_around() {
+        let board = Texture::Chessboard {
+            inner_corners: [3, 2],
+            square_mm: 1.0,
+        };
+        // 4 x 3 squares: u in [-2, 2), v in [-1.5, 1.5).
+        assert_eq!(board.radiance(-1.9, -1.4), 0.2, "first square black");
+        assert_eq!(board.radiance(-0.9, -1.4), 0.8);
+        assert_eq!(board.radiance(-0.9, -0.4), 0.2);
+        assert_eq!(
+            board.radiance(1.9, 1.4),
+            0.8,
+            "last square (3 + 2 odd) white"
+        );
+        assert_eq!(board.radiance(2.1, 0.0), 0.8, "margin");
+        assert_eq!(
+            board.radiance(-2.1, -1.4),
+            0.8,
+            "margin beside the black square"
+        );
+    }
+
+    #[test]
+    fn a_slanted_edge_and_a_turned_plane_put_the_dark_side_where_documented() {
+        let edge = Texture::SlantedEdge { angle_deg: 10.0 };
+        assert_eq!(edge.radiance(1.0, 0.0), 0.2);
+        assert_eq!(edge.radiance(-1.0, 0.0), 0.8);
+        // Turned 90 degrees: the plane's u axis is {C}'s y.
+        let plane = PreparedPlane::new(&TexturedPlane {
+            center_mm: [0.0, 0.0, -100.0],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 10.0,
+            height_mm: 10.0,
+            texture: Texture::Uniform { radiance: 0.5 },
+            rotation_deg: 90.0,
+        });
+        assert!((plane.u - Vector3::y()).norm() < 1e-12, "{}", plane.u);
+        assert!((plane.v + Vector3::x()).norm() < 1e-12, "{}", plane.v);
     }
 }
