@@ -124,6 +124,19 @@ pub struct ConfigFile {
     pub storage: StorageConfig,
     #[serde(default)]
     pub http: HttpConfig,
+    #[serde(default)]
+    pub sim: SimConfig,
+}
+
+/// `[sim]`: what only the simulator reads.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// `[sim.truth]`: how the simulated rig truly differs from this config (axis zero offsets,
+    /// the sensor off square, rolled or off centre), which the daemon is never told; its
+    /// simulated camera renders it, so the rig, like a real one, is not its data sheet.
+    #[serde(default)]
+    pub truth: crate::hardware::sim_camera::SimTruth,
 }
 
 /// A validated configuration, the lens resolved.
@@ -139,6 +152,8 @@ pub struct Config {
     pub token: Option<String>,
     pub allowed_hosts: Vec<String>,
     pub limits: crate::serve::ServeLimits,
+    /// `[sim.truth]`, for the simulated camera only.
+    pub sim_truth: crate::hardware::sim_camera::SimTruth,
 }
 
 /// Shortest bearer token accepted.
@@ -225,6 +240,7 @@ impl Config {
         if file.stage.baud == 0 {
             return Err(InvalidInput::new("stage.baud", "must be > 0"));
         }
+        file.sim.truth.validate("sim.truth")?;
         let c = &file.camera;
         if !(c.exposure_us.is_finite() && c.exposure_us > 0.0) {
             return Err(InvalidInput::new("camera.exposure_us", "must be > 0"));
@@ -325,6 +341,7 @@ impl Config {
                 max_connections: file.http.max_connections,
                 header_read_timeout: std::time::Duration::from_secs_f64(t),
             },
+            sim_truth: file.sim.truth,
         })
     }
 
@@ -438,6 +455,14 @@ mod tests {
     fn errors_name_the_key() {
         let good = sim_toml();
         assert!(Config::parse(&good, &base()).is_ok());
+        let hidden = format!(
+            "{good}\n[sim.truth]\naxis_zero = {{ sensor_distance_mm = 0.4 }}\nsensor_roll_error_deg = 0.3\n"
+        );
+        let truth = Config::parse(&hidden, &base())
+            .expect("a truth parses")
+            .sim_truth;
+        assert_eq!(truth.axis_zero.sensor_distance_mm, 0.4);
+        assert_eq!(truth.sensor_roll_error_deg, 0.3);
         let cases = [
             (
                 good.replace("soft_max = 15.0", "soft_max = \"x\""),
@@ -479,6 +504,14 @@ mod tests {
             (
                 good.replace("[http]", "[http]\nallowed_hosts = [\"rig.lab\", \"a b\"]"),
                 "http.allowed_hosts[1]",
+            ),
+            (
+                format!("{good}\n[sim.truth]\naxis_zero = {{ sensor_distance_mm = 99.0 }}\n"),
+                "sim.truth.axis_zero.sensor_distance_mm",
+            ),
+            (
+                format!("{good}\n[sim.truth]\nsensor_roll = 1.0\n"),
+                "sim.truth.sensor_roll",
             ),
             (
                 good.replace("[http]", "[http]\nmax_connections = 0"),

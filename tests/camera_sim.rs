@@ -22,6 +22,7 @@ const SENSOR: SensorSpec = SensorSpec {
     pixel_pitch_um: 10.0,
     width_px: 480,
     height_px: 384,
+    pivot_px: None,
 };
 
 /// Three textured planes side by side at 1.96, 2.00 and 2.04 m.

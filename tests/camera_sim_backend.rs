@@ -36,6 +36,7 @@ fn camera() -> SimCamera {
         pixel_pitch_um: 10.0,
         width_px: 160,
         height_px: 128,
+        pivot_px: None,
     };
     SimCamera::new(
         lens,

@@ -99,6 +99,16 @@ impl OpticalRig {
         }
     }
 
+    /// The sensor as it truly sits in its mount: off square by `tilt_error` and
+    /// `swing_error` (about the mount's x then y axes, radians) and rolled by `roll` about its
+    /// own normal, at every position of the tilt and swing axes. An ideal mount is all zero.
+    pub fn with_sensor_mount(mut self, tilt_error: f64, swing_error: f64, roll: f64) -> OpticalRig {
+        let (s, c) = roll.sin_cos();
+        let rz = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+        self.sensor_rotation = self.sensor_rotation * intrinsic_xy(tilt_error, swing_error) * rz;
+        self
+    }
+
     fn camera_to_lens(&self, v: &Vector3<f64>) -> Vector3<f64> {
         self.lens_rotation.transpose() * v
     }
@@ -369,5 +379,30 @@ mod tests {
         let (center, radius) = rig.exit_pupil().unwrap();
         assert!((center - rig.lens_axis() * d_x).norm() < 1e-9);
         assert!((radius / lens.entrance_pupil_radius - m_p).abs() < 1e-9);
+    }
+}
+
+#[cfg(test)]
+mod mount_tests {
+    use super::*;
+
+    #[test]
+    fn a_rolled_and_tilted_mount_turns_the_sensor_frame_after_the_axes() {
+        let lens = ThickLens::from_pupils(50.0, 1.0, 0.0, 0.0, 4.0);
+        let axes = OpticalRig::new(lens, 0.0, 0.0, 0.1, 0.0, 55.0);
+        let rolled = axes.with_sensor_mount(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        // The sensor's x axis turns to where its y axis was; the normal stays.
+        let x = rolled.sensor_rotation() * Vector3::x();
+        assert!(
+            (x - axes.sensor_rotation() * Vector3::y()).norm() < 1e-12,
+            "{x}"
+        );
+        assert!((rolled.sensor_normal() - axes.sensor_normal()).norm() < 1e-12);
+        // A tilt error adds to the axis's tilt when there is no swing.
+        let off = axes.with_sensor_mount(0.05, 0.0, 0.0);
+        let both = OpticalRig::new(lens, 0.0, 0.0, 0.15, 0.0, 55.0);
+        assert!((off.sensor_rotation() - both.sensor_rotation()).norm() < 1e-12);
+        // The pivot does not move.
+        assert!((off.sensor_pivot() - axes.sensor_pivot()).norm() < 1e-12);
     }
 }

@@ -79,8 +79,80 @@ impl ExposureLog {
 /// starts, as such a sensor would.
 pub const LINE_TIME_US: f64 = 16.0;
 
+/// How the simulated rig truly differs from its config: what calibration must find, and what
+/// the daemon is never told. Only the simulated camera reads it (`[sim.truth]` in a config).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimTruth {
+    /// Each axis's true optical position where the stage reports zero of it: the true pose is
+    /// the reported one plus these (degrees, and mm for the sensor distance).
+    pub axis_zero: AxisZero,
+    /// The sensor off square in its mount: [tilt, swing] degrees, at every axis position.
+    pub sensor_tilt_error_deg: [f64; 2],
+    /// The sensor rolled about its own normal (degrees).
+    pub sensor_roll_error_deg: f64,
+    /// Where the sensor's pivot falls on the pixel grid (pixels from the top-left corner);
+    /// none: the centre.
+    pub pivot_px: Option<[f64; 2]>,
+}
+
+/// Per-axis zero offsets of [`SimTruth`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AxisZero {
+    pub lens_tilt_deg: f64,
+    pub lens_swing_deg: f64,
+    pub sensor_tilt_deg: f64,
+    pub sensor_swing_deg: f64,
+    pub sensor_distance_mm: f64,
+}
+
+impl SimTruth {
+    /// Problems with the numbers, naming the field (under `prefix`).
+    pub fn validate(&self, prefix: &str) -> Result<(), crate::optics::InvalidInput> {
+        use crate::optics::error::finite;
+        let z = &self.axis_zero;
+        for (name, v) in [
+            ("axis_zero.lens_tilt_deg", z.lens_tilt_deg),
+            ("axis_zero.lens_swing_deg", z.lens_swing_deg),
+            ("axis_zero.sensor_tilt_deg", z.sensor_tilt_deg),
+            ("axis_zero.sensor_swing_deg", z.sensor_swing_deg),
+            ("axis_zero.sensor_distance_mm", z.sensor_distance_mm),
+            ("sensor_tilt_error_deg[0]", self.sensor_tilt_error_deg[0]),
+            ("sensor_tilt_error_deg[1]", self.sensor_tilt_error_deg[1]),
+            ("sensor_roll_error_deg", self.sensor_roll_error_deg),
+        ] {
+            finite(&format!("{prefix}.{name}"), v)?;
+            if v.abs() > 10.0 {
+                return Err(crate::optics::InvalidInput::new(
+                    format!("{prefix}.{name}"),
+                    format!("{v} is no manufacturing error (at most 10 degrees or mm)"),
+                ));
+            }
+        }
+        if let Some([u, v]) = self.pivot_px {
+            finite(&format!("{prefix}.pivot_px[0]"), u)?;
+            finite(&format!("{prefix}.pivot_px[1]"), v)?;
+        }
+        Ok(())
+    }
+
+    /// The true optical pose for the axes' reported one.
+    fn optical(&self, pose: &Pose) -> Pose {
+        let z = &self.axis_zero;
+        Pose {
+            lens_tilt: pose.lens_tilt + z.lens_tilt_deg.to_radians(),
+            lens_swing: pose.lens_swing + z.lens_swing_deg.to_radians(),
+            sensor_tilt: pose.sensor_tilt + z.sensor_tilt_deg.to_radians(),
+            sensor_swing: pose.sensor_swing + z.sensor_swing_deg.to_radians(),
+            sensor_distance_mm: pose.sensor_distance_mm + z.sensor_distance_mm,
+        }
+    }
+}
+
 pub struct SimCamera {
     lens: Lens,
+    truth: SimTruth,
     sensor: SensorSpec,
     scene: Scene,
     pose: PoseSource,
@@ -100,6 +172,7 @@ impl SimCamera {
     pub fn new(lens: Lens, sensor: SensorSpec, scene: Scene, pose: PoseSource) -> SimCamera {
         SimCamera {
             lens,
+            truth: SimTruth::default(),
             sensor,
             scene,
             pose,
@@ -126,6 +199,13 @@ impl SimCamera {
         }
     }
 
+    /// The rig as it truly is (the daemon never sees this).
+    pub fn with_truth(mut self, truth: SimTruth) -> SimCamera {
+        self.truth = truth;
+        self.sensor.pivot_px = truth.pivot_px;
+        self
+    }
+
     fn chance(&mut self, p: f64) -> bool {
         self.rng ^= self.rng << 13;
         self.rng ^= self.rng >> 7;
@@ -133,7 +213,8 @@ impl SimCamera {
         ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
     }
 
-    fn render(&mut self, pose: &Pose) -> FrameImage {
+    fn render(&mut self, axes: &Pose) -> FrameImage {
+        let pose = &self.truth.optical(axes);
         let l = self.lens;
         let rig = OpticalRig::new(
             ThickLens::from_pupils(
@@ -148,6 +229,11 @@ impl SimCamera {
             pose.sensor_tilt,
             pose.sensor_swing,
             pose.sensor_distance_mm,
+        )
+        .with_sensor_mount(
+            self.truth.sensor_tilt_error_deg[0].to_radians(),
+            self.truth.sensor_tilt_error_deg[1].to_radians(),
+            self.truth.sensor_roll_error_deg.to_radians(),
         );
         let frame = self.renderer.render(&rig, &self.sensor, &self.scene);
         let bit_depth = match self.settings.pixel_format {

@@ -20,6 +20,7 @@ fn sensor_spec(g: &SensorGrid) -> SensorSpec {
         pixel_pitch_um: g.pixel_pitch_um,
         width_px: g.width_px,
         height_px: g.height_px,
+        pivot_px: None,
     }
 }
 
@@ -43,6 +44,7 @@ pub fn from_config(
         options.token = token;
         options.allowed_hosts = config.allowed_hosts.clone();
         options.sensor = sensor_spec(&config.sensor);
+        options.truth = config.sim_truth;
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
         return Ok(Running {
             state: rig.state.clone(),
@@ -63,7 +65,10 @@ pub fn from_config(
                 let s = rx.borrow().clone();
                 crate::acquisition::measured_pose(&s).unwrap_or(Pose::fronto_parallel(160.0))
             });
-            Box::new(SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose))
+            Box::new(
+                SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose)
+                    .with_truth(config.sim_truth),
+            )
         }
         #[cfg(feature = "aravis")]
         CameraBackend::Aravis => Box::new(

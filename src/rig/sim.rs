@@ -6,7 +6,7 @@ use crate::acquisition::storage::SweepStore;
 use crate::acquisition::Acquisition;
 use crate::api::{AppState, Security};
 use crate::hardware::serial_stage::SerialOptions;
-use crate::hardware::sim_camera::{CameraFaults, ExposureLog, SimCamera};
+use crate::hardware::sim_camera::{CameraFaults, ExposureLog, SimCamera, SimTruth};
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
 use crate::optics::{Lens, Pose, SensorGrid};
@@ -68,6 +68,9 @@ pub struct SimRigOptions {
     /// `/dev/serial/by-id` link follows an adapter: with it the stage can be unplugged and
     /// plugged back (`InProcessStage::control("unplug MS")`).
     pub link: Option<PathBuf>,
+    /// How the rig truly differs from its config (the camera renders it; the daemon is never
+    /// told): ideal by default.
+    pub truth: SimTruth,
 }
 
 impl SimRigOptions {
@@ -81,11 +84,13 @@ impl SimRigOptions {
                 pixel_pitch_um: 3.45,
                 width_px: 640,
                 height_px: 512,
+                pivot_px: None,
             },
             token: None,
             allowed_hosts: Vec::new(),
             time_scale: 1.0,
             link: None,
+            truth: SimTruth::default(),
         }
     }
 
@@ -141,7 +146,8 @@ impl SimRig {
         });
         let security = options.security();
         let sensor = options.sensor;
-        let camera = SimCamera::new(sim_lens(), sensor, options.scene, pose);
+        let camera =
+            SimCamera::new(sim_lens(), sensor, options.scene, pose).with_truth(options.truth);
         let camera_faults = camera.faults.clone();
         let exposures = camera.exposures.clone();
         let grid = SensorGrid {

@@ -248,6 +248,7 @@ pub fn bench_command() -> Result<(), String> {
             pixel_pitch_um: 3.45 * 1280.0 / w as f64,
             width_px: w,
             height_px: h,
+            pivot_px: None,
         };
         // Median of several frames: this machine's other tenants make single timings noisy.
         let reps = 9;

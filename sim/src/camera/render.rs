@@ -24,6 +24,11 @@ pub struct SensorSpec {
     pub pixel_pitch_um: f64,
     pub width_px: u32,
     pub height_px: u32,
+    /// Where the sensor's pivot (the point its axes turn it about, on the lens axis at zero)
+    /// falls on the pixel grid, in pixels from the top-left corner; default the centre. A
+    /// sensor glued a little off centre has it elsewhere.
+    #[serde(default)]
+    pub pivot_px: Option<[f64; 2]>,
 }
 
 impl Default for SensorSpec {
@@ -32,6 +37,7 @@ impl Default for SensorSpec {
             pixel_pitch_um: 3.45,
             width_px: 1280,
             height_px: 1024,
+            pivot_px: None,
         }
     }
 }
@@ -122,8 +128,11 @@ fn cast(s: &Setup, origin: &Vector3<f64>, dir: &Vector3<f64>) -> (f64, Option<Ve
 
 fn pixel_center(rig: &OpticalRig, sensor: &SensorSpec, i: usize, j: usize) -> Vector3<f64> {
     let pitch = sensor.pixel_pitch_um * 1e-3;
-    let x = (i as f64 + 0.5 - sensor.width_px as f64 / 2.0) * pitch;
-    let y = (j as f64 + 0.5 - sensor.height_px as f64 / 2.0) * pitch;
+    let [u0, v0] = sensor
+        .pivot_px
+        .unwrap_or([sensor.width_px as f64 / 2.0, sensor.height_px as f64 / 2.0]);
+    let x = (i as f64 + 0.5 - u0) * pitch;
+    let y = (j as f64 + 0.5 - v0) * pitch;
     rig.sensor_point(x, y)
 }
 
