@@ -416,6 +416,13 @@ impl Config {
                 " (loopback, no token)"
             }
         ));
+        if self.sim_truth != crate::hardware::sim_camera::SimTruth::default() {
+            out.push_str(&format!(
+                "sim.truth: the simulated camera renders a rig that differs from this config \
+                 (hidden from the daemon): {:?}\n",
+                self.sim_truth
+            ));
+        }
         out
     }
 }
