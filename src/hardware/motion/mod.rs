@@ -350,6 +350,9 @@ impl MotionCore {
         let ticket = Ticket(self.next_ticket);
         self.next_ticket += 1;
         let refused = match command {
+            // Nothing to do is done at once (an operation with no axes would never finish).
+            Command::Move(ref v) if v.is_empty() => return self.done_at_once(ticket),
+            Command::Home(ref v) if v.is_empty() => return self.done_at_once(ticket),
             Command::Move(targets) => self.start_move(ticket, targets, now).err(),
             Command::Home(axes) => self.start_home(ticket, axes, now).err(),
             Command::Stop => self.ask(
@@ -363,6 +366,14 @@ impl MotionCore {
         if let Some(error) = refused {
             self.complete(ticket, Err(error));
         }
+        ticket
+    }
+
+    fn done_at_once(&mut self, ticket: Ticket) -> Ticket {
+        let report = MoveReport {
+            axes: self.axes.iter().map(|a| a.status.clone()).collect(),
+        };
+        self.complete(ticket, Ok(Outcome::Motion(report)));
         ticket
     }
 

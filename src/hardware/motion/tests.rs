@@ -414,6 +414,11 @@ fn busy_axes_and_a_down_link_are_refused_at_once() {
             axis: Axis::LensTilt
         }))
     );
+    let nothing = b.command(Command::Move(Vec::new()));
+    assert!(matches!(
+        b.completion(nothing).map(|c| c.1.result.clone()),
+        Some(Ok(Outcome::Motion(_)))
+    ));
     let past = b.command(Command::Move(vec![(1, 99.0)]));
     assert!(matches!(
         b.completion(past).map(|c| c.1.result.clone()),
