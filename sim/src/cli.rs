@@ -41,7 +41,7 @@ struct RenderArgs {
     /// Sensor JSON {pixel_pitch_um, width_px, height_px}; default 3.45 um, 1280 x 1024.
     #[arg(long)]
     sensor: Option<String>,
-    /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed}; fields left out take their defaults.
+    /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed, noise}; fields left out take their defaults; "noise": false renders the noiseless signal.
     #[arg(long)]
     photometry: Option<String>,
     /// Output image (PNG; 16-bit when bit_depth is 16).

@@ -244,6 +244,7 @@ impl SimCamera {
             exposure_us: self.settings.exposure_us,
             gain: 10f64.powf(self.settings.gain_db / 20.0),
             bit_depth,
+            noise: true,
             seed: self.sequence + 1,
             ..Photometry::default()
         };

@@ -56,6 +56,9 @@ pub struct Photometry {
     pub read_noise_e: f64,
     pub bit_depth: u8,
     pub seed: u64,
+    /// Shot and read noise; false gives the noiseless expected signal (for checks of geometry,
+    /// or as the mean a noise measurement is taken against).
+    pub noise: bool,
 }
 
 impl Default for Photometry {
@@ -68,6 +71,7 @@ impl Default for Photometry {
             read_noise_e: 2.0,
             bit_depth: 8,
             seed: 1,
+            noise: true,
         }
     }
 }
@@ -749,7 +753,12 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
             let e = (r as f64).max(0.0) * e_per_radiance;
             // Shot noise (Poisson, as a normal of variance e) and read noise are independent,
             // so one normal of their summed variance draws both.
-            let e = (e + (e + read_var).sqrt() * gauss()).clamp(0.0, ph.full_well_e);
+            let e = if ph.noise {
+                e + (e + read_var).sqrt() * gauss()
+            } else {
+                e
+            };
+            let e = e.clamp(0.0, ph.full_well_e);
             // Non-negative, so adding a half and truncating rounds.
             (e * dn_per_e + 0.5).min(max_dn) as u16
         })
@@ -768,5 +777,28 @@ mod photometry_tests {
         assert_eq!(p.bit_depth, 16);
         assert_eq!(p.full_well_e, Photometry::default().full_well_e);
         assert!(serde_json::from_str::<Photometry>(r#"{"exposure": 1.0}"#).is_err());
+    }
+
+    #[test]
+    fn without_noise_the_signal_is_the_expected_one_and_with_it_scatters_by_its_variance() {
+        use super::to_digital;
+        let quiet = Photometry {
+            noise: false,
+            ..Photometry::default()
+        };
+        let flat = vec![0.5f32; 10_000];
+        // 0.5 x 8000 e- of 10000 full well at 8 bit: 102 DN, every pixel.
+        assert!(to_digital(&flat, &quiet).iter().all(|&d| d == 102));
+        let noisy = to_digital(&flat, &Photometry::default());
+        let mean = noisy.iter().map(|&d| d as f64).sum::<f64>() / noisy.len() as f64;
+        let var = noisy
+            .iter()
+            .map(|&d| (d as f64 - mean).powi(2))
+            .sum::<f64>()
+            / noisy.len() as f64;
+        // Shot noise of 4000 e- plus 2 e- read noise, in DN (0.0255 DN/e-), plus quantisation.
+        let want = (4000.0 + 4.0) * 0.0255f64.powi(2) + 1.0 / 12.0;
+        assert!((mean - 102.0).abs() < 0.1, "{mean}");
+        assert!((var / want - 1.0).abs() < 0.1, "{var} vs {want}");
     }
 }
