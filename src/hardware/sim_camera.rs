@@ -91,8 +91,8 @@ pub struct SimTruth {
     pub sensor_tilt_error_deg: [f64; 2],
     /// The sensor rolled about its own normal (degrees).
     pub sensor_roll_error_deg: f64,
-    /// Where the sensor's pivot falls on the pixel grid (pixels from the top-left corner);
-    /// none: the centre.
+    /// Where the sensor's pivot truly falls on the pixel grid (pixels from the top-left
+    /// corner); none: where the config's sensor says (its centre by default).
     pub pivot_px: Option<[f64; 2]>,
 }
 
@@ -202,7 +202,9 @@ impl SimCamera {
     /// The rig as it truly is (the daemon never sees this).
     pub fn with_truth(mut self, truth: SimTruth) -> SimCamera {
         self.truth = truth;
-        self.sensor.pivot_px = truth.pivot_px;
+        if truth.pivot_px.is_some() {
+            self.sensor.pivot_px = truth.pivot_px;
+        }
         self
     }
 

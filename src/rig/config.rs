@@ -20,7 +20,8 @@ fn sensor_spec(g: &SensorGrid) -> SensorSpec {
         pixel_pitch_um: g.pixel_pitch_um,
         width_px: g.width_px,
         height_px: g.height_px,
-        pivot_px: None,
+        // The camera's sensor is where the config says, unless [sim.truth] says otherwise.
+        pivot_px: g.pivot_px,
     }
 }
 

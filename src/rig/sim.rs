@@ -154,7 +154,8 @@ impl SimRig {
             pixel_pitch_um: sensor.pixel_pitch_um,
             width_px: sensor.width_px,
             height_px: sensor.height_px,
-            pivot_px: None,
+            // The model's: the configured pivot (the camera's may differ, by the truth).
+            pivot_px: sensor.pivot_px,
         };
         let store = SweepStore::open(&options.storage)?;
         let acq = Acquisition::new(Arc::new(stage), Box::new(camera), sim_lens(), grid, store)?;
