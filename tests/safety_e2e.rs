@@ -422,19 +422,29 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
         .as_str()
         .unwrap()
         .to_string();
+    // The daemon's count of open connections: first until the earlier requests' connections
+    // are closed on its side (one still open would take a slot from the six below), then until
+    // it has accepted all six (a fixed wait failed on a loaded machine).
+    let open =
+        || scheimd::acquisition::metrics::Metrics::get(&s.rig.state.acq.metrics().connections_open);
+    let wait_for = |n: u64| {
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while open() != n {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{} open, not {n}",
+                open()
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    wait_for(0);
     // Six connections held: idle ones, and one that sent half a request head.
     let mut held: Vec<TcpStream> = (0..5).map(|_| TcpStream::connect(addr).unwrap()).collect();
     let mut half = TcpStream::connect(addr).unwrap();
     half.write_all(b"GET /v1/status HTTP/1.1\r\nHost: ")
         .unwrap();
-    // Until the daemon has accepted all six (a fixed wait failed on a loaded machine).
-    let open =
-        || scheimd::acquisition::metrics::Metrics::get(&s.rig.state.acq.metrics().connections_open);
-    let deadline = std::time::Instant::now() + Duration::from_secs(10);
-    while open() < 6 {
-        assert!(std::time::Instant::now() < deadline, "{} accepted", open());
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    wait_for(6);
     // The seventh is answered at once: 503, a problem document.
     let mut extra = TcpStream::connect(addr).unwrap();
     extra
