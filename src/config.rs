@@ -241,6 +241,7 @@ impl Config {
             return Err(InvalidInput::new("stage.baud", "must be > 0"));
         }
         file.sim.truth.validate("sim.truth")?;
+        file.sim.truth.check_with(&lens, "sim.truth")?;
         let c = &file.camera;
         if !(c.exposure_us.is_finite() && c.exposure_us > 0.0) {
             return Err(InvalidInput::new("camera.exposure_us", "must be > 0"));

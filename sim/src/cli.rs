@@ -32,13 +32,17 @@ struct RenderArgs {
     /// Scene JSON (file, or inline when it starts with '{').
     #[arg(long)]
     scene: String,
-    /// Lens JSON in scheimd's pupil form (file or inline).
+    /// Lens JSON (file or inline): scheimd's pupil form or its data-sheet form (as in
+    /// config/lenses), optionally with "entrance_pupil_motion": {"eps1_mm", "eps2_mm"} (seed
+    /// 001's moving entrance pupil) or "radial_distortion": {"k1", "k2"}.
     #[arg(long)]
     lens: String,
     /// Pose JSON in degrees and mm (file or inline).
     #[arg(long)]
     pose: String,
-    /// Sensor JSON {pixel_pitch_um, width_px, height_px}; default 3.45 um, 1280 x 1024.
+    /// Sensor JSON {pixel_pitch_um, width_px, height_px, pivot_px: [u, v], tilt_error_deg:
+    /// [tilt, swing], roll_error_deg} (the last three: how the sensor truly sits in its mount);
+    /// fields left out take their defaults, 3.45 um, 1280 x 1024, centred, square.
     #[arg(long)]
     sensor: Option<String>,
     /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed, noise}; fields left out take their defaults; "noise": false renders the noiseless signal.

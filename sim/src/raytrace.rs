@@ -8,9 +8,14 @@
 //! perpendicular to the axis. Where the exit pupil lies and how large it is are not inputs: they
 //! come out of the trace.
 //!
+//! A lens may also carry chief-ray aberrations ([`crate::aberration`]): then the chief ray, and
+//! with it where a point images, follows that model, and a pixel's whole ray bundle is the ideal
+//! one moved rigidly onto its aberrated chief ray ([`OpticalRig::pixel_bundle`]).
+//!
 //! Frames: {C} (the camera frame, origin at the lens pivot, +z along the light) and the lens
 //! frame {L} (origin at the pivot, z along the lens axis). mm throughout, angles in radians.
 
+use crate::aberration::{Aberrations, ChiefRays};
 use nalgebra::{Matrix3, Rotation3, Vector2, Vector3};
 
 /// Intrinsic rotation about x, then about the new y, built from axis-angle rotations.
@@ -80,6 +85,26 @@ pub struct OpticalRig {
     lens_rotation: Matrix3<f64>,
     sensor_rotation: Matrix3<f64>,
     pub sensor_distance: f64,
+    /// The lens's chief-ray aberrations; `None` for the ideal lens.
+    chief: Option<ChiefRays>,
+}
+
+/// How a pixel's bundle of object-space rays is the ideal one moved onto the aberrated chief
+/// ray: a ray `(o, d)` of the ideal bundle becomes `(anchor + Q (o - E), Q d)`.
+#[derive(Debug, Clone, Copy)]
+pub struct PixelBundle {
+    pub entrance_pupil: Vector3<f64>,
+    pub anchor: Vector3<f64>,
+    pub rotation: Matrix3<f64>,
+}
+
+impl PixelBundle {
+    pub fn apply(&self, ray: &Ray) -> Ray {
+        Ray {
+            origin: self.anchor + self.rotation * (ray.origin - self.entrance_pupil),
+            dir: self.rotation * ray.dir,
+        }
+    }
 }
 
 impl OpticalRig {
@@ -96,7 +121,60 @@ impl OpticalRig {
             lens_rotation: intrinsic_xy(lens_tilt, lens_swing),
             sensor_rotation: intrinsic_xy(sensor_tilt, sensor_swing),
             sensor_distance,
+            chief: None,
         }
+    }
+
+    /// The rig with a lens that has `aberrations` (an error names what cannot be modelled).
+    pub fn with_aberrations(mut self, aberrations: Aberrations) -> Result<OpticalRig, String> {
+        self.chief = if aberrations.is_ideal() {
+            None
+        } else {
+            Some(ChiefRays::new(&self.lens, aberrations)?)
+        };
+        Ok(self)
+    }
+
+    /// The lens's chief rays when it has aberrations.
+    pub fn aberrated_chief_rays(&self) -> Option<&ChiefRays> {
+        self.chief.as_ref()
+    }
+
+    /// The object-space chief ray that reaches the sensor point `pixel` ({C}), on the aberrated
+    /// lens (its origin on H, its direction back into the scene); `None` on the ideal lens.
+    pub fn aberrated_object_ray(&self, pixel: &Vector3<f64>) -> Option<Ray> {
+        let chief = self.chief.as_ref()?;
+        let d = self.camera_to_lens(pixel) - Vector3::new(0.0, 0.0, chief.exit_pupil_z());
+        if d.z.abs() < 1e-300 {
+            return None;
+        }
+        let (origin, dir) = chief.object_ray(&Vector2::new(d.x / d.z, d.y / d.z))?;
+        Some(Ray {
+            origin: self.lens_to_camera(&origin),
+            dir: self.lens_to_camera(&dir),
+        })
+    }
+
+    /// On an aberrated lens, how the ideal ray bundle of the sensor point `pixel` moves onto its
+    /// aberrated chief ray: rotated about the entrance pupil E so that its chief ray takes the
+    /// aberrated direction, then carried to the aberrated ray's point nearest E. The bundle's
+    /// focus keeps its distance along the chief ray, so defocus is the ideal lens's.
+    pub fn pixel_bundle(
+        &self,
+        exit_pupil: &Vector3<f64>,
+        pixel: &Vector3<f64>,
+    ) -> Option<PixelBundle> {
+        let aberrated = self.aberrated_object_ray(pixel)?;
+        let ideal = self.back_project(exit_pupil, pixel)?;
+        let rotation = Rotation3::rotation_between(&ideal.dir, &aberrated.dir)?.into_inner();
+        let e = self.entrance_pupil_center();
+        let w = e - aberrated.origin;
+        let anchor = aberrated.origin + aberrated.dir * w.dot(&aberrated.dir);
+        Some(PixelBundle {
+            entrance_pupil: e,
+            anchor,
+            rotation,
+        })
     }
 
     /// The sensor as it truly sits in its mount: off square by `tilt_error` and
@@ -159,9 +237,19 @@ impl OpticalRig {
         self.through_lens(&Ray { origin: *x, dir })
     }
 
-    /// The chief ray of `x` in image space (through the centre of the stop).
+    /// The chief ray of `x` in image space (through the centre of the stop, or on an aberrated
+    /// lens the one its model gives).
     pub fn chief_ray(&self, x: &Vector3<f64>) -> Option<Ray> {
-        self.trace_through_pupil(x, 0.0, 0.0)
+        match &self.chief {
+            None => self.trace_through_pupil(x, 0.0, 0.0),
+            Some(chief) => {
+                let s = chief.image_slope(&self.camera_to_lens(x))?;
+                Some(Ray {
+                    origin: self.lens_to_camera(&Vector3::new(0.0, 0.0, chief.exit_pupil_z())),
+                    dir: self.lens_to_camera(&Vector3::new(s.x, s.y, 1.0).normalize()),
+                })
+            }
+        }
     }
 
     pub fn sensor_normal(&self) -> Vector3<f64> {

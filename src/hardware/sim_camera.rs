@@ -7,6 +7,7 @@ use super::camera::{
     PixelFormat, Roi, TriggerMode,
 };
 use crate::optics::{Lens, Pose};
+use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
 use scheim_sim::camera::render::{to_digital, FastRenderer, Photometry, SensorSpec};
 use scheim_sim::camera::scene::Scene;
 use scheim_sim::raytrace::{OpticalRig, ThickLens};
@@ -94,7 +95,17 @@ pub struct SimTruth {
     /// Where the sensor's pivot truly falls on the pixel grid (pixels from the top-left
     /// corner); none: where the config's sensor says (its centre by default).
     pub pivot_px: Option<[f64; 2]>,
+    /// Where the lens's entrance pupil truly sits along its axis from the lens pivot (mm; the
+    /// principal planes and the exit pupil move with it); none: where the config's lens says.
+    pub entrance_pupil_mm: Option<f64>,
+    /// Seed 001's moving entrance pupil (Eq. 5): the lens distorts.
+    pub entrance_pupil_motion: Option<PupilMotion>,
+    /// Brown-Conrady radial distortion of the chief rays.
+    pub radial_distortion: Option<RadialDistortion>,
 }
+
+/// Largest |eps| (mm) the truth takes: a few focal lengths of pupil motion is no lens.
+const MAX_EPS_MM: f64 = 5000.0;
 
 /// Per-axis zero offsets of [`SimTruth`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -134,7 +145,68 @@ impl SimTruth {
             finite(&format!("{prefix}.pivot_px[0]"), u)?;
             finite(&format!("{prefix}.pivot_px[1]"), v)?;
         }
+        if let Some(d) = self.entrance_pupil_mm {
+            let name = format!("{prefix}.entrance_pupil_mm");
+            finite(&name, d)?;
+            crate::optics::wire::within(
+                &name,
+                d,
+                -crate::optics::wire::MAX_PUPIL_OFFSET_MM,
+                crate::optics::wire::MAX_PUPIL_OFFSET_MM,
+            )?;
+        }
+        if let Some(m) = self.entrance_pupil_motion {
+            for (name, v) in [("eps1_mm", m.eps1_mm), ("eps2_mm", m.eps2_mm)] {
+                let name = format!("{prefix}.entrance_pupil_motion.{name}");
+                finite(&name, v)?;
+                crate::optics::wire::within(&name, v, -MAX_EPS_MM, MAX_EPS_MM)?;
+            }
+        }
+        if let Some(d) = self.radial_distortion {
+            for (name, v) in [("k1", d.k1), ("k2", d.k2)] {
+                finite(&format!("{prefix}.radial_distortion.{name}"), v)?;
+            }
+        }
         Ok(())
+    }
+
+    /// The lens as it truly is: the config's, moved along its axis to the true entrance pupil.
+    pub fn true_lens(&self, lens: &Lens) -> Lens {
+        match self.entrance_pupil_mm {
+            None => *lens,
+            Some(d) => Lens {
+                entrance_pupil_mm: d,
+                exit_pupil_mm: lens.exit_pupil_mm + (d - lens.entrance_pupil_mm),
+                ..*lens
+            },
+        }
+    }
+
+    /// The chief-ray aberrations of the true lens.
+    pub fn aberrations(&self) -> Aberrations {
+        Aberrations {
+            entrance_pupil_motion: self.entrance_pupil_motion,
+            radial_distortion: self.radial_distortion,
+        }
+    }
+
+    /// Whether the simulator can render this truth with `lens` (a moving pupil needs the pupils
+    /// off the principal planes); the error names the field.
+    pub fn check_with(&self, lens: &Lens, prefix: &str) -> Result<(), crate::optics::InvalidInput> {
+        optical_rig(
+            &self.true_lens(lens),
+            &Pose::fronto_parallel(lens.focal_length_mm * 1.1),
+        )
+        .with_aberrations(self.aberrations())
+        .map(|_| ())
+        .map_err(|e| {
+            let field = if self.entrance_pupil_motion.is_some() {
+                "entrance_pupil_motion"
+            } else {
+                "radial_distortion"
+            };
+            crate::optics::InvalidInput::new(format!("{prefix}.{field}"), e)
+        })
     }
 
     /// The true optical pose for the axes' reported one.
@@ -199,7 +271,9 @@ impl SimCamera {
         }
     }
 
-    /// The rig as it truly is (the daemon never sees this).
+    /// The rig as it truly is (the daemon never sees this). A truth the simulator cannot
+    /// render (see [`SimTruth::check_with`]) is refused by the config; here its aberrations
+    /// would be left out.
     pub fn with_truth(mut self, truth: SimTruth) -> SimCamera {
         self.truth = truth;
         if truth.pivot_px.is_some() {
@@ -217,26 +291,15 @@ impl SimCamera {
 
     fn render(&mut self, axes: &Pose) -> FrameImage {
         let pose = &self.truth.optical(axes);
-        let l = self.lens;
-        let rig = OpticalRig::new(
-            ThickLens::from_pupils(
-                l.focal_length_mm,
-                l.pupil_magnification,
-                l.entrance_pupil_mm,
-                l.exit_pupil_mm,
-                l.f_number,
-            ),
-            pose.lens_tilt,
-            pose.lens_swing,
-            pose.sensor_tilt,
-            pose.sensor_swing,
-            pose.sensor_distance_mm,
-        )
-        .with_sensor_mount(
+        let rig = optical_rig(&self.truth.true_lens(&self.lens), pose).with_sensor_mount(
             self.truth.sensor_tilt_error_deg[0].to_radians(),
             self.truth.sensor_tilt_error_deg[1].to_radians(),
             self.truth.sensor_roll_error_deg.to_radians(),
         );
+        // A truth the simulator cannot render was refused when it was set (`with_truth`).
+        let rig = rig
+            .with_aberrations(self.truth.aberrations())
+            .unwrap_or(rig);
         let frame = self.renderer.render(&rig, &self.sensor, &self.scene);
         let bit_depth = match self.settings.pixel_format {
             PixelFormat::Mono8 => 8,

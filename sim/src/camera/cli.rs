@@ -5,20 +5,166 @@ use super::render::{
     SensorSpec,
 };
 use super::scene::{Scene, Texture, TexturedPlane};
+use crate::aberration::{Aberrations, PupilMotion, RadialDistortion};
 use crate::raytrace::{OpticalRig, ThickLens};
 use serde::Deserialize;
 use std::path::Path;
 use std::time::Instant;
 
-/// The lens as scheimd's optics CLI spells it (pupil form), parsed here on its own.
-#[derive(Debug, Clone, Copy, Deserialize)]
+/// The lens as scheimd's optics CLI spells it, parsed here on its own: the pupil form
+/// (`pupil_magnification`, `exit_pupil_mm`) or the data-sheet form (the pupils' distances to
+/// the principal planes and the planes' separation), and, for a lens that is not ideal, its
+/// chief-ray aberrations.
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LensFile {
     pub focal_length_mm: f64,
-    pub pupil_magnification: f64,
-    pub entrance_pupil_mm: f64,
-    pub exit_pupil_mm: f64,
     pub f_number: f64,
+    pub entrance_pupil_mm: f64,
+    pub pupil_magnification: Option<f64>,
+    pub exit_pupil_mm: Option<f64>,
+    pub entrance_pupil_to_front_principal_mm: Option<f64>,
+    pub exit_pupil_to_rear_principal_mm: Option<f64>,
+    pub principal_plane_separation_mm: Option<f64>,
+    /// Seed 001's moving entrance pupil (Eq. 5).
+    pub entrance_pupil_motion: Option<PupilMotion>,
+    /// Brown-Conrady radial distortion of the chief ray's image-side slope.
+    pub radial_distortion: Option<RadialDistortion>,
+}
+
+impl LensFile {
+    /// The pupil form's lens.
+    pub fn pupil_form(
+        focal_length_mm: f64,
+        pupil_magnification: f64,
+        entrance_pupil_mm: f64,
+        exit_pupil_mm: f64,
+        f_number: f64,
+    ) -> LensFile {
+        LensFile {
+            focal_length_mm,
+            f_number,
+            entrance_pupil_mm,
+            pupil_magnification: Some(pupil_magnification),
+            exit_pupil_mm: Some(exit_pupil_mm),
+            ..LensFile::default()
+        }
+    }
+
+    /// The ideal thick lens it describes. The data-sheet form is read literally: H at
+    /// `entrance_pupil + a_n`, H' the separation after it; the exit pupil is then the entrance
+    /// pupil's image, wherever the tracer finds it (a_x is checked against it, as data sheets
+    /// round to 0.1 mm, within 0.1 mm).
+    pub fn thick_lens(&self) -> Result<ThickLens, String> {
+        let f = self.focal_length_mm;
+        let pupil = (self.pupil_magnification, self.exit_pupil_mm);
+        let sheet = (
+            self.entrance_pupil_to_front_principal_mm,
+            self.exit_pupil_to_rear_principal_mm,
+            self.principal_plane_separation_mm,
+        );
+        match (pupil, sheet) {
+            ((Some(m_p), Some(exit)), (None, None, None)) => {
+                check("lens.pupil_magnification", m_p, true)?;
+                check("lens.exit_pupil_mm", exit, false)?;
+                Ok(ThickLens::from_pupils(
+                    f,
+                    m_p,
+                    self.entrance_pupil_mm,
+                    exit,
+                    self.f_number,
+                ))
+            }
+            ((None, None), (Some(a_n), Some(a_x), Some(hh))) => {
+                check("lens.entrance_pupil_to_front_principal_mm", a_n, false)?;
+                check("lens.exit_pupil_to_rear_principal_mm", a_x, false)?;
+                check("lens.principal_plane_separation_mm", hh, false)?;
+                let front = self.entrance_pupil_mm + a_n;
+                let lens = ThickLens {
+                    focal_length: f,
+                    front_principal: front,
+                    rear_principal: front + hh,
+                    entrance_pupil: self.entrance_pupil_mm,
+                    entrance_pupil_radius: 0.5 * f / self.f_number,
+                };
+                let exit = crate::aberration::ChiefRays::new(&lens, Default::default())
+                    .map_err(|e| format!("lens: {e}"))?
+                    .exit_pupil_z();
+                let traced_a_x = front + hh - exit;
+                if (traced_a_x - a_x).abs() > 0.1 {
+                    return Err(format!(
+                        "lens.exit_pupil_to_rear_principal_mm: {a_x} mm disagrees with the \
+                         entrance pupil's image through these principal planes ({traced_a_x:.3} mm)"
+                    ));
+                }
+                Ok(lens)
+            }
+            _ => Err(
+                "lens: give either pupil_magnification and exit_pupil_mm (the pupil form) \
+                 or entrance_pupil_to_front_principal_mm, exit_pupil_to_rear_principal_mm and \
+                 principal_plane_separation_mm (the data-sheet form)"
+                    .into(),
+            ),
+        }
+    }
+
+    pub fn aberrations(&self) -> Aberrations {
+        Aberrations {
+            entrance_pupil_motion: self.entrance_pupil_motion,
+            radial_distortion: self.radial_distortion,
+        }
+    }
+}
+
+/// The sensor as `render --sensor` takes it: the pixel grid, and how its mount truly sits.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SensorFile {
+    pub pixel_pitch_um: f64,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// The pixel on the sensor's pivot (default the centre).
+    pub pivot_px: Option<[f64; 2]>,
+    /// The sensor off square in its mount: [tilt, swing] degrees, at every axis position.
+    pub tilt_error_deg: [f64; 2],
+    /// The sensor rolled about its normal (degrees).
+    pub roll_error_deg: f64,
+}
+
+impl Default for SensorFile {
+    fn default() -> Self {
+        let s = SensorSpec::default();
+        SensorFile {
+            pixel_pitch_um: s.pixel_pitch_um,
+            width_px: s.width_px,
+            height_px: s.height_px,
+            pivot_px: None,
+            tilt_error_deg: [0.0; 2],
+            roll_error_deg: 0.0,
+        }
+    }
+}
+
+impl SensorFile {
+    pub fn spec(&self) -> SensorSpec {
+        SensorSpec {
+            pixel_pitch_um: self.pixel_pitch_um,
+            width_px: self.width_px,
+            height_px: self.height_px,
+            pivot_px: self.pivot_px,
+        }
+    }
+}
+
+fn check(name: &str, v: f64, positive: bool) -> Result<(), String> {
+    if !v.is_finite() || (positive && v <= 0.0) {
+        Err(format!(
+            "{name}: must be a finite{} number, got {v}",
+            if positive { " positive" } else { "" }
+        ))
+    } else {
+        Ok(())
+    }
 }
 
 /// A pose in degrees and mm, as scheimd's optics CLI spells it.
@@ -36,52 +182,68 @@ pub struct PoseFile {
     pub sensor_distance_mm: f64,
 }
 
+/// The rig a lens, a pose and (optionally) a sensor mount describe; errors name the field.
 pub fn rig_from(lens: &LensFile, pose: &PoseFile) -> Result<OpticalRig, String> {
-    let ok = |name: &str, v: f64, positive: bool| {
-        if !v.is_finite() || (positive && v <= 0.0) {
-            Err(format!(
-                "{name}: must be a finite{} number, got {v}",
-                if positive { " positive" } else { "" }
-            ))
-        } else {
-            Ok(())
-        }
-    };
-    ok("lens.focal_length_mm", lens.focal_length_mm, true)?;
-    ok("lens.pupil_magnification", lens.pupil_magnification, true)?;
-    ok("lens.entrance_pupil_mm", lens.entrance_pupil_mm, false)?;
-    ok("lens.exit_pupil_mm", lens.exit_pupil_mm, false)?;
-    ok("lens.f_number", lens.f_number, true)?;
+    rig_with_sensor(lens, pose, &SensorFile::default())
+}
+
+/// [`rig_from`] with the sensor's mount errors.
+pub fn rig_with_sensor(
+    lens: &LensFile,
+    pose: &PoseFile,
+    sensor: &SensorFile,
+) -> Result<OpticalRig, String> {
+    check("lens.focal_length_mm", lens.focal_length_mm, true)?;
+    check("lens.entrance_pupil_mm", lens.entrance_pupil_mm, false)?;
+    check("lens.f_number", lens.f_number, true)?;
+    let thick = lens.thick_lens()?;
     for (n, v) in [
         ("pose.lens_tilt_deg", pose.lens_tilt_deg),
         ("pose.lens_swing_deg", pose.lens_swing_deg),
         ("pose.sensor_tilt_deg", pose.sensor_tilt_deg),
         ("pose.sensor_swing_deg", pose.sensor_swing_deg),
+        ("sensor.tilt_error_deg[0]", sensor.tilt_error_deg[0]),
+        ("sensor.tilt_error_deg[1]", sensor.tilt_error_deg[1]),
+        ("sensor.roll_error_deg", sensor.roll_error_deg),
     ] {
-        ok(n, v, false)?;
+        check(n, v, false)?;
         if v.abs() > 80.0 {
             return Err(format!("{n}: {v} deg is beyond +-80 deg"));
         }
     }
-    ok("pose.sensor_distance_mm", pose.sensor_distance_mm, true)?;
-    Ok(OpticalRig::new(
-        ThickLens::from_pupils(
-            lens.focal_length_mm,
-            lens.pupil_magnification,
-            lens.entrance_pupil_mm,
-            lens.exit_pupil_mm,
-            lens.f_number,
-        ),
+    check("pose.sensor_distance_mm", pose.sensor_distance_mm, true)?;
+    if let Some([u, v]) = sensor.pivot_px {
+        check("sensor.pivot_px[0]", u, false)?;
+        check("sensor.pivot_px[1]", v, false)?;
+    }
+    OpticalRig::new(
+        thick,
         pose.lens_tilt_deg.to_radians(),
         pose.lens_swing_deg.to_radians(),
         pose.sensor_tilt_deg.to_radians(),
         pose.sensor_swing_deg.to_radians(),
         pose.sensor_distance_mm,
-    ))
+    )
+    .with_sensor_mount(
+        sensor.tilt_error_deg[0].to_radians(),
+        sensor.tilt_error_deg[1].to_radians(),
+        sensor.roll_error_deg.to_radians(),
+    )
+    .with_aberrations(lens.aberrations())
+    .map_err(|e| format!("lens: {e}"))
 }
 
+/// Parses `text`; an error names the field by its path (`lens.radial_distortion.k1`).
 fn read_json<T: serde::de::DeserializeOwned>(what: &str, text: &str) -> Result<T, String> {
-    serde_json::from_str(text).map_err(|e| format!("{what}: {e}"))
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        if path == "." {
+            format!("{what}: {}", e.inner())
+        } else {
+            format!("{what}.{path}: {}", e.inner())
+        }
+    })
 }
 
 /// Reads a JSON argument given inline or as a file path.
@@ -133,9 +295,10 @@ pub fn render_command(a: &RenderArgs) -> Result<(), String> {
     let scene: Scene = json_arg("scene", a.scene)?;
     let lens: LensFile = json_arg("lens", a.lens)?;
     let pose: PoseFile = json_arg("pose", a.pose)?;
-    let sensor: SensorSpec = a
+    let sensor_file: SensorFile = a
         .sensor
-        .map_or(Ok(SensorSpec::default()), |s| json_arg("sensor", s))?;
+        .map_or(Ok(SensorFile::default()), |s| json_arg("sensor", s))?;
+    let sensor = sensor_file.spec();
     if sensor.width_px == 0
         || sensor.height_px == 0
         || sensor.width_px > 8192
@@ -152,7 +315,7 @@ pub fn render_command(a: &RenderArgs) -> Result<(), String> {
     if photometry.bit_depth != 8 && photometry.bit_depth != 16 {
         return Err("photometry.bit_depth: must be 8 or 16".into());
     }
-    let rig = rig_from(&lens, &pose)?;
+    let rig = rig_with_sensor(&lens, &pose, &sensor_file)?;
     let t0 = Instant::now();
     let k = a.supersample;
     if !(1..=16).contains(&k) {
@@ -206,13 +369,7 @@ pub fn render_command(a: &RenderArgs) -> Result<(), String> {
 /// Render speed at three sizes for a tilted textured plane, and the fast renderer's error
 /// against the exact one on a window, printed as JSON.
 pub fn bench_command() -> Result<(), String> {
-    let lens = LensFile {
-        focal_length_mm: 150.0,
-        pupil_magnification: 0.85,
-        entrance_pupil_mm: -5.0,
-        exit_pupil_mm: 20.0,
-        f_number: 4.0,
-    };
+    let lens = LensFile::pupil_form(150.0, 0.85, -5.0, 20.0, 4.0);
     let mut pose = PoseFile {
         lens_tilt_deg: 3.0,
         lens_swing_deg: 0.0,
@@ -311,12 +468,40 @@ pub fn bench_command() -> Result<(), String> {
         times.sort_by(f64::total_cmp);
         supersampled.push(serde_json::json!({ "rays_per_pixel": k * k, "ms": times[1] }));
     }
+    // A lens that distorts (seed 001's moving pupil) takes the per-pixel path: its cost at
+    // 1280 x 1024 against the ideal lens's, same scene, median of five frames each.
+    let moving = LensFile {
+        entrance_pupil_motion: Some(PupilMotion {
+            eps1_mm: -700.0,
+            eps2_mm: 0.0,
+        }),
+        ..lens
+    };
+    let distorting = rig_from(&moving, &pose)?;
+    let median_ms = |rig: &OpticalRig, renderer: &mut FastRenderer| {
+        let mut times: Vec<f64> = (0..5)
+            .map(|_| {
+                let t0 = Instant::now();
+                renderer.render(rig, &sensor, &scene);
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        times[2]
+    };
+    let ideal_ms = median_ms(&rig, &mut renderer);
+    let moving_ms = median_ms(&distorting, &mut renderer);
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
             "single_thread": true,
             "frames": rows,
             "supersampling_1280x1024": supersampled,
+            "moving_pupil_1280x1024": {
+                "ideal_lens_ms": ideal_ms,
+                "moving_pupil_ms": moving_ms,
+                "ratio": moving_ms / ideal_ms,
+            },
         }))
         .map_err(|e| e.to_string())?
     );

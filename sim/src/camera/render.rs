@@ -14,6 +14,7 @@
 //!   exact render is measured by `scheim-sim bench-render` and the tests.
 
 use super::scene::{random_texture, PreparedPlane, Scene, Texture, TextureCache, FRAC_SCALE};
+use crate::aberration::{ChiefRays, ScaleTable};
 use crate::raytrace::OpticalRig;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -168,6 +169,39 @@ impl Affine {
     }
 }
 
+/// A scene plane in the lens frame {L}, for the aberrated path's ray-plane intersections.
+struct LensPlane {
+    n: Vector3<f64>,
+    p0: f64,
+    center: Vector3<f64>,
+    u: Vector3<f64>,
+    v: Vector3<f64>,
+    half_w: f64,
+    half_h: f64,
+}
+
+/// The largest image-side chief-ray slope `|s'|` over the pixel grid widened by a pixel (a
+/// supersampling pass shifts it by less): a projective image of the grid is a convex
+/// quadrilateral, and `|s'|`, convex, peaks at one of its corners.
+fn max_image_slope(rig: &OpticalRig, sensor: &SensorSpec, exit_z: f64) -> f64 {
+    let (w, h) = (sensor.width_px as f64, sensor.height_px as f64);
+    let pitch = sensor.pixel_pitch_um * 1e-3;
+    let [u0, v0] = sensor.pivot_px.unwrap_or([w / 2.0, h / 2.0]);
+    let rlt = rig.lens_rotation().transpose();
+    let mut r: f64 = 0.0;
+    for (i, j) in [
+        (-1.0, -1.0),
+        (w + 1.0, -1.0),
+        (-1.0, h + 1.0),
+        (w + 1.0, h + 1.0),
+    ] {
+        let p = rig.sensor_point((i - u0) * pitch, (j - v0) * pitch);
+        let d = rlt * p - Vector3::new(0.0, 0.0, exit_z);
+        r = r.max(d.xy().norm() / d.z.abs());
+    }
+    r
+}
+
 /// One scene plane seen through the lens, as ratios of forms affine in the pixel indices.
 ///
 /// With `D` the image-space chief ray from the exit pupil's centre to the pixel (lens frame,
@@ -215,6 +249,9 @@ pub struct FastRenderer {
     sat: Vec<u32>,
     /// One pass of a supersampled render (kept like the rest).
     fine: Rendered,
+    /// The aberrated lens's chief-ray table, for the lens and the slope range it was made for
+    /// (a sweep keeps the lens and nearly the range: one table serves it).
+    table: Option<(ChiefRays, f64, ScaleTable)>,
 }
 
 /// Options of the fast renderer.
@@ -263,13 +300,27 @@ impl FastRenderer {
         let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
         let mut sat = SummedArea::reuse(w, h, std::mem::take(&mut self.sat));
         let k = options.supersample.max(1) as usize;
+        let table = match rig.aberrated_chief_rays() {
+            None => None,
+            Some(chief) => {
+                let exit_z = setup(rig, scene).exit_z;
+                let need = max_image_slope(rig, sensor, exit_z);
+                let fresh = !matches!(&self.table, Some((c, r, _)) if c == chief && *r >= need);
+                if fresh {
+                    // 5 % of headroom, so that small pose changes reuse the table.
+                    let r_max = need * 1.05;
+                    self.table = Some((*chief, r_max, ScaleTable::new(chief, r_max)));
+                }
+                self.table.as_ref().map(|(.., t)| t)
+            }
+        };
         let f = &mut self.frame;
         // Sized only: each row is cleared as it is rendered (in cache, not in a pass of its own).
         for v in [&mut f.sharp, &mut f.depth_mm, &mut f.blur_px] {
             v.resize(w * h, 0.0);
         }
         if k == 1 {
-            render_fast_rows(rig, sensor, scene, f, Some(&mut sat), (0.0, 0.0));
+            render_fast_rows(rig, sensor, scene, f, Some(&mut sat), (0.0, 0.0), table);
         } else {
             // k^2 passes, each with the pixel grid shifted to one point of a multi-jittered
             // pattern (Chiu, Shirley and Wang's canonical arrangement): k x k cells, and every
@@ -286,7 +337,7 @@ impl FastRenderer {
                     for v in [&mut g.sharp, &mut g.depth_mm, &mut g.blur_px] {
                         v.resize(w * h, 0.0);
                     }
-                    render_fast_rows(rig, sensor, scene, g, None, (dx, dy));
+                    render_fast_rows(rig, sensor, scene, g, None, (dx, dy), table);
                     for q in 0..w * h {
                         f.sharp[q] += g.sharp[q];
                         f.blur_px[q] += g.blur_px[q];
@@ -327,6 +378,7 @@ fn render_fast_rows(
     out: &mut Rendered,
     mut sat: Option<&mut SummedArea>,
     (offset_x, offset_y): (f64, f64),
+    table: Option<&ScaleTable>,
 ) {
     let s = setup(rig, scene);
     let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
@@ -397,10 +449,95 @@ fn render_fast_rows(
     let mut row_b = vec![0f64; w];
     let mut row_inv_m = vec![0f64; w];
     let mut row_plane = vec![u32::MAX; w];
+    // The aberrated path's per-pixel s'_x, s'_y, alpha, beta.
+    let mut row_s = [vec![0f64; w], vec![0f64; w], vec![0f64; w], vec![0f64; w]];
+    // On an aberrated lens, the planes in {L}: normal, offset, centre, in-plane axes.
+    let lens_planes: Vec<LensPlane> = s
+        .planes
+        .iter()
+        .map(|p| {
+            let n = rlt * p.normal;
+            let center = rlt * p.center;
+            LensPlane {
+                n,
+                p0: n.dot(&center),
+                center,
+                u: rlt * p.u,
+                v: rlt * p.v,
+                half_w: p.half_w,
+                half_h: p.half_h,
+            }
+        })
+        .collect();
     for j in 0..h {
+        let row = j * w;
         row_t.fill(f64::INFINITY);
         row_plane.fill(u32::MAX);
+        depth[row..row + w].fill(f32::NAN);
+        blur[row..row + w].fill(0.0);
+        if let Some(table) = table {
+            // The aberrated lens, in passes like the ideal one's: each pixel's image slope s'
+            // and the tabulated object-ray scales (alpha, beta): the ray leaves H at
+            // (alpha s', z_H) with direction -(beta s', 1), so its point at parameter t is
+            // ((alpha - t beta) s', z_H - t). Then per plane, branch-free, its hit; then depth
+            // and blur of the nearest.
+            let (dx0, dy0, dz0) = (dx.at_row(j), dy.at_row(j), dz.at_row(j));
+            for i in 0..w {
+                let x = index[i];
+                let ddz = dz0 + dz.ci * x;
+                let (sx, sy) = ((dx0 + dx.ci * x) / ddz, (dy0 + dy.ci * x) / ddz);
+                let (alpha, beta) = table.at(sx * sx + sy * sy);
+                row_s[0][i] = sx;
+                row_s[1][i] = sy;
+                row_s[2][i] = alpha;
+                row_s[3][i] = beta;
+            }
+            for (k, p) in lens_planes.iter().enumerate() {
+                let (cu, cv) = (p.u.dot(&p.center), p.v.dot(&p.center));
+                let (hw, hh) = (p.half_w, p.half_h);
+                for i in 0..w {
+                    let (sx, sy, alpha, beta) =
+                        (row_s[0][i], row_s[1][i], row_s[2][i], row_s[3][i]);
+                    let q = p.n.x * sx + p.n.y * sy;
+                    let t = (p.p0 - alpha * q - p.n.z * zh) / (-beta * q - p.n.z);
+                    let lateral = alpha - t * beta;
+                    let z = zh - t;
+                    let a = lateral * (p.u.x * sx + p.u.y * sy) + p.u.z * z - cu;
+                    let b = lateral * (p.v.x * sx + p.v.y * sy) + p.v.z * z - cv;
+                    // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
+                    let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
+                    row_t[i] = if hit { t } else { row_t[i] };
+                    row_a[i] = if hit { a } else { row_a[i] };
+                    row_b[i] = if hit { b } else { row_b[i] };
+                    row_plane[i] = if hit { k as u32 } else { row_plane[i] };
+                }
+            }
+            let depth_row = &mut depth[row..row + w];
+            let blur_row = &mut blur[row..row + w];
+            for i in 0..w {
+                let (sx, sy, alpha, beta) = (row_s[0][i], row_s[1][i], row_s[2][i], row_s[3][i]);
+                let t = row_t[i];
+                let lateral = alpha - t * beta;
+                let z = zh - t;
+                let depth_mm = lateral * (z_row.x * sx + z_row.y * sy) + z_row.z * z;
+                // The exit-pupil cone through the hit's Newton conjugate (x_N = z - (z_H - f)
+                // = f - t), cut at the pixel's place along the axis (Dz from E').
+                let zc = zh2 + f - f * f / (f - t);
+                let ddz = dz0 + dz.ci * index[i];
+                let blur_px = blur_scale * (ddz / (zc - ez) - 1.0).abs();
+                let mine = row_plane[i] != u32::MAX;
+                depth_row[i] = if mine { depth_mm as f32 } else { f32::NAN };
+                blur_row[i] = if mine && blur_px.is_finite() {
+                    blur_px as f32
+                } else {
+                    0.0
+                };
+            }
+        }
         for (k, p) in forms.iter().enumerate() {
+            if table.is_some() {
+                break;
+            }
             let (a0, b0, n0, m0) = (p.a.at_row(j), p.b.at_row(j), p.n.at_row(j), p.m.at_row(j));
             let (ai, bi, ni, mi) = (p.a.ci, p.b.ci, p.n.ci, p.m.ci);
             let (hw, hh) = (p.half_w, p.half_h);
@@ -419,11 +556,8 @@ fn render_fast_rows(
                 row_plane[i] = if hit { k as u32 } else { row_plane[i] };
             }
         }
-        let row = j * w;
         let sharp_row = &mut sharp[row..row + w];
         sharp_row.fill(s.background as f32);
-        depth[row..row + w].fill(f32::NAN);
-        blur[row..row + w].fill(0.0);
         for (k, plane) in s.planes.iter().enumerate() {
             let cache = &mut caches[k];
             let mine = |i: &usize| row_plane[*i] == k as u32;
@@ -445,6 +579,9 @@ fn render_fast_rows(
         }
         if let Some(sat) = sat.as_deref_mut() {
             sat.push_row(sharp_row);
+        }
+        if table.is_some() {
+            continue;
         }
         let dz0 = dz.at_row(j);
         let depth_row = &mut depth[row..row + w];
@@ -490,7 +627,11 @@ pub fn render_fast_reference(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scen
     for j in 0..h {
         for i in 0..w {
             let px = pixel_center(rig, sensor, i, j);
-            let Some(ray) = rig.back_project(&e, &px) else {
+            let ray = match rig.aberrated_chief_rays() {
+                Some(_) => rig.aberrated_object_ray(&px),
+                None => rig.back_project(&e, &px),
+            };
+            let Some(ray) = ray else {
                 continue;
             };
             let (radiance, point) = cast(&s, &ray.origin, &ray.dir);
@@ -499,7 +640,12 @@ pub fn render_fast_reference(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scen
             if let Some(x) = point {
                 depth[k] = x.z as f32;
                 if let Some(xi) = rig.newton_conjugate(&x) {
-                    let d = 2.0 * s.exit_radius * (px - xi).norm() / (xi - e).norm();
+                    // The exit-pupil cone through the conjugate, cut where the pixel lies along
+                    // the axis (on the ideal lens the pixel, the conjugate and E' are on one line).
+                    let axis = rig.lens_axis();
+                    let d = 2.0
+                        * s.exit_radius
+                        * ((px - e).dot(&axis) / (xi - e).dot(&axis) - 1.0).abs();
                     blur[k] = (d / pitch) as f32;
                 }
             }
@@ -709,9 +855,14 @@ pub fn render_exact_region(
     for j in 0..h {
         for i in 0..w {
             let px = pixel_center(rig, sensor, x0 + i, y0 + j);
+            // An aberrated lens moves the pixel's ideal bundle onto its chief ray.
+            let bundle = rig
+                .aberrated_chief_rays()
+                .and_then(|_| rig.pixel_bundle(&s.exit_center, &px));
             let mut sum = 0.0;
             for p in &pupil {
                 if let Some(ray) = rig.back_project(p, &px) {
+                    let ray = bundle.map_or(ray, |b| b.apply(&ray));
                     sum += cast(&s, &ray.origin, &ray.dir).0;
                 }
             }
