@@ -159,8 +159,31 @@ pub struct Config {
 /// Shortest bearer token accepted.
 pub const MIN_TOKEN_LEN: usize = 16;
 
+/// Where the built-in rig's files are found: compiled in, so that plain `scheimd` runs the
+/// rig of config/sim.toml without the source tree.
+const BUILTIN_BASE: &str = "<built-in>";
+const BUILTIN_FILES: &[(&str, &str)] = &[
+    ("sim.toml", include_str!("../config/sim.toml")),
+    (
+        "lenses/iris-150mm.json",
+        include_str!("../config/lenses/iris-150mm.json"),
+    ),
+];
+
+/// A file's text, from the compiled-in copies when `path` is under [`BUILTIN_BASE`].
+fn read_text(path: &Path) -> std::io::Result<String> {
+    match path.strip_prefix(BUILTIN_BASE) {
+        Ok(rel) => BUILTIN_FILES
+            .iter()
+            .find(|(name, _)| Path::new(name) == rel)
+            .map(|(_, text)| text.to_string())
+            .ok_or_else(|| std::io::Error::from(std::io::ErrorKind::NotFound)),
+        Err(_) => std::fs::read_to_string(path),
+    }
+}
+
 fn load_lens_profile(path: &Path) -> Result<Lens, InvalidInput> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
+    let text = read_text(path).map_err(|e| {
         InvalidInput::new(
             "lens.profile",
             format!("cannot read {}: {e}", path.display()),
@@ -189,6 +212,15 @@ impl Config {
         let text = std::fs::read_to_string(path)
             .map_err(|e| InvalidInput::new("", format!("cannot read {}: {e}", path.display())))?;
         Config::parse(&text, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    /// The built-in simulated rig: config/sim.toml as compiled in (its lens profile too), the
+    /// rig plain `scheimd` serves.
+    pub fn builtin() -> Result<Config, InvalidInput> {
+        let base = Path::new(BUILTIN_BASE);
+        let text = read_text(&base.join("sim.toml"))
+            .map_err(|e| InvalidInput::new("", format!("the built-in config: {e}")))?;
+        Config::parse(&text, base)
     }
 
     pub fn parse(text: &str, base: &Path) -> Result<Config, InvalidInput> {
@@ -420,8 +452,8 @@ impl Config {
         if self.sim_truth != crate::hardware::sim_camera::SimTruth::default() {
             out.push_str(&format!(
                 "sim.truth: the simulated camera renders a rig that differs from this config \
-                 (hidden from the daemon): {:?}\n",
-                self.sim_truth
+                 (hidden from the daemon): {}\n",
+                serde_json::to_string(&self.sim_truth).unwrap_or_default()
             ));
         }
         out
@@ -432,8 +464,48 @@ impl Config {
 mod tests {
     use super::*;
 
+    /// The built-in rig made perfect (no `[sim.truth]`), which these tests add to.
     fn sim_toml() -> String {
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap()
+        std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/sim-ideal.toml"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn the_built_in_rig_is_config_sim_toml_and_sim_ideal_is_it_without_its_truth() {
+        let real = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml"))
+            .unwrap();
+        let builtin = Config::builtin().expect("the built-in config is valid");
+        let from_file = Config::load(&base().join("sim.toml")).expect("sim.toml is valid");
+        assert_eq!(builtin.sensor, from_file.sensor);
+        assert_eq!(builtin.lens, from_file.lens);
+        assert_eq!(builtin.sim_truth, from_file.sim_truth);
+        assert_eq!(builtin.storage.dir, from_file.storage.dir);
+        // The built-in rig needs calibrating: its truth is not its config.
+        let truth = builtin.sim_truth;
+        assert_ne!(truth, crate::hardware::sim_camera::SimTruth::default());
+        assert!(truth.entrance_pupil_motion.is_some() && truth.entrance_pupil_mm.is_some());
+        let ideal = Config::load(&base().join("sim-ideal.toml")).expect("sim-ideal is valid");
+        assert_eq!(
+            ideal.sim_truth,
+            crate::hardware::sim_camera::SimTruth::default()
+        );
+        // Apart from their leading comments and the truth, the two files are one.
+        let body = |text: &str| -> Vec<String> {
+            let text = text
+                .split("\n# How the simulated rig truly differs")
+                .next()
+                .unwrap_or(text);
+            text.lines()
+                .skip_while(|l| l.starts_with('#') || l.is_empty())
+                .map(str::to_string)
+                .collect()
+        };
+        assert_eq!(body(&real), body(&sim_toml()));
+        let has_table = |text: &str| text.lines().any(|l| l.trim() == "[sim.truth]");
+        assert!(has_table(&real) && !has_table(&sim_toml()));
     }
 
     fn base() -> PathBuf {
@@ -442,7 +514,7 @@ mod tests {
 
     #[test]
     fn shipped_configs_validate() {
-        for name in ["sim.toml", "rig-example.toml"] {
+        for name in ["sim.toml", "sim-ideal.toml", "rig-example.toml"] {
             let path = base().join(name);
             let c = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!c.explain().is_empty());
@@ -516,6 +588,22 @@ mod tests {
             (
                 format!("{good}\n[sim.truth]\naxis_zero = {{ sensor_distance_mm = 99.0 }}\n"),
                 "sim.truth.axis_zero.sensor_distance_mm",
+            ),
+            (
+                format!("{good}\n[sim.truth]\nentrance_pupil_motion = {{ eps1_mm = 1e9, eps2_mm = 0.0 }}\n"),
+                "sim.truth.entrance_pupil_motion.eps1_mm",
+            ),
+            (
+                format!("{good}\n[sim.truth]\nentrance_pupil_motion = {{ eps1_mm = 1.0 }}\n"),
+                "sim.truth.entrance_pupil_motion",
+            ),
+            (
+                format!("{good}\n[sim.truth]\nradial_distortion = {{ k1 = nan, k2 = 0.0 }}\n"),
+                "sim.truth.radial_distortion.k1",
+            ),
+            (
+                format!("{good}\n[sim.truth]\nentrance_pupil_mm = 2e4\n"),
+                "sim.truth.entrance_pupil_mm",
             ),
             (
                 format!("{good}\n[sim.truth]\nsensor_roll = 1.0\n"),

@@ -186,35 +186,26 @@ where
 /// The runtime's blocking pool (tokio's default is 512 threads).
 const MAX_BLOCKING_THREADS: usize = 64;
 
-/// Where the built-in rig keeps sweeps when no config names a directory.
-fn default_storage() -> PathBuf {
-    std::env::var_os("XDG_RUNTIME_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(std::env::temp_dir)
-        .join("scheimd-sim/sweeps")
-}
-
 fn serve(
     config: Option<PathBuf>,
     bind: Option<std::net::SocketAddr>,
     storage: Option<PathBuf>,
 ) -> Result<(), ApiError> {
-    let config = config
-        .map(|f| scheimd::config::Config::load(&f).map_err(ApiError::from))
-        .transpose()?;
-    let bind = bind
-        .or(config.as_ref().map(|c| c.bind))
-        .unwrap_or_else(|| std::net::SocketAddr::from(([127, 0, 0, 1], 8080)));
-    let token = config.as_ref().and_then(|c| c.token.clone());
+    // No config: the built-in simulated rig, config/sim.toml as compiled in.
+    let config = match config {
+        Some(f) => scheimd::config::Config::load(&f),
+        None => scheimd::config::Config::builtin(),
+    }
+    .map_err(ApiError::from)?;
+    let bind = bind.unwrap_or(config.bind);
+    let token = config.token.clone();
     if !bind.ip().is_loopback() && token.is_none() {
         return Err(ApiError::invalid_field(
             "http.token",
             "binding off loopback needs a config with an http.token",
         ));
     }
-    let storage = storage
-        .or(config.as_ref().map(|c| c.storage.dir.clone()))
-        .unwrap_or_else(default_storage);
+    let storage = storage.unwrap_or_else(|| config.storage.dir.clone());
     // Blocking work (captures, encoding, file IO) runs on at most this many threads, so that
     // the whole daemon stays inside the unit's TasksMax=128.
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -223,20 +214,10 @@ fn serve(
         .build()
         .map_err(|e| ApiError::malformed(format!("cannot start the runtime: {e}"), None))?;
     let result = runtime.block_on(async {
-        let state = match &config {
-            Some(c) => scheimd::rig::from_config(c, &storage, token.clone())
-                .map_err(|e| ApiError::problem(503, "rig-unavailable", "The rig cannot be started", e))?,
-            None => {
-                let mut options = scheimd::rig::SimRigOptions::new(&storage);
-                options.token = token.clone();
-                let rig = scheimd::rig::SimRig::start(options).map_err(|e| {
-                    ApiError::malformed(format!("cannot start the simulated rig: {e}"), None)
-                })?;
-                scheimd::rig::Running { state: rig.state.clone(), _sim: Some(rig.stage_sim) }
-            }
-        };
-        let sim = config.as_ref().is_none_or(|c| c.stage.port == "sim");
-        let limits = config.as_ref().map(|c| c.limits).unwrap_or_default();
+        let state = scheimd::rig::from_config(&config, &storage, token.clone())
+            .map_err(|e| ApiError::problem(503, "rig-unavailable", "The rig cannot be started", e))?;
+        let sim = config.stage.port == "sim";
+        let limits = config.limits;
         scheimd::serve::serve(state.state.clone(), bind, limits, |addr| {
             // Written so that a closed stdout cannot take the daemon down.
             let say = |line: String| {

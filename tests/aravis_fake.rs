@@ -310,6 +310,17 @@ fn the_daemon_sweeps_with_the_fake_gige_camera_on_a_serial_stage() {
         "{status}"
     );
     assert_eq!(status["camera_settings"]["exposure_us"], 2000.0);
+    // A real camera has no scene to restage.
+    let r = common::http(addr, "GET", "/v1/sim/scene", "");
+    assert_eq!(r.status, 404);
+    assert!(
+        r.json()["type"]
+            .as_str()
+            .unwrap()
+            .ends_with("not-simulated"),
+        "{}",
+        r.json()
+    );
     let body =
         r#"{"poses": [{"sensor_distance_mm": 158}, {"sensor_distance_mm": 160}], "format": "png"}"#;
     let r = common::http(addr, "POST", "/v1/sweeps", body);

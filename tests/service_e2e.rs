@@ -369,6 +369,8 @@ fn a_full_disk_ends_the_sweep_failed_and_a_sweep_too_big_is_refused() {
     home(addr);
     let mut settings = http(addr, "GET", "/v1/camera/settings", "").json();
     settings["pixel_format"] = json!("Mono16");
+    // A 640 x 512 window of the built-in rig's 1280 x 1024 sensor.
+    settings["roi"] = json!({ "x": 320, "y": 256, "width": 640, "height": 512 });
     assert_eq!(
         http(addr, "PUT", "/v1/camera/settings", &settings.to_string()).status,
         200
@@ -418,8 +420,11 @@ fn out_of_file_descriptors_a_sweep_fails_cleanly_and_the_daemon_recovers() {
     let dir = temp_storage("nofile");
     std::fs::create_dir_all(&dir).unwrap();
     let cfg = dir.join("rig.toml");
-    let sim =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml")).unwrap();
+    let sim = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/sim-ideal.toml"
+    ))
+    .unwrap();
     let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
     let text = sim
         .replace(

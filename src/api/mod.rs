@@ -5,7 +5,7 @@
 //! come from. Layout, leaf-first: [`error`], [`json`] (with [`strict`]), [`state`], [`live`],
 //! [`targets`], [`guard`] and [`idempotency`] import no handler; the resource modules
 //! ([`status`], [`stage`], [`lease`], [`optics`] with its [`optics::http`], [`camera`],
-//! [`sweeps`], [`events`], [`metrics`], [`openapi`]) hold their handlers beside their request
+//! [`sweeps`], [`events`], [`metrics`], [`openapi`], [`sim`]) hold their handlers beside their request
 //! types and import only the leaves; only [`routes`] names every handler.
 
 pub mod camera;
@@ -21,6 +21,7 @@ pub mod openapi;
 pub mod optics;
 pub mod present;
 pub mod routes;
+pub mod sim;
 pub mod stage;
 pub mod state;
 pub mod status;

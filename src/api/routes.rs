@@ -7,7 +7,7 @@ use super::error::ApiError;
 use super::json::MAX_BODY;
 use super::state::AppState;
 use super::{
-    camera, events, guard, idempotency, lease, metrics, openapi, optics, stage, status, sweeps,
+    camera, events, guard, idempotency, lease, metrics, openapi, optics, sim, stage, status, sweeps,
 };
 use axum::http::Method;
 use axum::middleware::{from_fn, from_fn_with_state};
@@ -295,6 +295,18 @@ pub fn routes() -> Vec<Route> {
             params: &[("id", Param::Id)],
             access: Access::Mutate,
             ..base(Method::DELETE, "/v1/lease/{id}", "release_lease", "Give the lease back", || delete(lease::release))
+        },
+        Route {
+            response: schema!(scheim_sim::camera::scene::Scene),
+            ..base(Method::GET, "/v1/sim/scene", "get_sim_scene", "The simulated camera's scene (404 when the camera is not simulated)", || get(sim::get_scene))
+        },
+        Route {
+            body: Body::Required("Scene: background and textured planes, as scheim-sim render --scene takes"),
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(scheim_sim::camera::scene::Scene),
+            response: schema!(scheim_sim::camera::scene::Scene),
+            ..base(Method::PUT, "/v1/sim/scene", "put_sim_scene", "Restage the simulated camera's scene: frames exposed from now on see it (404 when the camera is not simulated)", || put(sim::put_scene))
         },
         Route {
             response: schema!(CameraSettings),

@@ -14,6 +14,8 @@ pub struct AppState {
     pub security: Arc<Security>,
     pub idempotency: IdempotencyCache,
     pub live: LiveView,
+    /// The simulated camera's scene, when the camera is simulated (`/v1/sim/scene`).
+    pub sim_scene: Option<crate::hardware::sim_camera::SceneHandle>,
 }
 
 impl AppState {
@@ -23,7 +25,14 @@ impl AppState {
             acq,
             security: Arc::new(security),
             idempotency: IdempotencyCache::default(),
+            sim_scene: None,
         }
+    }
+
+    /// The state of a rig whose camera is simulated: its scene can be restaged.
+    pub fn with_sim_scene(mut self, scene: crate::hardware::sim_camera::SceneHandle) -> AppState {
+        self.sim_scene = Some(scene);
+        self
     }
 }
 

@@ -40,6 +40,7 @@ pub struct SweepRequest {
     pub volume: Option<VolumeSweepSpec>,
     /// `tiff` (default; 16-bit frames keep their depth) or `png`.
     #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "FrameFormat")]
     pub format: Option<FrameFormat>,
     /// Points (mm, {C}) whose coverage each frame's record lists (`covers_targets`).
     #[serde(default, deserialize_with = "present::value")]

@@ -222,11 +222,35 @@ impl SimTruth {
     }
 }
 
+/// The simulated camera's scene, shared with whoever may restage it (`PUT /v1/sim/scene`):
+/// a frame renders the scene current when its exposure starts.
+#[derive(Debug, Clone)]
+pub struct SceneHandle(Arc<std::sync::RwLock<Arc<Scene>>>);
+
+impl SceneHandle {
+    pub fn new(scene: Scene) -> SceneHandle {
+        SceneHandle(Arc::new(std::sync::RwLock::new(Arc::new(scene))))
+    }
+
+    pub fn get(&self) -> Arc<Scene> {
+        self.0.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Replaces the scene after checking it; the error is `(field, what is wrong)` and leaves
+    /// the scene as it was.
+    pub fn set(&self, scene: Scene) -> Result<Arc<Scene>, (String, String)> {
+        scene.validate()?;
+        let scene = Arc::new(scene);
+        *self.0.write().unwrap_or_else(|e| e.into_inner()) = scene.clone();
+        Ok(scene)
+    }
+}
+
 pub struct SimCamera {
     lens: Lens,
     truth: SimTruth,
     sensor: SensorSpec,
-    scene: Scene,
+    scene: SceneHandle,
     pose: PoseSource,
     settings: CameraSettings,
     running: bool,
@@ -246,7 +270,7 @@ impl SimCamera {
             lens,
             truth: SimTruth::default(),
             sensor,
-            scene,
+            scene: SceneHandle::new(scene),
             pose,
             settings: CameraSettings {
                 exposure_us: 10_000.0,
@@ -269,6 +293,11 @@ impl SimCamera {
             faults: Arc::new(CameraFaults::default()),
             exposures: Arc::default(),
         }
+    }
+
+    /// The handle through which the scene can be restaged while the camera runs.
+    pub fn scene_handle(&self) -> SceneHandle {
+        self.scene.clone()
     }
 
     /// The rig as it truly is (the daemon never sees this). A truth the simulator cannot
@@ -300,7 +329,8 @@ impl SimCamera {
         let rig = rig
             .with_aberrations(self.truth.aberrations())
             .unwrap_or(rig);
-        let frame = self.renderer.render(&rig, &self.sensor, &self.scene);
+        let scene = self.scene.get();
+        let frame = self.renderer.render(&rig, &self.sensor, &scene);
         let bit_depth = match self.settings.pixel_format {
             PixelFormat::Mono8 => 8,
             PixelFormat::Mono16 => 16,

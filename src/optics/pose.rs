@@ -117,16 +117,16 @@ pub struct Pose {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PoseDeg {
-    #[serde(default)]
+    #[serde(default, deserialize_with = "rotation_deg")]
     #[schemars(range(min = -80.0, max = 80.0))]
     pub lens_tilt_deg: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "rotation_deg")]
     #[schemars(range(min = -80.0, max = 80.0))]
     pub lens_swing_deg: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "rotation_deg")]
     #[schemars(range(min = -80.0, max = 80.0))]
     pub sensor_tilt_deg: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "rotation_deg")]
     #[schemars(range(min = -80.0, max = 80.0))]
     pub sensor_swing_deg: f64,
     /// z'_o (mm): the sensor lies behind the lens pivot.
@@ -135,6 +135,18 @@ pub struct PoseDeg {
         max = super::wire::MAX_SENSOR_DISTANCE_MM
     ))]
     pub sensor_distance_mm: f64,
+}
+
+/// A rotation in degrees within the model's +-80 (checked in degrees, as sent: 80.00000000000003
+/// is past the documented maximum, though in radians it rounds onto the limit).
+fn rotation_deg<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    let v = f64::deserialize(d)?;
+    if v.abs() > 80.0 {
+        return Err(serde::de::Error::custom(format!(
+            "{v} deg is beyond the model's +-80 deg"
+        )));
+    }
+    Ok(v)
 }
 
 impl From<PoseDeg> for Pose {

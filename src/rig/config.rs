@@ -46,6 +46,7 @@ pub fn from_config(
         options.allowed_hosts = config.allowed_hosts.clone();
         options.sensor = sensor_spec(&config.sensor);
         options.truth = config.sim_truth;
+        options.lens = config.lens;
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
         return Ok(Running {
             state: rig.state.clone(),
@@ -58,7 +59,12 @@ pub fn from_config(
     let mut serial = SerialOptions::new(&config.stage.port);
     serial.baud = config.stage.baud;
     let stage = SerialStage::open(serial, config.axes.clone());
-    let camera: Box<dyn crate::hardware::camera::Camera> = match config.camera.backend {
+    // The camera, and its scene's handle when it is simulated.
+    type Pair = (
+        Box<dyn crate::hardware::camera::Camera>,
+        Option<crate::hardware::sim_camera::SceneHandle>,
+    );
+    let (camera, scene_handle): Pair = match config.camera.backend {
         CameraBackend::Sim => {
             // A real stage with the simulated camera: it renders at the measured positions.
             let rx = crate::hardware::stage::Stage::subscribe(&stage);
@@ -66,22 +72,28 @@ pub fn from_config(
                 let s = rx.borrow().clone();
                 crate::acquisition::measured_pose(&s).unwrap_or(Pose::fronto_parallel(160.0))
             });
-            Box::new(
-                SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose)
-                    .with_truth(config.sim_truth),
-            )
+            let camera = SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose)
+                .with_truth(config.sim_truth);
+            let handle = camera.scene_handle();
+            (Box::new(camera), Some(handle))
         }
         #[cfg(feature = "aravis")]
-        CameraBackend::Aravis => Box::new(
-            crate::hardware::aravis_camera::AravisCamera::open(config.camera.device.as_deref())
-                .map_err(|e| format!("camera: {e}"))?,
+        CameraBackend::Aravis => (
+            Box::new(
+                crate::hardware::aravis_camera::AravisCamera::open(config.camera.device.as_deref())
+                    .map_err(|e| format!("camera: {e}"))?,
+            ),
+            None,
         ),
         #[cfg(feature = "v4l2")]
-        CameraBackend::V4l2 => Box::new(
-            crate::hardware::v4l2_camera::V4l2Camera::open(
-                config.camera.device.as_deref().unwrap_or("/dev/video0"),
-            )
-            .map_err(|e| format!("camera: {e}"))?,
+        CameraBackend::V4l2 => (
+            Box::new(
+                crate::hardware::v4l2_camera::V4l2Camera::open(
+                    config.camera.device.as_deref().unwrap_or("/dev/video0"),
+                )
+                .map_err(|e| format!("camera: {e}"))?,
+            ),
+            None,
         ),
         #[allow(unreachable_patterns)]
         other => return Err(format!("camera.backend {other:?}: this build lacks its feature (build with --features aravis or v4l2)")),
@@ -101,8 +113,12 @@ pub fn from_config(
         token: token.as_deref().map(Arc::from),
         hosts: HostPolicy::new(config.bind, config.allowed_hosts.clone()),
     };
+    let state = AppState::new(acq, security);
     Ok(Running {
-        state: AppState::new(acq, security),
+        state: match scene_handle {
+            Some(scene) => state.with_sim_scene(scene),
+            None => state,
+        },
         _sim: None,
     })
 }

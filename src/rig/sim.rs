@@ -56,6 +56,8 @@ pub fn sim_scene() -> Scene {
 pub struct SimRigOptions {
     /// Sweep storage root.
     pub storage: PathBuf,
+    /// The lens as configured (the model's; [`SimRigOptions::truth`] may move the true one).
+    pub lens: Lens,
     pub scene: Scene,
     pub sensor: SensorSpec,
     /// Bearer token for mutating calls (required when bound off loopback).
@@ -74,11 +76,13 @@ pub struct SimRigOptions {
 }
 
 impl SimRigOptions {
-    /// The built-in rig: [`sim_scene`], a 640 x 512 sensor of 3.45 um pixels, storing sweeps in
-    /// `storage`.
+    /// The test rig: [`sim_scene`], [`sim_lens`], a 640 x 512 sensor of 3.45 um pixels, the
+    /// ideal truth, storing sweeps in `storage`. (Plain `scheimd` serves config/sim.toml's rig,
+    /// [`crate::config::Config::builtin`], through [`crate::rig::from_config`].)
     pub fn new(storage: impl Into<PathBuf>) -> SimRigOptions {
         SimRigOptions {
             storage: storage.into(),
+            lens: sim_lens(),
             scene: sim_scene(),
             sensor: SensorSpec {
                 pixel_pitch_um: 3.45,
@@ -147,7 +151,8 @@ impl SimRig {
         let security = options.security();
         let sensor = options.sensor;
         let camera =
-            SimCamera::new(sim_lens(), sensor, options.scene, pose).with_truth(options.truth);
+            SimCamera::new(options.lens, sensor, options.scene, pose).with_truth(options.truth);
+        let scene = camera.scene_handle();
         let camera_faults = camera.faults.clone();
         let exposures = camera.exposures.clone();
         let grid = SensorGrid {
@@ -158,8 +163,8 @@ impl SimRig {
             pivot_px: sensor.pivot_px,
         };
         let store = SweepStore::open(&options.storage)?;
-        let acq = Acquisition::new(Arc::new(stage), Box::new(camera), sim_lens(), grid, store)?;
-        let state = AppState::new(acq, security);
+        let acq = Acquisition::new(Arc::new(stage), Box::new(camera), options.lens, grid, store)?;
+        let state = AppState::new(acq, security).with_sim_scene(scene);
         Ok(SimRig {
             stage_sim,
             state,

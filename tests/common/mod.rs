@@ -295,7 +295,8 @@ pub fn spawn_sim_stage(
     (child, link)
 }
 
-/// config/sim.toml with the stage on `port`, sweeps under `storage`, and `camera` (a TOML
+/// config/sim-ideal.toml (the built-in rig with the model = the truth) with the stage on
+/// `port`, sweeps under `storage`, and `camera` (a TOML
 /// `[camera]` table) when given; written to `dir/rig.toml`.
 pub fn rig_config(
     dir: &std::path::Path,
@@ -303,8 +304,11 @@ pub fn rig_config(
     storage: &std::path::Path,
     camera: Option<&str>,
 ) -> std::path::PathBuf {
-    let sim_toml = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sim.toml"))
-        .expect("sim.toml");
+    let sim_toml = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/sim-ideal.toml"
+    ))
+    .expect("sim-ideal.toml");
     let lens = concat!(env!("CARGO_MANIFEST_DIR"), "/config/lenses/iris-150mm.json");
     let mut config = sim_toml
         .replace(

@@ -5,11 +5,14 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Scene {
     /// Radiance where no plane is hit, 0..1.
     #[serde(default = "default_background")]
+    #[cfg_attr(feature = "schema", schemars(range(min = 0.0, max = 1.0)))]
     pub background: f64,
+    #[cfg_attr(feature = "schema", schemars(length(max = 16)))]
     pub planes: Vec<TexturedPlane>,
 }
 
@@ -17,21 +20,126 @@ fn default_background() -> f64 {
     0.1
 }
 
+/// Most planes a scene may have (the fast renderer costs a row pass per plane).
+pub const MAX_PLANES: usize = 16;
+/// Largest texture seed: the largest whole number JSON carries exactly.
+const MAX_SEED: u64 = (1 << 53) - 1;
+/// Largest plane side and distance from the camera (mm).
+const MAX_MM: f64 = 1e6;
+
+impl Scene {
+    /// Checks every number; the error is `(field, what is wrong)`, the field as a path
+    /// (`planes[2].texture.square_mm`).
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let bad = |field: String, what: &str| Err((field, what.to_string()));
+        if !(0.0..=1.0).contains(&self.background) {
+            return bad("background".into(), "a radiance from 0 to 1");
+        }
+        if self.planes.len() > MAX_PLANES {
+            return bad("planes".into(), "at most 16 planes");
+        }
+        for (k, p) in self.planes.iter().enumerate() {
+            let at = |name: &str| format!("planes[{k}].{name}");
+            if p.center_mm
+                .iter()
+                .any(|v| !v.is_finite() || v.abs() > MAX_MM)
+            {
+                return bad(at("center_mm"), "finite, within 1e6 mm");
+            }
+            let n2: f64 = p.normal.iter().map(|v| v * v).sum();
+            if p.normal.iter().any(|v| !v.is_finite() || v.abs() > MAX_MM) || n2 == 0.0 {
+                return bad(at("normal"), "a non-zero vector, each part within 1e6");
+            }
+            for (name, v) in [("width_mm", p.width_mm), ("height_mm", p.height_mm)] {
+                if !(1e-3..=MAX_MM).contains(&v) {
+                    return bad(at(name), "from 0.001 to 1e6 mm");
+                }
+            }
+            if !(-360.0..=360.0).contains(&p.rotation_deg) {
+                return bad(at("rotation_deg"), "an angle from -360 to 360 degrees");
+            }
+            // Texture sizes (mm, or line pairs per mm): from a micrometre to a kilometre.
+            let positive = |name: &str, v: f64| {
+                if (1e-3..=MAX_MM).contains(&v) {
+                    Ok(())
+                } else {
+                    bad(at(&format!("texture.{name}")), "from 0.001 to 1e6")
+                }
+            };
+            let seed_ok = |seed: u64| {
+                if seed <= MAX_SEED {
+                    Ok(())
+                } else {
+                    bad(at("texture.seed"), "a whole number from 0 to 2^53 - 1")
+                }
+            };
+            match p.texture {
+                Texture::Iris {
+                    iris_diameter_mm,
+                    pupil_diameter_mm,
+                    seed,
+                } => {
+                    seed_ok(seed)?;
+                    positive("iris_diameter_mm", iris_diameter_mm)?;
+                    positive("pupil_diameter_mm", pupil_diameter_mm)?;
+                    if pupil_diameter_mm >= iris_diameter_mm {
+                        return bad(at("texture.pupil_diameter_mm"), "smaller than the iris");
+                    }
+                }
+                Texture::Checkerboard { square_mm } => positive("square_mm", square_mm)?,
+                Texture::Chessboard {
+                    inner_corners,
+                    square_mm,
+                } => {
+                    positive("square_mm", square_mm)?;
+                    if inner_corners.iter().any(|&c| c == 0 || c > 1000) {
+                        return bad(at("texture.inner_corners"), "1 to 1000 each way");
+                    }
+                }
+                Texture::SlantedEdge { angle_deg } => {
+                    if !(-360.0..=360.0).contains(&angle_deg) {
+                        return bad(at("texture.angle_deg"), "an angle from -360 to 360 degrees");
+                    }
+                }
+                Texture::Random { feature_mm, seed } => {
+                    positive("feature_mm", feature_mm)?;
+                    seed_ok(seed)?;
+                }
+                Texture::Bars { line_pairs_per_mm } => {
+                    positive("line_pairs_per_mm", line_pairs_per_mm)?
+                }
+                Texture::Uniform { radiance } => {
+                    if !(0.0..=1.0).contains(&radiance) {
+                        return bad(at("texture.radiance"), "a radiance from 0 to 1");
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[serde(deny_unknown_fields)]
 pub struct TexturedPlane {
     /// Centre of the rectangle in {C} (mm).
+    #[cfg_attr(feature = "schema", schemars(inner(range(min = -1e6, max = 1e6))))]
     pub center_mm: [f64; 3],
     /// Its normal ({C}); the side facing the camera is the textured one.
     #[serde(default = "default_normal")]
+    #[cfg_attr(feature = "schema", schemars(inner(range(min = -1e6, max = 1e6)), extend("contains" = {"not": {"const": 0}})))]
     pub normal: [f64; 3],
+    #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
     pub width_mm: f64,
+    #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
     pub height_mm: f64,
     pub texture: Texture,
     /// The rectangle and its texture turned about the normal by this angle (degrees,
     /// counter-clockwise seen from the camera side), so that a target's edges need not lie
     /// along the pixel rows.
     #[serde(default)]
+    #[cfg_attr(feature = "schema", schemars(range(min = -360.0, max = 360.0)))]
     pub rotation_deg: f64,
 }
 
@@ -40,19 +148,24 @@ fn default_normal() -> [f64; 3] {
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Texture {
     /// An iris: dark pupil, radial fibres, bright sclera outside.
     Iris {
         #[serde(default = "iris_d")]
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         iris_diameter_mm: f64,
         #[serde(default = "pupil_d")]
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         pupil_diameter_mm: f64,
-        #[serde(default)]
+        #[serde(default, deserialize_with = "whole_u64")]
+        #[cfg_attr(feature = "schema", schemars(range(max = 9007199254740991u64)))]
         seed: u64,
     },
     /// An endless checkerboard of squares of `square_mm` (a corner at the plane's centre).
     Checkerboard {
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         square_mm: f64,
     },
     /// A calibration chessboard: `inner_corners` [columns, rows] inner corners, so one more
@@ -61,28 +174,79 @@ pub enum Texture {
     /// `((c - (columns - 1) / 2) square_mm, (r - (rows - 1) / 2) square_mm)`; the square
     /// whose top-left corner (lowest u and v) is the board's is black.
     Chessboard {
+        #[serde(deserialize_with = "whole_pair")]
+        #[cfg_attr(feature = "schema", schemars(inner(range(min = 1, max = 1000))))]
         inner_corners: [u32; 2],
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         square_mm: f64,
     },
     /// A slanted edge (ISO 12233): dark where `u sin(angle) - v cos(angle) > 0`, white
     /// elsewhere: an edge through the centre at `angle_deg` from the plane's u axis.
     SlantedEdge {
         #[serde(default = "slant_deg")]
+        #[cfg_attr(feature = "schema", schemars(range(min = -360.0, max = 360.0)))]
         angle_deg: f64,
     },
     /// Smooth random texture with features of about `feature_mm`.
     Random {
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         feature_mm: f64,
-        #[serde(default)]
+        #[serde(default, deserialize_with = "whole_u64")]
+        #[cfg_attr(feature = "schema", schemars(range(max = 9007199254740991u64)))]
         seed: u64,
     },
     /// Bars of one spatial frequency (line pairs per mm) along the plane's u axis.
     Bars {
+        #[cfg_attr(feature = "schema", schemars(range(min = 1e-3, max = 1e6)))]
         line_pairs_per_mm: f64,
     },
     Uniform {
+        #[cfg_attr(feature = "schema", schemars(range(min = 0.0, max = 1.0)))]
         radiance: f64,
     },
+}
+
+/// A whole number, as JSON Schema's `integer` has it: `414` or `414.0`.
+fn whole_u64<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+    struct Whole;
+    impl serde::de::Visitor<'_> for Whole {
+        type Value = u64;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a whole number from 0 to 2^64 - 1")
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<u64, E> {
+            Ok(v)
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<u64, E> {
+            u64::try_from(v).map_err(|_| E::custom(format!("{v} is negative")))
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<u64, E> {
+            // 2^64 itself is the first float past u64::MAX.
+            if v.fract() == 0.0 && (0.0..18446744073709551616.0).contains(&v) {
+                Ok(v as u64)
+            } else {
+                Err(E::custom(format!(
+                    "{v} is not a whole number from 0 to 2^64 - 1"
+                )))
+            }
+        }
+    }
+    d.deserialize_any(Whole)
+}
+
+/// Two whole numbers, as JSON Schema's `integer` has them: `414` or `414.0`.
+fn whole_pair<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[u32; 2], D::Error> {
+    let [a, b] = <[f64; 2]>::deserialize(d)?;
+    let whole = |v: f64| {
+        if v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v) {
+            Ok(v as u32)
+        } else {
+            Err(serde::de::Error::custom(format!(
+                "{v} is not a whole number of corners"
+            )))
+        }
+    };
+    Ok([whole(a)?, whole(b)?])
 }
 
 fn slant_deg() -> f64 {
