@@ -341,8 +341,23 @@ fn the_fast_blur_grows_continuously_and_matches_a_disc_of_its_diameter() {
     let at = |offset_mm: f64| {
         let mut p = focused;
         p.sensor_distance_mm += offset_mm;
-        let frame = render_fast(&rig(&p), &SENSOR, &scene());
+        let mut frame = render_fast(&rig(&p), &SENSOR, &scene());
         let c = pixel_of(&p, &centre);
+        // The render is the irradiance, vignetted (by the bellows factor, here 0.83, nearly
+        // flat over the window); the blur is measured on the radiance it came from.
+        let window = |v: &[f32]| -> f64 {
+            (c.1 - 30..c.1 + 30)
+                .flat_map(|y| (c.0 - 30..c.0 + 30).map(move |x| y * w + x))
+                .map(|k| v[k] as f64)
+                .sum()
+        };
+        let gain = (window(&frame.sharp) / window(&frame.radiance)) as f32;
+        assert!(
+            (0.5..1.0).contains(&(1.0 / gain)),
+            "vignetting {}",
+            1.0 / gain
+        );
+        frame.radiance.iter_mut().for_each(|v| *v *= gain);
         (frame, c)
     };
     let (probe, c) = at(0.1);

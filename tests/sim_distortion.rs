@@ -326,3 +326,55 @@ fn the_simulated_chief_ray_is_seed_001s() {
         }
     }
 }
+
+#[test]
+fn natural_vignetting_follows_cos4_of_the_angle_at_the_exit_pupil() {
+    // The Cinegon focused at infinity on a uniform plane: each pixel sees cos^4 of the chief
+    // ray's angle to the axis at the exit pupil (E' 31.4 mm before H', so the image side is far
+    // less steep than the object side), relative to the axis.
+    let l = &CINEGON;
+    let distance = l.z_h2 + l.f;
+    let r = rig(Aberrations::default(), distance);
+    let scene = Scene {
+        background: 0.0,
+        planes: vec![TexturedPlane {
+            center_mm: [0.0, 0.0, -5000.0],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 1e5,
+            height_mm: 1e5,
+            texture: Texture::Uniform { radiance: 0.5 },
+            rotation_deg: 0.0,
+        }],
+    };
+    let frame = FastRenderer::default().render(&r, &SENSOR, &scene).clone();
+    let pitch = SENSOR.pixel_pitch_um * 1e-3;
+    let (w, h) = (SENSOR.width_px as usize, SENSOR.height_px as usize);
+    let mut worst: f64 = 0.0;
+    for (i, j) in [
+        (w / 2, h / 2),
+        (w / 4, h / 3),
+        (0, 0),
+        (w - 1, h - 1),
+        (w - 1, 0),
+    ] {
+        let x = (i as f64 + 0.5 - w as f64 / 2.0) * pitch;
+        let y = (j as f64 + 0.5 - h as f64 / 2.0) * pitch;
+        let tan = x.hypot(y) / (distance - l.z_e2);
+        let cos4 = (1.0 / (1.0 + tan * tan)).powi(2);
+        // The plane at 5 m, not infinity: the pupil's distance to the image grows by the
+        // bellows factor, the same for every pixel; compare to the centre.
+        let centre = frame.radiance[(h / 2) * w + w / 2] as f64;
+        let got = frame.radiance[j * w + i] as f64 / centre;
+        worst = worst.max((got - cos4).abs());
+        if (i, j) == (0, 0) {
+            assert!(
+                cos4 < 0.985,
+                "the corner is not dark enough to test: {cos4}"
+            );
+        }
+    }
+    assert!(worst < 2e-3, "{worst}");
+    // On the axis, focused (almost) at infinity, the irradiance is the radiance's.
+    let centre = frame.radiance[(h / 2) * w + w / 2] as f64;
+    assert!((centre / 0.5 - 1.0).abs() < 5e-3, "{centre}");
+}

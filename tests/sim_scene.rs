@@ -37,17 +37,22 @@ fn a_new_scene_is_what_the_next_frames_see_and_a_bad_one_changes_nothing() {
         "{first}"
     );
 
-    // Dark, then bright: 0.9 of full well at unity gain is 0.9 x 8000 / 10000 x 255 = 184 DN.
-    for (radiance, want) in [(0.05, 10.2), (0.9, 183.6)] {
+    // Dark, then bright: over the sensor's black level, the frames' means go as the scenes'
+    // radiances (whatever the lens's vignetting, the same in both).
+    let black = scheim_sim::camera::render::Photometry::default().black_dn();
+    let mut means = Vec::new();
+    for radiance in [0.05, 0.9] {
         let r = http(addr, "PUT", "/v1/sim/scene", &uniform(radiance).to_string());
         assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
         assert_eq!(r.json()["planes"][0]["texture"]["radiance"], radiance);
-        let mean = frame_mean(addr);
-        assert!(
-            (mean - want).abs() < 2.0,
-            "radiance {radiance}: mean {mean} DN, want {want}"
-        );
+        means.push(frame_mean(addr) - black);
     }
+    let ratio = means[1] / means[0];
+    assert!(
+        (ratio / 18.0 - 1.0).abs() < 0.05,
+        "{means:?}: ratio {ratio}, want 18"
+    );
+    let bright = means[1] + black;
     let staged = http(addr, "GET", "/v1/sim/scene", "").json();
     assert_eq!(
         staged,
@@ -94,5 +99,8 @@ fn a_new_scene_is_what_the_next_frames_see_and_a_bad_one_changes_nothing() {
         assert_eq!(http(addr, "GET", "/v1/sim/scene", "").json(), staged);
     }
     let mean = frame_mean(addr);
-    assert!((mean - 183.6).abs() < 2.0, "the bright scene stays: {mean}");
+    assert!(
+        (mean - bright).abs() < 1.0,
+        "the bright scene stays: {mean} vs {bright}"
+    );
 }

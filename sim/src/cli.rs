@@ -45,7 +45,7 @@ struct RenderArgs {
     /// fields left out take their defaults, 3.45 um, 1280 x 1024, centred, square.
     #[arg(long)]
     sensor: Option<String>,
-    /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed, noise}; fields left out take their defaults; "noise": false renders the noiseless signal.
+    /// Photometry JSON {exposure_us, gain, electrons_per_second, full_well_e, read_noise_e, bit_depth, seed, noise, black_level_dn, dark_current_e_per_s}; fields left out take their defaults (black level 1/64 of full scale, 1 e-/s dark current); "noise": false renders the noiseless signal.
     #[arg(long)]
     photometry: Option<String>,
     /// Output image (PNG; 16-bit when bit_depth is 16).

@@ -57,9 +57,15 @@ pub struct Photometry {
     pub read_noise_e: f64,
     pub bit_depth: u8,
     pub seed: u64,
-    /// Shot and read noise; false gives the noiseless expected signal (for checks of geometry,
-    /// or as the mean a noise measurement is taken against).
+    /// Shot, dark and read noise; false gives the noiseless expected signal (for checks of
+    /// geometry, or as the mean a noise measurement is taken against).
     pub noise: bool,
+    /// The offset added to every pixel (DN at the output's bit depth), so that read noise is
+    /// not clipped at zero in the dark; none: 1/64 of full scale (4 DN at 8 bit, 1024 at 16),
+    /// as sensors ship.
+    pub black_level_dn: Option<f64>,
+    /// Thermal electrons per second per pixel (Poisson, like the signal's).
+    pub dark_current_e_per_s: f64,
 }
 
 impl Default for Photometry {
@@ -73,7 +79,26 @@ impl Default for Photometry {
             bit_depth: 8,
             seed: 1,
             noise: true,
+            black_level_dn: None,
+            dark_current_e_per_s: 1.0,
         }
+    }
+}
+
+impl Photometry {
+    /// Full scale (DN) at the bit depth.
+    pub fn max_dn(&self) -> f64 {
+        ((1u32 << self.bit_depth.clamp(1, 16)) - 1) as f64
+    }
+
+    /// The black level in DN.
+    pub fn black_dn(&self) -> f64 {
+        self.black_level_dn.unwrap_or((self.max_dn() + 1.0) / 64.0)
+    }
+
+    /// The conversion gain K (DN per electron).
+    pub fn dn_per_e(&self) -> f64 {
+        self.max_dn() / self.full_well_e * self.gain
     }
 }
 
@@ -82,9 +107,12 @@ impl Default for Photometry {
 pub struct Rendered {
     pub width: usize,
     pub height: usize,
-    /// Radiance seen by each pixel (blurred), 0..1.
+    /// What each pixel sees: the scene's radiance (0..1), blurred, times the natural
+    /// vignetting (irradiance relative to the axis of a lens focused at infinity).
     pub radiance: Vec<f32>,
-    /// All-in-focus radiance (the chief ray's scene point).
+    /// All-in-focus radiance (the chief ray's scene point), before vignetting: the scene's
+    /// truth, not the sensor's (`radiance` over `sharp` where the scene is uniform is the
+    /// vignetting).
     pub sharp: Vec<f32>,
     /// Depth of the chief ray's scene point: its z in {C} (mm, negative); NaN on background.
     pub depth_mm: Vec<f32>,
@@ -364,6 +392,13 @@ impl FastRenderer {
         }
         (f.width, f.height) = (w, h);
         sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
+        vignette(
+            rig,
+            sensor,
+            &setup(rig, scene),
+            (0, 0, w, h),
+            &mut f.radiance,
+        );
         self.sat = sat.sat;
         &self.frame
     }
@@ -651,7 +686,45 @@ pub fn render_fast_reference(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scen
             }
         }
     }
-    finish(sharp, depth, blur, w, h)
+    let mut out = finish(sharp, depth, blur, w, h);
+    vignette(rig, sensor, &s, (0, 0, w, h), &mut out.radiance);
+    out
+}
+
+/// Natural vignetting: scales the radiance each pixel sees to the irradiance the exit pupil
+/// puts on it. A small pupil of area A at distance d from the pixel gives `L A cos(t_p)
+/// cos(t_s) / d^2`, with t_p the chief ray's angle to the lens axis (the pupil's normal) and
+/// t_s its angle to the sensor's normal: the cos^4 law on a sensor square to the axis, and on a
+/// tilted one the tilt's foreshortening too. It is taken relative to the irradiance on the axis
+/// of a lens focused at infinity (the pupil at `m_p f`, where `L pi / (4 N^2)` holds), so a lens
+/// focused closer darkens by the bellows factor as a real one does. With `D` the vector from
+/// the exit pupil's centre to the pixel ({L}), the factor is `Dz (n.D) (m_p f)^2 / |D|^4`.
+/// `region` is `(x0, y0, w, h)` of the pixels in `out`.
+fn vignette(
+    rig: &OpticalRig,
+    sensor: &SensorSpec,
+    s: &Setup,
+    (x0, y0, w, h): (usize, usize, usize, usize),
+    out: &mut [f32],
+) {
+    let pitch = sensor.pixel_pitch_um * 1e-3;
+    let rlt = rig.lens_rotation().transpose();
+    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
+    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
+    let normal = rlt * rig.sensor_normal();
+    let d00 = rlt * pixel_center(rig, sensor, x0, y0) - Vector3::new(0.0, 0.0, s.exit_z);
+    let m_p = s.exit_radius / rig.lens.entrance_pupil_radius;
+    let reference = (m_p * rig.lens.focal_length).powi(2);
+    for j in 0..h {
+        let row_start = d00 + dv * j as f64;
+        let row = &mut out[j * w..(j + 1) * w];
+        for (i, v) in row.iter_mut().enumerate() {
+            let d = row_start + du * i as f64;
+            let d2 = d.norm_squared();
+            let factor = (d.z * normal.dot(&d)).abs() * reference / (d2 * d2);
+            *v = (*v as f64 * factor) as f32;
+        }
+    }
 }
 
 /// Applies the blur to the sharp image and packs the ground truth with it.
@@ -869,13 +942,39 @@ pub fn render_exact_region(
             out[j * w + i] = (sum / pupil.len() as f64) as f32;
         }
     }
+    vignette(rig, sensor, &s, (x0, y0, w, h), &mut out);
     out
 }
 
-/// Radiance to digital numbers: shot noise, read noise, gain, saturation, quantisation.
+/// A Poisson draw of mean `mean`: exact (by inversion of the cumulative sum) below 30, where
+/// the normal approximation's skew and its negative values would show in a dark frame; a
+/// normal of the same mean and variance above.
+fn poisson(mean: f64, uniform: &mut impl FnMut() -> f64, gauss: &mut impl FnMut() -> f64) -> f64 {
+    if mean <= 0.0 {
+        return 0.0;
+    }
+    if mean >= 30.0 {
+        return mean + mean.sqrt() * gauss();
+    }
+    let u = uniform();
+    let mut k = 0u32;
+    let mut p = (-mean).exp();
+    let mut cumulative = p;
+    while u > cumulative && k < 200 {
+        k += 1;
+        p *= mean / k as f64;
+        cumulative += p;
+    }
+    k as f64
+}
+
+/// Radiance to digital numbers (EMVA 1288's linear camera model): signal and dark electrons,
+/// each Poisson; saturation at the full well; read noise; the conversion gain; the black level;
+/// quantisation and clipping to the bit depth.
 pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
     let mut rng = crate::stage::serve::Rng::new(ph.seed);
     let mut spare: Option<f64> = None;
+    let mut gauss_rng = crate::stage::serve::Rng::new(ph.seed ^ 0x9E37_79B9_7F4A_7C15);
     let mut gauss = move || {
         // Marsaglia's polar method: exact normals in pairs, one log and no trigonometry.
         if let Some(z) = spare.take() {
@@ -885,7 +984,7 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
             (rng.next_u64() >> 11) as f64 * (2.0 / (1u64 << 53) as f64) - 1.0
         };
         loop {
-            let (u, v) = (uniform(&mut rng), uniform(&mut rng));
+            let (u, v) = (uniform(&mut gauss_rng), uniform(&mut gauss_rng));
             let s = u * u + v * v;
             if s > 0.0 && s < 1.0 {
                 let f = (-2.0 * s.ln() / s).sqrt();
@@ -894,24 +993,27 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
             }
         }
     };
-    let max_dn = ((1u32 << ph.bit_depth.clamp(1, 16)) - 1) as f64;
-    let dn_per_e = max_dn / ph.full_well_e * ph.gain;
-    let read_var = ph.read_noise_e * ph.read_noise_e;
-    let e_per_radiance = ph.electrons_per_second * ph.exposure_us * 1e-6;
+    let mut uniform = move || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    let max_dn = ph.max_dn();
+    let dn_per_e = ph.dn_per_e();
+    let black = ph.black_dn();
+    let exposure_s = ph.exposure_us * 1e-6;
+    let e_per_radiance = ph.electrons_per_second * exposure_s;
+    let dark_e = ph.dark_current_e_per_s.max(0.0) * exposure_s;
     radiance
         .iter()
         .map(|&r| {
-            let e = (r as f64).max(0.0) * e_per_radiance;
-            // Shot noise (Poisson, as a normal of variance e) and read noise are independent,
-            // so one normal of their summed variance draws both.
+            let mean = (r as f64).max(0.0) * e_per_radiance + dark_e;
             let e = if ph.noise {
-                e + (e + read_var).sqrt() * gauss()
+                // Photon and dark electrons are one Poisson count; the well then saturates,
+                // and the read noise is added at the readout.
+                poisson(mean, &mut uniform, &mut gauss).min(ph.full_well_e)
+                    + ph.read_noise_e * gauss()
             } else {
-                e
+                mean.min(ph.full_well_e)
             };
-            let e = e.clamp(0.0, ph.full_well_e);
-            // Non-negative, so adding a half and truncating rounds.
-            (e * dn_per_e + 0.5).min(max_dn) as u16
+            let dn = e * dn_per_e + black;
+            (dn + 0.5).clamp(0.0, max_dn) as u16
         })
         .collect()
 }
@@ -938,18 +1040,118 @@ mod photometry_tests {
             ..Photometry::default()
         };
         let flat = vec![0.5f32; 10_000];
-        // 0.5 x 8000 e- of 10000 full well at 8 bit: 102 DN, every pixel.
-        assert!(to_digital(&flat, &quiet).iter().all(|&d| d == 102));
+        // 0.5 x 8000 e- of 10000 full well at 8 bit (0.0255 DN/e-): 102 DN over the black level
+        // of 4 DN (dark current adds 0.01 e-).
+        assert!(to_digital(&flat, &quiet).iter().all(|&d| d == 106));
         let noisy = to_digital(&flat, &Photometry::default());
-        let mean = noisy.iter().map(|&d| d as f64).sum::<f64>() / noisy.len() as f64;
-        let var = noisy
-            .iter()
-            .map(|&d| (d as f64 - mean).powi(2))
-            .sum::<f64>()
-            / noisy.len() as f64;
-        // Shot noise of 4000 e- plus 2 e- read noise, in DN (0.0255 DN/e-), plus quantisation.
+        let (mean, var) = mean_var(&noisy);
+        // Shot noise of 4000 e- plus 2 e- read noise, in DN, plus quantisation.
         let want = (4000.0 + 4.0) * 0.0255f64.powi(2) + 1.0 / 12.0;
-        assert!((mean - 102.0).abs() < 0.1, "{mean}");
+        assert!((mean - 106.0).abs() < 0.1, "{mean}");
         assert!((var / want - 1.0).abs() < 0.1, "{var} vs {want}");
+    }
+
+    fn mean_var(v: &[u16]) -> (f64, f64) {
+        let n = v.len() as f64;
+        let mean = v.iter().map(|&d| d as f64).sum::<f64>() / n;
+        let var = v.iter().map(|&d| (d as f64 - mean).powi(2)).sum::<f64>() / n;
+        (mean, var)
+    }
+
+    /// EMVA 1288's photon transfer method on 16-bit frames: the temporal variance of pairs of
+    /// frames against the mean over the dark level is a line whose slope is the conversion gain
+    /// K and whose intercept is the read noise; the dark frame gives the read noise directly
+    /// (which a camera without a black level would clip to 1.17 e- for a setting of 2).
+    #[test]
+    fn the_photon_transfer_curve_gives_back_the_gain_and_the_read_noise() {
+        use super::to_digital;
+        let ph = Photometry {
+            bit_depth: 16,
+            dark_current_e_per_s: 0.0,
+            ..Photometry::default()
+        };
+        let k = ph.dn_per_e();
+        let n = 200_000;
+        // Variance of the difference of two frames, halved: the temporal noise, free of any
+        // fixed pattern (the simulator has none, but the method does not assume it).
+        let temporal = |radiance: f32, seed: u64| {
+            let flat = vec![radiance; n];
+            let a = to_digital(&flat, &Photometry { seed, ..ph });
+            let b = to_digital(
+                &flat,
+                &Photometry {
+                    seed: seed + 1000,
+                    ..ph
+                },
+            );
+            let mean = (mean_var(&a).0 + mean_var(&b).0) / 2.0;
+            let diff: Vec<f64> = a
+                .iter()
+                .zip(&b)
+                .map(|(&x, &y)| x as f64 - y as f64)
+                .collect();
+            let dm = diff.iter().sum::<f64>() / n as f64;
+            let var = diff.iter().map(|d| (d - dm).powi(2)).sum::<f64>() / n as f64 / 2.0;
+            (mean, var)
+        };
+        let (dark_mean, dark_var) = temporal(0.0, 1);
+        assert!((dark_mean - ph.black_dn()).abs() < 0.1, "{dark_mean}");
+        let read_e = (dark_var - 1.0 / 12.0).sqrt() / k;
+        assert!(
+            (read_e - ph.read_noise_e).abs() < 0.05,
+            "dark-frame read noise {read_e} e-"
+        );
+        // A least-squares line through the curve from 5 % to 80 % of the well.
+        let points: Vec<(f64, f64)> = [0.05f32, 0.2, 0.4, 0.6, 0.8]
+            .iter()
+            .zip(10u64..)
+            .map(|(&r, seed)| {
+                let (m, v) = temporal(r * 1.25, seed * 7);
+                (m - dark_mean, v - dark_var)
+            })
+            .collect();
+        let np = points.len() as f64;
+        let (sx, sy) = points
+            .iter()
+            .fold((0.0, 0.0), |(a, b), p| (a + p.0, b + p.1));
+        let (sxx, sxy) = points
+            .iter()
+            .fold((0.0, 0.0), |(a, b), p| (a + p.0 * p.0, b + p.0 * p.1));
+        let slope = (np * sxy - sx * sy) / (np * sxx - sx * sx);
+        assert!((slope / k - 1.0).abs() < 0.02, "K {slope} vs {k} DN/e-");
+    }
+
+    #[test]
+    fn dark_current_adds_its_electrons_and_their_shot_noise() {
+        use super::to_digital;
+        let ph = Photometry {
+            bit_depth: 16,
+            exposure_us: 1e6,
+            dark_current_e_per_s: 50.0,
+            read_noise_e: 0.0,
+            ..Photometry::default()
+        };
+        let k = ph.dn_per_e();
+        let (mean, var) = mean_var(&to_digital(&vec![0.0f32; 100_000], &ph));
+        // 50 e- in a second: Poisson, so its variance is its mean (in e-).
+        let (e_mean, e_var) = ((mean - ph.black_dn()) / k, (var - 1.0 / 12.0) / (k * k));
+        assert!((e_mean - 50.0).abs() < 0.2, "{e_mean}");
+        assert!((e_var / 50.0 - 1.0).abs() < 0.03, "{e_var}");
+        // At a mean of a few electrons the counts are whole electrons (Poisson, not a normal).
+        let few = Photometry {
+            dark_current_e_per_s: 3.0,
+            ..ph
+        };
+        let counts = to_digital(&vec![0.0f32; 10_000], &few);
+        let black = few.black_dn();
+        assert!(counts
+            .iter()
+            .all(|&d| (((d as f64 - black) / k).round() * k + black - d as f64).abs() <= 0.5));
+        let zeros = counts
+            .iter()
+            .filter(|&&d| (d as f64 - black).abs() < 0.5)
+            .count();
+        // P(0) = e^-3 = 5.0 %.
+        assert!((zeros as f64 / 10_000.0 - 0.0498).abs() < 0.01, "{zeros}");
     }
 }
