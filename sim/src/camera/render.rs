@@ -715,14 +715,20 @@ fn vignette(
     let d00 = rlt * pixel_center(rig, sensor, x0, y0) - Vector3::new(0.0, 0.0, s.exit_z);
     let m_p = s.exit_radius / rig.lens.entrance_pupil_radius;
     let reference = (m_p * rig.lens.focal_length).powi(2);
+    // In f32, a row at a time, so that the pass vectorises (the factor is smooth and near 1:
+    // f32's 1e-7 is far below any photometric effect).
+    let (du, dv) = (du.cast::<f32>(), dv.cast::<f32>());
+    let normal = normal.cast::<f32>();
+    let reference = reference as f32;
     for j in 0..h {
-        let row_start = d00 + dv * j as f64;
+        let start = (d00 + dv.cast::<f64>() * j as f64).cast::<f32>();
         let row = &mut out[j * w..(j + 1) * w];
         for (i, v) in row.iter_mut().enumerate() {
-            let d = row_start + du * i as f64;
-            let d2 = d.norm_squared();
-            let factor = (d.z * normal.dot(&d)).abs() * reference / (d2 * d2);
-            *v = (*v as f64 * factor) as f32;
+            let x = i as f32;
+            let (dx, dy, dz) = (start.x + du.x * x, start.y + du.y * x, start.z + du.z * x);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let cos_product = dz * (normal.x * dx + normal.y * dy + normal.z * dz);
+            *v *= cos_product.abs() * reference / (d2 * d2);
         }
     }
 }
