@@ -52,9 +52,11 @@ const T: Duration = Duration::from_millis(50);
 fn exposure_and_gain_scale_the_signal() {
     let mut cam = camera();
     let base = cam.settings();
+    // The signal over the sensor's black level (which neither exposure nor gain scales).
+    let black = scheim_sim::camera::render::Photometry::default().black_dn();
     let mean = |cam: &mut SimCamera, s: CameraSettings| {
         cam.configure(&s).unwrap();
-        cam.snap(T).unwrap().image.mean()
+        cam.snap(T).unwrap().image.mean() - black
     };
     let m1 = mean(
         &mut cam,
@@ -88,7 +90,7 @@ fn exposure_and_gain_scale_the_signal() {
             ..base
         },
     );
-    assert_eq!(sat, 255.0);
+    assert_eq!(sat + black, 255.0);
 }
 
 #[test]
