@@ -2,6 +2,9 @@
 //! three-plane scene with a pose from scheimd's solver; sharpness must peak on that plane, and
 //! the blur measured on the other planes must match the model's prediction within 10 %.
 
+mod common;
+
+use common::images::refine_corner;
 use nalgebra::Vector3;
 use scheim_sim::camera::render::{
     render_exact_region, render_fast, render_fast_reference, SensorSpec,
@@ -236,26 +239,7 @@ fn the_fast_path_computes_what_the_general_methods_do() {
     let r = rig(&pose);
     let a = render_fast(&r, &SENSOR, &scene());
     let b = render_fast_reference(&r, &SENSOR, &scene());
-    let max_diff = |x: &[f32], y: &[f32]| {
-        x.iter()
-            .zip(y)
-            .filter(|(p, q)| p.is_finite() && q.is_finite())
-            .map(|(p, q)| (p - q).abs())
-            .fold(0f32, f32::max)
-    };
-    assert!(max_diff(&a.depth_mm, &b.depth_mm) < 1e-3);
-    assert!(max_diff(&a.blur_px, &b.blur_px) < 1e-3);
-    // Texture lookups agree except where rounding puts a pixel on the other side of an edge.
-    let differing = a
-        .sharp
-        .iter()
-        .zip(&b.sharp)
-        .filter(|(p, q)| (*p - *q).abs() > 1e-4)
-        .count();
-    assert!(
-        differing * 1000 < a.sharp.len(),
-        "{differing} pixels differ"
-    );
+    common::images::assert_renders_agree(&a, &b, "the fast path");
 }
 
 #[test]
@@ -399,48 +383,6 @@ fn the_fast_blur_grows_continuously_and_matches_a_disc_of_its_diameter() {
         ratios.iter().all(|(_, r)| (r - 1.0).abs() < 0.05),
         "measured over asked: {ratios:?}"
     );
-}
-
-/// Sub-pixel corner by the gradient-orthogonality condition (as OpenCV's cornerSubPix): near
-/// a corner q, each pixel p's gradient g is orthogonal to p - q, so q solves
-/// (sum w g g^T) q = sum w g g^T p, here with w = 1/|g|; iterated from `start` over a window
-/// of half-size `half`.
-/// Coordinates are continuous pixels (pixel i spans [i, i + 1)).
-fn refine_corner(img: &[f32], w: usize, start: (f64, f64), half: i64) -> (f64, f64) {
-    let mut q = start;
-    for _ in 0..20 {
-        let (cx, cy) = (q.0.floor() as i64, q.1.floor() as i64);
-        let (mut a, mut b, mut c, mut bx, mut by) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for y in cy - half..=cy + half {
-            for x in cx - half..=cx + half {
-                let at = |x: i64, y: i64| img[y as usize * w + x as usize] as f64;
-                let gx = 0.5 * (at(x + 1, y) - at(x - 1, y));
-                let gy = 0.5 * (at(x, y + 1) - at(x, y - 1));
-                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                // Weighted by 1/|g|: the |g|-weighted centre of an edge's gradient profile
-                // is the edge itself for an area-sampled step (g^2 weights pull it towards
-                // the pixel the edge crosses, by up to 0.06 px).
-                let norm = gx.hypot(gy);
-                if norm < 1e-9 {
-                    continue;
-                }
-                let (gx, gy) = (gx / norm.sqrt(), gy / norm.sqrt());
-                a += gx * gx;
-                b += gx * gy;
-                c += gy * gy;
-                bx += gx * gx * px + gx * gy * py;
-                by += gx * gy * px + gy * gy * py;
-            }
-        }
-        let det = a * c - b * b;
-        let next = ((c * bx - b * by) / det, (a * by - b * bx) / det);
-        let moved = (next.0 - q.0).hypot(next.1 - q.1);
-        q = next;
-        if moved < 1e-4 {
-            break;
-        }
-    }
-    q
 }
 
 /// Chessboard corners found in a sharp render against where the model (scheimd's optics, not

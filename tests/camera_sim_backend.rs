@@ -53,7 +53,7 @@ fn exposure_and_gain_scale_the_signal() {
     let mut cam = camera();
     let base = cam.settings();
     // The signal over the sensor's black level (which neither exposure nor gain scales).
-    let black = scheim_sim::camera::render::Photometry::default().black_dn();
+    let black = scheim_sim::camera::photometry::Photometry::default().black_dn();
     let mean = |cam: &mut SimCamera, s: CameraSettings| {
         cam.configure(&s).unwrap();
         cam.snap(T).unwrap().image.mean() - black

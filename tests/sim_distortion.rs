@@ -8,6 +8,9 @@
 //! render of the Cinegon 1.4/8.2 mm with the seed's eps must sit there, and measurably away
 //! from where the ideal lens would put them.
 
+mod common;
+
+use common::images::refine_corner;
 use nalgebra::Vector3;
 use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
 use scheim_sim::camera::render::{
@@ -115,41 +118,6 @@ fn seed_001_pixel(x: &Vector3<f64>, eps: Option<PupilMotion>, sensor_distance: f
     ]
 }
 
-/// Corner refinement as in tests/camera_sim.rs: gradients orthogonal to p - q, 1/|g| weights.
-fn refine_corner(img: &[f32], w: usize, start: [f64; 2], half: i64) -> [f64; 2] {
-    let mut q = start;
-    for _ in 0..20 {
-        let (cx, cy) = (q[0].floor() as i64, q[1].floor() as i64);
-        let (mut a, mut b, mut c, mut bx, mut by) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for y in cy - half..=cy + half {
-            for x in cx - half..=cx + half {
-                let at = |x: i64, y: i64| img[y as usize * w + x as usize] as f64;
-                let gx = 0.5 * (at(x + 1, y) - at(x - 1, y));
-                let gy = 0.5 * (at(x, y + 1) - at(x, y - 1));
-                let norm = gx.hypot(gy);
-                if norm < 1e-9 {
-                    continue;
-                }
-                let (gx, gy) = (gx / norm.sqrt(), gy / norm.sqrt());
-                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                a += gx * gx;
-                b += gx * gy;
-                c += gy * gy;
-                bx += gx * gx * px + gx * gy * py;
-                by += gx * gy * px + gy * gy * py;
-            }
-        }
-        let det = a * c - b * b;
-        let next = [(c * bx - b * by) / det, (a * by - b * bx) / det];
-        let moved = (next[0] - q[0]).hypot(next[1] - q[1]);
-        q = next;
-        if moved < 1e-4 {
-            break;
-        }
-    }
-    q
-}
-
 /// A 9 x 7 chessboard of 24 mm squares, fronto-parallel at 300 mm, turned 7 degrees in its
 /// plane; its inner corners in {C}.
 fn board() -> (Scene, Vec<Vector3<f64>>) {
@@ -205,7 +173,8 @@ fn distorted_corners_sit_where_seed_001_puts_them() {
     for x in &corners {
         let truth = seed_001_pixel(x, Some(SEED_EPS), distance);
         let ideal = seed_001_pixel(x, None, distance);
-        let found = refine_corner(&frame.radiance, w, [truth[0] + 0.5, truth[1] - 0.4], 4);
+        let (fx, fy) = refine_corner(&frame.radiance, w, (truth[0] + 0.5, truth[1] - 0.4), 4);
+        let found = [fx, fy];
         sq_seed += (found[0] - truth[0]).powi(2) + (found[1] - truth[1]).powi(2);
         sq_ideal += (found[0] - ideal[0]).powi(2) + (found[1] - ideal[1]).powi(2);
         worst_shift = worst_shift.max((truth[0] - ideal[0]).hypot(truth[1] - ideal[1]));
@@ -246,26 +215,8 @@ fn the_aberrated_fast_path_computes_what_the_general_methods_do() {
         let r = rig(ab, focus_distance(-300.0) + 0.05);
         let a = FastRenderer::default().render(&r, &SENSOR, &scene).clone();
         let b = render_fast_reference(&r, &SENSOR, &scene);
-        let max_diff = |x: &[f32], y: &[f32]| {
-            x.iter()
-                .zip(y)
-                .filter(|(p, q)| p.is_finite() && q.is_finite())
-                .map(|(p, q)| (p - q).abs())
-                .fold(0f32, f32::max)
-        };
-        assert!(max_diff(&a.depth_mm, &b.depth_mm) < 1e-3, "{ab:?}");
-        assert!(max_diff(&a.blur_px, &b.blur_px) < 1e-3, "{ab:?}");
+        common::images::assert_renders_agree(&a, &b, &format!("{ab:?}"));
         assert!(a.blur_px.iter().any(|&d| d > 1.0));
-        let differing = a
-            .sharp
-            .iter()
-            .zip(&b.sharp)
-            .filter(|(p, q)| (*p - *q).abs() > 1e-4)
-            .count();
-        assert!(
-            differing * 1000 < a.sharp.len(),
-            "{differing} pixels differ, {ab:?}"
-        );
     }
 }
 

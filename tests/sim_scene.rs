@@ -39,7 +39,7 @@ fn a_new_scene_is_what_the_next_frames_see_and_a_bad_one_changes_nothing() {
 
     // Dark, then bright: over the sensor's black level, the frames' means go as the scenes'
     // radiances (whatever the lens's vignetting, the same in both).
-    let black = scheim_sim::camera::render::Photometry::default().black_dn();
+    let black = scheim_sim::camera::photometry::Photometry::default().black_dn();
     let mut means = Vec::new();
     for radiance in [0.05, 0.9] {
         let r = http(addr, "PUT", "/v1/sim/scene", &uniform(radiance).to_string());

@@ -8,7 +8,8 @@ use super::camera::{
 };
 use crate::optics::{Lens, Pose};
 use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
-use scheim_sim::camera::render::{to_digital, FastRenderer, Photometry, SensorSpec};
+use scheim_sim::camera::photometry::{to_digital, Photometry};
+use scheim_sim::camera::render::{FastRenderer, SensorSpec};
 use scheim_sim::camera::scene::Scene;
 use scheim_sim::raytrace::{OpticalRig, ThickLens};
 use std::sync::atomic::{AtomicBool, Ordering};

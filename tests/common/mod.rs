@@ -1,6 +1,8 @@
 //! HTTP/1.1 over a real loopback socket, and the built-in rig served on an ephemeral port.
 #![allow(dead_code)]
 
+pub mod images;
+
 use scheimd::rig::{SimRig, SimRigOptions};
 use scheimd::serve::{serve_on_loopback, ServeLimits};
 use serde_json::Value;

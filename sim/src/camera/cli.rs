@@ -1,9 +1,7 @@
 //! `scheim-sim render` and `scheim-sim bench-render`.
 
-use super::render::{
-    render_exact, render_exact_region, to_digital, FastOptions, FastRenderer, Photometry,
-    SensorSpec,
-};
+use super::photometry::{to_digital, Photometry};
+use super::render::{render_exact, render_exact_region, FastOptions, FastRenderer, SensorSpec};
 use super::scene::{Scene, Texture, TexturedPlane};
 use crate::aberration::{Aberrations, PupilMotion, RadialDistortion};
 use crate::raytrace::{OpticalRig, ThickLens};

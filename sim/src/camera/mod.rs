@@ -1,5 +1,7 @@
-//! The simulated camera: scenes ([`scene`]) and the physically based renderer ([`render`]).
+//! The simulated camera: scenes ([`scene`]), the physically based renderers ([`render`]) and
+//! the sensor's electronics ([`photometry`]).
 
 pub mod cli;
+pub mod photometry;
 pub mod render;
 pub mod scene;
