@@ -11,6 +11,7 @@ pub mod acquisition;
 pub mod api;
 pub mod bench;
 pub mod bench_daemon;
+pub mod calibration;
 pub mod config;
 pub mod hardware;
 pub(crate) mod loopback;

@@ -55,6 +55,16 @@ enum Command {
         /// The config file (config/sim.toml is the built-in simulated rig).
         file: PathBuf,
     },
+    /// Calibrate the rig from views of a chessboard (corners at stage poses, JSON in on stdin
+    /// or --input): the parameters with their standard deviations as JSON; --out writes the
+    /// profile.
+    Calibrate {
+        #[command(flatten)]
+        input: InputArgs,
+        /// Write the calibration profile (the result, with provenance) to this file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Optics calculations: JSON in (stdin or --input), JSON out.
     Optics {
         #[command(subcommand)]
@@ -183,6 +193,26 @@ where
     print_json(&resp, args.pretty)
 }
 
+/// `scheimd calibrate`: the result on stdout; with `out`, the profile written atomically (a
+/// temporary file renamed over it), and only when the fit succeeded.
+fn calibrate(args: &InputArgs, out: Option<&std::path::Path>) -> Result<(), ApiError> {
+    let body = read_input(args)?;
+    let req: scheimd::api::calibration::CalibrationRequest = parse_json(&body)?;
+    let result = scheimd::api::calibration::calibrate(&req)?;
+    if let Some(path) = out {
+        let text = serde_json::to_string_pretty(&result)
+            .map_err(|e| ApiError::malformed(format!("cannot encode the profile: {e}"), None))?;
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, text + "\n")
+            .and_then(|()| std::fs::rename(&tmp, path))
+            .map_err(|e| {
+                let _ = std::fs::remove_file(&tmp);
+                ApiError::invalid_field("out", format!("cannot write {}: {e}", path.display()))
+            })?;
+    }
+    print_json(&result, args.pretty)
+}
+
 /// The runtime's blocking pool (tokio's default is 512 threads).
 const MAX_BLOCKING_THREADS: usize = 64;
 
@@ -277,6 +307,7 @@ fn main() -> ExitCode {
             }
             Err(e) => Err(ApiError::from(e)),
         },
+        Command::Calibrate { input, out } => calibrate(&input, out.as_deref()),
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
             OpticsCommand::Focus(a) => run_json(&a, focus_cli),

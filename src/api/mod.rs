@@ -8,6 +8,7 @@
 //! [`sweeps`], [`events`], [`metrics`], [`openapi`], [`sim`]) hold their handlers beside their request
 //! types and import only the leaves; only [`routes`] names every handler.
 
+pub mod calibration;
 pub mod camera;
 pub mod error;
 pub mod events;

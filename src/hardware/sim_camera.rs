@@ -210,6 +210,19 @@ impl SimTruth {
         })
     }
 
+    /// The simulator's rig as it truly is when the stage reports `axes`, for a config that says
+    /// `lens`: the one definition of how the truth makes a rig (the camera renders through it;
+    /// tests take their ground truth from it). A truth the simulator cannot render (refused by
+    /// [`SimTruth::check_with`] when it was set) leaves the lens ideal.
+    pub fn rig(&self, lens: &Lens, axes: &Pose) -> OpticalRig {
+        let rig = optical_rig(&self.true_lens(lens), &self.optical(axes)).with_sensor_mount(
+            self.sensor_tilt_error_deg[0].to_radians(),
+            self.sensor_tilt_error_deg[1].to_radians(),
+            self.sensor_roll_error_deg.to_radians(),
+        );
+        rig.with_aberrations(self.aberrations()).unwrap_or(rig)
+    }
+
     /// The true optical pose for the axes' reported one.
     fn optical(&self, pose: &Pose) -> Pose {
         let z = &self.axis_zero;
@@ -320,16 +333,7 @@ impl SimCamera {
     }
 
     fn render(&mut self, axes: &Pose) -> FrameImage {
-        let pose = &self.truth.optical(axes);
-        let rig = optical_rig(&self.truth.true_lens(&self.lens), pose).with_sensor_mount(
-            self.truth.sensor_tilt_error_deg[0].to_radians(),
-            self.truth.sensor_tilt_error_deg[1].to_radians(),
-            self.truth.sensor_roll_error_deg.to_radians(),
-        );
-        // A truth the simulator cannot render was refused when it was set (`with_truth`).
-        let rig = rig
-            .with_aberrations(self.truth.aberrations())
-            .unwrap_or(rig);
+        let rig = self.truth.rig(&self.lens, axes);
         let scene = self.scene.get();
         let frame = self.renderer.render(&rig, &self.sensor, &scene);
         let bit_depth = match self.settings.pixel_format {

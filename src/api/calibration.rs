@@ -1,0 +1,404 @@
+//! `scheimd calibrate`: the request (a board, the nominal lens and sensor, views of corners at
+//! stage poses) and the result (parameters with their standard deviations under the simulator
+//! truth's names, per-view errors, warnings, seed 001's model comparison). Degrees and mm in
+//! every field; `*_px` in pixels (centres at integer + 0.5, OPTICS.md).
+
+use super::error::ApiError;
+use crate::calibration::{self, Board, Fit, Nominal, Param, PupilModel, View};
+use crate::optics::{InvalidInput, Lens, Pose, SensorGrid};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Most views one request may carry, and most corners per board.
+pub const MAX_VIEWS: usize = 500;
+pub const MAX_BOARD_CORNERS: usize = 10_000;
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetSpec {
+    /// [columns, rows] of inner corners.
+    pub inner_corners: [u32; 2],
+    pub square_mm: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelChoice {
+    /// Seed 001's entrance pupil that moves with the field angle (Eq. 5).
+    #[default]
+    MovingPupil,
+    /// A point entrance pupil (eps1 = eps2 = 0).
+    FixedPupil,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewSpec {
+    /// The board's inner corners, row-major from its first (`id = row * columns + column`),
+    /// `null` where one was not found.
+    #[serde(default)]
+    pub corners_px: Option<Vec<Option<[f64; 2]>>>,
+    /// An image to detect the corners in (not yet: give `corners_px`).
+    #[serde(default)]
+    pub image: Option<String>,
+    /// Where the stage reported its axes for this view.
+    pub pose: Pose,
+    /// Views with the same placement saw the board standing still (they share its pose); by
+    /// default each view has a placement of its own.
+    #[serde(default)]
+    pub placement: Option<u32>,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationRequest {
+    pub target: TargetSpec,
+    pub lens: Lens,
+    pub sensor: SensorGrid,
+    pub views: Vec<ViewSpec>,
+    #[serde(default)]
+    pub model: ModelChoice,
+}
+
+/// A view's fit.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ViewReport {
+    pub placement: usize,
+    pub corners: usize,
+    pub rms_px: f64,
+}
+
+/// A board placement's fitted pose in {C}.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PlacementReport {
+    /// The board's centre (its frame's origin), {C} mm.
+    pub center_mm: [f64; 3],
+    /// The board's normal (its frame's z), {C}.
+    pub normal: [f64; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WorstCorner {
+    pub view: usize,
+    pub corner: usize,
+    pub error_px: f64,
+}
+
+/// One model's fit of the same corners (seed 001's Table 1).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelFit {
+    pub model: ModelChoice,
+    pub rms_px: f64,
+    pub sensor_tilt_deg: f64,
+    pub sensor_swing_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Provenance {
+    /// When the calibration was solved (UTC, RFC 3339).
+    pub date: String,
+    pub software: String,
+    pub views: usize,
+    pub corners: usize,
+}
+
+/// The result, and the profile `--out` writes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CalibrationResult {
+    pub model: ModelChoice,
+    /// RMS of the corners' reprojection errors (px, both coordinates: OpenCV's figure).
+    pub rms_px: f64,
+    /// The noise the residuals imply per coordinate (px): what scales `std`.
+    pub sigma_px: f64,
+    /// The fitted rig, under the simulator truth's names (degrees, mm, px).
+    pub parameters: serde_json::Value,
+    /// One standard deviation of each, the same keys (a held parameter is absent).
+    pub std: serde_json::Value,
+    pub views: Vec<ViewReport>,
+    pub placements: Vec<PlacementReport>,
+    pub worst: Vec<WorstCorner>,
+    pub warnings: Vec<String>,
+    /// Every pupil model on the same corners.
+    pub comparison: Vec<ModelFit>,
+    pub provenance: Provenance,
+}
+
+fn nested(values: &[(Param, f64)]) -> serde_json::Value {
+    let mut top = serde_json::Map::new();
+    let mut zero = serde_json::Map::new();
+    let mut pivot = [None, None];
+    for (p, v) in values {
+        let v = p.external(*v);
+        match p.name().split_once('.') {
+            Some((_, leaf)) => {
+                zero.insert(leaf.to_string(), v.into());
+            }
+            None => match p {
+                Param::PivotU => pivot[0] = Some(v),
+                Param::PivotV => pivot[1] = Some(v),
+                _ => {
+                    top.insert(p.name().to_string(), v.into());
+                }
+            },
+        }
+    }
+    if let [Some(u), Some(v)] = pivot {
+        top.insert("pivot_px".into(), serde_json::json!([u, v]));
+    }
+    if !zero.is_empty() {
+        top.insert("axis_zero".into(), zero.into());
+    }
+    top.into()
+}
+
+/// The views as the solver takes them; errors name the field.
+fn views(req: &CalibrationRequest, board: &Board) -> Result<Vec<View>, InvalidInput> {
+    if req.views.len() < 3 {
+        return Err(InvalidInput::new(
+            "views",
+            format!(
+                "{} views: a calibration needs at least 3 (20 or more, at several axis \
+                 positions, to determine every parameter)",
+                req.views.len()
+            ),
+        ));
+    }
+    if req.views.len() > MAX_VIEWS {
+        return Err(InvalidInput::new(
+            "views",
+            format!("at most {MAX_VIEWS} views"),
+        ));
+    }
+    // Placements as given, renumbered densely in order of first appearance; a view without one
+    // gets its own.
+    let mut numbering: BTreeMap<u32, usize> = BTreeMap::new();
+    let mut next = 0;
+    let mut out = Vec::with_capacity(req.views.len());
+    for (k, v) in req.views.iter().enumerate() {
+        let at = |f: &str| format!("views[{k}].{f}");
+        let corners = match (&v.corners_px, &v.image) {
+            (Some(c), None) => c,
+            (None, Some(_)) => {
+                return Err(InvalidInput::new(
+                    at("image"),
+                    "corner detection in images is not built yet: give corners_px",
+                ))
+            }
+            (Some(_), Some(_)) => {
+                return Err(InvalidInput::new(
+                    at("image"),
+                    "give corners_px or image, not both",
+                ))
+            }
+            (None, None) => {
+                return Err(InvalidInput::new(at("corners_px"), "missing"));
+            }
+        };
+        if corners.len() != board.corners() {
+            return Err(InvalidInput::new(
+                at("corners_px"),
+                format!(
+                    "{} entries for a board of {} inner corners (one per corner, null where \
+                     not found)",
+                    corners.len(),
+                    board.corners()
+                ),
+            ));
+        }
+        for (c, px) in corners.iter().enumerate() {
+            if let Some([u, w]) = px {
+                if !(u.is_finite() && w.is_finite()) || u.abs() > 1e6 || w.abs() > 1e6 {
+                    return Err(InvalidInput::new(
+                        format!("views[{k}].corners_px[{c}]"),
+                        "a pixel position must be finite (and within 1e6 px)",
+                    ));
+                }
+            }
+        }
+        if corners.iter().flatten().count() < 4 {
+            return Err(InvalidInput::new(
+                at("corners_px"),
+                "fewer than 4 corners found: the view fixes no board pose",
+            ));
+        }
+        v.pose
+            .validate()
+            .map_err(|e| InvalidInput::new(at("pose"), e.message))?;
+        let placement = match v.placement {
+            Some(p) => *numbering.entry(p).or_insert_with(|| {
+                next += 1;
+                next - 1
+            }),
+            None => {
+                next += 1;
+                next - 1
+            }
+        };
+        out.push(View {
+            axes: v.pose,
+            corners_px: corners.clone(),
+            placement,
+        });
+    }
+    Ok(out)
+}
+
+/// RFC 3339 UTC of a Unix time (Howard Hinnant's days-to-civil).
+fn rfc3339(unix_s: u64) -> String {
+    let days = (unix_s / 86_400) as i64;
+    let secs = unix_s % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
+}
+
+/// The fit for a request: the chosen model, and every model for the comparison.
+pub fn calibrate(req: &CalibrationRequest) -> Result<CalibrationResult, ApiError> {
+    req.lens.validate()?;
+    req.sensor.validate()?;
+    let [cols, rows] = req.target.inner_corners;
+    if cols < 2 || rows < 2 || cols as usize * rows as usize > MAX_BOARD_CORNERS {
+        return Err(ApiError::invalid_field(
+            "target.inner_corners",
+            format!("at least 2 x 2 and at most {MAX_BOARD_CORNERS} inner corners"),
+        ));
+    }
+    let s = req.target.square_mm;
+    if !(s.is_finite() && s > 0.0 && s <= 1e4) {
+        return Err(ApiError::invalid_field(
+            "target.square_mm",
+            "a side in (0, 10000] mm",
+        ));
+    }
+    let board = Board {
+        inner_corners: req.target.inner_corners,
+        square_mm: s,
+    };
+    let views = views(req, &board)?;
+    let nominal = Nominal {
+        lens: req.lens,
+        sensor: req.sensor,
+    };
+    let moving = if nominal.supports_pupil_motion() {
+        Some(calibration::calibrate(
+            &nominal,
+            &board,
+            &views,
+            PupilModel::Moving,
+            None,
+        )?)
+    } else {
+        None
+    };
+    // The fixed pupil from the moving pupil's rig (its eps dropped): on a lens whose pupil
+    // moves, the fixed model's best fit lies near it, and from the nominal rig its descent
+    // wanders the long valley that lens zeros, sensor swing and pivot make for the unexplained
+    // distortion.
+    let fixed =
+        calibration::calibrate(&nominal, &board, &views, PupilModel::Fixed, moving.as_ref())?;
+    let summary = |f: &Fit, model| ModelFit {
+        model,
+        rms_px: f.rms_px,
+        sensor_tilt_deg: f.rig[Param::SensorTilt.index()].to_degrees(),
+        sensor_swing_deg: f.rig[Param::SensorSwing.index()].to_degrees(),
+    };
+    let mut comparison = vec![summary(&fixed, ModelChoice::FixedPupil)];
+    if let Some(m) = &moving {
+        comparison.push(summary(m, ModelChoice::MovingPupil));
+    }
+    let (fit, model) = match (req.model, moving) {
+        (ModelChoice::MovingPupil, Some(m)) => (m, ModelChoice::MovingPupil),
+        _ => (fixed, ModelChoice::FixedPupil),
+    };
+    let mut warnings = fit.warnings.clone();
+    if req.model == ModelChoice::MovingPupil && model == ModelChoice::FixedPupil {
+        warnings.push(
+            "model: the moving pupil needs m_p != 1 (seed 001 Eq. 6-8); fitted the fixed pupil"
+                .into(),
+        );
+    }
+    let params: Vec<(Param, f64)> = Param::ALL
+        .iter()
+        .filter(|p| model == ModelChoice::MovingPupil || !matches!(p, Param::Eps1 | Param::Eps2))
+        .map(|p| (*p, fit.rig[p.index()]))
+        .collect();
+    let std: Vec<(Param, f64)> = Param::ALL
+        .iter()
+        .filter_map(|p| fit.std[p.index()].map(|s| (*p, s)))
+        .collect();
+    let corners = views
+        .iter()
+        .map(|v| v.corners_px.iter().flatten().count())
+        .sum();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    Ok(CalibrationResult {
+        model,
+        rms_px: fit.rms_px,
+        sigma_px: fit.sigma_px,
+        parameters: nested(&params),
+        std: nested(&std),
+        views: views
+            .iter()
+            .zip(&fit.views)
+            .map(|(v, (rms, n))| ViewReport {
+                placement: v.placement,
+                corners: *n,
+                rms_px: *rms,
+            })
+            .collect(),
+        placements: fit
+            .boards
+            .iter()
+            .map(|b| {
+                let n = b.rotation.column(2);
+                PlacementReport {
+                    center_mm: [b.translation.x, b.translation.y, b.translation.z],
+                    normal: [n[0], n[1], n[2]],
+                }
+            })
+            .collect(),
+        worst: fit
+            .worst
+            .iter()
+            .map(|&(view, corner, error_px)| WorstCorner {
+                view,
+                corner,
+                error_px,
+            })
+            .collect(),
+        warnings,
+        comparison,
+        provenance: Provenance {
+            date: rfc3339(now),
+            software: format!("scheimd {}", env!("CARGO_PKG_VERSION")),
+            views: views.len(),
+            corners,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn rfc3339_of_known_instants() {
+        assert_eq!(super::rfc3339(0), "1970-01-01T00:00:00Z");
+        // 2026-12-16T14:36:18Z
+        assert_eq!(super::rfc3339(1_797_431_778), "2026-12-16T14:36:18Z");
+        assert_eq!(super::rfc3339(951_782_400), "2000-02-29T00:00:00Z");
+    }
+}

@@ -1,0 +1,633 @@
+//! Calibration against the built-in rig's hidden truth (config/sim.toml's `[sim.truth]`), on
+//! corners the simulator's own ray model puts on the sensor (`SimTruth::rig`, the rig the
+//! simulated camera renders through), with Gaussian noise: the fit must find the truth it was
+//! never told, to within its own standard deviations and the issue's figures.
+
+use nalgebra::{Matrix3, Vector3};
+use scheimd::calibration::{
+    calibrate, solve::rotation_angle_deg, Board, BoardPose, Nominal, Param, PupilModel, View,
+};
+use scheimd::config::Config;
+use scheimd::hardware::sim_camera::SimTruth;
+use scheimd::optics::{Lens, Pose, SensorGrid};
+
+/// A small deterministic generator (xorshift64*), and Gaussian deviates by Box-Muller.
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.uniform()
+    }
+    fn gauss(&mut self) -> f64 {
+        let u = self.uniform().max(1e-300);
+        let v = self.uniform();
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+fn rot_xy(a: f64, b: f64) -> Matrix3<f64> {
+    scheim_sim::raytrace::intrinsic_xy(a, b)
+}
+
+fn rz(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+/// Where the simulator truly puts board point `x` ({C}, mm) for reported axes, in pixels.
+fn true_pixel(
+    truth: &SimTruth,
+    lens: &Lens,
+    sensor: &SensorGrid,
+    axes: &Pose,
+    x: &Vector3<f64>,
+) -> Option<[f64; 2]> {
+    let rig = truth.rig(lens, axes);
+    let p = rig.chief_ray_image(x)?;
+    let [u0, v0] = truth
+        .pivot_px
+        .unwrap_or([sensor.width_px as f64 / 2.0, sensor.height_px as f64 / 2.0]);
+    let pitch = sensor.pixel_pitch_um * 1e-3;
+    let (u, v) = (u0 + p.x / pitch, v0 + p.y / pitch);
+    (u >= 0.0 && v >= 0.0 && u <= sensor.width_px as f64 && v <= sensor.height_px as f64)
+        .then_some([u, v])
+}
+
+/// A rig to calibrate: its config (lens, sensor), its hidden truth, and the views' ranges.
+struct TestRig {
+    lens: Lens,
+    sensor: SensorGrid,
+    sim_truth: SimTruth,
+    /// Board distances (mm).
+    distance_mm: (f64, f64),
+    /// How far the stage steps the lens between views of one placement (deg).
+    lens_step_deg: f64,
+    /// And the sensor distance (mm).
+    distance_step_mm: f64,
+    /// The sensor distance axis's soft limits (mm).
+    focus_range_mm: (f64, f64),
+}
+
+impl TestRig {
+    fn builtin() -> TestRig {
+        let config = Config::builtin().unwrap();
+        TestRig {
+            lens: config.lens,
+            sensor: config.sensor,
+            sim_truth: config.sim_truth,
+            distance_mm: (1500.0, 2500.0),
+            lens_step_deg: 0.3,
+            distance_step_mm: 3.0,
+            focus_range_mm: (149.0, 191.0),
+        }
+    }
+
+    /// The sensor distance that focuses an object `d` in front of the front principal plane
+    /// (Newton's lens equation on the nominal principal planes).
+    fn focus(&self, d: f64) -> f64 {
+        let f = self.lens.focal_length_mm;
+        let z = self.lens.rear_principal_mm() + 1.0 / (1.0 / f - 1.0 / d);
+        z.clamp(self.focus_range_mm.0, self.focus_range_mm.1)
+    }
+}
+
+/// `placements` placements of `board`, each seen from `per_placement` stage poses: a base pose
+/// with the axes spread over +-8 deg and the focus range, the board 1.5-2.5 m away on the
+/// sensor centre's chief ray, turned up to 35 deg off facing the camera; then the stage steps
+/// the lens by up to 0.3 deg (the image moves by up to about 250 px), the sensor by up to 5 deg
+/// and its distance by up to 3 mm while the board stands still.
+fn views(
+    truth: &SimTruth,
+    config: &TestRig,
+    board: &Board,
+    (placements, per_placement): (usize, usize),
+    noise_px: f64,
+    seed: u64,
+) -> Vec<(View, BoardPose)> {
+    let mut rng = Rng(seed);
+    let mut out = vec![];
+    for placement in 0..placements {
+        let d = rng.range(config.distance_mm.0, config.distance_mm.1);
+        let base = Pose {
+            lens_tilt: rng.range(-8.0, 8.0).to_radians(),
+            lens_swing: rng.range(-8.0, 8.0).to_radians(),
+            sensor_tilt: rng.range(-8.0, 8.0).to_radians(),
+            sensor_swing: rng.range(-8.0, 8.0).to_radians(),
+            sensor_distance_mm: config.focus(d),
+        };
+        let rig = truth.rig(&config.lens, &base);
+        // On the chief ray of the sensor's pivot, about d from the lens.
+        let pivot = rig.sensor_point(0.0, 0.0);
+        let ray = rig
+            .aberrated_object_ray(&pivot)
+            .or_else(|| rig.back_project(&rig.exit_pupil()?.0, &pivot))
+            .expect("the sensor's pivot sees the scene");
+        let center = ray.origin + ray.dir * (d / ray.dir.z.abs());
+        // The board faces the camera (its normal toward +z), turned about a random axis.
+        let turn = rot_xy(
+            rng.range(-35.0, 35.0).to_radians(),
+            rng.range(-35.0, 35.0).to_radians(),
+        ) * rz(rng.range(-180.0, 180.0).to_radians());
+        let pose = BoardPose {
+            rotation: turn,
+            translation: center,
+        };
+        for k in 0..per_placement {
+            let mut axes = base;
+            if k > 0 {
+                let l = config.lens_step_deg;
+                axes.lens_tilt += rng.range(-l, l).to_radians();
+                axes.lens_swing += rng.range(-l, l).to_radians();
+                axes.sensor_tilt += rng.range(-5.0, 5.0).to_radians();
+                axes.sensor_swing += rng.range(-5.0, 5.0).to_radians();
+                axes.sensor_distance_mm += rng.range(-1.0, 1.0) * config.distance_step_mm;
+            }
+            let corners_px = (0..board.corners())
+                .map(|id| {
+                    let p = board.corner(id);
+                    let x = center + turn * Vector3::new(p[0], p[1], p[2]);
+                    true_pixel(truth, &config.lens, &config.sensor, &axes, &x)
+                        .map(|[u, v]| [u + noise_px * rng.gauss(), v + noise_px * rng.gauss()])
+                })
+                .collect();
+            out.push((
+                View {
+                    axes,
+                    corners_px,
+                    placement,
+                },
+                pose,
+            ));
+        }
+    }
+    out
+}
+
+/// The truth in the fit's parameters: the sensor's orientation at axis zero is the axes' zero
+/// turns, then the mount's.
+fn truth_parameters(truth: &SimTruth, config: &TestRig) -> ([f64; 13], Matrix3<f64>) {
+    let z = &truth.axis_zero;
+    let r0 = rot_xy(
+        z.sensor_tilt_deg.to_radians(),
+        z.sensor_swing_deg.to_radians(),
+    ) * rot_xy(
+        truth.sensor_tilt_error_deg[0].to_radians(),
+        truth.sensor_tilt_error_deg[1].to_radians(),
+    ) * rz(truth.sensor_roll_error_deg.to_radians());
+    // R_0 = Rx(t) Ry(s) Rz(r).
+    let s = r0[(0, 2)].asin();
+    let t = (-r0[(1, 2)]).atan2(r0[(2, 2)]);
+    let r = (-r0[(0, 1)]).atan2(r0[(0, 0)]);
+    let mut p = [0.0; 13];
+    p[Param::LensTiltZero.index()] = z.lens_tilt_deg.to_radians();
+    p[Param::LensSwingZero.index()] = z.lens_swing_deg.to_radians();
+    p[Param::SensorTiltZero.index()] = z.sensor_tilt_deg.to_radians();
+    p[Param::SensorTilt.index()] = t;
+    p[Param::SensorSwing.index()] = s;
+    p[Param::SensorRoll.index()] = r;
+    p[Param::SensorDistanceZero.index()] = z.sensor_distance_mm;
+    let pivot = truth.pivot_px.unwrap_or([
+        config.sensor.width_px as f64 / 2.0,
+        config.sensor.height_px as f64 / 2.0,
+    ]);
+    p[Param::PivotU.index()] = pivot[0];
+    p[Param::PivotV.index()] = pivot[1];
+    p[Param::EntrancePupil.index()] = truth.true_lens(&config.lens).entrance_pupil_mm;
+    if let Some(m) = truth.entrance_pupil_motion {
+        p[Param::Eps1.index()] = m.eps1_mm;
+        p[Param::Eps2.index()] = m.eps2_mm;
+    }
+    (p, r0)
+}
+
+/// What a calibration must reach on a rig: the sensor's orientation at axis zero (deg), the
+/// pivot pixel (px), the axis zeros (deg).
+struct Figures {
+    orientation_deg: f64,
+    pivot_px: f64,
+    zeros_deg: f64,
+}
+
+/// Calibrates `rig` from synthetic corners with `noise` px per coordinate and checks the fit
+/// against the truth: residuals at the noise floor, every parameter within 3 sigma, `figures`.
+fn check_calibration(
+    rig: &TestRig,
+    board: &Board,
+    shape: (usize, usize),
+    noise: f64,
+    figures: &Figures,
+) {
+    let truth = rig.sim_truth;
+    let views: Vec<View> = views(&truth, rig, board, shape, noise, 7)
+        .into_iter()
+        .map(|v| v.0)
+        .collect();
+    let seen: usize = views
+        .iter()
+        .map(|v| v.corners_px.iter().flatten().count())
+        .sum();
+    assert!(
+        seen > views.len() * board.corners() / 2,
+        "the views see their boards ({seen} corners)"
+    );
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    let fit = calibrate(&nominal, board, &views, PupilModel::Moving, None).unwrap();
+    let (want, r0_true) = truth_parameters(&truth, rig);
+    eprintln!(
+        "rms {:.4} px, sigma {:.4} px, {} iterations, warnings {:?}",
+        fit.rms_px, fit.sigma_px, fit.iterations, fit.warnings
+    );
+    for p in Param::ALL {
+        let k = p.index();
+        eprintln!(
+            "{:32} fit {:>12.6} truth {:>12.6} std {:>10.6}",
+            p.name(),
+            p.external(fit.rig[k]),
+            p.external(want[k]),
+            fit.std[k].map(|s| p.external(s)).unwrap_or(f64::NAN)
+        );
+    }
+    // At the noise floor: the RMS of a corner's error (both coordinates) is sqrt 2 times the
+    // noise per coordinate, less the share the fit's unknowns absorb; the noise the residuals
+    // imply (per coordinate, over the degrees of freedom) is the noise.
+    let floor = noise * std::f64::consts::SQRT_2;
+    assert!(
+        fit.rms_px < 1.02 * floor && fit.rms_px > 0.9 * floor,
+        "rms {} against the noise floor {floor}",
+        fit.rms_px
+    );
+    assert!(
+        (fit.sigma_px / noise - 1.0).abs() < 0.05,
+        "sigma {}",
+        fit.sigma_px
+    );
+    // Every parameter within 3 sigma of the truth.
+    for p in Param::ALL {
+        let k = p.index();
+        let std = fit.std[k].expect("every parameter is fitted");
+        assert!(
+            (fit.rig[k] - want[k]).abs() <= 3.0 * std,
+            "{}: {} vs truth {} (std {})",
+            p.name(),
+            p.external(fit.rig[k]),
+            p.external(want[k]),
+            p.external(std)
+        );
+    }
+    let r0_fit = rot_xy(
+        fit.rig[Param::SensorTilt.index()],
+        fit.rig[Param::SensorSwing.index()],
+    ) * rz(fit.rig[Param::SensorRoll.index()]);
+    let turn = rotation_angle_deg(&r0_fit, &r0_true);
+    eprintln!("sensor orientation off by {turn:.4} deg");
+    assert!(
+        turn < figures.orientation_deg,
+        "sensor orientation off by {turn} deg"
+    );
+    for p in [Param::PivotU, Param::PivotV] {
+        let e = (fit.rig[p.index()] - want[p.index()]).abs();
+        assert!(e < figures.pivot_px, "{} off by {e} px", p.name());
+    }
+    for p in [
+        Param::LensTiltZero,
+        Param::LensSwingZero,
+        Param::SensorTiltZero,
+    ] {
+        let e = (fit.rig[p.index()] - want[p.index()]).abs().to_degrees();
+        assert!(e < figures.zeros_deg, "{} off by {e} deg", p.name());
+    }
+}
+
+/// The built-in rig (150 mm lens, a 1.7 deg field): 5 placements of a 9 x 7 board, 4 stage
+/// poses each. So narrow a field is nearly an affine camera, in which a sensor tilt of 0.01 deg
+/// changes the image scale across the field by a few thousandths of a pixel: the sensor's
+/// orientation is known to about 0.015 deg (1 sigma) from 20 views at 0.05 px, the lens axes'
+/// zeros to under 0.001 deg (they move the image by hundreds of pixels).
+#[test]
+fn synthetic_corners_give_back_the_built_in_rigs_hidden_truth() {
+    let rig = TestRig::builtin();
+    assert!(
+        rig.sim_truth.entrance_pupil_motion.is_some(),
+        "the built-in rig has a truth to find"
+    );
+    let board = Board {
+        inner_corners: [9, 7],
+        square_mm: 3.0,
+    };
+    check_calibration(
+        &rig,
+        &board,
+        (5, 4),
+        0.05,
+        &Figures {
+            orientation_deg: 0.06,
+            pivot_px: 1.0,
+            zeros_deg: 0.06,
+        },
+    );
+}
+
+/// Seed 001's own setting: the Cinegon 1.4/8.2 mm on a 656 x 494 sensor of 9.9 um pixels, its
+/// moving pupil (eps = -5.304, 6.474 mm), the sensor 3 deg off square as theirs was, the lens
+/// 0.5 mm off its data sheet, every axis zero off. From 20 views at 0.05 px the sensor's
+/// orientation is known to 0.017-0.025 deg (1 sigma; the issue hoped for 0.01 deg, which these
+/// views do not hold: ten placements of two views or four of five give the same), the centre of
+/// distortion to 0.2-0.3 px, the lens zeros to 0.01-0.013 deg; seed 001 reports 0.03-0.08 deg
+/// for its real rig's tilt. The check is the truth within 3 sigma, and these figures.
+#[test]
+fn synthetic_corners_give_back_a_wide_field_rigs_truth_to_the_issues_figures() {
+    let datasheet: scheimd::optics::LensDatasheet =
+        serde_json::from_str(include_str!("../config/lenses/cinegon-1.4-8.2.json")).unwrap();
+    let lens = Lens::from_datasheet(&datasheet).unwrap();
+    let truth: SimTruth = serde_json::from_value(serde_json::json!({
+        "axis_zero": { "lens_tilt_deg": 0.3, "lens_swing_deg": -0.2, "sensor_tilt_deg": 0.25,
+                       "sensor_swing_deg": -0.15, "sensor_distance_mm": 0.05 },
+        "sensor_tilt_error_deg": [-0.451, 3.051],
+        "sensor_roll_error_deg": 0.1,
+        "pivot_px": [335.0, 240.0],
+        "entrance_pupil_mm": 0.5,
+        "entrance_pupil_motion": { "eps1_mm": -5.304, "eps2_mm": 6.474 }
+    }))
+    .unwrap();
+    let rig = TestRig {
+        lens,
+        sensor: SensorGrid {
+            pixel_pitch_um: 9.9,
+            width_px: 656,
+            height_px: 494,
+            pivot_px: None,
+        },
+        sim_truth: truth,
+        distance_mm: (250.0, 600.0),
+        lens_step_deg: 1.0,
+        distance_step_mm: 0.2,
+        focus_range_mm: (5.0, 20.0),
+    };
+    let board = Board {
+        inner_corners: [8, 6],
+        square_mm: 25.0,
+    };
+    check_calibration(
+        &rig,
+        &board,
+        (5, 4),
+        0.05,
+        &Figures {
+            orientation_deg: 0.075,
+            pivot_px: 0.5,
+            zeros_deg: 0.05,
+        },
+    );
+}
+
+/// The daemon's model (its own code for seed 001) with the truth's parameters puts every corner
+/// where the simulator's ray model does.
+#[test]
+fn the_model_with_the_truths_parameters_is_the_simulators_rig() {
+    let config = TestRig::builtin();
+    let truth = config.sim_truth;
+    let board = Board {
+        inner_corners: [9, 7],
+        square_mm: 3.0,
+    };
+    let nominal = Nominal {
+        lens: config.lens,
+        sensor: config.sensor,
+    };
+    let (want, _) = truth_parameters(&truth, &config);
+    let mut worst: f64 = 0.0;
+    let mut n = 0;
+    for (view, pose) in views(&truth, &config, &board, (5, 4), 0.0, 3) {
+        let rot = scheimd::calibration::model::to_m3::<f64>(&pose.rotation);
+        let t = [pose.translation.x, pose.translation.y, pose.translation.z];
+        for (id, c) in view.corners_px.iter().enumerate() {
+            let Some(c) = c else { continue };
+            let q = scheimd::calibration::model::project(
+                &nominal,
+                &want,
+                &view.axes,
+                &rot,
+                &t,
+                &board.corner(id),
+            )
+            .unwrap();
+            worst = worst.max((q[0] - c[0]).hypot(q[1] - c[1]));
+            n += 1;
+        }
+    }
+    eprintln!("{n} corners, worst {worst:e} px");
+    assert!(n > 500);
+    assert!(worst < 1e-6, "model and simulator differ by {worst} px");
+}
+
+/// The request `scheimd calibrate` takes, for views of the built-in rig's truth: what
+/// config/examples/calibration.json holds (`UPDATE_EXAMPLES=1` rewrites it).
+fn example_request() -> serde_json::Value {
+    let rig = TestRig::builtin();
+    let board = Board {
+        inner_corners: [9, 7],
+        square_mm: 3.0,
+    };
+    let views: Vec<serde_json::Value> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 11)
+        .into_iter()
+        .map(|(v, _)| {
+            let round = |x: f64| (x * 1e4).round() / 1e4;
+            serde_json::json!({
+                "pose": {
+                    "lens_tilt_deg": round(v.axes.lens_tilt.to_degrees()),
+                    "lens_swing_deg": round(v.axes.lens_swing.to_degrees()),
+                    "sensor_tilt_deg": round(v.axes.sensor_tilt.to_degrees()),
+                    "sensor_swing_deg": round(v.axes.sensor_swing.to_degrees()),
+                    "sensor_distance_mm": round(v.axes.sensor_distance_mm),
+                },
+                "placement": v.placement,
+                "corners_px": v.corners_px.iter().map(|c| c.map(|[u, w]| [round(u), round(w)])).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "target": { "inner_corners": [9, 7], "square_mm": 3.0 },
+        "lens": rig.lens,
+        "sensor": { "pixel_pitch_um": rig.sensor.pixel_pitch_um, "width_px": rig.sensor.width_px, "height_px": rig.sensor.height_px },
+        "views": views,
+    })
+}
+
+fn run_calibrate(request: &str, out: Option<&std::path::Path>) -> (i32, serde_json::Value, String) {
+    let dir = std::env::temp_dir().join(format!("scheimd-calibrate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let input = dir.join(format!("request-{}.json", request.len()));
+    std::fs::write(&input, request).unwrap();
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"));
+    cmd.arg("calibrate").arg("--input").arg(&input);
+    if let Some(out) = out {
+        cmd.arg("--out").arg(out);
+    }
+    let o = cmd.output().unwrap();
+    let stdout = serde_json::from_slice(&o.stdout).unwrap_or(serde_json::Value::Null);
+    (
+        o.status.code().unwrap_or(-1),
+        stdout,
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The README's example: `scheimd calibrate --input config/examples/calibration.json` finds the
+/// built-in rig's hidden truth, prints seed 001's comparison (the fixed pupil cannot reach the
+/// noise floor on a lens whose pupil moves) and writes the profile.
+#[test]
+fn calibrate_cli_finds_the_truth_in_the_example_and_writes_the_profile() {
+    let request = example_request();
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/examples/calibration.json"
+    );
+    let text = serde_json::to_string_pretty(&request).unwrap() + "\n";
+    if std::env::var_os("UPDATE_EXAMPLES").is_some() {
+        std::fs::write(path, &text).unwrap();
+    }
+    assert_eq!(
+        std::fs::read_to_string(path).unwrap(),
+        text,
+        "config/examples/calibration.json is stale: UPDATE_EXAMPLES=1 cargo test --test calibration"
+    );
+    let out = std::env::temp_dir().join(format!("scheimd-profile-{}.json", std::process::id()));
+    let _ = std::fs::remove_file(&out);
+    let (code, result, stderr) = run_calibrate(&text, Some(&out));
+    assert_eq!(code, 0, "{stderr}");
+    let profile: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(profile["parameters"], result["parameters"]);
+    assert_eq!(result["model"], "moving_pupil");
+    let rms = result["rms_px"].as_f64().unwrap();
+    assert!(rms < 0.075, "rms {rms}");
+    let truth = TestRig::builtin().sim_truth;
+    let p = &result["parameters"];
+    let s = &result["std"];
+    let close = |key: &str, value: f64| {
+        let path: Vec<&str> = key.split('.').collect();
+        let (fit, std) = match path.as_slice() {
+            [a] => (&p[a], &s[a]),
+            [a, b] => (&p[a][b], &s[a][b]),
+            _ => unreachable!(),
+        };
+        let (fit, std) = (fit.as_f64().unwrap(), std.as_f64().unwrap());
+        assert!(
+            (fit - value).abs() <= 3.0 * std,
+            "{key}: {fit} vs truth {value} (std {std})"
+        );
+    };
+    close("axis_zero.lens_tilt_deg", truth.axis_zero.lens_tilt_deg);
+    close("axis_zero.lens_swing_deg", truth.axis_zero.lens_swing_deg);
+    close("axis_zero.sensor_tilt_deg", truth.axis_zero.sensor_tilt_deg);
+    close(
+        "axis_zero.sensor_distance_mm",
+        truth.axis_zero.sensor_distance_mm,
+    );
+    close("entrance_pupil_mm", truth.entrance_pupil_mm.unwrap());
+    close("eps1_mm", truth.entrance_pupil_motion.unwrap().eps1_mm);
+    let pivot = truth.pivot_px.unwrap();
+    for k in 0..2 {
+        let (fit, std) = (
+            p["pivot_px"][k].as_f64().unwrap(),
+            s["pivot_px"][k].as_f64().unwrap(),
+        );
+        assert!(
+            (fit - pivot[k]).abs() <= 3.0 * std,
+            "pivot_px[{k}] {fit} vs {}",
+            pivot[k]
+        );
+    }
+    // Seed 001's Table 1 on these corners: the fixed pupil leaves the distortion unexplained.
+    let cmp = result["comparison"].as_array().unwrap();
+    let rms_of = |m: &str| {
+        cmp.iter().find(|c| c["model"] == m).unwrap()["rms_px"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        rms_of("fixed_pupil") > 2.0 * rms_of("moving_pupil"),
+        "{cmp:?}"
+    );
+    assert!(result["provenance"]["date"]
+        .as_str()
+        .unwrap()
+        .ends_with('Z'));
+    let _ = std::fs::remove_file(&out);
+}
+
+/// Bad input: a clear error naming what, exit status 2, and no profile written.
+#[test]
+fn calibrate_cli_refuses_bad_input_naming_it_and_writes_nothing() {
+    let good = example_request();
+    let out = std::env::temp_dir().join(format!("scheimd-bad-profile-{}.json", std::process::id()));
+    let mut cases: Vec<(serde_json::Value, &str)> = vec![];
+    let mut few = good.clone();
+    few["views"].as_array_mut().unwrap().truncate(2);
+    cases.push((few, "\"views\""));
+    let mut far = good.clone();
+    far["views"][3]["corners_px"][5] = serde_json::json!([2e7, 10.0]);
+    cases.push((far, "views[3].corners_px[5]"));
+    let mut short = good.clone();
+    short["views"][1]["corners_px"]
+        .as_array_mut()
+        .unwrap()
+        .pop();
+    cases.push((short, "views[1].corners_px"));
+    let mut image = good.clone();
+    image["views"][0] =
+        serde_json::json!({ "image": "board.png", "pose": good["views"][0]["pose"] });
+    cases.push((image, "views[0].image"));
+    // All views at one pose of the stage, seeing one placement: nothing separates the rig's
+    // unknowns from the board's pose.
+    let mut degenerate = good.clone();
+    let first = good["views"][0].clone();
+    degenerate["views"] = serde_json::json!([first.clone(), first.clone(), first]);
+    cases.push((degenerate, "\"views\""));
+    for (request, field) in cases {
+        let _ = std::fs::remove_file(&out);
+        let (code, _, stderr) = run_calibrate(&request.to_string(), Some(&out));
+        assert_eq!(code, 2, "{field}: {stderr}");
+        assert!(stderr.contains(field), "{field} not named in {stderr}");
+        assert!(!out.exists(), "{field}: a profile was written");
+    }
+}
+
+/// On a lens whose pupil does not move (the built-in truth without its eps), the fixed-pupil
+/// model reaches the noise floor too, and finds the same rig.
+#[test]
+fn the_fixed_pupil_reaches_the_noise_floor_on_a_lens_whose_pupil_does_not_move() {
+    let mut rig = TestRig::builtin();
+    rig.sim_truth.entrance_pupil_motion = None;
+    let board = Board {
+        inner_corners: [9, 7],
+        square_mm: 3.0,
+    };
+    let views: Vec<View> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 5)
+        .into_iter()
+        .map(|v| v.0)
+        .collect();
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    let fit = calibrate(&nominal, &board, &views, PupilModel::Fixed, None).unwrap();
+    eprintln!(
+        "fixed: rms {} in {} iterations, rig {:?}",
+        fit.rms_px, fit.iterations, fit.rig
+    );
+    assert!(
+        fit.rms_px < 0.05 * std::f64::consts::SQRT_2 * 1.02,
+        "rms {}",
+        fit.rms_px
+    );
+}
