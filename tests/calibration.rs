@@ -88,6 +88,38 @@ impl TestRig {
         }
     }
 
+    /// Seed 001's rig: the Cinegon 1.4/8.2 mm on a 656 x 494 sensor of 9.9 um pixels, with a
+    /// truth like theirs (the sensor 3 deg off square, their eps).
+    fn cinegon() -> TestRig {
+        let datasheet: scheimd::optics::LensDatasheet =
+            serde_json::from_str(include_str!("../config/lenses/cinegon-1.4-8.2.json")).unwrap();
+        let lens = Lens::from_datasheet(&datasheet).unwrap();
+        let truth: SimTruth = serde_json::from_value(serde_json::json!({
+            "axis_zero": { "lens_tilt_deg": 0.3, "lens_swing_deg": -0.2, "sensor_tilt_deg": 0.25,
+                           "sensor_swing_deg": -0.15, "sensor_distance_mm": 0.05 },
+            "sensor_tilt_error_deg": [-0.451, 3.051],
+            "sensor_roll_error_deg": 0.1,
+            "pivot_px": [335.0, 240.0],
+            "entrance_pupil_mm": 0.5,
+            "entrance_pupil_motion": { "eps1_mm": -5.304, "eps2_mm": 6.474 }
+        }))
+        .unwrap();
+        TestRig {
+            lens,
+            sensor: SensorGrid {
+                pixel_pitch_um: 9.9,
+                width_px: 656,
+                height_px: 494,
+                pivot_px: None,
+            },
+            sim_truth: truth,
+            distance_mm: (250.0, 600.0),
+            lens_step_deg: 1.0,
+            distance_step_mm: 0.2,
+            focus_range_mm: (5.0, 20.0),
+        }
+    }
+
     /// The sensor distance that focuses an object `d` in front of the front principal plane
     /// (Newton's lens equation on the nominal principal planes).
     fn focus(&self, d: f64) -> f64 {
@@ -344,34 +376,8 @@ fn synthetic_corners_give_back_the_built_in_rigs_hidden_truth() {
 /// distortion to 0.2-0.3 px, the lens zeros to 0.01-0.013 deg; seed 001 reports 0.03-0.08 deg
 /// for its real rig's tilt. The check is the truth within 3 sigma, and these figures.
 #[test]
-fn synthetic_corners_give_back_a_wide_field_rigs_truth_to_the_issues_figures() {
-    let datasheet: scheimd::optics::LensDatasheet =
-        serde_json::from_str(include_str!("../config/lenses/cinegon-1.4-8.2.json")).unwrap();
-    let lens = Lens::from_datasheet(&datasheet).unwrap();
-    let truth: SimTruth = serde_json::from_value(serde_json::json!({
-        "axis_zero": { "lens_tilt_deg": 0.3, "lens_swing_deg": -0.2, "sensor_tilt_deg": 0.25,
-                       "sensor_swing_deg": -0.15, "sensor_distance_mm": 0.05 },
-        "sensor_tilt_error_deg": [-0.451, 3.051],
-        "sensor_roll_error_deg": 0.1,
-        "pivot_px": [335.0, 240.0],
-        "entrance_pupil_mm": 0.5,
-        "entrance_pupil_motion": { "eps1_mm": -5.304, "eps2_mm": 6.474 }
-    }))
-    .unwrap();
-    let rig = TestRig {
-        lens,
-        sensor: SensorGrid {
-            pixel_pitch_um: 9.9,
-            width_px: 656,
-            height_px: 494,
-            pivot_px: None,
-        },
-        sim_truth: truth,
-        distance_mm: (250.0, 600.0),
-        lens_step_deg: 1.0,
-        distance_step_mm: 0.2,
-        focus_range_mm: (5.0, 20.0),
-    };
+fn synthetic_corners_give_back_a_wide_field_rigs_truth() {
+    let rig = TestRig::cinegon();
     let board = Board {
         inner_corners: [8, 6],
         square_mm: 25.0,
@@ -629,5 +635,51 @@ fn the_fixed_pupil_reaches_the_noise_floor_on_a_lens_whose_pupil_does_not_move()
         fit.rms_px < 0.05 * std::f64::consts::SQRT_2 * 1.02,
         "rms {}",
         fit.rms_px
+    );
+}
+
+/// Seed 001's thesis, on its own lens: a lens whose chief rays carry Brown-Conrady radial
+/// distortion instead of a moving pupil is still fitted to the noise floor by the moving pupil
+/// (sigma ~ theta^2 eps1 / 6 scales the chief ray's slope as k1 r^2 does, k1 ~ eps1 / 6 a_n),
+/// and not by the fixed one. (Not so on the built-in rig with k1 = 3: 0.39 px against the fixed
+/// pupil's 5.2. A tilted 150 mm lens sees its boards at field angles of 8 deg and 2 m, where the
+/// crossing's shift, about 2 mm, changes the image scale by sigma / z_l, which depends on the
+/// board's distance; a radial distortion does not, so there the two are told apart.)
+#[test]
+fn the_moving_pupil_explains_radial_distortion_and_the_fixed_pupil_does_not() {
+    let mut rig = TestRig::cinegon();
+    rig.sim_truth.entrance_pupil_motion = None;
+    rig.sim_truth.radial_distortion =
+        Some(scheim_sim::aberration::RadialDistortion { k1: -0.1, k2: 0.0 });
+    let board = Board {
+        inner_corners: [8, 6],
+        square_mm: 25.0,
+    };
+    let views: Vec<View> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 9)
+        .into_iter()
+        .map(|v| v.0)
+        .collect();
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    let moving = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
+    let fixed = calibrate(&nominal, &board, &views, PupilModel::Fixed, Some(&moving)).unwrap();
+    eprintln!(
+        "radial k1 = -0.1: moving pupil rms {:.4} px (eps1 {:.1} mm), fixed pupil rms {:.4} px",
+        moving.rms_px,
+        moving.rig[Param::Eps1.index()],
+        fixed.rms_px
+    );
+    let floor = 0.05 * std::f64::consts::SQRT_2;
+    assert!(
+        moving.rms_px < 1.05 * floor,
+        "moving pupil rms {}",
+        moving.rms_px
+    );
+    assert!(
+        fixed.rms_px > 3.0 * floor,
+        "fixed pupil rms {}",
+        fixed.rms_px
     );
 }

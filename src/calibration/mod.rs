@@ -8,6 +8,7 @@
 //! - [`init`]: the linear start (board poses from homographies through the nominal rig);
 //! - [`solve`]: Levenberg-Marquardt, covariance, observability, the report.
 
+pub mod detect;
 pub mod init;
 pub mod jet;
 pub mod model;

@@ -186,7 +186,26 @@ pub fn calibrate(
     // fit can settle where neither is right.
     if start.is_none() {
         let poses = board_poses(nominal, board, views, model)?;
-        return fit(nominal, board, views, model, Some(&poses), false);
+        let mut best = fit(nominal, board, views, model, Some(&poses), false)?;
+        // A placement that still fits worse than the rest may sit in its Necker twin's
+        // basin, which the nominal rig's errors hid when the poses were chosen: try the twin
+        // with the fitted rig, and keep it if the whole fit improves.
+        let per_placement = placement_rms(views, &best);
+        let mut sorted = per_placement.clone();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        for (k, rms) in per_placement.iter().enumerate() {
+            if *rms > 1.5 * median {
+                let mut start = best.clone();
+                start.boards[k] = twin(nominal, &start.boards[k]);
+                if let Ok(f) = fit(nominal, board, views, model, Some(&start), false) {
+                    if f.rms_px < best.rms_px {
+                        best = f;
+                    }
+                }
+            }
+        }
+        return Ok(best);
     }
     fit(nominal, board, views, model, start, false)
 }
@@ -204,29 +223,45 @@ fn board_poses(
     model: PupilModel,
 ) -> Result<Fit, InvalidInput> {
     let direct = fit(nominal, board, views, model, None, true)?;
-    let mut twin = direct.clone();
-    for b in &mut twin.boards {
-        let e = Vector3::new(0.0, 0.0, nominal.lens.entrance_pupil_mm);
-        let l = (b.translation - e).normalize();
-        let mirror = Matrix3::identity() - 2.0 * l * l.transpose();
-        b.rotation = mirror * b.rotation * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+    let mut twins = direct.clone();
+    for b in &mut twins.boards {
+        *b = twin(nominal, b);
     }
-    let twin = fit(nominal, board, views, model, Some(&twin), true)?;
-    let per_placement = |f: &Fit| {
-        let mut ss = vec![0.0; f.boards.len()];
-        for (v, (rms, n)) in views.iter().zip(&f.views) {
-            ss[v.placement] += rms * rms * *n as f64;
-        }
-        ss
-    };
-    let (a, b) = (per_placement(&direct), per_placement(&twin));
+    let twins = fit(nominal, board, views, model, Some(&twins), true)?;
+    let (a, b) = (placement_rms(views, &direct), placement_rms(views, &twins));
     let mut best = direct;
     for k in 0..a.len() {
         if b[k] < a[k] {
-            best.boards[k] = twin.boards[k];
+            best.boards[k] = twins.boards[k];
         }
     }
     Ok(best)
+}
+
+/// A board pose's Necker twin: the board reflected about the plane through its centre normal to
+/// the line of sight from the entrance pupil, so that an affine camera sees the same image.
+fn twin(nominal: &Nominal, b: &BoardPose) -> BoardPose {
+    let e = Vector3::new(0.0, 0.0, nominal.lens.entrance_pupil_mm);
+    let l = (b.translation - e).normalize();
+    let mirror = Matrix3::identity() - 2.0 * l * l.transpose();
+    BoardPose {
+        rotation: mirror * b.rotation * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)),
+        translation: b.translation,
+    }
+}
+
+/// Each placement's RMS reprojection error over its views.
+fn placement_rms(views: &[View], f: &Fit) -> Vec<f64> {
+    let mut ss = vec![0.0; f.boards.len()];
+    let mut n = vec![0usize; f.boards.len()];
+    for (v, (rms, k)) in views.iter().zip(&f.views) {
+        ss[v.placement] += rms * rms * *k as f64;
+        n[v.placement] += k;
+    }
+    ss.iter()
+        .zip(&n)
+        .map(|(s, k)| (s / (*k).max(1) as f64).sqrt())
+        .collect()
 }
 
 fn fit(
