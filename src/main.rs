@@ -198,7 +198,12 @@ where
 fn calibrate(args: &InputArgs, out: Option<&std::path::Path>) -> Result<(), ApiError> {
     let body = read_input(args)?;
     let req: scheimd::api::calibration::CalibrationRequest = parse_json(&body)?;
-    let result = scheimd::api::calibration::calibrate(&req)?;
+    let base = args
+        .input
+        .as_deref()
+        .and_then(std::path::Path::parent)
+        .unwrap_or(std::path::Path::new("."));
+    let result = scheimd::api::calibration::calibrate(&req, base)?;
     if let Some(path) = out {
         let text = serde_json::to_string_pretty(&result)
             .map_err(|e| ApiError::malformed(format!("cannot encode the profile: {e}"), None))?;

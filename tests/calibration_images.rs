@@ -48,6 +48,11 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
     let (mut sq, mut n, mut worst) = (0.0, 0usize, 0.0f64);
     let mut frame = 0;
     let mut placement_turned = std::collections::HashMap::new();
+    // The frames as files, for `scheimd calibrate` to read.
+    let dir =
+        std::env::temp_dir().join(format!("scheimd-calibration-images-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut request_views = vec![];
     for placement in 0..5 {
         let d = rng.range(1800.0, 2500.0);
         let base = Pose {
@@ -132,6 +137,19 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
                 dn.iter().map(|&v| v as u8).collect(),
             )
             .unwrap();
+            let file = format!("view-{frame:02}.png");
+            image.save(dir.join(&file)).unwrap();
+            request_views.push(serde_json::json!({
+                "image": file,
+                "placement": placement,
+                "pose": {
+                    "lens_tilt_deg": axes.lens_tilt.to_degrees(),
+                    "lens_swing_deg": axes.lens_swing.to_degrees(),
+                    "sensor_tilt_deg": axes.sensor_tilt.to_degrees(),
+                    "sensor_swing_deg": axes.sensor_swing.to_degrees(),
+                    "sensor_distance_mm": axes.sensor_distance_mm,
+                },
+            }));
             let corners = detect_board(&image, &board).unwrap_or_else(|e| {
                 let keep = std::env::temp_dir().join("calibration-view.png");
                 let _ = image.save(&keep);
@@ -266,4 +284,66 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
             p.external(bound)
         );
     }
+
+    // The same views through `scheimd calibrate`, as files: the CLI detects, numbers, fits.
+    let request = serde_json::json!({
+        "target": { "inner_corners": board.inner_corners, "square_mm": board.square_mm },
+        "lens": config.lens,
+        "sensor": { "pixel_pitch_um": config.sensor.pixel_pitch_um,
+                    "width_px": config.sensor.width_px, "height_px": config.sensor.height_px },
+        "views": request_views,
+    });
+    let run = |request: &serde_json::Value| {
+        let path = dir.join("request.json");
+        std::fs::write(&path, request.to_string()).unwrap();
+        std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
+            .args(["calibrate", "--input"])
+            .arg(&path)
+            .output()
+            .unwrap()
+    };
+    let out = run(&request);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rms = result["rms_px"].as_f64().unwrap();
+    assert!(
+        (rms - fit.rms_px).abs() < 1e-6,
+        "the CLI's fit {rms} is the library's {}",
+        fit.rms_px
+    );
+    let tilt_zero = result["parameters"]["axis_zero"]["lens_tilt_deg"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (tilt_zero - z.lens_tilt_deg).abs() < 0.02,
+        "lens tilt zero {tilt_zero}"
+    );
+
+    // An unreadable image and a frame with no board: errors naming the view's image.
+    let mut bad = request.clone();
+    bad["views"][2]["image"] = serde_json::json!("no-such-view.png");
+    let out = run(&bad);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("views[2].image") && stderr.contains("cannot read"),
+        "{stderr}"
+    );
+    image::GrayImage::from_pixel(320, 256, image::Luma([90u8]))
+        .save(dir.join("blank.png"))
+        .unwrap();
+    let mut bad = request.clone();
+    bad["views"][5]["image"] = serde_json::json!("blank.png");
+    let out = run(&bad);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("views[5].image") && stderr.contains("no chessboard"),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -4,10 +4,11 @@
 //! every field; `*_px` in pixels (centres at integer + 0.5, OPTICS.md).
 
 use super::error::ApiError;
-use crate::calibration::{self, Board, Fit, Nominal, Param, PupilModel, View};
+use crate::calibration::{self, detect, Board, Fit, Nominal, Param, PupilModel, View};
 use crate::optics::{InvalidInput, Lens, Pose, SensorGrid};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// Most views one request may carry, and most corners per board.
 pub const MAX_VIEWS: usize = 500;
@@ -38,7 +39,8 @@ pub struct ViewSpec {
     /// `null` where one was not found.
     #[serde(default)]
     pub corners_px: Option<Vec<Option<[f64; 2]>>>,
-    /// An image to detect the corners in (not yet: give `corners_px`).
+    /// An image (PNG or TIFF, 8 or 16 bit) to detect the corners in, relative to the request
+    /// file's directory.
     #[serde(default)]
     pub image: Option<String>,
     /// Where the stage reported its axes for this view.
@@ -151,8 +153,14 @@ fn nested(values: &[(Param, f64)]) -> serde_json::Value {
     top.into()
 }
 
-/// The views as the solver takes them; errors name the field.
-fn views(req: &CalibrationRequest, board: &Board) -> Result<Vec<View>, InvalidInput> {
+/// The views as the solver takes them, corners detected in the images (paths relative to
+/// `base_dir`); errors name the field.
+fn views(
+    req: &CalibrationRequest,
+    board: &Board,
+    base_dir: &Path,
+) -> Result<Vec<View>, InvalidInput> {
+    let mut detected = vec![];
     if req.views.len() < 3 {
         return Err(InvalidInput::new(
             "views",
@@ -177,12 +185,22 @@ fn views(req: &CalibrationRequest, board: &Board) -> Result<Vec<View>, InvalidIn
     for (k, v) in req.views.iter().enumerate() {
         let at = |f: &str| format!("views[{k}].{f}");
         let corners = match (&v.corners_px, &v.image) {
-            (Some(c), None) => c,
-            (None, Some(_)) => {
-                return Err(InvalidInput::new(
-                    at("image"),
-                    "corner detection in images is not built yet: give corners_px",
-                ))
+            (Some(c), None) => c.clone(),
+            (None, Some(path)) => {
+                detect::check_board(board)?;
+                let file = base_dir.join(path);
+                let image = image::open(&file).map_err(|e| {
+                    InvalidInput::new(at("image"), format!("cannot read {}: {e}", file.display()))
+                })?;
+                let gray = match image {
+                    image::DynamicImage::ImageLuma16(g) => detect::to_gray8(&g),
+                    other => other.to_luma8(),
+                };
+                let found = detect::detect_board(&gray, board).map_err(|e| {
+                    InvalidInput::new(at("image"), format!("{}: {e}", file.display()))
+                })?;
+                detected.push(k);
+                found
             }
             (Some(_), Some(_)) => {
                 return Err(InvalidInput::new(
@@ -236,9 +254,21 @@ fn views(req: &CalibrationRequest, board: &Board) -> Result<Vec<View>, InvalidIn
         };
         out.push(View {
             axes: v.pose,
-            corners_px: corners.clone(),
+            corners_px: corners,
             placement,
         });
+    }
+    // Detected views of one placement numbered alike: the detector numbers from the visual
+    // top-left, and a board turned near a diagonal can have it at either end.
+    for &k in &detected {
+        let placement = out[k].placement;
+        if let Some(first) = detected.iter().find(|&&j| out[j].placement == placement) {
+            if *first != k {
+                let reference = out[*first].corners_px.clone();
+                let corners = std::mem::take(&mut out[k].corners_px);
+                out[k].corners_px = detect::align_to(&reference, corners);
+            }
+        }
     }
     Ok(out)
 }
@@ -264,8 +294,9 @@ fn rfc3339(unix_s: u64) -> String {
     )
 }
 
-/// The fit for a request: the chosen model, and every model for the comparison.
-pub fn calibrate(req: &CalibrationRequest) -> Result<CalibrationResult, ApiError> {
+/// The fit for a request (image paths relative to `base_dir`): the chosen model, and every
+/// model for the comparison.
+pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<CalibrationResult, ApiError> {
     req.lens.validate()?;
     req.sensor.validate()?;
     let [cols, rows] = req.target.inner_corners;
@@ -286,7 +317,7 @@ pub fn calibrate(req: &CalibrationRequest) -> Result<CalibrationResult, ApiError
         inner_corners: req.target.inner_corners,
         square_mm: s,
     };
-    let views = views(req, &board)?;
+    let views = views(req, &board, base_dir)?;
     let nominal = Nominal {
         lens: req.lens,
         sensor: req.sensor,
