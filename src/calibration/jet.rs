@@ -62,20 +62,26 @@ impl<const N: usize> Jet<N> {
         Jet { v, d }
     }
 
-    /// `a * self + b * other` on the derivatives, `v` for the value.
+    /// `a * x + b * y` on the derivatives, `v` for the value (in place: a jet is a few
+    /// hundred bytes, and building a new array per operation was most of the solver's time).
     #[inline]
     fn chain(v: f64, a: f64, x: &Jet<N>, b: f64, y: &Jet<N>) -> Jet<N> {
-        let d = std::array::from_fn(|k| a * x.d[k] + b * y.d[k]);
-        Jet { v, d }
+        let mut r = *x;
+        r.v = v;
+        for (rk, yk) in r.d.iter_mut().zip(&y.d) {
+            *rk = a * *rk + b * yk;
+        }
+        r
     }
 
     #[inline]
     fn scaled(v: f64, a: f64, x: &Jet<N>) -> Jet<N> {
-        let mut d = x.d;
-        for dk in &mut d {
+        let mut r = *x;
+        r.v = v;
+        for dk in &mut r.d {
             *dk *= a;
         }
-        Jet { v, d }
+        r
     }
 }
 

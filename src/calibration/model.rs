@@ -160,16 +160,32 @@ impl Nominal {
 pub type V3<T> = [T; 3];
 pub type M3<T> = [[T; 3]; 3];
 
+// Written out, not with `array::map`: on jets (a few hundred bytes each) the closures' copies
+// were most of the solver's time.
 fn mv<T: Real>(m: &M3<T>, v: &V3<T>) -> V3<T> {
-    [0, 1, 2].map(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
+    [
+        m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
+        m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
+        m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2],
+    ]
 }
 
 fn mtv<T: Real>(m: &M3<T>, v: &V3<T>) -> V3<T> {
-    [0, 1, 2].map(|c| m[0][c] * v[0] + m[1][c] * v[1] + m[2][c] * v[2])
+    [
+        m[0][0] * v[0] + m[1][0] * v[1] + m[2][0] * v[2],
+        m[0][1] * v[0] + m[1][1] * v[1] + m[2][1] * v[2],
+        m[0][2] * v[0] + m[1][2] * v[1] + m[2][2] * v[2],
+    ]
 }
 
 fn mm<T: Real>(a: &M3<T>, b: &M3<T>) -> M3<T> {
-    [0, 1, 2].map(|r| [0, 1, 2].map(|c| a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c]))
+    let mut r = [[T::cst(0.0); 3]; 3];
+    for (i, row) in r.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    r
 }
 
 fn dot<T: Real>(a: &V3<T>, b: &V3<T>) -> T {
@@ -307,6 +323,61 @@ pub struct BoardPose {
     pub translation: Vector3<f64>,
 }
 
+/// What the projection of every point of one view shares: the rig at that view's axes (the
+/// lens and sensor rotations, pupils, sensor distance, pixel grid). Computed once per view:
+/// on jets the rotations' products were most of the solver's time.
+#[derive(Debug, Clone, Copy)]
+pub struct ViewRig<T> {
+    rl: M3<T>,
+    ri: M3<T>,
+    d_e: T,
+    d_e2: T,
+    z_o: T,
+    eps: [T; 2],
+    pivot: [T; 2],
+    pitch_u: T,
+    pitch_v: f64,
+    a_n: f64,
+    c: f64,
+    m_p: f64,
+}
+
+/// The rig `rig` (indexed by [`Param`]) at the reported axes `axes`.
+pub fn view_rig<T: Real>(nominal: &Nominal, rig: &[T; RIG_PARAMS], axes: &Pose) -> ViewRig<T> {
+    let at = |k: Param| rig[k.index()];
+    // The lens: R_l = Rx(alpha_x) Ry(alpha_y) at the true angles.
+    let rl = mm(
+        &rx(at(Param::LensTiltZero) + axes.lens_tilt),
+        &ry(at(Param::LensSwingZero) + axes.lens_swing),
+    );
+    let d_e = at(Param::EntrancePupil);
+    // The sensor: R_i = Rx(b_x + z_x) Ry(b_y) Rx(-z_x) R_0, pivot at (0, 0, z'_o).
+    let zx = at(Param::SensorTiltZero);
+    let r0 = mm(
+        &mm(&rx(at(Param::SensorTilt)), &ry(at(Param::SensorSwing))),
+        &rz(at(Param::SensorRoll)),
+    );
+    let ri = mm(
+        &mm(&rx(zx + axes.sensor_tilt), &ry(T::cst(axes.sensor_swing))),
+        &mm(&rx(-zx), &r0),
+    );
+    let pitch = nominal.sensor.pitch_mm();
+    ViewRig {
+        rl,
+        ri,
+        d_e,
+        d_e2: d_e + (nominal.lens.exit_pupil_mm - nominal.lens.entrance_pupil_mm),
+        z_o: at(Param::SensorDistanceZero) + axes.sensor_distance_mm,
+        eps: [at(Param::Eps1), at(Param::Eps2)],
+        pivot: [at(Param::PivotU), at(Param::PivotV)],
+        pitch_u: (at(Param::PixelAspect) + 1.0) * pitch,
+        pitch_v: pitch,
+        a_n: nominal.front_gap(),
+        c: nominal.rear_gap(),
+        m_p: nominal.lens.pupil_magnification,
+    }
+}
+
 /// Where the board point `p` (board frame, mm) of a board at `R_b p + t_b` ({C}) lands on the
 /// sensor, in pixels (u along the rows, v down the columns, OPTICS.md's pixel convention), for
 /// the rig `rig` (indexed by [`Param`]) at the reported axes `axes`. `None` where the point is
@@ -319,26 +390,37 @@ pub fn project<T: Real>(
     board_translation: &V3<T>,
     p: &[f64; 3],
 ) -> Option<[T; 2]> {
-    let at = |k: Param| rig[k.index()];
-    let pb = p.map(T::cst);
-    let rp = mv(board_rotation, &pb);
-    let x = [0, 1, 2].map(|k| rp[k] + board_translation[k]);
+    project_in(
+        &view_rig(nominal, rig, axes),
+        board_rotation,
+        board_translation,
+        p,
+    )
+}
 
-    // The lens: R_l = Rx(alpha_x) Ry(alpha_y) at the true angles; {L} coordinates of x.
-    let rl = mm(
-        &rx(at(Param::LensTiltZero) + axes.lens_tilt),
-        &ry(at(Param::LensSwingZero) + axes.lens_swing),
-    );
-    let xl = mtv(&rl, &x);
-    let d_e = at(Param::EntrancePupil);
-    let d_e2 = d_e + (nominal.lens.exit_pupil_mm - nominal.lens.entrance_pupil_mm);
-    let z_l = d_e - xl[2];
+/// [`project`] with the view's rig computed once.
+pub fn project_in<T: Real>(
+    view: &ViewRig<T>,
+    board_rotation: &M3<T>,
+    board_translation: &V3<T>,
+    p: &[f64; 3],
+) -> Option<[T; 2]> {
+    let pb = [T::cst(p[0]), T::cst(p[1]), T::cst(p[2])];
+    let rp = mv(board_rotation, &pb);
+    let x = [
+        rp[0] + board_translation[0],
+        rp[1] + board_translation[1],
+        rp[2] + board_translation[2],
+    ];
+    let rl = &view.rl;
+    let xl = mtv(rl, &x);
+    let z_l = view.d_e - xl[2];
     if !(z_l.re() > 0.0) {
         return None;
     }
 
     // The chief ray's crossing of the axis (Eq. 5), in front of E by sigma.
-    let (eps1, eps2) = (at(Param::Eps1), at(Param::Eps2));
+    let [eps1, eps2] = view.eps;
     let rho2 = xl[0] * xl[0] + xl[1] * xl[1];
     // (Evaluated at eps = 0 too: sigma is then 0 but its slope in eps is not.)
     let sig = if rho2.re().sqrt() < 1e-9 {
@@ -351,33 +433,26 @@ pub fn project<T: Real>(
         sigma(theta, eps1, eps2)
     };
     // Height on H over the point's offset, then the image-side slope from E' (Eq. 6-8).
-    let (a_n, c) = (nominal.front_gap(), nominal.rear_gap());
-    let k = if c.abs() > 1e-9 {
-        -(sig + a_n) / ((z_l - sig) * c)
+    let k = if view.c.abs() > 1e-9 {
+        -(sig + view.a_n) / ((z_l - sig) * view.c)
     } else {
-        -(T::cst(1.0) / (z_l * nominal.lens.pupil_magnification))
+        -(T::cst(1.0) / (z_l * view.m_p))
     };
-    let dir_l = [k * xl[0], k * xl[1], T::cst(1.0)];
-    let dir = mv(&rl, &dir_l);
-    let origin = [rl[0][2] * d_e2, rl[1][2] * d_e2, rl[2][2] * d_e2];
+    let dir = mv(rl, &[k * xl[0], k * xl[1], T::cst(1.0)]);
+    let origin = [
+        rl[0][2] * view.d_e2,
+        rl[1][2] * view.d_e2,
+        rl[2][2] * view.d_e2,
+    ];
 
-    // The sensor: R_i = Rx(b_x + z_x) Ry(b_y) Rx(-z_x) R_0, pivot at (0, 0, z'_o).
-    let zx = at(Param::SensorTiltZero);
-    let r0 = mm(
-        &mm(&rx(at(Param::SensorTilt)), &ry(at(Param::SensorSwing))),
-        &rz(at(Param::SensorRoll)),
-    );
-    let ri = mm(
-        &mm(&rx(zx + axes.sensor_tilt), &ry(T::cst(axes.sensor_swing))),
-        &mm(&rx(-zx), &r0),
-    );
-    let z_o = at(Param::SensorDistanceZero) + axes.sensor_distance_mm;
+    // The sensor plane through (0, 0, z'_o), normal R_i e_z.
+    let ri = &view.ri;
     let n = [ri[0][2], ri[1][2], ri[2][2]];
     let den = dot(&n, &dir);
     if !(den.re().abs() > 1e-12) {
         return None;
     }
-    let to_pivot = [-origin[0], -origin[1], z_o - origin[2]];
+    let to_pivot = [-origin[0], -origin[1], view.z_o - origin[2]];
     let t = dot(&n, &to_pivot) / den;
     if !(t.re() > 0.0) {
         return None;
@@ -385,13 +460,13 @@ pub fn project<T: Real>(
     let hit = [
         origin[0] + dir[0] * t,
         origin[1] + dir[1] * t,
-        origin[2] + dir[2] * t - z_o,
+        origin[2] + dir[2] * t - view.z_o,
     ];
-    let local = mtv(&ri, &hit);
-    let pitch = nominal.sensor.pitch_mm();
-    let u = at(Param::PivotU) + local[0] / ((at(Param::PixelAspect) + 1.0) * pitch);
-    let v = at(Param::PivotV) + local[1] / pitch;
-    Some([u, v])
+    let local = mtv(ri, &hit);
+    Some([
+        view.pivot[0] + local[0] / view.pitch_u,
+        view.pivot[1] + local[1] / view.pitch_v,
+    ])
 }
 
 #[cfg(test)]

@@ -11,7 +11,9 @@
 
 use super::init;
 use super::jet::Jet;
-use super::model::{exp_so3, from_m3, project, to_m3, BoardPose, Nominal, Param, RIG_PARAMS};
+use super::model::{
+    exp_so3, from_m3, project_in, to_m3, view_rig, BoardPose, Nominal, Param, RIG_PARAMS,
+};
 use super::{Board, View};
 use crate::optics::InvalidInput;
 use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen, Vector3};
@@ -77,8 +79,9 @@ impl Data<'_> {
             let b = &s.boards[self.views[v].placement];
             let rot = to_m3::<f64>(&b.rotation);
             let t = [b.translation.x, b.translation.y, b.translation.z];
+            let view = view_rig(self.nominal, &s.rig, &self.views[v].axes);
             for (_, p, obs) in pts {
-                let q = project(self.nominal, &s.rig, &self.views[v].axes, &rot, &t, p)?;
+                let q = project_in(&view, &rot, &t, p)?;
                 r.push(q[0] - obs[0]);
                 r.push(q[1] - obs[1]);
             }
@@ -121,8 +124,9 @@ impl Data<'_> {
             for k in 0..6 {
                 idx[RIG_PARAMS + k] = base + k;
             }
+            let view = view_rig(self.nominal, &rig, &self.views[v].axes);
             for (_, p, obs) in pts {
-                let q = project(self.nominal, &rig, &self.views[v].axes, &rot, &t, p)?;
+                let q = project_in(&view, &rot, &t, p)?;
                 for (qi, oi) in q.iter().zip(obs) {
                     let r = qi.v - oi;
                     cost += r * r;
@@ -145,9 +149,13 @@ impl Data<'_> {
 }
 
 fn mul3(a: &[[Jet<J>; 3]; 3], b: &[[Jet<J>; 3]; 3]) -> [[Jet<J>; 3]; 3] {
-    std::array::from_fn(|r| {
-        std::array::from_fn(|c| a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c])
-    })
+    let mut r = *a;
+    for (i, row) in r.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    r
 }
 
 impl State {
