@@ -11,25 +11,9 @@ use scheimd::config::Config;
 use scheimd::hardware::sim_camera::SimTruth;
 use scheimd::optics::{Lens, Pose, SensorGrid};
 
-/// A small deterministic generator (xorshift64*), and Gaussian deviates by Box-Muller.
-struct Rng(u64);
-
-impl Rng {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.uniform()
-    }
-    fn gauss(&mut self) -> f64 {
-        let u = self.uniform().max(1e-300);
-        let v = self.uniform();
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
+#[path = "common/rng.rs"]
+mod rng;
+use rng::Rng;
 
 fn rot_xy(a: f64, b: f64) -> Matrix3<f64> {
     scheim_sim::raytrace::intrinsic_xy(a, b)
@@ -608,6 +592,20 @@ fn calibrate_cli_refuses_bad_input_naming_it_and_writes_nothing() {
     }
 }
 
+/// `rig`'s hidden truth seen in 20 synthetic views (5 placements x 4 stage poses, 0.05 px
+/// noise, views seeded by `seed`), and what the fit is told of the rig.
+fn synthetic(rig: &TestRig, board: &Board, seed: u64) -> (Vec<View>, Nominal) {
+    let views = views(&rig.sim_truth, rig, board, (5, 4), 0.05, seed)
+        .into_iter()
+        .map(|v| v.0)
+        .collect();
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    (views, nominal)
+}
+
 /// On a lens whose pupil does not move (the built-in truth without its eps), the fixed-pupil
 /// model reaches the noise floor too, and finds the same rig.
 #[test]
@@ -618,14 +616,7 @@ fn the_fixed_pupil_reaches_the_noise_floor_on_a_lens_whose_pupil_does_not_move()
         inner_corners: [9, 7],
         square_mm: 3.0,
     };
-    let views: Vec<View> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 5)
-        .into_iter()
-        .map(|v| v.0)
-        .collect();
-    let nominal = Nominal {
-        lens: rig.lens,
-        sensor: rig.sensor,
-    };
+    let (views, nominal) = synthetic(&rig, &board, 5);
     let fit = calibrate(&nominal, &board, &views, PupilModel::Fixed, None).unwrap();
     eprintln!(
         "fixed: rms {} in {} iterations, rig {:?}",
@@ -655,14 +646,7 @@ fn the_moving_pupil_explains_radial_distortion_and_the_fixed_pupil_does_not() {
         inner_corners: [8, 6],
         square_mm: 25.0,
     };
-    let views: Vec<View> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 9)
-        .into_iter()
-        .map(|v| v.0)
-        .collect();
-    let nominal = Nominal {
-        lens: rig.lens,
-        sensor: rig.sensor,
-    };
+    let (views, nominal) = synthetic(&rig, &board, 9);
     let moving = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
     let fixed = calibrate(&nominal, &board, &views, PupilModel::Fixed, Some(&moving)).unwrap();
     eprintln!(

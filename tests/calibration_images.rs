@@ -12,19 +12,9 @@ use scheimd::calibration::{calibrate, Board, Nominal, Param, PupilModel, View};
 use scheimd::config::Config;
 use scheimd::optics::{Imaging, Pose};
 
-struct Rng(u64);
-
-impl Rng {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.uniform()
-    }
-}
+#[path = "common/rng.rs"]
+mod rng;
+use rng::Rng;
 
 #[test]
 fn rendered_views_through_the_detector_give_back_the_hidden_truth() {

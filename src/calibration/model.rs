@@ -178,7 +178,7 @@ fn mtv<T: Real>(m: &M3<T>, v: &V3<T>) -> V3<T> {
     ]
 }
 
-fn mm<T: Real>(a: &M3<T>, b: &M3<T>) -> M3<T> {
+pub(crate) fn mm<T: Real>(a: &M3<T>, b: &M3<T>) -> M3<T> {
     let mut r = [[T::cst(0.0); 3]; 3];
     for (i, row) in r.iter_mut().enumerate() {
         for (j, x) in row.iter_mut().enumerate() {

@@ -12,7 +12,7 @@
 use super::init;
 use super::jet::Jet;
 use super::model::{
-    exp_so3, from_m3, project_in, to_m3, view_rig, BoardPose, Nominal, Param, RIG_PARAMS,
+    exp_so3, from_m3, mm, project_in, to_m3, view_rig, BoardPose, Nominal, Param, RIG_PARAMS,
 };
 use super::{Board, View};
 use crate::optics::InvalidInput;
@@ -95,23 +95,22 @@ impl Data<'_> {
     }
 
     /// `J^T J` and `J^T r` over the free parameters (`columns`: where each rig parameter goes,
-    /// views after them, 6 each), and the sum of squares.
+    /// placements after them, 6 each).
     fn normal(
         &self,
         s: &State,
         columns: &[Option<usize>; RIG_PARAMS],
         n: usize,
-    ) -> Option<(DMatrix<f64>, DVector<f64>, f64)> {
+    ) -> Option<(DMatrix<f64>, DVector<f64>)> {
         let mut h = DMatrix::<f64>::zeros(n, n);
         let mut g = DVector::<f64>::zeros(n);
-        let mut cost = 0.0;
         let rig: [Jet<J>; RIG_PARAMS] = std::array::from_fn(|k| Jet::var(s.rig[k], k));
         let free = columns.iter().filter(|c| c.is_some()).count();
         for (v, pts) in self.board_points.iter().enumerate() {
             let placement = self.views[v].placement;
             let b = &s.boards[placement];
             let w: [Jet<J>; 3] = std::array::from_fn(|k| Jet::var(0.0, RIG_PARAMS + k));
-            let rot = mul3(&to_m3(&b.rotation), &exp_so3(&w));
+            let rot = mm(&to_m3(&b.rotation), &exp_so3(&w));
             let t: [Jet<J>; 3] =
                 std::array::from_fn(|k| Jet::var(b.translation[k], RIG_PARAMS + 3 + k));
             let base = free + 6 * placement;
@@ -129,7 +128,6 @@ impl Data<'_> {
                 let q = project_in(&view, &rot, &t, p)?;
                 for (qi, oi) in q.iter().zip(obs) {
                     let r = qi.v - oi;
-                    cost += r * r;
                     for a in 0..J {
                         if idx[a] == usize::MAX || qi.d[a] == 0.0 {
                             continue;
@@ -144,18 +142,8 @@ impl Data<'_> {
                 }
             }
         }
-        Some((h, g, cost))
+        Some((h, g))
     }
-}
-
-fn mul3(a: &[[Jet<J>; 3]; 3], b: &[[Jet<J>; 3]; 3]) -> [[Jet<J>; 3]; 3] {
-    let mut r = *a;
-    for (i, row) in r.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
-        }
-    }
-    r
 }
 
 impl State {
@@ -422,7 +410,7 @@ fn fit(
     let mut iterations = 0;
     for _ in 0..100 {
         iterations += 1;
-        let (h, g, _) = data.normal(&state, &columns, n).ok_or_else(unprojectable)?;
+        let (h, g) = data.normal(&state, &columns, n).ok_or_else(unprojectable)?;
         // Solved scaled to a unit diagonal (Jacobi): the unknowns' units differ by orders of
         // magnitude, and the scaled system is what Cholesky can solve to full precision.
         let scale: Vec<f64> = (0..n).map(|k| 1.0 / h[(k, k)].max(1e-300).sqrt()).collect();
@@ -460,7 +448,7 @@ fn fit(
     }
 
     // Covariance and observability at the solution.
-    let (h, _, _) = data.normal(&state, &columns, n).ok_or_else(unprojectable)?;
+    let (h, _) = data.normal(&state, &columns, n).ok_or_else(unprojectable)?;
     let sigma2 = cost / (m - n) as f64;
     let d: Vec<f64> = (0..n).map(|k| 1.0 / h[(k, k)].max(1e-300).sqrt()).collect();
     let scaled = DMatrix::from_fn(n, n, |i, j| h[(i, j)] * d[i] * d[j]);
