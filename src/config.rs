@@ -2,6 +2,7 @@
 //! (`axes[2].soft_max`, `http.token`). `scheimd check-config FILE` runs this and explains what it
 //! read.
 
+use crate::calibration::profile::{ActiveCalibration, Profile};
 use crate::hardware::stage::AxisConfig;
 use crate::optics::{InvalidInput, Lens, LensDatasheet, SensorGrid};
 use serde::{Deserialize, Serialize};
@@ -117,6 +118,10 @@ impl Default for HttpConfig {
 #[serde(deny_unknown_fields)]
 pub struct ConfigFile {
     pub lens: LensSpec,
+    /// A calibration profile (what `scheimd calibrate --out` writes), relative to the config:
+    /// the optics then use the lens, sensor and axis zeros it measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<PathBuf>,
     pub sensor: SensorGrid,
     pub axes: Vec<AxisConfig>,
     pub stage: StageConfig,
@@ -142,8 +147,11 @@ pub struct SimConfig {
 /// A validated configuration, the lens resolved.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
+    /// The lens and sensor as configured (a calibration starts from these).
     pub lens: Lens,
     pub sensor: SensorGrid,
+    /// The calibration the optics run with, if the config names one.
+    pub calibration: Option<ActiveCalibration>,
     pub axes: Vec<AxisConfig>,
     pub stage: StageConfig,
     pub camera: CameraConfig,
@@ -206,6 +214,30 @@ fn load_lens_profile(path: &Path) -> Result<Lens, InvalidInput> {
     }
 }
 
+/// A calibration profile, checked against the config's lens and sensor; errors name
+/// `calibration` (or the profile's field under it).
+fn load_calibration(
+    path: &Path,
+    lens: &Lens,
+    sensor: &SensorGrid,
+) -> Result<ActiveCalibration, InvalidInput> {
+    let text = read_text(path).map_err(|e| {
+        InvalidInput::new(
+            "calibration",
+            format!("cannot read {}: {e}", path.display()),
+        )
+    })?;
+    let in_file =
+        |e: InvalidInput| InvalidInput::new(e.field, format!("{}: {}", path.display(), e.message));
+    let profile = Profile::parse(&text).map_err(in_file)?;
+    let rig = profile.rig_optics(lens, sensor).map_err(in_file)?;
+    Ok(ActiveCalibration {
+        path: path.to_path_buf(),
+        profile,
+        rig,
+    })
+}
+
 impl Config {
     /// Parses and validates a config file; relative paths resolve against its directory.
     pub fn load(path: &Path) -> Result<Config, InvalidInput> {
@@ -242,6 +274,10 @@ impl Config {
             LensSpec::Profile { profile } => load_lens_profile(&base.join(profile))?,
         };
         file.sensor.validate()?;
+        let calibration = match &file.calibration {
+            Some(rel) => Some(load_calibration(&base.join(rel), &lens, &file.sensor)?),
+            None => None,
+        };
         if file.axes.is_empty() {
             return Err(InvalidInput::new("axes", "a rig needs at least one axis"));
         }
@@ -363,6 +399,7 @@ impl Config {
         Ok(Config {
             lens,
             sensor: file.sensor,
+            calibration,
             axes: file.axes,
             stage: file.stage,
             camera: file.camera,
@@ -401,6 +438,32 @@ impl Config {
             s.width_px as f64 * s.pitch_mm(),
             s.height_px as f64 * s.pitch_mm()
         ));
+        match &self.calibration {
+            None => out.push_str(
+                "calibration: none (the optics use the lens, sensor and axes as written)\n",
+            ),
+            Some(c) => {
+                let r = &c.rig;
+                let g = &r.geometry;
+                let pivot = r.sensor.pivot();
+                out.push_str(&format!(
+                    "calibration: {} ({}, {} views, rms {:.3} px, {})\n      entrance pupil {:.3} mm, exit pupil {:.3} mm; pivot pixel ({:.2}, {:.2})\n      axis zeros: lens tilt {:+.4} deg, lens swing {:+.4} deg, sensor tilt {:+.4} deg, sensor distance {:+.4} mm\n",
+                    c.path.display(),
+                    c.profile.model,
+                    c.profile.provenance.views,
+                    c.profile.rms_px,
+                    c.profile.provenance.date,
+                    r.lens.entrance_pupil_mm,
+                    r.lens.exit_pupil_mm,
+                    pivot.x,
+                    pivot.y,
+                    g.lens_tilt_zero.to_degrees(),
+                    g.lens_swing_zero.to_degrees(),
+                    g.sensor_tilt_zero.to_degrees(),
+                    g.sensor_distance_zero_mm,
+                ));
+            }
+        }
         for a in &self.axes {
             let unit = a.axis.external_unit();
             out.push_str(&format!(

@@ -28,7 +28,9 @@ fn example() -> VolumeRequest {
 }
 
 fn frames_of(req: &VolumeRequest, poses: &[Pose], coc_um: f64) -> Frames {
-    Frames::new(&req.lens, &req.sensor, poses, coc_um * 1e-3)
+    let lens = req.lens.expect("the example names its lens");
+    let sensor = req.sensor.expect("the example names its sensor");
+    Frames::new(&lens, &sensor, poses, coc_um * 1e-3)
 }
 
 fn poses(s: &scheimd::api::optics::SweepResponse) -> Vec<Pose> {
@@ -224,7 +226,9 @@ fn the_reported_uncovered_volume_matches_a_fine_estimate() {
             max: 160.5,
         },
     );
-    req.pose.sensor_distance_mm = 160.0;
+    if let Some(p) = req.pose.as_mut() {
+        p.sensor_distance_mm = 160.0;
+    }
     let resp = volume(&req).expect("a plan");
     let (c, s) = (req.volume.center_mm, req.volume.size_mm);
     let v_mm3 = s[0] * s[1] * s[2];

@@ -13,9 +13,10 @@ pub mod metrics;
 pub mod storage;
 pub mod sweep;
 
+use crate::calibration::profile::ActiveCalibration;
 use crate::hardware::camera::{Camera, CameraError, Frame};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
-use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, SensorGrid};
+use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, RigGeometry, RigOptics, SensorGrid};
 use event_body::{CameraNews, EventBody, LinkNews, StageNews, StageSummary, SweepNews};
 use events::EventBus;
 use lease::MotionLease;
@@ -118,9 +119,10 @@ pub enum MotionBusy {
 pub struct Acquisition {
     stage: Arc<dyn Stage>,
     camera: Arc<Mutex<Box<dyn Camera>>>,
-    lens: Lens,
-    /// The camera's sensor as the optics sees it.
-    sensor: SensorGrid,
+    /// The lens, the sensor's pixel grid and the map from the axes to the optical pose: as the
+    /// config says, or as the active calibration measured them.
+    rig: RigOptics,
+    calibration: Option<Arc<ActiveCalibration>>,
     store: SweepStore,
     events: EventBus,
     lease: MotionLease,
@@ -190,8 +192,12 @@ impl Acquisition {
         let acq = Acquisition {
             stage,
             camera: Arc::new(Mutex::new(camera)),
-            lens,
-            sensor,
+            rig: RigOptics {
+                lens,
+                sensor,
+                geometry: RigGeometry::nominal(),
+            },
+            calibration: None,
             store,
             events: EventBus::new(),
             lease: MotionLease::default(),
@@ -225,13 +231,37 @@ impl Acquisition {
         self.stage.as_ref()
     }
 
+    /// Runs the optics with `active`'s rig from now on (before serving: a calibration is part of
+    /// the config).
+    pub fn with_calibration(mut self, active: ActiveCalibration) -> Acquisition {
+        self.rig = active.rig;
+        self.calibration = Some(Arc::new(active));
+        self
+    }
+
+    /// The lens as the optics sees it (calibrated, when a calibration is active).
     pub fn lens(&self) -> Lens {
-        self.lens
+        self.rig.lens
     }
 
     /// The camera's sensor as the optics sees it.
     pub fn sensor(&self) -> SensorGrid {
-        self.sensor
+        self.rig.sensor
+    }
+
+    /// Lens, sensor and the map from axes to the optical pose.
+    pub fn rig_optics(&self) -> RigOptics {
+        self.rig
+    }
+
+    pub fn calibration(&self) -> Option<&ActiveCalibration> {
+        self.calibration.as_deref()
+    }
+
+    /// The model at the reported axis positions `axes`: the optical pose they give (through
+    /// the calibration's zeros and sensor mount), or `None` if the model refuses it.
+    pub fn imaging_at(&self, axes: &Pose) -> Option<Imaging> {
+        Imaging::new(&self.rig.lens, &self.rig.geometry.optical(axes)).ok()
     }
 
     pub fn store(&self) -> &SweepStore {
@@ -546,10 +576,9 @@ impl Acquisition {
         self.camera_busy.load(Ordering::SeqCst)
     }
 
-    /// The model's plane of sharp focus at a pose.
-    pub fn plane_of_sharp_focus(&self, pose: &Pose) -> Option<PlaneSpec> {
-        Imaging::new(&self.lens, pose)
-            .ok()?
+    /// The model's plane of sharp focus at the reported axis positions `axes`.
+    pub fn plane_of_sharp_focus(&self, axes: &Pose) -> Option<PlaneSpec> {
+        self.imaging_at(axes)?
             .plane_of_sharp_focus()
             .map(|p| p.api_spec())
     }

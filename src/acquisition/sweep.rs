@@ -10,7 +10,7 @@ use super::{lock, measured_pose, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
 use crate::hardware::{host_time_ms, FrameImage};
 use crate::optics::blur::blur_diameter_mm;
-use crate::optics::{Axis, Imaging};
+use crate::optics::Axis;
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -208,7 +208,7 @@ impl Acquisition {
             let pose = measured_pose(&status);
             let plane = pose.as_ref().and_then(|p| self.plane_of_sharp_focus(p));
             let covers = pose
-                .and_then(|p| Imaging::new(&self.lens, &p).ok())
+                .and_then(|p| self.imaging_at(&p))
                 .map(|im| {
                     plan.targets_mm
                         .iter()

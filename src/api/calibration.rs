@@ -4,6 +4,7 @@
 //! every field; `*_px` in pixels (centres at integer + 0.5, OPTICS.md).
 
 use super::error::ApiError;
+use crate::calibration::profile::Provenance;
 use crate::calibration::{self, detect, Board, Fit, Nominal, Param, PupilModel, View};
 use crate::optics::{InvalidInput, Lens, Pose, SensorGrid};
 use serde::{Deserialize, Serialize};
@@ -95,15 +96,6 @@ pub struct ModelFit {
     pub sensor_swing_deg: f64,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Provenance {
-    /// When the calibration was solved (UTC, RFC 3339).
-    pub date: String,
-    pub software: String,
-    pub views: usize,
-    pub corners: usize,
-}
-
 /// The result, and the profile `--out` writes.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CalibrationResult {
@@ -122,6 +114,10 @@ pub struct CalibrationResult {
     pub warnings: Vec<String>,
     /// Every pupil model on the same corners.
     pub comparison: Vec<ModelFit>,
+    /// The nominal lens and sensor the fit started from: a config that names this profile must
+    /// have these.
+    pub lens: Lens,
+    pub sensor: SensorGrid,
     pub provenance: Provenance,
 }
 
@@ -414,6 +410,8 @@ pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<Calibratio
             .collect(),
         warnings,
         comparison,
+        lens: req.lens,
+        sensor: req.sensor,
         provenance: Provenance {
             date: rfc3339(now),
             software: format!("scheimd {}", env!("CARGO_PKG_VERSION")),

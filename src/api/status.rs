@@ -3,7 +3,6 @@
 use super::state::AppState;
 use crate::acquisition::measured_pose;
 use crate::hardware::stage::StageStatus;
-use crate::optics::Imaging;
 use axum::extract::State;
 use axum::Json;
 use serde::Serialize;
@@ -11,8 +10,12 @@ use serde::Serialize;
 #[derive(Serialize, schemars::JsonSchema)]
 pub struct StatusResponse {
     stage: StageStatus,
-    /// The plane of sharp focus at the measured axis positions (when every axis is known).
+    /// The plane of sharp focus at the measured axis positions (when every axis is known),
+    /// through the active calibration.
     plane_of_sharp_focus: Option<crate::optics::PlaneSpec>,
+    /// The calibration profile the optics use (`calibration` in the config); null: the config's
+    /// lens, sensor and axes as written.
+    calibration: Option<crate::calibration::profile::CalibrationInfo>,
     camera: crate::hardware::camera::CameraInfo,
     camera_settings: crate::hardware::camera::CameraSettings,
     operations_running: usize,
@@ -24,13 +27,14 @@ pub struct StatusResponse {
 pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
     let stage = st.acq.stage().status();
     let plane = measured_pose(&stage)
-        .and_then(|p| Imaging::new(&st.acq.lens(), &p).ok())
+        .and_then(|p| st.acq.imaging_at(&p))
         .and_then(|im| im.plane_of_sharp_focus())
         .map(|p| p.api_spec());
     let (camera, camera_settings) = st.acq.camera_view();
     Json(StatusResponse {
         stage,
         plane_of_sharp_focus: plane,
+        calibration: st.acq.calibration().map(|c| c.info()),
         camera,
         camera_settings,
         operations_running: st.acq.running_operations(),

@@ -4,6 +4,8 @@
 
 use super::error::{stage_problem, ApiError};
 use super::json::JsonBody;
+use super::optics::http::rig_context;
+use super::optics::rig::RigContext;
 use super::optics::{self as optics_api, ShorterSweep, VolumeRequest, VolumeSpec};
 use super::present;
 use super::state::{blocking, AppState};
@@ -11,10 +13,10 @@ use super::targets::{AxisTargets, RigAxes, Validated};
 use crate::acquisition::event_body::{Deleted, EventBody, SweepNews};
 use crate::acquisition::storage::{Manifest, SweepOrigin, SweepState};
 use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, MAX_FRAMES};
-use crate::acquisition::{measured_pose, Acquisition};
+use crate::acquisition::Acquisition;
 use crate::hardware::stage::StageError;
 use crate::optics::volume::SweepKind;
-use crate::optics::{Axis, AxisLimits, Pose};
+use crate::optics::{Axis, Pose};
 use axum::extract::{Path, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -207,46 +209,41 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
     })
 }
 
-/// The planner's request for this rig: its lens, sensor, soft limits, and where it is now.
+/// The planner's request for this rig: its lens, sensor and soft limits (through
+/// [`optics_api::rig`]: the request leaves them to the rig), and where it is now.
 pub fn volume_request(
     acq: &Acquisition,
     volume: VolumeSpec,
     coc_um: f64,
     grid: Option<[usize; 3]>,
     overlap: Option<f64>,
-) -> VolumeRequest {
-    let status = acq.stage().status();
-    let axes: Vec<Axis> = status.axes.iter().map(|a| a.axis).collect();
-    let limits: BTreeMap<Axis, AxisLimits> = axes
-        .iter()
-        .filter_map(|a| {
-            acq.stage()
-                .soft_limits(*a)
-                .map(|(min, max)| (*a, AxisLimits { min, max }))
-        })
-        .collect();
-    let pose = measured_pose(&status).unwrap_or_else(|| {
-        let mid = limits
+) -> (VolumeRequest, RigContext) {
+    let rig = rig_context(acq);
+    let pose = rig.axes_now.unwrap_or_else(|| {
+        let mid = rig
+            .soft_limits
             .get(&Axis::SensorDistance)
             .map_or(160.0, |l| 0.5 * (l.min + l.max));
         Pose::fronto_parallel(mid)
     });
-    VolumeRequest {
-        lens: acq.lens(),
-        sensor: acq.sensor(),
-        pose,
+    let request = VolumeRequest {
+        lens: None,
+        sensor: None,
+        pose: Some(pose),
         volume,
         coc_um,
-        axes: axes
+        axes: acq
+            .axes()
             .into_iter()
             .filter(|a| matches!(a, Axis::LensTilt | Axis::SensorDistance))
             .collect(),
-        limits,
+        limits: BTreeMap::new(),
         grid,
         framing_px: None,
         overlap,
         apply: false,
-    }
+    };
+    (request, rig)
 }
 
 /// Setpoints per frame.
@@ -257,8 +254,8 @@ fn plan_from_volume(
     rig: &RigAxes,
     vol: VolumeSweepSpec,
 ) -> Result<(SweepOrigin, Frames), ApiError> {
-    let request = volume_request(acq, vol.volume, vol.coc_um, vol.grid, vol.overlap);
-    let resp = optics_api::volume(&request).map_err(|mut e| {
+    let (request, rig_optics) = volume_request(acq, vol.volume, vol.coc_um, vol.grid, vol.overlap);
+    let resp = optics_api::volume_on(&request, Some(&rig_optics)).map_err(|mut e| {
         if let Some(f) = &e.field {
             e.field = Some(format!("volume.{f}"));
         }

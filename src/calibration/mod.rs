@@ -6,12 +6,14 @@
 //!   it, generic over [`jet::Real`];
 //! - [`jet`]: forward-mode derivatives, the model's exact Jacobian;
 //! - [`init`]: the linear start (board poses from homographies through the nominal rig);
-//! - [`solve`]: Levenberg-Marquardt, covariance, observability, the report.
+//! - [`solve`]: Levenberg-Marquardt, covariance, observability, the report;
+//! - [`profile`]: a solved calibration read back as the rig the optics use.
 
 pub mod detect;
 pub mod init;
 pub mod jet;
 pub mod model;
+pub mod profile;
 pub mod solve;
 
 pub use model::{BoardPose, Nominal, Param, RIG_PARAMS};

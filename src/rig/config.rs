@@ -47,6 +47,7 @@ pub fn from_config(
         options.sensor = sensor_spec(&config.sensor);
         options.truth = config.sim_truth;
         options.lens = config.lens;
+        options.calibration = config.calibration.clone();
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
         return Ok(Running {
             state: rig.state.clone(),
@@ -107,8 +108,11 @@ pub fn from_config(
         .configure(&settings)
         .map_err(|e| format!("camera.{e}"))?;
     let store = SweepStore::open(storage).map_err(|e| format!("storage.dir: {e}"))?;
-    let acq = Acquisition::new(Arc::new(stage), camera, config.lens, config.sensor, store)
+    let mut acq = Acquisition::new(Arc::new(stage), camera, config.lens, config.sensor, store)
         .map_err(|e| format!("storage.dir: {e}"))?;
+    if let Some(c) = &config.calibration {
+        acq = acq.with_calibration(c.clone());
+    }
     let security = Security {
         token: token.as_deref().map(Arc::from),
         hosts: HostPolicy::new(config.bind, config.allowed_hosts.clone()),

@@ -73,6 +73,9 @@ pub struct SimRigOptions {
     /// How the rig truly differs from its config (the camera renders it; the daemon is never
     /// told): ideal by default.
     pub truth: SimTruth,
+    /// The calibration the daemon's optics run with (measured of this rig, or none): the
+    /// daemon's side, apart from `truth`.
+    pub calibration: Option<crate::calibration::profile::ActiveCalibration>,
 }
 
 impl SimRigOptions {
@@ -95,6 +98,7 @@ impl SimRigOptions {
             time_scale: 1.0,
             link: None,
             truth: SimTruth::default(),
+            calibration: None,
         }
     }
 
@@ -163,7 +167,11 @@ impl SimRig {
             pivot_px: sensor.pivot_px,
         };
         let store = SweepStore::open(&options.storage)?;
-        let acq = Acquisition::new(Arc::new(stage), Box::new(camera), options.lens, grid, store)?;
+        let mut acq =
+            Acquisition::new(Arc::new(stage), Box::new(camera), options.lens, grid, store)?;
+        if let Some(c) = options.calibration {
+            acq = acq.with_calibration(c);
+        }
         let state = AppState::new(acq, security).with_sim_scene(scene);
         Ok(SimRig {
             stage_sim,

@@ -2,18 +2,43 @@
 //! `"apply": true`, focus and volume also move the rig to the pose they found (202, under the
 //! motion lease, refused while a sweep owns the motion).
 
+use super::rig::RigContext;
 use super::{FocusRequest, ProjectRequest, ProjectResponse, VolumeRequest};
+use crate::acquisition::{measured_pose, Acquisition};
 use crate::api::error::{motion_busy, ApiError};
 use crate::api::guard::lease_allows;
 use crate::api::json::JsonBody;
 use crate::api::state::{blocking, AppState};
 use crate::api::targets::{AxisTargets, RigAxes};
+use crate::optics::AxisLimits;
 use crate::optics::{Axis, Pose};
 use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// What a request that leaves the rig to the daemon is answered with: the lens and sensor as
+/// calibrated, the axes' measured positions and soft limits, the active calibration.
+pub fn rig_context(acq: &Acquisition) -> RigContext {
+    let status = acq.stage().status();
+    let soft_limits: BTreeMap<Axis, AxisLimits> = status
+        .axes
+        .iter()
+        .filter_map(|a| {
+            acq.stage()
+                .soft_limits(a.axis)
+                .map(|(min, max)| (a.axis, AxisLimits { min, max }))
+        })
+        .collect();
+    RigContext {
+        optics: acq.rig_optics(),
+        axes_now: measured_pose(&status),
+        soft_limits,
+        calibration: acq.calibration().map(|c| c.info()),
+    }
+}
 
 pub async fn project(body: JsonBody<ProjectRequest>) -> Result<Json<ProjectResponse>, ApiError> {
     let req = body.value;
@@ -63,7 +88,8 @@ pub async fn focus(
     let apply = req.apply;
     // Off the async workers, as every computation is: however long it runs, the request
     // timeout can answer and the other requests go on.
-    let resp = blocking("Solving", move || super::focus(&req)).await??;
+    let rig = req.lens.is_none().then(|| rig_context(&st.acq));
+    let resp = blocking("Solving", move || super::focus_on(&req, rig.as_ref())).await??;
     answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
 }
 
@@ -74,6 +100,7 @@ pub async fn volume(
 ) -> Result<Response, ApiError> {
     let req = body.value;
     let apply = req.apply;
-    let resp = blocking("The planner", move || super::volume(&req)).await??;
+    let rig = req.lens.is_none().then(|| rig_context(&st.acq));
+    let resp = blocking("The planner", move || super::volume_on(&req, rig.as_ref())).await??;
     answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
 }

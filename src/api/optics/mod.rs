@@ -4,6 +4,7 @@
 //! the sweep planner calls [`volume`] too.
 
 pub mod http;
+pub mod rig;
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
@@ -15,6 +16,7 @@ use crate::optics::{
     SweepPlan, VolumeProblem,
 };
 use nalgebra::{Vector2, Vector3};
+use rig::{RigAnswer, RigContext};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -86,9 +88,15 @@ pub struct ProjectResponse {
 #[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FocusRequest {
-    pub lens: Lens,
-    /// Where the axes stand now; axes not in `axes` keep these values.
-    pub pose: Pose,
+    /// The lens. Left out (REST only), the daemon's rig answers: its lens and sensor as
+    /// calibrated, `pose` (default: where the axes stand now), `limits` (default: the soft
+    /// limits) and the answer's `pose` are then axis positions, and the answer's `rig` gives
+    /// the optical pose.
+    #[serde(default)]
+    pub lens: Option<Lens>,
+    /// Where the axes stand now; axes not in `axes` keep these values. Required with `lens`.
+    #[serde(default)]
+    pub pose: Option<Pose>,
     pub plane: PlaneSpec,
     #[schemars(extend("uniqueItems" = true))]
     pub axes: Vec<Axis>,
@@ -125,6 +133,9 @@ pub struct FocusResponse {
     /// Where `plane.point_mm` images minus the framing target ({I}, mm).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub framing_error_mm: Option<[f64; 2]>,
+    /// Present when the daemon's rig answered (`lens` left out): `pose` is then axis positions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig: Option<RigAnswer>,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, schemars::JsonSchema)]
@@ -144,9 +155,16 @@ pub struct VolumeSpec {
 #[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VolumeRequest {
-    pub lens: Lens,
-    pub sensor: SensorGrid,
-    pub pose: Pose,
+    /// The lens. Left out (REST only), the daemon's rig answers, as for focus: its lens and
+    /// sensor as calibrated; `pose`, `limits` and every pose of the answer are axis positions.
+    #[serde(default)]
+    pub lens: Option<Lens>,
+    /// Required with `lens`; default: the rig's.
+    #[serde(default)]
+    pub sensor: Option<SensorGrid>,
+    /// Required with `lens`; default: where the rig's axes stand now.
+    #[serde(default)]
+    pub pose: Option<Pose>,
     pub volume: VolumeSpec,
     /// Circle of confusion on the sensor (um).
     #[schemars(range(min = crate::optics::wire::MIN_COC_UM, max = crate::optics::wire::MAX_COC_UM))]
@@ -226,6 +244,10 @@ pub struct VolumeResponse {
     /// Null without both a lens-tilt and a sensor-distance axis.
     pub tilt_sweep: Option<SweepResponse>,
     pub shorter_sweep: ShorterSweep,
+    /// Present when the daemon's rig answered (`lens` left out): every `pose` is then axis
+    /// positions, and this is the optical pose of the answer's `pose`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig: Option<RigAnswer>,
 }
 
 /// Which capture the planner prefers: `single_pose` when one pose covers every point, else the
@@ -366,9 +388,56 @@ fn hinge_distance(im: &Imaging) -> Option<f64> {
     j.is_finite().then_some(j).filter(|j| *j < 1e12)
 }
 
+/// `lens` left out where there is no rig to answer for it.
+fn lens_required() -> InvalidInput {
+    InvalidInput::new(
+        "lens",
+        "required (only the daemon's REST API answers for a rig of its own)",
+    )
+}
+
+fn pose_required() -> InvalidInput {
+    InvalidInput::new("pose", "required with lens")
+}
+
+/// `focus` on the request's own lens (the CLI).
 pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
+    focus_on(req, None)
+}
+
+/// `focus`, the daemon's rig answering when `lens` is left out ([`rig`]).
+pub fn focus_on(req: &FocusRequest, rig: Option<&RigContext>) -> Result<FocusResponse, ApiError> {
+    match (req.lens, rig) {
+        (Some(lens), _) => {
+            let pose = req.pose.ok_or_else(pose_required)?;
+            focus_model(req, &lens, &pose, &req.limits, req.sensor.as_ref())
+        }
+        (None, None) => Err(lens_required().into()),
+        (None, Some(rig)) => {
+            let axes = rig.axes_pose(req.pose)?;
+            let (optical, limits) = rig.start(&req.axes, &req.limits, &axes);
+            // Framing asks for a sensor: the rig's, unless one is sent.
+            let sensor = req
+                .sensor
+                .or(req.framing_px.is_some().then_some(rig.optics.sensor));
+            let mut resp = focus_model(req, &rig.optics.lens, &optical, &limits, sensor.as_ref())?;
+            resp.rig = Some(rig.answer(resp.pose));
+            resp.pose = rig.axes_for(&resp.pose, "plane")?;
+            Ok(resp)
+        }
+    }
+}
+
+/// The focus solve on a lens at an optical pose, with optical limits.
+fn focus_model(
+    req: &FocusRequest,
+    lens: &Lens,
+    pose: &Pose,
+    limits: &BTreeMap<Axis, AxisLimits>,
+    sensor: Option<&SensorGrid>,
+) -> Result<FocusResponse, ApiError> {
     // Validates lens and pose together (the sensor must be behind the exit pupil).
-    Imaging::new(&req.lens, &req.pose)?;
+    Imaging::new(lens, pose)?;
     let plane = Plane::from_spec(&req.plane, "plane")?;
     if plane.offset_mm >= 0.0 {
         return Err(InvalidInput::new(
@@ -378,24 +447,24 @@ pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
         .into());
     }
     let axes = axes_of(&req.axes)?;
-    let limits = limits_of(&req.limits)?;
-    check_limits_hold(&req.pose, &limits)?;
-    if let Some(s) = &req.sensor {
+    let limits = limits_of(limits)?;
+    check_limits_hold(pose, &limits)?;
+    if let Some(s) = sensor {
         s.validate()?;
     }
-    let framing = (req.sensor.is_some() || req.framing_px.is_some())
-        .then(|| framing_mm(req.sensor.as_ref(), req.framing_px))
+    let framing = (sensor.is_some() || req.framing_px.is_some())
+        .then(|| framing_mm(sensor, req.framing_px))
         .transpose()?;
     let mut target = FocusTarget::on_plane(plane, &Vector3::from(req.plane.point_mm));
     target.framing_mm = framing;
     let sol = solve_focus(&FocusProblem {
-        lens: req.lens,
-        current: req.pose,
+        lens: *lens,
+        current: *pose,
         axes,
         limits,
         target,
     });
-    let im = Imaging::new_unchecked(&req.lens, &sol.pose);
+    let im = Imaging::new_unchecked(lens, &sol.pose);
     Ok(FocusResponse {
         pose: sol.pose,
         residual_mm: finite_or_null(sol.residual_mm),
@@ -407,6 +476,7 @@ pub fn focus(req: &FocusRequest) -> Result<FocusResponse, ApiError> {
         hinge_distance_mm: hinge_distance(&im),
         lens_sensor_angle_deg: im.lens_sensor_angle().to_degrees(),
         framing_error_mm: sol.framing_error_mm.map(Into::into),
+        rig: None,
     })
 }
 
@@ -454,9 +524,56 @@ fn shorter(single: &Coverage, focal: Option<&SweepPlan>, tilt: Option<&SweepPlan
     }
 }
 
+/// `volume` on the request's own lens (the CLI).
 pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
-    Imaging::new(&req.lens, &req.pose)?;
-    req.sensor.validate()?;
+    volume_on(req, None)
+}
+
+/// `volume`, the daemon's rig answering when `lens` is left out ([`rig`]); the sweep planner's
+/// way in.
+pub fn volume_on(
+    req: &VolumeRequest,
+    rig: Option<&RigContext>,
+) -> Result<VolumeResponse, ApiError> {
+    match (req.lens, rig) {
+        (Some(lens), _) => {
+            let pose = req.pose.ok_or_else(pose_required)?;
+            let sensor = req
+                .sensor
+                .ok_or_else(|| InvalidInput::new("sensor", "required with lens"))?;
+            volume_model(req, &lens, &sensor, &pose, &req.limits)
+        }
+        (None, None) => Err(lens_required().into()),
+        (None, Some(rig)) => {
+            let axes = rig.axes_pose(req.pose)?;
+            let (optical, limits) = rig.start(&req.axes, &req.limits, &axes);
+            let sensor = req.sensor.unwrap_or(rig.optics.sensor);
+            let mut resp = volume_model(req, &rig.optics.lens, &sensor, &optical, &limits)?;
+            resp.rig = Some(rig.answer(resp.pose));
+            resp.pose = rig.axes_for(&resp.pose, "volume")?;
+            for sweep in [&mut resp.focal_sweep, &mut resp.tilt_sweep]
+                .into_iter()
+                .flatten()
+            {
+                for (i, f) in sweep.frames.iter_mut().enumerate() {
+                    f.pose = rig.axes_for(&f.pose, &format!("volume (planned frame {i})"))?;
+                }
+            }
+            Ok(resp)
+        }
+    }
+}
+
+/// The planner on a lens and sensor at an optical pose, with optical limits.
+fn volume_model(
+    req: &VolumeRequest,
+    lens: &Lens,
+    sensor: &SensorGrid,
+    pose: &Pose,
+    limits: &BTreeMap<Axis, AxisLimits>,
+) -> Result<VolumeResponse, ApiError> {
+    Imaging::new(lens, pose)?;
+    sensor.validate()?;
     let center = Vector3::from(req.volume.center_mm);
     let size = Vector3::from(req.volume.size_mm);
     crate::optics::wire::point("volume.center_mm", &req.volume.center_mm)?;
@@ -486,7 +603,7 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
     }
     let grid = match req.grid {
         Some(g) => g,
-        None => default_grid(&req.lens, &center, &size, req.coc_um * 1e-3),
+        None => default_grid(lens, &center, &size, req.coc_um * 1e-3),
     };
     if let Some(i) = grid.iter().position(|&n| n == 0 || n > MAX_GRID_SIDE) {
         return Err(InvalidInput::new(
@@ -504,9 +621,9 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         .into());
     }
     let axes = axes_of(&req.axes)?;
-    let limits = limits_of(&req.limits)?;
-    check_limits_hold(&req.pose, &limits)?;
-    let framing = framing_mm(Some(&req.sensor), req.framing_px)?;
+    let limits = limits_of(limits)?;
+    check_limits_hold(pose, &limits)?;
+    let framing = framing_mm(Some(sensor), req.framing_px)?;
     let overlap = req.overlap.unwrap_or(0.0);
     if !(0.0..=MAX_OVERLAP).contains(&overlap) {
         return Err(InvalidInput::new(
@@ -516,9 +633,9 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         .into());
     }
     let problem = VolumeProblem {
-        lens: req.lens,
-        sensor: req.sensor,
-        current: req.pose,
+        lens: *lens,
+        sensor: *sensor,
+        current: *pose,
         volume: CaptureVolume { center, size },
         coc_mm: req.coc_um * 1e-3,
         axes,
@@ -528,7 +645,7 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         overlap,
     };
     let plan = plan_volume(&problem);
-    let im = Imaging::new_unchecked(&req.lens, &plan.focus.pose);
+    let im = Imaging::new_unchecked(lens, &plan.focus.pose);
     let dof = depth_of_field(&im, problem.coc_mm, &center).map(|d| {
         let (near, far) = d.extent_along(&center, &Vector3::z());
         DepthOfFieldResponse {
@@ -555,13 +672,8 @@ pub fn volume(req: &VolumeRequest) -> Result<VolumeResponse, ApiError> {
         coverage: plan.coverage,
         iris_diameter_mm: IRIS_DIAMETER_MM,
         shorter_sweep,
-        focal_sweep: plan
-            .focal_sweep
-            .as_ref()
-            .map(|s| sweep_response(&req.lens, s)),
-        tilt_sweep: plan
-            .tilt_sweep
-            .as_ref()
-            .map(|s| sweep_response(&req.lens, s)),
+        focal_sweep: plan.focal_sweep.as_ref().map(|s| sweep_response(lens, s)),
+        tilt_sweep: plan.tilt_sweep.as_ref().map(|s| sweep_response(lens, s)),
+        rig: None,
     })
 }

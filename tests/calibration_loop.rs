@@ -1,0 +1,320 @@
+//! The closed loop on the built-in rig (config/sim.toml, whose `[sim.truth]` the daemon is never
+//! told): calibrate from config/examples/calibration.json (20 views of that rig), run the
+//! daemon's focus solve on a tilted plane target with and without the calibration, and hold
+//! each answer against where the simulator's truth puts the plane of sharp focus at those axes
+//! (found by the simulator's own ray tracing: rays from a sensor point back through its exit
+//! pupil meet at the object point that is sharp there). Then the daemon as a process, with a
+//! config that names the profile: `GET /v1/status` says which calibration is active, and a
+//! focus request that leaves the lens to the rig answers in axis positions through it.
+
+mod common;
+
+use nalgebra::Vector3;
+use scheim_sim::raytrace::{nearest_point, spot_diameter};
+use scheimd::api::calibration::{calibrate, CalibrationRequest};
+use scheimd::api::optics::rig::RigContext;
+use scheimd::api::optics::{focus_on, FocusRequest};
+use scheimd::calibration::profile::Profile;
+use scheimd::config::Config;
+use scheimd::optics::{Axis, AxisLimits, PlaneSpec, Pose, RigGeometry, RigOptics};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn example() -> CalibrationRequest {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/examples/calibration.json"
+    );
+    serde_json::from_str(&std::fs::read_to_string(path).expect("example")).expect("parses")
+}
+
+/// The profile `scheimd calibrate --out` writes for the example, as JSON text.
+fn profile_text() -> String {
+    let result = calibrate(&example(), Path::new(".")).expect("calibrates");
+    serde_json::to_string_pretty(&result).expect("encodes")
+}
+
+/// The tilted target: a plane through (0, 0, -2000) mm turned 30 deg about x of {C}.
+fn target() -> (Vector3<f64>, Vector3<f64>) {
+    let t = 30f64.to_radians();
+    (
+        Vector3::new(0.0, 0.0, -2000.0),
+        Vector3::new(0.0, t.sin(), t.cos()),
+    )
+}
+
+fn soft_limits(config: &Config) -> BTreeMap<Axis, AxisLimits> {
+    config
+        .axes
+        .iter()
+        .map(|a| {
+            (
+                a.axis,
+                AxisLimits {
+                    min: a.soft_min,
+                    max: a.soft_max,
+                },
+            )
+        })
+        .collect()
+}
+
+/// The daemon's answer: axis positions that focus `target` with the sensor's three axes.
+fn focus_axes(rig: &RigContext) -> Pose {
+    let (c, n) = target();
+    let req = FocusRequest {
+        lens: None,
+        pose: None,
+        plane: PlaneSpec {
+            point_mm: c.into(),
+            normal: n.into(),
+        },
+        axes: vec![Axis::SensorTilt, Axis::SensorSwing, Axis::SensorDistance],
+        limits: BTreeMap::new(),
+        sensor: None,
+        framing_px: None,
+        apply: false,
+    };
+    let resp = focus_on(&req, Some(rig)).expect("solves");
+    assert!(resp.reachable, "{resp:?}");
+    resp.pose
+}
+
+/// How far the truth's plane of sharp focus at `axes` is from the target: (distance along z at
+/// the target's centre, mm; angle between the two planes, deg; worst blur spot over the
+/// target's patch on the sensor, um).
+fn truth_error(config: &Config, axes: &Pose) -> (f64, f64, f64) {
+    let rig = config.sim_truth.rig(&config.lens, axes);
+    let (c, n) = target();
+    let u = Vector3::x();
+    let v = n.cross(&u).normalize();
+    let (exit, radius) = rig.exit_pupil().expect("an exit pupil");
+    let lens_x: Vector3<f64> = rig.lens_rotation().column(0).into();
+    let lens_y: Vector3<f64> = rig.lens_rotation().column(1).into();
+    let pupil = [(0.7, 0.0), (-0.35, 0.6), (-0.35, -0.6)]
+        .map(|(a, b)| exit + (lens_x * a + lens_y * b) * radius);
+    let mut sharp = Vec::new();
+    let mut worst_blur = 0f64;
+    for (a, b) in [
+        (0.0, 0.0),
+        (-25.0, -20.0),
+        (25.0, -20.0),
+        (-25.0, 20.0),
+        (25.0, 20.0),
+    ] {
+        let x = c + u * a + v * b;
+        // The sensor point the target point images on, and the object point sharp there.
+        let s2 = rig.chief_ray_image(&x).expect("images");
+        let s = rig.sensor_point(s2.x, s2.y);
+        let rays: Vec<_> = pupil
+            .iter()
+            .map(|p| rig.back_project(p, &s).expect("a ray back"))
+            .collect();
+        sharp.push(nearest_point(&rays).expect("the rays meet"));
+        worst_blur = worst_blur.max(spot_diameter(&rig.spot(&x, 4, 16)) * 1e3);
+    }
+    // The plane through the sharp points (the four corners' best fit, through their mean).
+    let mean = sharp.iter().sum::<Vector3<f64>>() / sharp.len() as f64;
+    let normal = (sharp[4] - sharp[1])
+        .cross(&(sharp[3] - sharp[2]))
+        .normalize();
+    let normal = if normal.z < 0.0 { -normal } else { normal };
+    // Along z through the target's centre to the fitted plane.
+    let dz = normal.dot(&(mean - c)) / normal.z;
+    let angle = normal.dot(&n).clamp(-1.0, 1.0).acos().to_degrees();
+    (dz, angle, worst_blur)
+}
+
+#[test]
+fn calibration_puts_the_plane_of_sharp_focus_where_it_was_asked() {
+    let config = Config::builtin().expect("the built-in rig");
+    let profile = Profile::parse(&profile_text()).expect("the profile reads back");
+    let calibrated = profile
+        .rig_optics(&config.lens, &config.sensor)
+        .expect("for this lens and sensor");
+    let now = Pose::fronto_parallel(170.0);
+    let context = |optics: RigOptics| RigContext {
+        optics,
+        axes_now: Some(now),
+        soft_limits: soft_limits(&config),
+        calibration: None,
+    };
+    let nominal = context(RigOptics {
+        lens: config.lens,
+        sensor: config.sensor,
+        geometry: RigGeometry::nominal(),
+    });
+    let before = truth_error(&config, &focus_axes(&nominal));
+    let after = truth_error(&config, &focus_axes(&context(calibrated)));
+    eprintln!(
+        "plane of sharp focus vs the target (truth): uncalibrated {:+.2} mm at the centre, \
+         {:.3} deg, worst blur {:.1} um; calibrated {:+.2} mm, {:.3} deg, worst blur {:.1} um",
+        before.0, before.1, before.2, after.0, after.1, after.2
+    );
+    // Uncalibrated, the lens sits 0.8 mm nearer the sensor than its profile says and the
+    // sensor 0.3 mm further: the plane of focus lands a hundred mm off, past the depth of field.
+    assert!(before.0.abs() > 50.0, "{before:?}");
+    // Calibrated, within what the calibration's own uncertainty allows: the sensor distance
+    // and pupil are known to about 0.1 mm, which a 150 mm lens at 2 m magnifies some 180 times.
+    assert!(
+        after.0.abs() < 0.25 * before.0.abs(),
+        "{after:?} vs {before:?}"
+    );
+    assert!(after.0.abs() < 30.0, "{after:?}");
+    assert!(after.1 < before.1.max(0.5), "{after:?} vs {before:?}");
+    assert!(after.2 < before.2, "{after:?} vs {before:?}");
+}
+
+/// config/sim.toml in `dir`, its lens profile by absolute path, naming `calibration`.
+fn config_naming(dir: &Path, calibration: &str) -> std::path::PathBuf {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let text = std::fs::read_to_string(format!("{root}/config/sim.toml")).expect("sim.toml");
+    let lens_line = "lens = { profile = \"lenses/iris-150mm.json\" }";
+    assert!(
+        text.contains(lens_line),
+        "config/sim.toml names its lens so"
+    );
+    let text = text.replace(
+        lens_line,
+        &format!(
+            "lens = {{ profile = \"{root}/config/lenses/iris-150mm.json\" }}\ncalibration = \"{calibration}\""
+        ),
+    );
+    let path = dir.join("sim.toml");
+    std::fs::write(&path, text).expect("write config");
+    path
+}
+
+fn check_config(path: &Path) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
+        .arg("check-config")
+        .arg(path)
+        .output()
+        .expect("runs")
+}
+
+#[test]
+fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
+    let dir = common::temp_storage("calibration-loop");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let text = profile_text();
+    std::fs::write(dir.join("rig.json"), &text).expect("profile");
+    let profile = Profile::parse(&text).expect("reads back");
+
+    // check-config explains it; a profile of another lens is refused, naming `calibration`.
+    let config = config_naming(&dir, "rig.json");
+    let out = check_config(&config);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{said} {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        said.contains("calibration: ") && said.contains("rig.json"),
+        "{said}"
+    );
+    let mut other: serde_json::Value = serde_json::from_str(&text).expect("json");
+    other["lens"]["focal_length_mm"] = 151.0.into();
+    std::fs::write(dir.join("other.json"), other.to_string()).expect("other profile");
+    let out = check_config(&config_naming(&dir, "other.json"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("calibration") && err.contains("another lens"),
+        "{err}"
+    );
+    let out = check_config(&config_naming(&dir, "missing.json"));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("calibration"));
+
+    // The daemon on that config.
+    let config = config_naming(&dir, "rig.json");
+    let storage = dir.join("sweeps");
+    let args: Vec<&std::ffi::OsStr> = vec![
+        "serve".as_ref(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--bind".as_ref(),
+        "127.0.0.1:0".as_ref(),
+        "--storage".as_ref(),
+        storage.as_os_str(),
+    ];
+    let (mut daemon, addr) = common::spawn_scheimd(&args, &[]);
+    common::home(addr);
+    let status = common::http(addr, "GET", "/v1/status", "").json();
+    let cal = &status["calibration"];
+    assert!(
+        cal["path"]
+            .as_str()
+            .is_some_and(|p| p.ends_with("rig.json")),
+        "{cal}"
+    );
+    assert_eq!(cal["provenance"]["views"], 20);
+    assert_eq!(cal["provenance"]["date"], profile.provenance.date.as_str());
+
+    // Focus on the target, the lens left to the rig: axis positions back, and the optical
+    // pose they give, the calibration's zeros between them.
+    let (c, n) = target();
+    let body = serde_json::json!({
+        "plane": {"point_mm": [c.x, c.y, c.z], "normal": [n.x, n.y, n.z]},
+        "axes": ["lens_tilt", "sensor_distance"],
+    });
+    let r = common::http(addr, "POST", "/v1/optics/focus", &body.to_string());
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    let zero = &profile.parameters.axis_zero;
+    let optical = &v["rig"]["optical_pose"];
+    let pose = &v["pose"];
+    let diff = |k: &str| optical[k].as_f64().unwrap() - pose[k].as_f64().unwrap();
+    assert!(
+        (diff("lens_tilt_deg") - zero.lens_tilt_deg).abs() < 1e-9,
+        "{v}"
+    );
+    assert!(
+        (diff("sensor_distance_mm") - zero.sensor_distance_mm).abs() < 1e-9,
+        "{v}"
+    );
+    assert!(v["rig"]["calibration"]["path"].is_string(), "{v}");
+    // With a lens, the request is the calculator it was: no rig in the answer.
+    let mut with_lens = body.clone();
+    with_lens["lens"] = serde_json::to_value(profile.lens).expect("lens");
+    with_lens["pose"] = pose.clone();
+    let r = common::http(addr, "POST", "/v1/optics/focus", &with_lens.to_string());
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert!(r.json().get("rig").is_none());
+    // A lens without a pose is a problem naming pose.
+    let mut no_pose = body.clone();
+    no_pose["lens"] = with_lens["lens"].clone();
+    let r = common::http(addr, "POST", "/v1/optics/focus", &no_pose.to_string());
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(
+        r.json()["field"],
+        "pose",
+        "{}",
+        String::from_utf8_lossy(&r.body)
+    );
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn without_a_rig_the_lens_is_required() {
+    let (c, n) = target();
+    let req = FocusRequest {
+        lens: None,
+        pose: Some(Pose::fronto_parallel(170.0)),
+        plane: PlaneSpec {
+            point_mm: c.into(),
+            normal: n.into(),
+        },
+        axes: vec![Axis::SensorDistance],
+        limits: BTreeMap::new(),
+        sensor: None,
+        framing_px: None,
+        apply: false,
+    };
+    let e = scheimd::api::optics::focus(&req).expect_err("no lens, no rig");
+    assert_eq!(e.field.as_deref(), Some("lens"));
+}
