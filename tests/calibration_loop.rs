@@ -61,6 +61,10 @@ fn soft_limits(config: &Config) -> BTreeMap<Axis, AxisLimits> {
 
 /// The daemon's answer: axis positions that focus `target` with the sensor's three axes.
 fn focus_axes(rig: &RigContext) -> Pose {
+    focus_answer(rig).pose
+}
+
+fn focus_answer(rig: &RigContext) -> scheimd::api::optics::FocusResponse {
     let (c, n) = target();
     let req = FocusRequest {
         lens: None,
@@ -77,7 +81,7 @@ fn focus_axes(rig: &RigContext) -> Pose {
     };
     let resp = focus_on(&req, Some(rig)).expect("solves");
     assert!(resp.reachable, "{resp:?}");
-    resp.pose
+    resp
 }
 
 /// How far the truth's plane of sharp focus at `axes` is from the target: (distance along z at
@@ -133,19 +137,32 @@ fn calibration_puts_the_plane_of_sharp_focus_where_it_was_asked() {
         .rig_optics(&config.lens, &config.sensor)
         .expect("for this lens and sensor");
     let now = Pose::fronto_parallel(170.0);
-    let context = |optics: RigOptics| RigContext {
+    let context = |optics: RigOptics, profile: Option<Profile>| RigContext {
         optics,
         axes_now: Some(now),
         soft_limits: soft_limits(&config),
         calibration: None,
+        profile,
     };
-    let nominal = context(RigOptics {
-        lens: config.lens,
-        sensor: config.sensor,
-        geometry: RigGeometry::nominal(),
-    });
+    let nominal = context(
+        RigOptics {
+            lens: config.lens,
+            sensor: config.sensor,
+            geometry: RigGeometry::nominal(),
+        },
+        None,
+    );
     let before = truth_error(&config, &focus_axes(&nominal));
-    let after = truth_error(&config, &focus_axes(&context(calibrated)));
+    let answer = focus_answer(&context(calibrated, Some(profile)));
+    let after = truth_error(&config, &answer.pose);
+    let sd = answer
+        .rig
+        .and_then(|r| r.uncertainty)
+        .expect("a calibration with a covariance gives an uncertainty");
+    eprintln!(
+        "the calibration's own uncertainty there: {:.2} mm along z, {:.3} / {:.3} deg of tilt",
+        sd.offset_mm, sd.tilt_deg[0], sd.tilt_deg[1]
+    );
     eprintln!(
         "plane of sharp focus vs the target (truth): uncalibrated {:+.2} mm at the centre, \
          {:.3} deg, worst blur {:.1} um; calibrated {:+.2} mm, {:.3} deg, worst blur {:.1} um",
@@ -163,6 +180,12 @@ fn calibration_puts_the_plane_of_sharp_focus_where_it_was_asked() {
     assert!(after.0.abs() < 30.0, "{after:?}");
     assert!(after.1 < before.1.max(0.5), "{after:?} vs {before:?}");
     assert!(after.2 < before.2, "{after:?} vs {before:?}");
+    // And the error is what the calibration's covariance says it may be: within three of its
+    // standard deviations, where the uncalibrated error is far outside them.
+    assert!(after.0.abs() <= 3.0 * sd.offset_mm, "{after:?} vs {sd:?}");
+    assert!(before.0.abs() > 3.0 * sd.offset_mm, "{before:?} vs {sd:?}");
+    let tilt_sd = sd.tilt_deg[0].hypot(sd.tilt_deg[1]);
+    assert!(after.1 <= 3.0 * tilt_sd, "{after:?} vs {sd:?}");
 }
 
 /// config/sim.toml in `dir`, its lens profile by absolute path, naming `calibration`.
@@ -276,6 +299,10 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
         "{v}"
     );
     assert!(v["rig"]["calibration"]["path"].is_string(), "{v}");
+    let sd = v["rig"]["uncertainty"]["offset_mm"]
+        .as_f64()
+        .expect("an uncertainty");
+    assert!(sd > 0.0 && sd.is_finite(), "{v}");
     // With a lens, the request is the calculator it was: no rig in the answer.
     let mut with_lens = body.clone();
     with_lens["lens"] = serde_json::to_value(profile.lens).expect("lens");

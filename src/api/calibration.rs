@@ -4,7 +4,7 @@
 //! every field; `*_px` in pixels (centres at integer + 0.5, OPTICS.md).
 
 use super::error::ApiError;
-use crate::calibration::profile::Provenance;
+use crate::calibration::profile::{Covariance, Provenance};
 use crate::calibration::{self, detect, Board, Fit, Nominal, Param, PupilModel, View};
 use crate::optics::{InvalidInput, Lens, Pose, SensorGrid};
 use serde::{Deserialize, Serialize};
@@ -114,6 +114,9 @@ pub struct CalibrationResult {
     pub warnings: Vec<String>,
     /// Every pupil model on the same corners.
     pub comparison: Vec<ModelFit>,
+    /// The fitted parameters' covariance (degrees, mm, px): what the daemon propagates into
+    /// the uncertainty of a plane of sharp focus.
+    pub covariance: Covariance,
     /// The nominal lens and sensor the fit started from: a config that names this profile must
     /// have these.
     pub lens: Lens,
@@ -365,6 +368,8 @@ pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<Calibratio
         .iter()
         .filter_map(|p| fit.std[p.index()].map(|s| (*p, s)))
         .collect();
+    let fitted: Vec<Param> = params.iter().map(|(p, _)| *p).collect();
+    let covariance = Covariance::of(&fit, &fitted);
     let corners = views
         .iter()
         .map(|v| v.corners_px.iter().flatten().count())
@@ -410,6 +415,7 @@ pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<Calibratio
             .collect(),
         warnings,
         comparison,
+        covariance,
         lens: req.lens,
         sensor: req.sensor,
         provenance: Provenance {

@@ -52,6 +52,70 @@ pub struct ProfileParameters {
     pub eps2_mm: f64,
 }
 
+/// The fitted parameters' covariance, in the units `parameters` gives them (degrees, mm, px):
+/// `matrix[i][j]` for `parameters[i]`, `parameters[j]` (names as in `parameters`, dotted).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct Covariance {
+    pub parameters: Vec<String>,
+    pub matrix: Vec<Vec<f64>>,
+}
+
+impl Covariance {
+    /// The covariance of a fit: every fitted parameter (held ones left out) in external units.
+    pub fn of(fit: &super::Fit, fitted: &[super::Param]) -> Covariance {
+        let scale = |p: super::Param| {
+            if p.is_angle() {
+                180.0 / std::f64::consts::PI
+            } else {
+                1.0
+            }
+        };
+        let kept: Vec<super::Param> = fitted
+            .iter()
+            .copied()
+            .filter(|p| fit.std[p.index()].is_some())
+            .collect();
+        Covariance {
+            parameters: kept.iter().map(|p| p.name().to_string()).collect(),
+            matrix: kept
+                .iter()
+                .map(|p| {
+                    kept.iter()
+                        .map(|q| fit.covariance[p.index()][q.index()] * scale(*p) * scale(*q))
+                        .collect()
+                })
+                .collect(),
+        }
+    }
+}
+
+impl ProfileParameters {
+    /// The parameters with `name` (as in [`Covariance::parameters`]) moved by `delta`; `None`
+    /// for a name it does not have.
+    pub fn moved(&self, name: &str, delta: f64) -> Option<ProfileParameters> {
+        let mut p = *self;
+        let z = &mut p.axis_zero;
+        let v = match name {
+            "axis_zero.lens_tilt_deg" => &mut z.lens_tilt_deg,
+            "axis_zero.lens_swing_deg" => &mut z.lens_swing_deg,
+            "axis_zero.sensor_tilt_deg" => &mut z.sensor_tilt_deg,
+            "axis_zero.sensor_distance_mm" => &mut z.sensor_distance_mm,
+            "sensor_tilt_deg" => &mut p.sensor_tilt_deg,
+            "sensor_swing_deg" => &mut p.sensor_swing_deg,
+            "sensor_roll_deg" => &mut p.sensor_roll_deg,
+            "pivot_px[0]" => &mut p.pivot_px[0],
+            "pivot_px[1]" => &mut p.pivot_px[1],
+            "pixel_aspect" => &mut p.pixel_aspect,
+            "entrance_pupil_mm" => &mut p.entrance_pupil_mm,
+            "eps1_mm" => &mut p.eps1_mm,
+            "eps2_mm" => &mut p.eps2_mm,
+            _ => return None,
+        };
+        *v += delta;
+        Some(p)
+    }
+}
+
 /// What the daemon reads of a profile file.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Profile {
@@ -64,6 +128,9 @@ pub struct Profile {
     pub lens: Lens,
     pub sensor: SensorGrid,
     pub provenance: Provenance,
+    /// Absent in a profile written before it was kept: then no uncertainty is propagated.
+    #[serde(default)]
+    pub covariance: Option<Covariance>,
 }
 
 /// Largest angle (deg) or length (mm) a profile's zero or mount may be: past it the profile is
@@ -114,6 +181,29 @@ impl Profile {
                 ));
             }
         }
+        if let Some(c) = &self.covariance {
+            let n = c.parameters.len();
+            if c.matrix.len() != n || c.matrix.iter().any(|r| r.len() != n) {
+                return Err(InvalidInput::new(
+                    "calibration.covariance.matrix",
+                    format!("must be {n} x {n}, one row and column per parameter"),
+                ));
+            }
+            if let Some(bad) = c.parameters.iter().find(|k| q.moved(k, 0.0).is_none()) {
+                return Err(InvalidInput::new(
+                    "calibration.covariance.parameters",
+                    format!("{bad:?} is no calibration parameter"),
+                ));
+            }
+            if c.matrix.iter().flatten().any(|v| !v.is_finite())
+                || (0..n).any(|i| c.matrix[i][i] < 0.0)
+            {
+                return Err(InvalidInput::new(
+                    "calibration.covariance.matrix",
+                    "not a covariance (a number is missing, or a variance is negative)",
+                ));
+            }
+        }
         self.lens
             .validate()
             .and_then(|_| self.sensor.validate())
@@ -127,6 +217,16 @@ impl Profile {
     /// sensor's mount. Refused (naming `calibration`) when the profile was fitted against
     /// another lens or sensor.
     pub fn rig_optics(&self, lens: &Lens, sensor: &SensorGrid) -> Result<RigOptics, InvalidInput> {
+        self.rig_optics_with(&self.parameters, lens, sensor)
+    }
+
+    /// [`Profile::rig_optics`] with other parameter values (for propagating the covariance).
+    pub fn rig_optics_with(
+        &self,
+        q: &ProfileParameters,
+        lens: &Lens,
+        sensor: &SensorGrid,
+    ) -> Result<RigOptics, InvalidInput> {
         if self.lens != *lens {
             return Err(InvalidInput::new(
                 "calibration",
@@ -148,7 +248,6 @@ impl Profile {
                 ),
             ));
         }
-        let q = &self.parameters;
         let shift = q.entrance_pupil_mm - lens.entrance_pupil_mm;
         let true_lens = Lens {
             entrance_pupil_mm: lens.entrance_pupil_mm + shift,

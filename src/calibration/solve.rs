@@ -53,6 +53,9 @@ pub struct Fit {
     pub iterations: usize,
     /// The noise level the residuals imply (px), which scales the covariance.
     pub sigma_px: f64,
+    /// The rig parameters' covariance (indexed by [`Param`], internal units; the board poses
+    /// marginalised out; rows and columns of held parameters zero).
+    pub covariance: [[f64; RIG_PARAMS]; RIG_PARAMS],
 }
 
 /// A found corner: its id, where it is on the board (board frame, mm), where it was seen (px).
@@ -482,9 +485,15 @@ fn fit(
         ));
     }
     let mut std = [None; RIG_PARAMS];
+    let mut covariance = [[0.0; RIG_PARAMS]; RIG_PARAMS];
     for p in Param::ALL {
         if let Some(c) = columns[p.index()] {
             std[p.index()] = Some((pinv[(c, c)] * sigma2).sqrt() * d[c]);
+            for q in Param::ALL {
+                if let Some(k) = columns[q.index()] {
+                    covariance[p.index()][q.index()] = pinv[(c, k)] * sigma2 * d[c] * d[k];
+                }
+            }
         }
     }
 
@@ -516,6 +525,7 @@ fn fit(
         warnings,
         iterations,
         sigma_px: sigma2.sqrt(),
+        covariance,
     })
 }
 

@@ -37,6 +37,7 @@ pub fn rig_context(acq: &Acquisition) -> RigContext {
         axes_now: measured_pose(&status),
         soft_limits,
         calibration: acq.calibration().map(|c| c.info()),
+        profile: acq.calibration().map(|c| c.profile.clone()),
     }
 }
 

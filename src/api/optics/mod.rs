@@ -421,8 +421,10 @@ pub fn focus_on(req: &FocusRequest, rig: Option<&RigContext>) -> Result<FocusRes
                 .sensor
                 .or(req.framing_px.is_some().then_some(rig.optics.sensor));
             let mut resp = focus_model(req, &rig.optics.lens, &optical, &limits, sensor.as_ref())?;
-            resp.rig = Some(rig.answer(resp.pose));
-            resp.pose = rig.axes_for(&resp.pose, "plane")?;
+            let optical = resp.pose;
+            resp.pose = rig.axes_for(&optical, "plane")?;
+            let at = Vector3::from(req.plane.point_mm);
+            resp.rig = Some(rig.answer(optical, &resp.pose, &at));
             Ok(resp)
         }
     }
@@ -549,8 +551,10 @@ pub fn volume_on(
             let (optical, limits) = rig.start(&req.axes, &req.limits, &axes);
             let sensor = req.sensor.unwrap_or(rig.optics.sensor);
             let mut resp = volume_model(req, &rig.optics.lens, &sensor, &optical, &limits)?;
-            resp.rig = Some(rig.answer(resp.pose));
-            resp.pose = rig.axes_for(&resp.pose, "volume")?;
+            let optical = resp.pose;
+            resp.pose = rig.axes_for(&optical, "volume")?;
+            let at = Vector3::from(req.volume.center_mm);
+            resp.rig = Some(rig.answer(optical, &resp.pose, &at));
             for sweep in [&mut resp.focal_sweep, &mut resp.tilt_sweep]
                 .into_iter()
                 .flatten()

@@ -4,8 +4,9 @@
 //! ([`crate::optics::RigGeometry`]). The answer's poses go back to axis positions, so that
 //! `apply` and a sweep move the stage to where the model put the plane of sharp focus.
 
-use crate::calibration::profile::CalibrationInfo;
-use crate::optics::{Axis, AxisLimits, InvalidInput, Pose, RigOptics};
+use crate::calibration::profile::{CalibrationInfo, Profile};
+use crate::optics::{Axis, AxisLimits, Imaging, InvalidInput, Pose, RigOptics};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -18,6 +19,44 @@ pub struct RigContext {
     /// The stage's soft limits (degrees and mm, axis positions).
     pub soft_limits: BTreeMap<Axis, AxisLimits>,
     pub calibration: Option<CalibrationInfo>,
+    /// The active calibration's profile (its parameters and covariance), for the uncertainty.
+    pub profile: Option<Profile>,
+}
+
+/// One standard deviation of where the plane of sharp focus lies at an answer's axes,
+/// propagated to first order from the calibration's covariance (`J C J^T`, the Jacobian by
+/// central differences of one standard deviation through the rig the profile makes and the
+/// model's plane of sharp focus at those axes).
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct FocusUncertainty {
+    /// Where it is measured: the requested plane's point (focus) or the volume's centre ({C}).
+    pub at_mm: [f64; 3],
+    /// The plane's position along z of {C} through `at_mm` (mm).
+    pub offset_mm: f64,
+    /// Its tilt about the x and the y axis of {C} (deg).
+    pub tilt_deg: [f64; 2],
+}
+
+/// The plane of sharp focus of `optics` at `axes`: where it crosses the line along z through
+/// `at` (mm), and its normal's angles about x and y (rad).
+fn plane_measure(optics: &RigOptics, axes: &Pose, at: &Vector3<f64>) -> Option<[f64; 3]> {
+    let im = Imaging::new(&optics.lens, &optics.geometry.optical(axes)).ok()?;
+    let p = im.plane_of_sharp_focus()?;
+    let n = if p.normal.z < 0.0 {
+        -p.normal
+    } else {
+        p.normal
+    };
+    let d = if p.normal.z < 0.0 {
+        -p.offset_mm
+    } else {
+        p.offset_mm
+    };
+    if n.z.abs() < 1e-9 {
+        return None;
+    }
+    let z = (d - n.x * at.x - n.y * at.y) / n.z;
+    Some([z, (-n.y).atan2(n.z), n.x.atan2(n.z)])
 }
 
 /// Added to an answer computed for the daemon's rig: its `pose` fields are axis positions,
@@ -28,6 +67,9 @@ pub struct RigAnswer {
     pub optical_pose: Pose,
     /// The calibration that maps the two; null: the config's rig as written (they are equal).
     pub calibration: Option<CalibrationInfo>,
+    /// How well the calibration knows where the plane of sharp focus of `pose` lies; null
+    /// without a calibration (or one without a covariance).
+    pub uncertainty: Option<FocusUncertainty>,
 }
 
 impl RigContext {
@@ -107,10 +149,51 @@ impl RigContext {
         })
     }
 
-    pub fn answer(&self, optical_pose: Pose) -> RigAnswer {
+    /// The rig's side of an answer whose axis positions are `axes` (optical pose
+    /// `optical_pose`), its uncertainty measured at `at` ({C}).
+    pub fn answer(&self, optical_pose: Pose, axes: &Pose, at: &Vector3<f64>) -> RigAnswer {
         RigAnswer {
             optical_pose,
             calibration: self.calibration.clone(),
+            uncertainty: self.uncertainty(axes, at),
         }
+    }
+
+    /// [`FocusUncertainty`] at the axis positions `axes`.
+    pub fn uncertainty(&self, axes: &Pose, at: &Vector3<f64>) -> Option<FocusUncertainty> {
+        let profile = self.profile.as_ref()?;
+        let cov = profile.covariance.as_ref()?;
+        let at_rig = |q| {
+            let optics = profile
+                .rig_optics_with(&q, &profile.lens, &profile.sensor)
+                .ok()?;
+            plane_measure(&optics, axes, at)
+        };
+        // Per parameter, the measure's change per unit of it.
+        let mut jac = Vec::with_capacity(cov.parameters.len());
+        for (k, name) in cov.parameters.iter().enumerate() {
+            let h = cov.matrix[k][k].sqrt();
+            if !(h > 0.0) {
+                jac.push([0.0; 3]);
+                continue;
+            }
+            let up = at_rig(profile.parameters.moved(name, h)?)?;
+            let down = at_rig(profile.parameters.moved(name, -h)?)?;
+            jac.push([0, 1, 2].map(|i| (up[i] - down[i]) / (2.0 * h)));
+        }
+        let var = |i: usize| {
+            let mut v = 0.0;
+            for (a, ja) in jac.iter().enumerate() {
+                for (b, jb) in jac.iter().enumerate() {
+                    v += ja[i] * cov.matrix[a][b] * jb[i];
+                }
+            }
+            v.max(0.0).sqrt()
+        };
+        Some(FocusUncertainty {
+            at_mm: (*at).into(),
+            offset_mm: var(0),
+            tilt_deg: [var(1).to_degrees(), var(2).to_degrees()],
+        })
     }
 }
