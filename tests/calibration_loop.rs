@@ -345,3 +345,73 @@ fn without_a_rig_the_lens_is_required() {
     let e = scheimd::api::optics::focus(&req).expect_err("no lens, no rig");
     assert_eq!(e.field.as_deref(), Some("lens"));
 }
+
+/// Where the plane of sharp focus of `optics` at `axes` crosses the line along z through `at`.
+fn focus_z(optics: &RigOptics, axes: &Pose, at: &Vector3<f64>) -> f64 {
+    let im = scheimd::optics::Imaging::new(&optics.lens, &optics.geometry.optical(axes))
+        .expect("a pose the model takes");
+    let p = im.plane_of_sharp_focus().expect("a plane of sharp focus");
+    (p.offset_mm - p.normal.x * at.x - p.normal.y * at.y) / p.normal.z
+}
+
+/// Issue 13's cross-validation: two calibrations from disjoint halves of the views (each
+/// placement's first and third stage pose against its second and fourth) predict the plane of
+/// sharp focus at the same axes; their difference must be what their uncertainties allow.
+#[test]
+fn two_halves_of_the_views_agree_within_their_uncertainty() {
+    let config = Config::builtin().expect("the built-in rig");
+    let full = example();
+    let mut seen = BTreeMap::new();
+    let mut halves = [full.clone(), full.clone()];
+    for h in &mut halves {
+        h.views.clear();
+    }
+    for v in &full.views {
+        let k = seen.entry(v.placement).or_insert(0usize);
+        halves[*k % 2].views.push(v.clone());
+        *k += 1;
+    }
+    let (c, _) = target();
+    let now = Pose::fronto_parallel(170.0);
+    let fits: Vec<(f64, f64)> = halves
+        .iter()
+        .map(|req| {
+            let text = serde_json::to_string(&calibrate(req, Path::new(".")).expect("a half fits"))
+                .expect("encodes");
+            let profile = Profile::parse(&text).expect("reads back");
+            let optics = profile
+                .rig_optics(&config.lens, &config.sensor)
+                .expect("for this rig");
+            let rig = RigContext {
+                optics,
+                axes_now: Some(now),
+                soft_limits: soft_limits(&config),
+                calibration: None,
+                profile: Some(profile),
+            };
+            // Axes that focus near the target's distance (2 m), the sensor turned a little.
+            let axes = Pose {
+                sensor_tilt: 2f64.to_radians(),
+                sensor_swing: (-1f64).to_radians(),
+                sensor_distance_mm: 161.5,
+                ..now
+            };
+            let sd = rig.uncertainty(&axes, &c).expect("an uncertainty");
+            (focus_z(&rig.optics, &axes, &c), sd.offset_mm)
+        })
+        .collect();
+    let diff = fits[0].0 - fits[1].0;
+    let sd = fits[0].1.hypot(fits[1].1);
+    eprintln!(
+        "halves: plane of sharp focus at z {:.2} (sd {:.2}) and {:.2} (sd {:.2}) mm; difference \
+         {diff:+.2} mm, {:.2} of its sd",
+        fits[0].0,
+        fits[0].1,
+        fits[1].0,
+        fits[1].1,
+        diff.abs() / sd
+    );
+    assert!(diff.abs() <= 3.0 * sd, "{fits:?}");
+    // Each half knows the plane less well than all the views do (sd 11 mm), but not hopelessly.
+    assert!(fits.iter().all(|f| f.1 > 5.0 && f.1 < 60.0), "{fits:?}");
+}
