@@ -122,9 +122,25 @@ fn views(
     truth: &SimTruth,
     config: &TestRig,
     board: &Board,
+    shape: (usize, usize),
+    noise_px: f64,
+    seed: u64,
+) -> Vec<(View, BoardPose)> {
+    views_with_focus(truth, config, board, shape, noise_px, seed, false)
+}
+
+/// [`views`], and with `in_focus` one more view per placement: at its base pose with the sensor
+/// distance where the truth's sharp image of the board's centre lies on the sensor (found by the
+/// simulator's own Newton conjugate), give or take 0.01 mm, as a focal sweep's sharpest frame
+/// would place it.
+fn views_with_focus(
+    truth: &SimTruth,
+    config: &TestRig,
+    board: &Board,
     (placements, per_placement): (usize, usize),
     noise_px: f64,
     seed: u64,
+    in_focus: bool,
 ) -> Vec<(View, BoardPose)> {
     let mut rng = Rng(seed);
     let mut out = vec![];
@@ -154,9 +170,23 @@ fn views(
             rotation: turn,
             translation: center,
         };
-        for k in 0..per_placement {
+        let sharp = in_focus.then(|| {
+            let sharp_image = rig
+                .newton_conjugate(&center)
+                .expect("the centre has an image");
+            let n = rig.sensor_normal();
+            // The sensor plane n . (x - (0, 0, z')) = 0 through the sharp image, in reported mm.
+            let z_true = n.dot(&sharp_image) / n.z;
             let mut axes = base;
-            if k > 0 {
+            axes.sensor_distance_mm = z_true - truth.axis_zero.sensor_distance_mm
+                + scheimd::calibration::solve::FOCUS_SD_MM * rng.gauss();
+            axes
+        });
+        for k in 0..per_placement + usize::from(sharp.is_some()) {
+            let mut axes = base;
+            if k == per_placement {
+                axes = sharp.expect("the sharp view comes last");
+            } else if k > 0 {
                 let l = config.lens_step_deg;
                 axes.lens_tilt += rng.range(-l, l).to_radians();
                 axes.lens_swing += rng.range(-l, l).to_radians();
@@ -177,6 +207,7 @@ fn views(
                     axes,
                     corners_px,
                     placement,
+                    in_focus: k == per_placement,
                 },
                 pose,
             ));
@@ -427,7 +458,8 @@ fn example_request() -> serde_json::Value {
         inner_corners: [9, 7],
         square_mm: 3.0,
     };
-    let views: Vec<serde_json::Value> = views(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 11)
+    let views: Vec<serde_json::Value> =
+        views_with_focus(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 11, true)
         .into_iter()
         .map(|(v, _)| {
             let round = |x: f64| (x * 1e4).round() / 1e4;
@@ -440,6 +472,7 @@ fn example_request() -> serde_json::Value {
                     "sensor_distance_mm": round(v.axes.sensor_distance_mm),
                 },
                 "placement": v.placement,
+                "in_focus": v.in_focus,
                 "corners_px": v.corners_px.iter().map(|c| c.map(|[u, w]| [round(u), round(w)])).collect::<Vec<_>>(),
             })
         })
@@ -665,5 +698,51 @@ fn the_moving_pupil_explains_radial_distortion_and_the_fixed_pupil_does_not() {
         fixed.rms_px > 3.0 * floor,
         "fixed pupil rms {}",
         fixed.rms_px
+    );
+}
+
+/// Corners alone know a long lens's lens-to-sensor distance only to about 0.1 mm (it trades
+/// against the boards' distances through the image scale), which a 150 mm lens at 2 m magnifies
+/// into 20 mm of focus. One view per placement taken at the board centre's best focus adds the
+/// lens equation itself: the distance comes out some ten times better.
+#[test]
+fn views_at_best_focus_pin_the_lens_to_sensor_distance() {
+    let rig = TestRig::builtin();
+    let board = Board {
+        inner_corners: [9, 7],
+        square_mm: 3.0,
+    };
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    let (want, _) = truth_parameters(&rig.sim_truth, &rig);
+    let gap =
+        |p: &[f64; 13]| p[Param::SensorDistanceZero.index()] - p[Param::EntrancePupil.index()];
+    let fits: Vec<(f64, f64, f64)> = [false, true]
+        .iter()
+        .map(|&in_focus| {
+            let views: Vec<View> =
+                views_with_focus(&rig.sim_truth, &rig, &board, (5, 4), 0.05, 7, in_focus)
+                    .into_iter()
+                    .map(|v| v.0)
+                    .collect();
+            let fit = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
+            let k = Param::SensorDistanceZero.index();
+            (gap(&fit.rig) - gap(&want), fit.std[k].unwrap(), fit.rms_px)
+        })
+        .collect();
+    eprintln!(
+        "lens-to-sensor distance off by {:+.4} mm (sensor zero sd {:.4}) from corners alone, \
+         {:+.4} mm (sd {:.4}) with a view at best focus per placement; rms {:.4} / {:.4} px",
+        fits[0].0, fits[0].1, fits[1].0, fits[1].1, fits[0].2, fits[1].2
+    );
+    assert!(fits[1].1 < 0.25 * fits[0].1, "{fits:?}");
+    assert!(fits[1].0.abs() < 0.02, "{fits:?}");
+    assert!(fits[1].0.abs() <= 3.0 * fits[1].1, "{fits:?}");
+    // The corners still fit at their noise floor.
+    assert!(
+        fits[1].2 < 1.02 * 0.05 * std::f64::consts::SQRT_2,
+        "{fits:?}"
     );
 }

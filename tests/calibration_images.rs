@@ -194,6 +194,7 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
                 axes,
                 corners_px: corners,
                 placement,
+                in_focus: false,
             });
         }
     }

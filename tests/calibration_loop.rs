@@ -179,7 +179,7 @@ fn calibration_puts_the_plane_of_sharp_focus_where_it_was_asked() {
     );
     assert!(after.0.abs() < 30.0, "{after:?}");
     assert!(after.1 < before.1.max(0.5), "{after:?} vs {before:?}");
-    assert!(after.2 < before.2, "{after:?} vs {before:?}");
+    assert!(after.2 < 0.2 * before.2, "{after:?} vs {before:?}");
     // And the error is what the calibration's covariance says it may be: within three of its
     // standard deviations, where the uncalibrated error is far outside them.
     assert!(after.0.abs() <= 3.0 * sd.offset_mm, "{after:?} vs {sd:?}");
@@ -273,7 +273,7 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
             .is_some_and(|p| p.ends_with("rig.json")),
         "{cal}"
     );
-    assert_eq!(cal["provenance"]["views"], 20);
+    assert_eq!(cal["provenance"]["views"], 25);
     assert_eq!(cal["provenance"]["date"], profile.provenance.date.as_str());
 
     // Focus on the target, the lens left to the rig: axis positions back, and the optical
@@ -354,8 +354,8 @@ fn focus_z(optics: &RigOptics, axes: &Pose, at: &Vector3<f64>) -> f64 {
     (p.offset_mm - p.normal.x * at.x - p.normal.y * at.y) / p.normal.z
 }
 
-/// Issue 13's cross-validation: two calibrations from disjoint halves of the views (each
-/// placement's first and third stage pose against its second and fourth) predict the plane of
+/// Issue 13's cross-validation: two calibrations from disjoint halves of the views (alternate
+/// stage poses of each placement) predict the plane of
 /// sharp focus at the same axes; their difference must be what their uncertainties allow.
 #[test]
 fn two_halves_of_the_views_agree_within_their_uncertainty() {
@@ -368,7 +368,10 @@ fn two_halves_of_the_views_agree_within_their_uncertainty() {
     }
     for v in &full.views {
         let k = seen.entry(v.placement).or_insert(0usize);
-        halves[*k % 2].views.push(v.clone());
+        // Alternate within a placement, starting on the other half every other placement, so
+        // that both halves have views at best focus (each placement's last).
+        let p = v.placement.unwrap_or(0) as usize;
+        halves[(*k + p) % 2].views.push(v.clone());
         *k += 1;
     }
     let (c, _) = target();
@@ -412,6 +415,7 @@ fn two_halves_of_the_views_agree_within_their_uncertainty() {
         diff.abs() / sd
     );
     assert!(diff.abs() <= 3.0 * sd, "{fits:?}");
-    // Each half knows the plane less well than all the views do (sd 11 mm), but not hopelessly.
-    assert!(fits.iter().all(|f| f.1 > 5.0 && f.1 < 60.0), "{fits:?}");
+    // Each half knows the plane less well than all the views do (sd 0.7 mm at the target),
+    // but within the depth of field (some 15 mm here).
+    assert!(fits.iter().all(|f| f.1 > 0.0 && f.1 < 5.0), "{fits:?}");
 }

@@ -50,6 +50,11 @@ pub struct ViewSpec {
     /// default each view has a placement of its own.
     #[serde(default)]
     pub placement: Option<u32>,
+    /// The stage was at the board centre's best focus for this view (the sharpest frame of a
+    /// focal sweep over the board): the fit then also holds the centre's sharp image on the
+    /// sensor, which pins the lens-to-sensor distance (default false).
+    #[serde(default)]
+    pub in_focus: bool,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -255,6 +260,7 @@ fn views(
             axes: v.pose,
             corners_px: corners,
             placement,
+            in_focus: v.in_focus,
         });
     }
     // Detected views of one placement numbered alike: the detector numbers from the visual

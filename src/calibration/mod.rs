@@ -64,4 +64,8 @@ pub struct View {
     pub corners_px: Vec<Option<[f64; 2]>>,
     /// The board's placement (views with the same number share a pose).
     pub placement: usize,
+    /// The stage was at the board centre's best focus (a focal sweep's sharpest frame): the
+    /// centre's sharp image lies on the sensor, which pins the lens-to-sensor distance that the
+    /// corners alone know only to about 0.1 mm on a long lens (`model::defocus_in`).
+    pub in_focus: bool,
 }

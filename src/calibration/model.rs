@@ -340,6 +340,7 @@ pub struct ViewRig<T> {
     a_n: f64,
     c: f64,
     m_p: f64,
+    f: f64,
 }
 
 /// The rig `rig` (indexed by [`Param`]) at the reported axes `axes`.
@@ -375,7 +376,40 @@ pub fn view_rig<T: Real>(nominal: &Nominal, rig: &[T; RIG_PARAMS], axes: &Pose) 
         a_n: nominal.front_gap(),
         c: nominal.rear_gap(),
         m_p: nominal.lens.pupil_magnification,
+        f: nominal.lens.focal_length_mm,
     }
+}
+
+/// How far behind the sensor plane (mm, along its normal; negative: in front of it) the sharp
+/// image of the point `x` ({C}, mm) lies: the pupil-centric conjugate (OPTICS.md Forward model
+/// 2: `X = R_l^T (x - E)`, `k = f m_p / (m_p X_z + f)`, `x' = E' + R_l (k X_x, k X_y, k m_p X_z)`)
+/// against the sensor plane through `(0, 0, z'_o)`. Zero where `x` is in focus: what a view
+/// taken at a focal sweep's sharpest frame says of the lens-to-sensor distance.
+pub fn defocus_in<T: Real>(view: &ViewRig<T>, x: &V3<T>) -> Option<T> {
+    let rl = &view.rl;
+    let axis = [rl[0][2], rl[1][2], rl[2][2]];
+    let xl = mtv(
+        rl,
+        &[
+            x[0] - axis[0] * view.d_e,
+            x[1] - axis[1] * view.d_e,
+            x[2] - axis[2] * view.d_e,
+        ],
+    );
+    let den = xl[2] * view.m_p + view.f;
+    if !(den.re().abs() > 1e-9 * view.f) {
+        return None;
+    }
+    let k = T::cst(view.f * view.m_p) / den;
+    let y = mv(rl, &[k * xl[0], k * xl[1], k * xl[2] * view.m_p]);
+    let ri = &view.ri;
+    let n = [ri[0][2], ri[1][2], ri[2][2]];
+    let image = [
+        axis[0] * view.d_e2 + y[0],
+        axis[1] * view.d_e2 + y[1],
+        axis[2] * view.d_e2 + y[2] - view.z_o,
+    ];
+    Some(dot(&n, &image))
 }
 
 /// Where the board point `p` (board frame, mm) of a board at `R_b p + t_b` ({C}) lands on the

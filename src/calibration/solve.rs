@@ -12,7 +12,8 @@
 use super::init;
 use super::jet::Jet;
 use super::model::{
-    exp_so3, from_m3, mm, project_in, to_m3, view_rig, BoardPose, Nominal, Param, RIG_PARAMS,
+    defocus_in, exp_so3, from_m3, mm, project_in, to_m3, view_rig, BoardPose, Nominal, Param,
+    RIG_PARAMS,
 };
 use super::{Board, View};
 use crate::optics::InvalidInput;
@@ -58,6 +59,15 @@ pub struct Fit {
     pub covariance: [[f64; RIG_PARAMS]; RIG_PARAMS],
 }
 
+/// How well a focal sweep's sharpest frame places the board centre's sharp image (mm, image
+/// side): an eighth of the image-side depth of field `2 N c` at f/4 and a 10 um circle.
+pub const FOCUS_SD_MM: f64 = 0.01;
+
+/// The corner noise (px) a focus residual is weighed against: a sharp-frame residual of
+/// [`FOCUS_SD_MM`] counts as a corner this far off. (The covariance is then scaled by the
+/// noise the residuals show, the corners' mostly.)
+const FOCUS_WEIGHT_PX: f64 = 0.05;
+
 /// A found corner: its id, where it is on the board (board frame, mm), where it was seen (px).
 type Corner = (usize, [f64; 3], [f64; 2]);
 
@@ -87,6 +97,9 @@ impl Data<'_> {
                 let q = project_in(&view, &rot, &t, p)?;
                 r.push(q[0] - obs[0]);
                 r.push(q[1] - obs[1]);
+            }
+            if self.views[v].in_focus {
+                r.push(defocus_in(&view, &t)? * (FOCUS_WEIGHT_PX / FOCUS_SD_MM));
             }
         }
         Some(r)
@@ -127,9 +140,20 @@ impl Data<'_> {
                 idx[RIG_PARAMS + k] = base + k;
             }
             let view = view_rig(self.nominal, &rig, &self.views[v].axes);
-            for (_, p, obs) in pts {
-                let q = project_in(&view, &rot, &t, p)?;
-                for (qi, oi) in q.iter().zip(obs) {
+            // The sharp-frame residual (the board centre's defocus, weighed) rides along as
+            // one more observation of value 0.
+            let focus = if self.views[v].in_focus {
+                Some(defocus_in(&view, &t)? * (FOCUS_WEIGHT_PX / FOCUS_SD_MM))
+            } else {
+                None
+            };
+            let corners = pts.iter().map(|(_, p, obs)| {
+                project_in(&view, &rot, &t, p).map(|q| [(q[0], obs[0]), (q[1], obs[1])])
+            });
+            let focus =
+                focus.map(|d| Some([(d, 0.0), (<Jet<J> as super::jet::Real>::cst(0.0), 0.0)]));
+            for pair in corners.chain(focus) {
+                for (qi, oi) in pair? {
                     let r = qi.v - oi;
                     for a in 0..J {
                         if idx[a] == usize::MAX || qi.d[a] == 0.0 {
@@ -355,7 +379,8 @@ fn fit(
         }
     }
     let n = free + 6 * placements;
-    let m: usize = data.board_points.iter().map(|p| 2 * p.len()).sum();
+    let corner_coordinates: usize = data.board_points.iter().map(|p| 2 * p.len()).sum();
+    let m = corner_coordinates + views.iter().filter(|v| v.in_focus).count();
     if m <= n {
         return Err(InvalidInput::new(
             "views",
@@ -502,6 +527,7 @@ fn fit(
     let mut per_view = Vec::with_capacity(views.len());
     let mut worst = Vec::new();
     let mut at = 0;
+    let mut corner_ss = 0.0;
     for (v, pts) in data.board_points.iter().enumerate() {
         let mut ss = 0.0;
         for (id, _, _) in pts {
@@ -510,6 +536,10 @@ fn fit(
             worst.push((v, *id, e));
             at += 2;
         }
+        if views[v].in_focus {
+            at += 1;
+        }
+        corner_ss += ss;
         per_view.push(((ss / pts.len().max(1) as f64).sqrt(), pts.len()));
     }
     worst.sort_by(|a, b| b.2.total_cmp(&a.2));
@@ -519,7 +549,7 @@ fn fit(
         rig: state.rig,
         std,
         boards: state.boards,
-        rms_px: (cost / (m / 2) as f64).sqrt(),
+        rms_px: (corner_ss / (corner_coordinates / 2) as f64).sqrt(),
         views: per_view,
         worst,
         warnings,
