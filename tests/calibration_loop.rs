@@ -303,6 +303,31 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
         .as_f64()
         .expect("an uncertainty");
     assert!(sd > 0.0 && sd.is_finite(), "{v}");
+    // Limits the wrong way round are a problem naming them, not a failure (schemathesis found
+    // the solve's start clamping into them panic).
+    let mut reversed = body.clone();
+    reversed["limits"] = serde_json::json!({"lens_tilt": {"min": 5.0, "max": -5.0}});
+    let r = common::http(addr, "POST", "/v1/optics/focus", &reversed.to_string());
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(
+        r.json()["field"],
+        "limits.lens_tilt",
+        "{}",
+        String::from_utf8_lossy(&r.body)
+    );
+    let r = common::http(
+        addr,
+        "POST",
+        "/v1/optics/volume",
+        &serde_json::json!({
+            "volume": {"center_mm": [0.0, 0.0, -2000.0], "size_mm": [40.0, 30.0, 100.0]},
+            "coc_um": 10.0,
+            "axes": ["lens_tilt", "sensor_distance"],
+            "limits": {"sensor_distance": {"min": 190.0, "max": 150.0}},
+        })
+        .to_string(),
+    );
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
     // With a lens, the request is the calculator it was: no rig in the answer.
     let mut with_lens = body.clone();
     with_lens["lens"] = serde_json::to_value(profile.lens).expect("lens");

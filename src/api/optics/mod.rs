@@ -414,6 +414,8 @@ pub fn focus_on(req: &FocusRequest, rig: Option<&RigContext>) -> Result<FocusRes
         }
         (None, None) => Err(lens_required().into()),
         (None, Some(rig)) => {
+            // The limits as sent are checked as sent (the fields named), before they move.
+            limits_of(&req.limits)?;
             let axes = rig.axes_pose(req.pose)?;
             let (optical, limits) = rig.start(&req.axes, &req.limits, &axes);
             // Framing asks for a sensor: the rig's, unless one is sent.
@@ -547,6 +549,8 @@ pub fn volume_on(
         }
         (None, None) => Err(lens_required().into()),
         (None, Some(rig)) => {
+            // The limits as sent are checked as sent (the fields named), before they move.
+            limits_of(&req.limits)?;
             let axes = rig.axes_pose(req.pose)?;
             let (optical, limits) = rig.start(&req.axes, &req.limits, &axes);
             let sensor = req.sensor.unwrap_or(rig.optics.sensor);

@@ -91,8 +91,9 @@ impl RigContext {
     /// Axis limits (as sent, else the soft limits) moved into the optical pose at `axes`:
     /// each by the difference of the optical and the axis value there. Exact for the lens and
     /// the sensor distance (their zeros are offsets); for the sensor's angles, to first order
-    /// in the mount's tilt (a tenth of a millidegree over a real mount's range). The targets
-    /// an answer moves to are checked against the stage's own limits again before any move.
+    /// in the mount's tilt (the map is the identity plus the mount's few tenths of a degree).
+    /// The targets an answer moves to are checked against the stage's own limits again before
+    /// any move, so an answer at an optical limit can be refused, never driven past it.
     pub fn optical_limits(
         &self,
         sent: &BTreeMap<Axis, AxisLimits>,
@@ -133,8 +134,11 @@ impl RigContext {
         limits.retain(|a, _| moving.contains(a));
         let mut optical = self.optical(axes);
         for (a, l) in &limits {
-            let v = a.to_external(optical.get(*a)).clamp(l.min, l.max);
-            optical.set(*a, a.to_internal(v));
+            // Not `clamp`: it panics on a reversed pair, which the solve refuses by name later.
+            let v = a.to_external(optical.get(*a)).max(l.min).min(l.max);
+            if v.is_finite() {
+                optical.set(*a, a.to_internal(v));
+            }
         }
         (optical, limits)
     }
