@@ -14,7 +14,7 @@ use scheim_sim::raytrace::{nearest_point, spot_diameter};
 use scheimd::api::calibration::{calibrate, CalibrationRequest};
 use scheimd::api::optics::rig::RigContext;
 use scheimd::api::optics::{focus_on, FocusRequest};
-use scheimd::calibration::profile::Profile;
+use scheimd::calibration::profile::{ActiveCalibration, Profile};
 use scheimd::config::Config;
 use scheimd::optics::{Axis, AxisLimits, PlaneSpec, Pose, RigGeometry, RigOptics};
 use std::collections::BTreeMap;
@@ -41,6 +41,15 @@ fn target() -> (Vector3<f64>, Vector3<f64>) {
         Vector3::new(0.0, 0.0, -2000.0),
         Vector3::new(0.0, t.sin(), t.cos()),
     )
+}
+
+/// A calibration as the daemon holds it (the path is only a name here).
+fn active(profile: Profile, rig: RigOptics) -> std::sync::Arc<ActiveCalibration> {
+    std::sync::Arc::new(ActiveCalibration {
+        path: "rig.json".into(),
+        profile,
+        rig,
+    })
 }
 
 fn soft_limits(config: &Config) -> BTreeMap<Axis, AxisLimits> {
@@ -141,8 +150,7 @@ fn calibration_puts_the_plane_of_sharp_focus_where_it_was_asked() {
         optics,
         axes_now: Some(now),
         soft_limits: soft_limits(&config),
-        calibration: None,
-        profile,
+        calibration: profile.map(|profile| active(profile, optics)),
     };
     let nominal = context(
         RigOptics {
@@ -284,7 +292,7 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
         "axes": ["lens_tilt", "sensor_distance"],
     });
     let r = common::http(addr, "POST", "/v1/optics/focus", &body.to_string());
-    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.status, 200, "{}", r.text());
     let v = r.json();
     let zero = &profile.parameters.axis_zero;
     let optical = &v["rig"]["optical_pose"];
@@ -308,13 +316,8 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
     let mut reversed = body.clone();
     reversed["limits"] = serde_json::json!({"lens_tilt": {"min": 5.0, "max": -5.0}});
     let r = common::http(addr, "POST", "/v1/optics/focus", &reversed.to_string());
-    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
-    assert_eq!(
-        r.json()["field"],
-        "limits.lens_tilt",
-        "{}",
-        String::from_utf8_lossy(&r.body)
-    );
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["field"], "limits.lens_tilt", "{}", r.text());
     let r = common::http(
         addr,
         "POST",
@@ -327,25 +330,20 @@ fn a_config_that_names_a_profile_runs_the_daemon_through_it() {
         })
         .to_string(),
     );
-    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.status, 422, "{}", r.text());
     // With a lens, the request is the calculator it was: no rig in the answer.
     let mut with_lens = body.clone();
     with_lens["lens"] = serde_json::to_value(profile.lens).expect("lens");
     with_lens["pose"] = pose.clone();
     let r = common::http(addr, "POST", "/v1/optics/focus", &with_lens.to_string());
-    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.status, 200, "{}", r.text());
     assert!(r.json().get("rig").is_none());
     // A lens without a pose is a problem naming pose.
     let mut no_pose = body.clone();
     no_pose["lens"] = with_lens["lens"].clone();
     let r = common::http(addr, "POST", "/v1/optics/focus", &no_pose.to_string());
-    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
-    assert_eq!(
-        r.json()["field"],
-        "pose",
-        "{}",
-        String::from_utf8_lossy(&r.body)
-    );
+    assert_eq!(r.status, 422, "{}", r.text());
+    assert_eq!(r.json()["field"], "pose", "{}", r.text());
     let _ = daemon.kill();
     let _ = daemon.wait();
     let _ = std::fs::remove_dir_all(&dir);
@@ -414,8 +412,7 @@ fn two_halves_of_the_views_agree_within_their_uncertainty() {
                 optics,
                 axes_now: Some(now),
                 soft_limits: soft_limits(&config),
-                calibration: None,
-                profile: Some(profile),
+                calibration: Some(active(profile, optics)),
             };
             // Axes that focus near the target's distance (2 m), the sensor turned a little.
             let axes = Pose {

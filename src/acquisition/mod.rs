@@ -254,8 +254,8 @@ impl Acquisition {
         self.rig
     }
 
-    pub fn calibration(&self) -> Option<&ActiveCalibration> {
-        self.calibration.as_deref()
+    pub fn calibration(&self) -> Option<Arc<ActiveCalibration>> {
+        self.calibration.clone()
     }
 
     /// The model at the reported axis positions `axes`: the optical pose they give (through

@@ -36,8 +36,7 @@ pub fn rig_context(acq: &Acquisition) -> RigContext {
         optics: acq.rig_optics(),
         axes_now: measured_pose(&status),
         soft_limits,
-        calibration: acq.calibration().map(|c| c.info()),
-        profile: acq.calibration().map(|c| c.profile.clone()),
+        calibration: acq.calibration(),
     }
 }
 

@@ -4,7 +4,7 @@
 //! ([`crate::optics::RigGeometry`]). The answer's poses go back to axis positions, so that
 //! `apply` and a sweep move the stage to where the model put the plane of sharp focus.
 
-use crate::calibration::profile::{CalibrationInfo, Profile};
+use crate::calibration::profile::{ActiveCalibration, CalibrationInfo};
 use crate::optics::{Axis, AxisLimits, Imaging, InvalidInput, Pose, RigOptics};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -18,9 +18,8 @@ pub struct RigContext {
     pub axes_now: Option<Pose>,
     /// The stage's soft limits (degrees and mm, axis positions).
     pub soft_limits: BTreeMap<Axis, AxisLimits>,
-    pub calibration: Option<CalibrationInfo>,
-    /// The active calibration's profile (its parameters and covariance), for the uncertainty.
-    pub profile: Option<Profile>,
+    /// The active calibration (its profile's parameters and covariance give the uncertainty).
+    pub calibration: Option<std::sync::Arc<ActiveCalibration>>,
 }
 
 /// One standard deviation of where the plane of sharp focus lies at an answer's axes,
@@ -158,14 +157,14 @@ impl RigContext {
     pub fn answer(&self, optical_pose: Pose, axes: &Pose, at: &Vector3<f64>) -> RigAnswer {
         RigAnswer {
             optical_pose,
-            calibration: self.calibration.clone(),
+            calibration: self.calibration.as_ref().map(|c| c.info()),
             uncertainty: self.uncertainty(axes, at),
         }
     }
 
     /// [`FocusUncertainty`] at the axis positions `axes`.
     pub fn uncertainty(&self, axes: &Pose, at: &Vector3<f64>) -> Option<FocusUncertainty> {
-        let profile = self.profile.as_ref()?;
+        let profile = &self.calibration.as_ref()?.profile;
         let cov = profile.covariance.as_ref()?;
         let at_rig = |q| {
             let optics = profile
