@@ -14,6 +14,8 @@ use scheimd::optics::{Lens, Pose, SensorGrid};
 #[path = "common/rng.rs"]
 mod rng;
 use rng::Rng;
+#[path = "common/focus_truth.rs"]
+mod focus_truth;
 
 fn rot_xy(a: f64, b: f64) -> Matrix3<f64> {
     scheim_sim::raytrace::intrinsic_xy(a, b)
@@ -130,9 +132,11 @@ fn views(
 }
 
 /// [`views`], and with `in_focus` one more view per placement: at its base pose with the sensor
-/// distance where the truth's sharp image of the board's centre lies on the sensor (found by the
-/// simulator's own Newton conjugate), give or take 0.01 mm, as a focal sweep's sharpest frame
-/// would place it.
+/// distance where the truth's sharp image of the board's centre lies on the sensor (its Newton
+/// conjugate's depth on its distorted chief ray, what the renderer blurs by:
+/// `focus_truth::sharpest_sensor_distance`), give or take 0.01 mm, as a focal sweep's sharpest
+/// frame would place it (the daemon's focal search finds it to 0.004 mm:
+/// tests/calibration_session.rs).
 fn views_with_focus(
     truth: &SimTruth,
     config: &TestRig,
@@ -171,15 +175,10 @@ fn views_with_focus(
             translation: center,
         };
         let sharp = in_focus.then(|| {
-            let sharp_image = rig
-                .newton_conjugate(&center)
-                .expect("the centre has an image");
-            let n = rig.sensor_normal();
-            // The sensor plane n . (x - (0, 0, z')) = 0 through the sharp image, in reported mm.
-            let z_true = n.dot(&sharp_image) / n.z;
             let mut axes = base;
-            axes.sensor_distance_mm = z_true - truth.axis_zero.sensor_distance_mm
-                + scheimd::calibration::solve::FOCUS_SD_MM * rng.gauss();
+            axes.sensor_distance_mm =
+                focus_truth::sharpest_sensor_distance(truth, &config.lens, &base, &center)
+                    + scheimd::calibration::solve::FOCUS_SD_MM * rng.gauss();
             axes
         });
         for k in 0..per_placement + usize::from(sharp.is_some()) {

@@ -8,9 +8,11 @@
 //! focus request that leaves the lens to the rig answers in axis positions through it.
 
 mod common;
+#[path = "common/focus_truth.rs"]
+mod focus_truth;
+use focus_truth::{target, truth_error};
 
 use nalgebra::Vector3;
-use scheim_sim::raytrace::{nearest_point, spot_diameter};
 use scheimd::api::calibration::{calibrate, CalibrationRequest};
 use scheimd::api::optics::rig::RigContext;
 use scheimd::api::optics::{focus_on, FocusRequest};
@@ -32,15 +34,6 @@ fn example() -> CalibrationRequest {
 fn profile_text() -> String {
     let result = calibrate(&example(), Path::new(".")).expect("calibrates");
     serde_json::to_string_pretty(&result).expect("encodes")
-}
-
-/// The tilted target: a plane through (0, 0, -2000) mm turned 30 deg about x of {C}.
-fn target() -> (Vector3<f64>, Vector3<f64>) {
-    let t = 30f64.to_radians();
-    (
-        Vector3::new(0.0, 0.0, -2000.0),
-        Vector3::new(0.0, t.sin(), t.cos()),
-    )
 }
 
 /// A calibration as the daemon holds it (the path is only a name here).
@@ -91,51 +84,6 @@ fn focus_answer(rig: &RigContext) -> scheimd::api::optics::FocusResponse {
     let resp = focus_on(&req, Some(rig)).expect("solves");
     assert!(resp.reachable, "{resp:?}");
     resp
-}
-
-/// How far the truth's plane of sharp focus at `axes` is from the target: (distance along z at
-/// the target's centre, mm; angle between the two planes, deg; worst blur spot over the
-/// target's patch on the sensor, um).
-fn truth_error(config: &Config, axes: &Pose) -> (f64, f64, f64) {
-    let rig = config.sim_truth.rig(&config.lens, axes);
-    let (c, n) = target();
-    let u = Vector3::x();
-    let v = n.cross(&u).normalize();
-    let (exit, radius) = rig.exit_pupil().expect("an exit pupil");
-    let lens_x: Vector3<f64> = rig.lens_rotation().column(0).into();
-    let lens_y: Vector3<f64> = rig.lens_rotation().column(1).into();
-    let pupil = [(0.7, 0.0), (-0.35, 0.6), (-0.35, -0.6)]
-        .map(|(a, b)| exit + (lens_x * a + lens_y * b) * radius);
-    let mut sharp = Vec::new();
-    let mut worst_blur = 0f64;
-    for (a, b) in [
-        (0.0, 0.0),
-        (-25.0, -20.0),
-        (25.0, -20.0),
-        (-25.0, 20.0),
-        (25.0, 20.0),
-    ] {
-        let x = c + u * a + v * b;
-        // The sensor point the target point images on, and the object point sharp there.
-        let s2 = rig.chief_ray_image(&x).expect("images");
-        let s = rig.sensor_point(s2.x, s2.y);
-        let rays: Vec<_> = pupil
-            .iter()
-            .map(|p| rig.back_project(p, &s).expect("a ray back"))
-            .collect();
-        sharp.push(nearest_point(&rays).expect("the rays meet"));
-        worst_blur = worst_blur.max(spot_diameter(&rig.spot(&x, 4, 16)) * 1e3);
-    }
-    // The plane through the sharp points (the four corners' best fit, through their mean).
-    let mean = sharp.iter().sum::<Vector3<f64>>() / sharp.len() as f64;
-    let normal = (sharp[4] - sharp[1])
-        .cross(&(sharp[3] - sharp[2]))
-        .normalize();
-    let normal = if normal.z < 0.0 { -normal } else { normal };
-    // Along z through the target's centre to the fitted plane.
-    let dz = normal.dot(&(mean - c)) / normal.z;
-    let angle = normal.dot(&n).clamp(-1.0, 1.0).acos().to_degrees();
-    (dz, angle, worst_blur)
 }
 
 #[test]

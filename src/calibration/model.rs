@@ -380,11 +380,56 @@ pub fn view_rig<T: Real>(nominal: &Nominal, rig: &[T; RIG_PARAMS], axes: &Pose) 
     }
 }
 
+/// The image-side chief ray of the point `x` ({C}, mm): from E' (on the lens axis) toward where
+/// the point images, its direction `R_l (k X_x, k X_y, 1)` (lens-frame z component 1, so the
+/// ray's parameter is depth along the axis from E'). Seed 001 Eq. 5-8: the object-side chief ray
+/// crosses the axis `sigma(theta)` in front of the entrance pupil. `None` behind the lens or
+/// beside it beyond the field equation's root.
+fn exit_chief_ray<T: Real>(view: &ViewRig<T>, x: &V3<T>) -> Option<(V3<T>, V3<T>)> {
+    let rl = &view.rl;
+    let xl = mtv(rl, x);
+    let z_l = view.d_e - xl[2];
+    if !(z_l.re() > 0.0) {
+        return None;
+    }
+
+    // The chief ray's crossing of the axis (Eq. 5), in front of E by sigma.
+    let [eps1, eps2] = view.eps;
+    let rho2 = xl[0] * xl[0] + xl[1] * xl[1];
+    // (Evaluated at eps = 0 too: sigma is then 0 but its slope in eps is not.)
+    let sig = if rho2.re().sqrt() < 1e-9 {
+        T::cst(0.0)
+    } else {
+        let rho = rho2.sqrt();
+        let t0 = field_angle(z_l.re(), rho.re(), eps1.re(), eps2.re())?;
+        let slope = field_slope(t0, z_l.re(), rho.re(), eps1.re(), eps2.re());
+        let theta = T::cst(t0) - field_residual(T::cst(t0), z_l, rho, eps1, eps2) / slope;
+        sigma(theta, eps1, eps2)
+    };
+    // Height on H over the point's offset, then the image-side slope from E' (Eq. 6-8).
+    let k = if view.c.abs() > 1e-9 {
+        -(sig + view.a_n) / ((z_l - sig) * view.c)
+    } else {
+        -(T::cst(1.0) / (z_l * view.m_p))
+    };
+    let dir = mv(rl, &[k * xl[0], k * xl[1], T::cst(1.0)]);
+    let origin = [
+        rl[0][2] * view.d_e2,
+        rl[1][2] * view.d_e2,
+        rl[2][2] * view.d_e2,
+    ];
+    Some((origin, dir))
+}
+
 /// How far behind the sensor plane (mm, along its normal; negative: in front of it) the sharp
-/// image of the point `x` ({C}, mm) lies: the pupil-centric conjugate (OPTICS.md Forward model
-/// 2: `X = R_l^T (x - E)`, `k = f m_p / (m_p X_z + f)`, `x' = E' + R_l (k X_x, k X_y, k m_p X_z)`)
-/// against the sensor plane through `(0, 0, z'_o)`. Zero where `x` is in focus: what a view
-/// taken at a focal sweep's sharpest frame says of the lens-to-sensor distance.
+/// image of the point `x` ({C}, mm) lies. The sharp image is on the point's image-side chief
+/// ray (where its image forms, distortion included: the simulator's renderer and a real lens
+/// agree) at the depth of the pupil-centric conjugate (OPTICS.md Forward model 2: `X = R_l^T
+/// (x - E)`, `k = f m_p / (m_p X_z + f)`, depth `k m_p X_z` along the axis from E'). On a
+/// tilted sensor the lateral place matters: the paraxial conjugate of a point 8 deg off the
+/// axis of a lens that distorts puts its focus up to 0.08 mm of sensor travel off. Zero where
+/// `x` is in focus: what a view taken at a focal sweep's sharpest frame says of the
+/// lens-to-sensor distance.
 pub fn defocus_in<T: Real>(view: &ViewRig<T>, x: &V3<T>) -> Option<T> {
     let rl = &view.rl;
     let axis = [rl[0][2], rl[1][2], rl[2][2]];
@@ -400,14 +445,14 @@ pub fn defocus_in<T: Real>(view: &ViewRig<T>, x: &V3<T>) -> Option<T> {
     if !(den.re().abs() > 1e-9 * view.f) {
         return None;
     }
-    let k = T::cst(view.f * view.m_p) / den;
-    let y = mv(rl, &[k * xl[0], k * xl[1], k * xl[2] * view.m_p]);
+    let depth = T::cst(view.f * view.m_p) / den * xl[2] * view.m_p;
+    let (origin, dir) = exit_chief_ray(view, x)?;
     let ri = &view.ri;
     let n = [ri[0][2], ri[1][2], ri[2][2]];
     let image = [
-        axis[0] * view.d_e2 + y[0],
-        axis[1] * view.d_e2 + y[1],
-        axis[2] * view.d_e2 + y[2] - view.z_o,
+        origin[0] + dir[0] * depth,
+        origin[1] + dir[1] * depth,
+        origin[2] + dir[2] * depth - view.z_o,
     ];
     Some(dot(&n, &image))
 }
@@ -446,38 +491,7 @@ pub fn project_in<T: Real>(
         rp[1] + board_translation[1],
         rp[2] + board_translation[2],
     ];
-    let rl = &view.rl;
-    let xl = mtv(rl, &x);
-    let z_l = view.d_e - xl[2];
-    if !(z_l.re() > 0.0) {
-        return None;
-    }
-
-    // The chief ray's crossing of the axis (Eq. 5), in front of E by sigma.
-    let [eps1, eps2] = view.eps;
-    let rho2 = xl[0] * xl[0] + xl[1] * xl[1];
-    // (Evaluated at eps = 0 too: sigma is then 0 but its slope in eps is not.)
-    let sig = if rho2.re().sqrt() < 1e-9 {
-        T::cst(0.0)
-    } else {
-        let rho = rho2.sqrt();
-        let t0 = field_angle(z_l.re(), rho.re(), eps1.re(), eps2.re())?;
-        let slope = field_slope(t0, z_l.re(), rho.re(), eps1.re(), eps2.re());
-        let theta = T::cst(t0) - field_residual(T::cst(t0), z_l, rho, eps1, eps2) / slope;
-        sigma(theta, eps1, eps2)
-    };
-    // Height on H over the point's offset, then the image-side slope from E' (Eq. 6-8).
-    let k = if view.c.abs() > 1e-9 {
-        -(sig + view.a_n) / ((z_l - sig) * view.c)
-    } else {
-        -(T::cst(1.0) / (z_l * view.m_p))
-    };
-    let dir = mv(rl, &[k * xl[0], k * xl[1], T::cst(1.0)]);
-    let origin = [
-        rl[0][2] * view.d_e2,
-        rl[1][2] * view.d_e2,
-        rl[2][2] * view.d_e2,
-    ];
+    let (origin, dir) = exit_chief_ray(view, &x)?;
 
     // The sensor plane through (0, 0, z'_o), normal R_i e_z.
     let ri = &view.ri;
