@@ -28,12 +28,23 @@ use std::sync::{Arc, Mutex};
 use storage::SweepStore;
 use tokio::sync::watch;
 
-/// What an operation does: a move or a homing.
+/// What an operation does: a move or a homing, or a calibration session's solve (which moves
+/// nothing).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum OperationKind {
     Move,
     Home,
+    Calibrate,
+    /// A calibration view at best focus: a focal sweep over the board, then the view.
+    Focus,
+}
+
+impl OperationKind {
+    /// A move, a homing or a focal search: a sweep waits for it.
+    pub fn moves(self) -> bool {
+        !matches!(self, OperationKind::Calibrate)
+    }
 }
 
 /// Where an operation is: running, then succeeded or failed (with the error).
@@ -120,9 +131,11 @@ pub struct Acquisition {
     stage: Arc<dyn Stage>,
     camera: Arc<Mutex<Box<dyn Camera>>>,
     /// The lens, the sensor's pixel grid and the map from the axes to the optical pose: as the
-    /// config says, or as the active calibration measured them.
-    rig: RigOptics,
-    calibration: Option<Arc<ActiveCalibration>>,
+    /// config says, or as the active calibration measured them. Replaced whole (never while a
+    /// sweep runs: its frames' planes of focus and cover lists must come from one rig).
+    rig: Arc<std::sync::RwLock<Rig>>,
+    /// The lens and sensor as configured: what a calibration is fitted against.
+    nominal: (Lens, SensorGrid),
     store: SweepStore,
     events: EventBus,
     lease: MotionLease,
@@ -146,6 +159,13 @@ pub struct Acquisition {
     /// its lock is held for a whole frame, and `GET /v1/status` must not wait a readout for
     /// them (nor block a runtime worker doing so). Written only by `configure_camera`.
     camera_view: Arc<Mutex<CameraView>>,
+}
+
+/// The rig the optics run with, and the calibration it came from (none: the config's).
+#[derive(Debug, Clone)]
+pub struct Rig {
+    pub optics: RigOptics,
+    pub calibration: Option<Arc<ActiveCalibration>>,
 }
 
 /// What [`Acquisition::camera_view`] answers.
@@ -192,12 +212,15 @@ impl Acquisition {
         let acq = Acquisition {
             stage,
             camera: Arc::new(Mutex::new(camera)),
-            rig: RigOptics {
-                lens,
-                sensor,
-                geometry: RigGeometry::nominal(),
-            },
-            calibration: None,
+            rig: Arc::new(std::sync::RwLock::new(Rig {
+                optics: RigOptics {
+                    lens,
+                    sensor,
+                    geometry: RigGeometry::nominal(),
+                },
+                calibration: None,
+            })),
+            nominal: (lens, sensor),
             store,
             events: EventBus::new(),
             lease: MotionLease::default(),
@@ -231,37 +254,67 @@ impl Acquisition {
         self.stage.as_ref()
     }
 
-    /// Runs the optics with `active`'s rig from now on (before serving: a calibration is part of
-    /// the config).
-    pub fn with_calibration(mut self, active: ActiveCalibration) -> Acquisition {
-        self.rig = active.rig;
-        self.calibration = Some(Arc::new(active));
+    /// Runs the optics with `active`'s rig from now on (before serving: a calibration the
+    /// config names).
+    pub fn with_calibration(self, active: ActiveCalibration) -> Acquisition {
+        *self.rig.write().unwrap_or_else(|e| e.into_inner()) = Rig {
+            optics: active.rig,
+            calibration: Some(Arc::new(active)),
+        };
         self
+    }
+
+    /// Makes `active` the calibration the optics run with, while serving (a calibration
+    /// session's apply). Refused while a sweep runs, checked under the lock that registers
+    /// sweeps: a sweep's frames are described by one rig from its plan to its last frame.
+    pub fn activate_calibration(&self, active: ActiveCalibration) -> Result<(), MotionBusy> {
+        let running = lock(&self.sweeps);
+        if let Some(id) = running.keys().next() {
+            return Err(MotionBusy::Sweep(id.clone()));
+        }
+        *self.rig.write().unwrap_or_else(|e| e.into_inner()) = Rig {
+            optics: active.rig,
+            calibration: Some(Arc::new(active)),
+        };
+        drop(running);
+        Ok(())
+    }
+
+    /// The rig the optics run with now, and its calibration: one snapshot, so that the two
+    /// always belong together.
+    pub fn rig(&self) -> Rig {
+        self.rig.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// The lens and sensor as configured, whatever calibration is active: what a calibration
+    /// is fitted against.
+    pub fn nominal(&self) -> (Lens, SensorGrid) {
+        self.nominal
     }
 
     /// The lens as the optics sees it (calibrated, when a calibration is active).
     pub fn lens(&self) -> Lens {
-        self.rig.lens
+        self.rig().optics.lens
     }
 
     /// The camera's sensor as the optics sees it.
     pub fn sensor(&self) -> SensorGrid {
-        self.rig.sensor
+        self.rig().optics.sensor
     }
 
     /// Lens, sensor and the map from axes to the optical pose.
     pub fn rig_optics(&self) -> RigOptics {
-        self.rig
+        self.rig().optics
     }
 
     pub fn calibration(&self) -> Option<Arc<ActiveCalibration>> {
-        self.calibration.clone()
+        self.rig().calibration
     }
 
     /// The model at the reported axis positions `axes`: the optical pose they give (through
     /// the calibration's zeros and sensor mount), or `None` if the model refuses it.
     pub fn imaging_at(&self, axes: &Pose) -> Option<Imaging> {
-        Imaging::new(&self.rig.lens, &self.rig.geometry.optical(axes)).ok()
+        self.rig_optics().imaging_at(axes)
     }
 
     pub fn store(&self) -> &SweepStore {
@@ -362,16 +415,63 @@ impl Acquisition {
     }
 
     fn finish_operation(&self, id: u64, result: Result<(), StageError>) {
+        self.end_operation(
+            id,
+            result.map_err(|e| (e.to_string(), stage_error_kind(&e).to_string())),
+        );
+    }
+
+    /// Starts an operation that moves nothing (a calibration's solve): `job` runs off the
+    /// async workers, and its error (a message and a kind) is the operation's.
+    pub fn start_job(
+        &self,
+        kind: OperationKind,
+        job: impl FnOnce() -> Result<(), (String, String)> + Send + 'static,
+    ) -> u64 {
+        let id = self.begin_operation(kind);
+        let acq = self.clone();
+        tokio::spawn(async move {
+            let r = tokio::task::spawn_blocking(job)
+                .await
+                .unwrap_or_else(|e| Err((format!("the job panicked: {e}"), "internal".into())));
+            acq.end_operation(id, r);
+        });
+        id
+    }
+
+    /// Starts an operation that moves the rig by steps of its own (a focal search): refused
+    /// while a sweep runs, as a move is; `job` gets the controller and its error (a message
+    /// and a kind) is the operation's.
+    pub fn start_motion_job<F, Fut>(&self, kind: OperationKind, job: F) -> Result<u64, MotionBusy>
+    where
+        F: FnOnce(Acquisition) -> Fut + Send + 'static,
+        Fut: std::future::Future<Output = Result<(), (String, String)>> + Send + 'static,
+    {
+        let running = lock(&self.sweeps);
+        if let Some(id) = running.keys().next() {
+            return Err(MotionBusy::Sweep(id.clone()));
+        }
+        let id = self.begin_operation(kind);
+        drop(running);
+        let acq = self.clone();
+        tokio::spawn(async move {
+            let r = job(acq.clone()).await;
+            acq.end_operation(id, r);
+        });
+        Ok(id)
+    }
+
+    fn end_operation(&self, id: u64, result: Result<(), (String, String)>) {
         let mut ops = lock(&self.ops);
         let Some(op) = ops.get_mut(&id) else {
             return;
         };
         match result {
             Ok(()) => op.state = OperationState::Succeeded,
-            Err(e) => {
+            Err((error, kind)) => {
                 op.state = OperationState::Failed;
-                op.error = Some(e.to_string());
-                op.error_kind = Some(stage_error_kind(&e).into());
+                op.error = Some(error);
+                op.error_kind = Some(kind);
             }
         }
         let event = EventBody::Operation(op.clone());
@@ -433,7 +533,7 @@ impl Acquisition {
     pub(crate) fn running_operation(&self) -> Option<u64> {
         let ops = lock(&self.ops);
         ops.values()
-            .find(|o| o.state == OperationState::Running)
+            .find(|o| o.state == OperationState::Running && o.kind.moves())
             .map(|o| o.id)
     }
 

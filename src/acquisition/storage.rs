@@ -200,6 +200,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
+/// The directory under the storage root where a calibration session's apply writes its
+/// profile: never a sweep.
+pub const CALIBRATIONS_DIR: &str = "calibrations";
+
 impl SweepStore {
     pub fn open(root: impl Into<PathBuf>) -> io::Result<SweepStore> {
         let root = root.into();
@@ -313,6 +317,9 @@ impl SweepStore {
             .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
             .filter_map(|e| {
                 let id = e.file_name().to_string_lossy().to_string();
+                if id == CALIBRATIONS_DIR {
+                    return None;
+                }
                 self.dir(&id)?;
                 let m = self.load(&id).and_then(|m| {
                     m.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no manifest"))

@@ -161,6 +161,9 @@ impl Acquisition {
         let mut pending: Option<tokio::task::JoinHandle<Result<FrameRecord, String>>> = None;
         let mut outcome: Result<(), String> = Ok(());
         let mut stopped: Option<StopReason> = None;
+        // One rig describes every frame: a calibration is not activated while a sweep runs.
+        let rig = self.rig_optics();
+        let imaging_at = |p: &crate::optics::Pose| rig.imaging_at(p);
         for (index, setpoints) in plan.frames.iter().enumerate() {
             let asked = *stop.borrow();
             if asked.is_some() {
@@ -206,9 +209,14 @@ impl Acquisition {
                 }
             };
             let pose = measured_pose(&status);
-            let plane = pose.as_ref().and_then(|p| self.plane_of_sharp_focus(p));
+            let plane = pose
+                .as_ref()
+                .and_then(imaging_at)
+                .and_then(|im| im.plane_of_sharp_focus())
+                .map(|p| p.api_spec());
             let covers = pose
-                .and_then(|p| self.imaging_at(&p))
+                .as_ref()
+                .and_then(imaging_at)
                 .map(|im| {
                     plan.targets_mm
                         .iter()

@@ -15,15 +15,21 @@ use std::path::Path;
 pub const MAX_VIEWS: usize = 500;
 pub const MAX_BOARD_CORNERS: usize = 10_000;
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TargetSpec {
     /// [columns, rows] of inner corners.
+    #[serde(deserialize_with = "crate::optics::wire::u32_pair")]
+    #[schemars(inner(range(min = 2, max = 10_000)))]
     pub inner_corners: [u32; 2],
+    /// The side of a square (mm).
+    #[schemars(range(min = 1e-6, max = 1e4))]
     pub square_mm: f64,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ModelChoice {
     /// Seed 001's entrance pupil that moves with the field angle (Eq. 5).
@@ -69,7 +75,7 @@ pub struct CalibrationRequest {
 }
 
 /// A view's fit.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ViewReport {
     pub placement: usize,
     pub corners: usize,
@@ -77,7 +83,7 @@ pub struct ViewReport {
 }
 
 /// A board placement's fitted pose in {C}.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct PlacementReport {
     /// The board's centre (its frame's origin), {C} mm.
     pub center_mm: [f64; 3],
@@ -85,7 +91,7 @@ pub struct PlacementReport {
     pub normal: [f64; 3],
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WorstCorner {
     pub view: usize,
     pub corner: usize,
@@ -93,7 +99,7 @@ pub struct WorstCorner {
 }
 
 /// One model's fit of the same corners (seed 001's Table 1).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ModelFit {
     pub model: ModelChoice,
     pub rms_px: f64,
@@ -102,7 +108,7 @@ pub struct ModelFit {
 }
 
 /// The result, and the profile `--out` writes.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct CalibrationResult {
     pub model: ModelChoice,
     /// RMS of the corners' reprojection errors (px, both coordinates: OpenCV's figure).

@@ -168,7 +168,7 @@ pub fn motion_busy(e: &MotionBusy) -> ApiError {
         MotionBusy::Operation(op) => ApiError::problem(
             409,
             "operation-running",
-            "A move or homing is running",
+            "A move, homing or focal search is running",
             format!("operation {op} is running: wait for it (GET /v1/operations/{op})"),
         ),
     }

@@ -9,6 +9,7 @@
 //! types and import only the leaves; only [`routes`] names every handler.
 
 pub mod calibration;
+pub mod calibration_session;
 pub mod camera;
 pub mod error;
 pub mod events;

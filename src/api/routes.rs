@@ -7,7 +7,8 @@ use super::error::ApiError;
 use super::json::MAX_BODY;
 use super::state::AppState;
 use super::{
-    camera, events, guard, idempotency, lease, metrics, openapi, optics, sim, stage, status, sweeps,
+    calibration_session as calib, camera, events, guard, idempotency, lease, metrics, openapi,
+    optics, sim, stage, status, sweeps,
 };
 use axum::http::Method;
 use axum::middleware::{from_fn, from_fn_with_state};
@@ -182,6 +183,39 @@ const TO_LEASE: &[Link] = &[
         status: 201,
         name: "release",
         operation_id: "release_lease",
+        parameters: BODY_ID,
+    },
+];
+
+const TO_SESSION: &[Link] = &[
+    Link {
+        status: 201,
+        name: "session",
+        operation_id: "get_calibration_session",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 201,
+        name: "capture",
+        operation_id: "capture_calibration_view",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 201,
+        name: "solve",
+        operation_id: "solve_calibration",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 201,
+        name: "apply",
+        operation_id: "apply_calibration",
+        parameters: BODY_ID,
+    },
+    Link {
+        status: 201,
+        name: "delete",
+        operation_id: "delete_calibration_session",
         parameters: BODY_ID,
     },
 ];
@@ -374,6 +408,71 @@ pub fn routes() -> Vec<Route> {
             query: schema!(events::EventsQuery),
             response: schema!(crate::acquisition::events::Event),
             ..base(Method::GET, "/v1/events", "get_events", "Server-sent events (state changes, progress, faults), resumable with Last-Event-ID", || get(events::events))
+        },
+        Route {
+            body: Body::Required("SessionRequest: target {inner_corners, square_mm}, model?"),
+            ok: &[(201, JSON)],
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(calib::SessionRequest),
+            response: schema!(calib::Session),
+            links: TO_SESSION,
+            ..base(Method::POST, "/v1/calibration/sessions", "create_calibration_session", "Start calibrating the rig: views of a board are captured into the session, then solved and applied", || post(calib::create))
+        },
+        Route {
+            params: &[("id", Param::Id)],
+            response: schema!(calib::Session),
+            ..base(Method::GET, "/v1/calibration/sessions/{id}", "get_calibration_session", "A calibration session: its views, their coverage of the sensor and the axes, what to capture next, the solution", || get(calib::get))
+        },
+        Route {
+            ok: &[(204, None)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            ..base(Method::DELETE, "/v1/calibration/sessions/{id}", "delete_calibration_session", "End a calibration session (an applied profile stays)", || delete(calib::delete))
+        },
+        Route {
+            body: Body::Optional("{\"placement\": n (the board has not moved since that placement's views), \"in_focus\": bool}, or empty"),
+            ok: &[(201, JSON)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            idempotent: true,
+            request: schema!(calib::CaptureRequest),
+            response: schema!(calib::Captured),
+            ..base(Method::POST, "/v1/calibration/sessions/{id}/views", "capture_calibration_view", "Capture a view now: a frame, the board's corners in it, the axes where the stage stands (409 while anything moves)", || post(calib::capture))
+        },
+        Route {
+            body: Body::Optional("{\"placement\": n, \"range_mm\": 1.5, \"step_mm\": 0.15}, or empty"),
+            ok: &[(202, JSON)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            idempotent: true,
+            request: schema!(calib::FocusViewRequest),
+            response: schema!(super::targets::Accepted),
+            links: TO_OPERATION,
+            ..base(Method::POST, "/v1/calibration/sessions/{id}/focus", "capture_calibration_view_in_focus", "A view at the board centre's best focus: a focal search over the sensor distance about where it stands, the view taken at the peak (an operation; it moves the sensor)", || post(calib::focus_view))
+        },
+        Route {
+            ok: &[(204, None)],
+            params: &[("id", Param::Id), ("index", Param::Integer(u32::MAX as u64))],
+            access: Access::Mutate,
+            ..base(Method::DELETE, "/v1/calibration/sessions/{id}/views/{index}", "drop_calibration_view", "Drop a view from the session", || delete(calib::drop_view))
+        },
+        Route {
+            ok: &[(202, JSON)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            idempotent: true,
+            response: schema!(calib::SolveAccepted),
+            links: TO_OPERATION,
+            ..base(Method::POST, "/v1/calibration/sessions/{id}/solve", "solve_calibration", "Fit the rig to the session's views: an operation; the result is the session's solution", || post(calib::solve))
+        },
+        Route {
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            idempotent: true,
+            response: schema!(calib::Applied),
+            ..base(Method::POST, "/v1/calibration/sessions/{id}/apply", "apply_calibration", "Write the solved profile under the storage directory and run the optics on it from now on (409 while a sweep runs)", || post(calib::apply))
         },
         Route {
             ..base(Method::GET, "/v1/openapi.json", "get_openapi", "This document", || get(openapi::document))

@@ -14,6 +14,8 @@ pub struct AppState {
     pub security: Arc<Security>,
     pub idempotency: IdempotencyCache,
     pub live: LiveView,
+    /// Calibration sessions (`/v1/calibration/sessions`).
+    pub calibrations: super::calibration_session::CalibrationSessions,
     /// The simulated camera's scene, when the camera is simulated (`/v1/sim/scene`).
     pub sim_scene: Option<crate::hardware::sim_camera::SceneHandle>,
 }
@@ -25,6 +27,7 @@ impl AppState {
             acq,
             security: Arc::new(security),
             idempotency: IdempotencyCache::default(),
+            calibrations: Default::default(),
             sim_scene: None,
         }
     }

@@ -26,15 +26,16 @@ pub struct StatusResponse {
 
 pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
     let stage = st.acq.stage().status();
+    let rig = st.acq.rig();
     let plane = measured_pose(&stage)
-        .and_then(|p| st.acq.imaging_at(&p))
+        .and_then(|p| rig.optics.imaging_at(&p))
         .and_then(|im| im.plane_of_sharp_focus())
         .map(|p| p.api_spec());
     let (camera, camera_settings) = st.acq.camera_view();
     Json(StatusResponse {
         stage,
         plane_of_sharp_focus: plane,
-        calibration: st.acq.calibration().map(|c| c.info()),
+        calibration: rig.calibration.map(|c| c.info()),
         camera,
         camera_settings,
         operations_running: st.acq.running_operations(),

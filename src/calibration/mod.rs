@@ -9,6 +9,8 @@
 //! - [`solve`]: Levenberg-Marquardt, covariance, observability, the report;
 //! - [`profile`]: a solved calibration read back as the rig the optics use.
 
+pub mod best_focus;
+pub mod coverage;
 pub mod detect;
 pub mod init;
 pub mod jet;

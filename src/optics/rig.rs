@@ -34,6 +34,14 @@ pub struct RigOptics {
     pub geometry: RigGeometry,
 }
 
+impl RigOptics {
+    /// The model at the reported axis positions `axes` (through the zeros and the sensor's
+    /// mount), or `None` where the model refuses the pose.
+    pub fn imaging_at(&self, axes: &Pose) -> Option<super::Imaging> {
+        super::Imaging::new(&self.lens, &self.geometry.optical(axes)).ok()
+    }
+}
+
 /// Each axis's true zero and the sensor's mount (radians and mm). See the module doc.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RigGeometry {

@@ -96,6 +96,22 @@ pub fn u32<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<u32, D::Error
         .map(|v| v as u32)
 }
 
+/// A `[u32; 2]`, each a whole number (as [`u32`] reads one).
+pub fn u32_pair<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<[u32; 2], D::Error> {
+    #[derive(serde::Deserialize)]
+    struct Side(#[serde(deserialize_with = "u32")] u32);
+    let [a, b]: [Side; 2] = serde::Deserialize::deserialize(d)?;
+    Ok([a.0, b.0])
+}
+
+/// An optional `u32` (as [`u32`] reads one); `null` is none.
+pub fn option_u32<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Option<u32>, D::Error> {
+    #[derive(serde::Deserialize)]
+    struct Whole(#[serde(deserialize_with = "u32")] u32);
+    let v: Option<Whole> = serde::Deserialize::deserialize(d)?;
+    Ok(v.map(|w| w.0))
+}
+
 /// An optional `[usize; 3]` grid, each side a whole number (as [`u32`] reads one).
 pub fn grid<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Option<[usize; 3]>, D::Error> {
     #[derive(serde::Deserialize)]
@@ -112,18 +128,31 @@ mod tests {
         n: u32,
         #[serde(default, deserialize_with = "super::grid")]
         g: Option<[usize; 3]>,
+        #[serde(default, deserialize_with = "super::u32_pair")]
+        p: [u32; 2],
+        #[serde(default, deserialize_with = "super::option_u32")]
+        o: Option<u32>,
     }
 
     #[test]
     fn integral_numbers_read_as_integers_and_others_do_not() {
-        let w: W = serde_json::from_str(r#"{"n": 368.0, "g": [1, 2.0, 40]}"#).unwrap();
-        assert_eq!((w.n, w.g), (368, Some([1, 2, 40])));
+        let w: W =
+            serde_json::from_str(r#"{"n": 368.0, "g": [1, 2.0, 40], "p": [9.0, 7], "o": 3.0}"#)
+                .unwrap();
+        assert_eq!(
+            (w.n, w.g, w.p, w.o),
+            (368, Some([1, 2, 40]), [9, 7], Some(3))
+        );
+        let w: W = serde_json::from_str(r#"{"n": 1, "o": null}"#).unwrap();
+        assert_eq!(w.o, None);
         for bad in [
             r#"{"n": 368.5}"#,
             r#"{"n": -1}"#,
             r#"{"n": 4294967296}"#,
             r#"{"n": 32582830128.0}"#,
             r#"{"n": 1, "g": [1, 2]}"#,
+            r#"{"n": 1, "p": [1.5, 2]}"#,
+            r#"{"n": 1, "o": -2}"#,
         ] {
             assert!(serde_json::from_str::<W>(bad).is_err(), "{bad}");
         }

@@ -32,11 +32,12 @@ pub fn rig_context(acq: &Acquisition) -> RigContext {
                 .map(|(min, max)| (a.axis, AxisLimits { min, max }))
         })
         .collect();
+    let rig = acq.rig();
     RigContext {
-        optics: acq.rig_optics(),
+        optics: rig.optics,
         axes_now: measured_pose(&status),
         soft_limits,
-        calibration: acq.calibration(),
+        calibration: rig.calibration,
     }
 }
 
