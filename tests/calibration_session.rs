@@ -459,9 +459,54 @@ fn an_operator_calibrates_the_rig_over_the_api_and_its_focus_lands() {
     assert!(after.1 < before.1 / 10.0, "{after:?} against {before:?}");
     assert!(after.2 < before.2 / 10.0, "{after:?} against {before:?}");
 
+    // The plan for what to take next, from where the stage stands (the calibrated rig now):
+    // boards for the sensor regions no corner has been seen in, the stage poses for each. The
+    // first planned board, staged where the plan says, images where the plan says, and is
+    // found at the first two planned poses.
+    let plan = http(addr, "GET", &at("/plan"), "").json();
+    let placements = plan["placements"].as_array().expect("placements");
+    assert!(!placements.is_empty(), "{plan}");
+    assert_eq!(plan["poses"].as_array().map(Vec::len), Some(6), "{plan}");
+    let next = &placements[0];
+    let want: [f64; 2] = serde_json::from_value(next["image_px"].clone()).expect("image_px");
+    let c: [f64; 3] = serde_json::from_value(next["center_mm"].clone()).expect("center");
+    let n: [f64; 3] = serde_json::from_value(next["normal"].clone()).expect("normal");
+    stage(
+        addr,
+        vec![TexturedPlane {
+            center_mm: c,
+            normal: n,
+            width_mm: 40.0,
+            height_mm: 32.0,
+            texture: Texture::Chessboard {
+                inner_corners: board_inner,
+                square_mm: 3.0,
+            },
+            rotation_deg: 10.0,
+        }],
+    );
+    let mut number: Option<u64> = None;
+    for planned in &plan["poses"].as_array().expect("poses")[..2] {
+        assert_eq!(planned["step"], "capture");
+        let p: Pose = serde_json::from_value(planned["pose"].clone()).expect("a pose");
+        move_to(addr, &p);
+        let body = number.map_or(String::new(), |k| json!({ "placement": k }).to_string());
+        let r = http(addr, "POST", &at("/views"), &body);
+        assert_eq!(r.status, 201, "planned pose {p:?}: {}", r.text());
+        let v = r.json();
+        number = v["view"]["placement"].as_u64();
+        let corners: Vec<[f64; 2]> =
+            serde_json::from_value(v["view"]["corners_px"].clone()).expect("corners");
+        if planned == &plan["poses"][0] {
+            // The board's centre corner (id 31 of a 9 x 7 board) where the plan put it.
+            let got = corners[31];
+            let off = (got[0] - want[0]).hypot(got[1] - want[1]);
+            eprintln!("the plan's board images its centre {off:.1} px from where it planned");
+            assert!(off < 20.0, "{got:?} against {want:?}");
+        }
+    }
+
     // A changed session is stale until solved again.
-    let r = http(addr, "DELETE", &at("/views/0"), "");
-    assert_eq!(r.status, 204, "{}", r.text());
     problem(
         &http(addr, "POST", &at("/apply"), ""),
         409,

@@ -440,16 +440,22 @@ impl Acquisition {
     }
 
     /// Starts an operation that moves the rig by steps of its own (a focal search): refused
-    /// while a sweep runs, as a move is; `job` gets the controller and its error (a message
+    /// while a sweep runs, as a move is, and while a move, homing or another such job runs;
+    /// `job` gets the controller and its error (a message
     /// and a kind) is the operation's.
     pub fn start_motion_job<F, Fut>(&self, kind: OperationKind, job: F) -> Result<u64, MotionBusy>
     where
         F: FnOnce(Acquisition) -> Fut + Send + 'static,
         Fut: std::future::Future<Output = Result<(), (String, String)>> + Send + 'static,
     {
+        // Under the sweeps lock, which every motion job also takes: two cannot both find the
+        // rig free.
         let running = lock(&self.sweeps);
         if let Some(id) = running.keys().next() {
             return Err(MotionBusy::Sweep(id.clone()));
+        }
+        if let Some(op) = self.running_operation() {
+            return Err(MotionBusy::Operation(op));
         }
         let id = self.begin_operation(kind);
         drop(running);

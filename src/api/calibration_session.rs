@@ -7,7 +7,9 @@
 //! ```text
 //! POST   /v1/calibration/sessions                  {target, model?}        201 session
 //! GET    /v1/calibration/sessions/{id}                                     session, coverage, solution
+//! GET    /v1/calibration/sessions/{id}/plan                                board placements and stage poses to take next
 //! POST   /v1/calibration/sessions/{id}/views       {placement?, in_focus?} 201 the view and the coverage
+//! POST   /v1/calibration/sessions/{id}/focus       {placement?, range_mm?} 202 operation: a view at best focus
 //! DELETE /v1/calibration/sessions/{id}/views/{n}                           204
 //! POST   /v1/calibration/sessions/{id}/solve                               202 operation
 //! POST   /v1/calibration/sessions/{id}/apply                               200 the profile, active
@@ -31,6 +33,7 @@ use crate::acquisition::storage::{write_atomic, CALIBRATIONS_DIR};
 use crate::acquisition::{lock, measured_pose, Acquisition, MotionBusy, OperationKind};
 use crate::calibration::best_focus::{self, Sample};
 use crate::calibration::coverage::{coverage, BoardShape, Coverage, Seen};
+use crate::calibration::plan::CapturePlan;
 use crate::calibration::profile::{ActiveCalibration, CalibrationInfo, Profile};
 use crate::calibration::{detect, Board};
 use crate::hardware::camera::Frame;
@@ -821,6 +824,55 @@ impl FocusPlan {
             },
         ))
     }
+}
+
+/// What `GET .../plan` answers.
+#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
+pub struct PlanResponse {
+    #[serde(flatten)]
+    pub plan: CapturePlan,
+    /// The session's coverage hints: what the views still lack.
+    pub hints: Vec<String>,
+}
+
+/// `GET /v1/calibration/sessions/{id}/plan`: board placements for the sensor regions the
+/// session has not seen, and the stage poses to take each at, from where the stage stands
+/// (`calibration::plan`). Moves nothing.
+pub async fn plan(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<PlanResponse>, ApiError> {
+    let (coverage, board) = st
+        .calibrations
+        .with(&id, |s| Ok((s.coverage.clone(), board_of(&s.target))))?;
+    let status = st.acq.stage().status();
+    let axes = measured_pose(&status).ok_or_else(|| {
+        ApiError::problem(
+            409,
+            "no-position",
+            "The stage reports no position",
+            "the stage has not reported every axis's position (POST /v1/stage/home)",
+        )
+    })?;
+    let limits = status
+        .axes
+        .iter()
+        .filter_map(|a| {
+            st.acq
+                .stage()
+                .soft_limits(a.axis)
+                .map(|(min, max)| (a.axis, crate::optics::AxisLimits { min, max }))
+        })
+        .collect();
+    let plan =
+        crate::calibration::plan::plan(&st.acq.rig_optics(), &board, &axes, &limits, &coverage)
+            .map_err(|e| {
+                ApiError::problem(409, "no-plan", "No plan from this pose", e.to_string())
+            })?;
+    Ok(Json(PlanResponse {
+        plan,
+        hints: coverage.hints,
+    }))
 }
 
 /// `DELETE /v1/calibration/sessions/{id}/views/{index}`.

@@ -425,6 +425,11 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::GET, "/v1/calibration/sessions/{id}", "get_calibration_session", "A calibration session: its views, their coverage of the sensor and the axes, what to capture next, the solution", || get(calib::get))
         },
         Route {
+            params: &[("id", Param::Id)],
+            response: schema!(calib::PlanResponse),
+            ..base(Method::GET, "/v1/calibration/sessions/{id}/plan", "plan_calibration", "What to capture next: board placements for the sensor regions not yet seen and the stage poses to take each at, from where the stage stands", || get(calib::plan))
+        },
+        Route {
             ok: &[(204, None)],
             params: &[("id", Param::Id)],
             access: Access::Mutate,

@@ -15,6 +15,7 @@ pub mod detect;
 pub mod init;
 pub mod jet;
 pub mod model;
+pub mod plan;
 pub mod profile;
 pub mod solve;
 
