@@ -16,7 +16,7 @@ pub mod sweep;
 use crate::calibration::profile::ActiveCalibration;
 use crate::hardware::camera::{Camera, CameraError, Frame};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
-use crate::optics::{Axis, Imaging, Lens, PlaneSpec, Pose, RigGeometry, RigOptics, SensorGrid};
+use crate::optics::{Axis, Imaging, Lens, Pose, RigGeometry, RigOptics, SensorGrid};
 use event_body::{CameraNews, EventBody, LinkNews, StageNews, StageSummary, SweepNews};
 use events::EventBus;
 use lease::MotionLease;
@@ -292,23 +292,9 @@ impl Acquisition {
         self.nominal
     }
 
-    /// The lens as the optics sees it (calibrated, when a calibration is active).
-    pub fn lens(&self) -> Lens {
-        self.rig().optics.lens
-    }
-
-    /// The camera's sensor as the optics sees it.
-    pub fn sensor(&self) -> SensorGrid {
-        self.rig().optics.sensor
-    }
-
     /// Lens, sensor and the map from axes to the optical pose.
     pub fn rig_optics(&self) -> RigOptics {
         self.rig().optics
-    }
-
-    pub fn calibration(&self) -> Option<Arc<ActiveCalibration>> {
-        self.rig().calibration
     }
 
     /// The model at the reported axis positions `axes`: the optical pose they give (through
@@ -680,13 +666,6 @@ impl Acquisition {
     /// Whether the camera is being reconfigured (a sweep waits).
     pub(crate) fn camera_busy(&self) -> bool {
         self.camera_busy.load(Ordering::SeqCst)
-    }
-
-    /// The model's plane of sharp focus at the reported axis positions `axes`.
-    pub fn plane_of_sharp_focus(&self, axes: &Pose) -> Option<PlaneSpec> {
-        self.imaging_at(axes)?
-            .plane_of_sharp_focus()
-            .map(|p| p.api_spec())
     }
 
     /// The axes this rig has.

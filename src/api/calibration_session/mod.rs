@@ -26,12 +26,11 @@
 use super::calibration::{
     calibrate, CalibrationRequest, CalibrationResult, ModelChoice, TargetSpec, ViewSpec,
 };
-use super::error::{camera_problem, motion_busy, stage_problem, ApiError};
+use super::error::{camera_problem, motion_busy, ApiError};
 use super::json::{JsonBody, OptionalJsonBody};
 use super::state::{blocking, AppState};
 use crate::acquisition::storage::{write_atomic, CALIBRATIONS_DIR};
 use crate::acquisition::{lock, measured_pose, Acquisition, MotionBusy, OperationKind};
-use crate::calibration::best_focus::{self, Sample};
 use crate::calibration::coverage::{coverage, BoardShape, Coverage, Seen};
 use crate::calibration::plan::CapturePlan;
 use crate::calibration::profile::{ActiveCalibration, CalibrationInfo, Profile};
@@ -48,6 +47,9 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
+
+mod focus;
+pub use focus::{focus_view, FocusSearch, FocusViewRequest};
 
 /// Sessions one daemon holds at once.
 pub const MAX_SESSIONS: usize = 4;
@@ -387,14 +389,16 @@ fn standing_pose(acq: &Acquisition) -> Result<Pose, ApiError> {
             format!("{} is moving: capture once it has settled", a.axis),
         ));
     }
-    measured_pose(&status).ok_or_else(|| {
-        ApiError::problem(
-            409,
-            "no-position",
-            "The stage reports no position",
-            "the stage has not reported every axis's position",
-        )
-    })
+    measured_pose(&status).ok_or_else(no_position)
+}
+
+fn no_position() -> ApiError {
+    ApiError::problem(
+        409,
+        "no-position",
+        "The stage reports no position",
+        "the stage has not reported every axis's position (POST /v1/stage/home)",
+    )
 }
 
 /// A frame exposed with the stage standing still, and the pose it stood at (checked before
@@ -563,269 +567,6 @@ pub async fn capture(
     ))
 }
 
-/// Frames of the coarse pass of a focal search, at most.
-const MAX_FOCUS_FRAMES: f64 = 81.0;
-/// Frames of the fine pass: the coarse step each side of the coarse peak, in fifths.
-const FINE_STEPS: i32 = 5;
-
-#[derive(Debug, Clone, Default, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct FocusViewRequest {
-    /// As a capture's: the board has not moved since that placement's views.
-    #[serde(default, deserialize_with = "crate::optics::wire::option_u32")]
-    #[schemars(range(max = u32::MAX))]
-    pub placement: Option<u32>,
-    /// How far each side of where the sensor stands the search looks (mm, default 1.5).
-    #[serde(default)]
-    #[schemars(range(min = 0.01, max = 20.0))]
-    pub range_mm: Option<f64>,
-    /// The coarse pass's step (mm, default 0.15); the fine pass steps a fifth of it.
-    #[serde(default)]
-    #[schemars(range(min = 0.005, max = 5.0))]
-    pub step_mm: Option<f64>,
-}
-
-/// How a view at best focus was found: the focus measure at the board's centre along the
-/// sensor distance, and the peak fitted to it.
-#[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
-pub struct FocusSearch {
-    /// The window measured: the board centre's image and half its side (px).
-    pub window_center_px: [f64; 2],
-    pub window_half_px: u32,
-    pub coarse: Vec<Sample>,
-    pub fine: Vec<Sample>,
-    /// The sensor distance the view was taken at (mm, as reported).
-    pub peak_mm: f64,
-}
-
-fn check_step(
-    field: &str,
-    v: Option<f64>,
-    default: f64,
-    min: f64,
-    max: f64,
-) -> Result<f64, ApiError> {
-    let v = v.unwrap_or(default);
-    if !(v.is_finite() && (min..=max).contains(&v)) {
-        return Err(ApiError::invalid_field(
-            field,
-            format!("from {min} to {max} mm"),
-        ));
-    }
-    Ok(v)
-}
-
-/// `POST /v1/calibration/sessions/{id}/focus`: a view at the board centre's best focus, found
-/// by a focal search over the sensor distance about where it stands (coarse, then fine about
-/// the sharpest coarse frame), the view taken at the fitted peak (`in_focus`). An operation:
-/// it moves the sensor; the other axes stay. Refused before it starts (nothing moved) for what
-/// can be checked then; the operation fails, the sensor left where it got to, if the board is
-/// not found, the peak lies outside the range, or the stage fails.
-pub async fn focus_view(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    OptionalJsonBody(req): OptionalJsonBody<FocusViewRequest>,
-) -> Result<Response, ApiError> {
-    let req = req.unwrap_or_default();
-    let range = check_step("range_mm", req.range_mm, 1.5, 0.01, 20.0)?;
-    let step = check_step("step_mm", req.step_mm, 0.15, 0.005, 5.0)?;
-    if step > range {
-        return Err(ApiError::invalid_field(
-            "step_mm",
-            format!("{step} mm is more than range_mm ({range} mm)"),
-        ));
-    }
-    if (2.0 * range / step).floor() + 1.0 > MAX_FOCUS_FRAMES {
-        return Err(ApiError::invalid_field(
-            "step_mm",
-            format!(
-                "{} coarse frames: at most {MAX_FOCUS_FRAMES}",
-                (2.0 * range / step).floor() + 1.0
-            ),
-        ));
-    }
-    let target = room_for_view(&st.calibrations, &id, req.placement)?;
-    let Some((lo, hi)) = st.acq.stage().soft_limits(Axis::SensorDistance) else {
-        return Err(ApiError::problem(
-            409,
-            "no-sensor-distance",
-            "The rig has no sensor distance axis",
-            "a focal search moves the sensor distance, which this rig cannot",
-        ));
-    };
-    nothing_moving(&st.acq)?;
-    let start = standing_pose(&st.acq)?;
-    let sessions = st.calibrations.clone();
-    let facts = RigFacts::of(&st.acq);
-    let session = id.clone();
-    let op = st
-        .acq
-        .start_motion_job(OperationKind::Focus, move |acq| async move {
-            let search = FocusPlan {
-                board: board_of(&target),
-                center_mm: start.sensor_distance_mm,
-                range_mm: range,
-                step_mm: step,
-                limits: (lo, hi),
-            };
-            let (frame, pose, corners, found) = search.run(&acq).await.map_err(|e| {
-                let kind = e.kind.rsplit('/').next().unwrap_or("focus").to_string();
-                (e.detail, kind)
-            })?;
-            let new = NewView {
-                placement: req.placement,
-                in_focus: true,
-                pose,
-                frame_sequence: frame.sequence,
-                focus: Some(found),
-            };
-            add_view(&sessions, &session, &facts, new, corners)
-                .map(|_| ())
-                .map_err(|e| (e.detail, "calibration".to_string()))
-        })
-        .map_err(|e| motion_busy(&e))?;
-    let url = format!("/v1/operations/{op}");
-    Ok((
-        StatusCode::ACCEPTED,
-        [(header::LOCATION, url.clone())],
-        Json(crate::api::targets::Accepted { id: op, url }),
-    )
-        .into_response())
-}
-
-/// A focal search's parameters.
-struct FocusPlan {
-    board: Board,
-    center_mm: f64,
-    range_mm: f64,
-    step_mm: f64,
-    limits: (f64, f64),
-}
-
-impl FocusPlan {
-    /// The sensor distance at `mm` (clamped into the soft limits), a still frame there, and
-    /// the focus measure in `window`.
-    async fn sample(
-        &self,
-        acq: &Acquisition,
-        mm: f64,
-        window: ([f64; 2], u32),
-    ) -> Result<(Sample, Arc<Frame>, Pose), ApiError> {
-        let target = mm.clamp(self.limits.0, self.limits.1);
-        acq.stage()
-            .move_to(&[(Axis::SensorDistance, target)])
-            .await
-            .map_err(|e| stage_problem(&e))?;
-        let (frame, pose) = still_frame(acq).await?;
-        let f = frame.clone();
-        let sharpness = blocking("Measuring focus", move || {
-            best_focus::sharpness(&gray(&f), window.0, window.1)
-        })
-        .await?
-        .ok_or_else(|| {
-            ApiError::problem(
-                422,
-                "board-not-found",
-                "The board left the frame",
-                "the board's centre is no longer in the frame",
-            )
-        })?;
-        Ok((
-            Sample {
-                position: pose.sensor_distance_mm,
-                sharpness,
-            },
-            frame,
-            pose,
-        ))
-    }
-
-    async fn pass(
-        &self,
-        acq: &Acquisition,
-        from: f64,
-        step: f64,
-        n: i32,
-        window: ([f64; 2], u32),
-    ) -> Result<Vec<Sample>, ApiError> {
-        let mut out: Vec<Sample> = Vec::new();
-        for k in 0..n {
-            let (s, _, _) = self.sample(acq, from + step * f64::from(k), window).await?;
-            // Clamped at a soft limit: the same position again adds nothing.
-            if out
-                .last()
-                .is_none_or(|l| (l.position - s.position).abs() > 1e-9)
-            {
-                out.push(s);
-            }
-        }
-        Ok(out)
-    }
-
-    async fn run(
-        &self,
-        acq: &Acquisition,
-    ) -> Result<(Arc<Frame>, Pose, Vec<Option<[f64; 2]>>, FocusSearch), ApiError> {
-        let not_found = |e: best_focus::PeakError| {
-            ApiError::problem(
-                422,
-                "no-focus-peak",
-                "No sharpest frame in the range",
-                e.to_string(),
-            )
-        };
-        let (first, _) = still_frame(acq).await?;
-        let corners = find_board(first, self.board).await?;
-        let window = best_focus::window(&self.board, &corners).ok_or_else(|| {
-            ApiError::problem(
-                422,
-                "board-not-found",
-                "The board's centre was not found",
-                "no corner near the board's centre",
-            )
-        })?;
-        let n = (2.0 * self.range_mm / self.step_mm).floor() as i32 + 1;
-        let coarse = self
-            .pass(acq, self.center_mm - self.range_mm, self.step_mm, n, window)
-            .await?;
-        let best = coarse
-            .iter()
-            .copied()
-            .enumerate()
-            .max_by(|a, b| a.1.sharpness.total_cmp(&b.1.sharpness))
-            .map(|(k, s)| (k, s.position))
-            .ok_or(not_found(best_focus::PeakError::TooFew))?;
-        if best.0 == 0 || best.0 == coarse.len() - 1 {
-            return Err(not_found(best_focus::PeakError::AtEnd(best.1)));
-        }
-        let fine_step = self.step_mm / f64::from(FINE_STEPS);
-        let fine = self
-            .pass(
-                acq,
-                best.1 - self.step_mm,
-                fine_step,
-                2 * FINE_STEPS + 1,
-                window,
-            )
-            .await?;
-        let peak = best_focus::peak(&fine).map_err(not_found)?;
-        let (_, frame, pose) = self.sample(acq, peak, window).await?;
-        let corners = find_board(frame.clone(), self.board).await?;
-        Ok((
-            frame,
-            pose,
-            corners,
-            FocusSearch {
-                window_center_px: window.0,
-                window_half_px: window.1,
-                coarse,
-                fine,
-                peak_mm: pose.sensor_distance_mm,
-            },
-        ))
-    }
-}
-
 /// What `GET .../plan` answers.
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct PlanResponse {
@@ -845,27 +586,11 @@ pub async fn plan(
     let (coverage, board) = st
         .calibrations
         .with(&id, |s| Ok((s.coverage.clone(), board_of(&s.target))))?;
-    let status = st.acq.stage().status();
-    let axes = measured_pose(&status).ok_or_else(|| {
-        ApiError::problem(
-            409,
-            "no-position",
-            "The stage reports no position",
-            "the stage has not reported every axis's position (POST /v1/stage/home)",
-        )
-    })?;
-    let limits = status
-        .axes
-        .iter()
-        .filter_map(|a| {
-            st.acq
-                .stage()
-                .soft_limits(a.axis)
-                .map(|(min, max)| (a.axis, crate::optics::AxisLimits { min, max }))
-        })
-        .collect();
+    // The rig, the axes and the soft limits as a focus request for the rig sees them.
+    let rig = super::optics::http::rig_context(&st.acq);
+    let axes = rig.axes_now.ok_or_else(no_position)?;
     let plan =
-        crate::calibration::plan::plan(&st.acq.rig_optics(), &board, &axes, &limits, &coverage)
+        crate::calibration::plan::plan(&rig.optics, &board, &axes, &rig.soft_limits, &coverage)
             .map_err(|e| {
                 ApiError::problem(409, "no-plan", "No plan from this pose", e.to_string())
             })?;
