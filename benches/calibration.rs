@@ -10,7 +10,7 @@ use scheim_sim::camera::render::{FastOptions, FastRenderer, SensorSpec};
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
 use scheimd::api::calibration::{calibrate, CalibrationRequest};
 use scheimd::calibration::detect::detect_board;
-use scheimd::calibration::Board;
+use scheimd::calibration::{Board, CameraModel, Nominal, View};
 use scheimd::config::Config;
 use scheimd::optics::{Imaging, Pose};
 use std::path::Path;
@@ -27,7 +27,70 @@ fn solve(c: &mut Criterion) {
     g.bench_function("example_25_views_both_models", |b| {
         b.iter(|| black_box(calibrate(black_box(&request), Path::new(".")).expect("fits")))
     });
+    // Each model alone on the same views (what the sum above is made of).
+    let (nominal, board, views) = solver_input(&request);
+    for (name, model) in [
+        ("example_25_views_moving_pupil", CameraModel::MovingPupil),
+        ("example_25_views_fixed_pupil", CameraModel::FixedPupil),
+        ("example_25_views_classical", CameraModel::Classical),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                black_box(
+                    scheimd::calibration::calibrate(&nominal, &board, &views, model, None)
+                        .expect("fits"),
+                )
+            })
+        });
+    }
+    // The corners scripts/opencv_calibration/compare.sh gives OpenCV too: 20 views from one
+    // stage pose (OpenCV's calibrateCamera takes 0.05-0.1 s on them).
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scripts/opencv_calibration/views.json"
+    );
+    let text = std::fs::read_to_string(path).expect("the one-pose views");
+    let one_pose: CalibrationRequest = serde_json::from_str(&text).expect("parses");
+    let (nominal, board, views) = solver_input(&one_pose);
+    g.bench_function("one_pose_20_views_moving_pupil", |b| {
+        b.iter(|| {
+            black_box(
+                scheimd::calibration::calibrate(
+                    &nominal,
+                    &board,
+                    &views,
+                    CameraModel::MovingPupil,
+                    None,
+                )
+                .expect("fits"),
+            )
+        })
+    });
     g.finish();
+}
+
+/// A request's corners as the solver takes them (each view its own placement unless numbered).
+fn solver_input(request: &CalibrationRequest) -> (Nominal, Board, Vec<View>) {
+    let board = Board {
+        inner_corners: request.target.inner_corners,
+        square_mm: request.target.square_mm,
+    };
+    let nominal = Nominal {
+        lens: request.lens,
+        sensor: request.sensor,
+    };
+    let views = request
+        .views
+        .iter()
+        .enumerate()
+        .map(|(k, v)| View {
+            axes: v.pose,
+            corners_px: v.corners_px.clone().expect("the request gives corners"),
+            placement: v.placement.map_or(k, |p| p as usize),
+            in_focus: v.in_focus,
+        })
+        .collect();
+    (nominal, board, views)
 }
 
 /// One view of a 9 x 7 board 2 m away on the sensor pivot's chief ray, turned 20 deg, the lens

@@ -64,6 +64,10 @@ enum Command {
         /// Write the calibration profile (the result, with provenance) to this file.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also print seed 001's Table 1 on stderr: every model fitted to the same corners
+        /// (classical, fixed pupil, moving pupil), a parameter per row, with standard deviations.
+        #[arg(long)]
+        table: bool,
     },
     /// Optics calculations: JSON in (stdin or --input), JSON out.
     Optics {
@@ -193,9 +197,10 @@ where
     print_json(&resp, args.pretty)
 }
 
-/// `scheimd calibrate`: the result on stdout; with `out`, the profile written atomically (a
+/// `scheimd calibrate`: the result on stdout (with `table`, the model comparison on stderr); with
+/// `out`, the profile written atomically (a
 /// temporary file renamed over it), and only when the fit succeeded.
-fn calibrate(args: &InputArgs, out: Option<&std::path::Path>) -> Result<(), ApiError> {
+fn calibrate(args: &InputArgs, out: Option<&std::path::Path>, table: bool) -> Result<(), ApiError> {
     let body = read_input(args)?;
     let req: scheimd::api::calibration::CalibrationRequest = parse_json(&body)?;
     let base = args
@@ -204,6 +209,12 @@ fn calibrate(args: &InputArgs, out: Option<&std::path::Path>) -> Result<(), ApiE
         .and_then(std::path::Path::parent)
         .unwrap_or(std::path::Path::new("."));
     let result = scheimd::api::calibration::calibrate(&req, base)?;
+    if table {
+        eprint!(
+            "{}",
+            scheimd::api::calibration::comparison_table(&result.comparison)
+        );
+    }
     if let Some(path) = out {
         let text = serde_json::to_string_pretty(&result)
             .map_err(|e| ApiError::malformed(format!("cannot encode the profile: {e}"), None))?;
@@ -312,7 +323,7 @@ fn main() -> ExitCode {
             }
             Err(e) => Err(ApiError::from(e)),
         },
-        Command::Calibrate { input, out } => calibrate(&input, out.as_deref()),
+        Command::Calibrate { input, out, table } => calibrate(&input, out.as_deref(), table),
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
             OpticsCommand::Focus(a) => run_json(&a, focus_cli),

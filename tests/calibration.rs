@@ -5,7 +5,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 use scheimd::calibration::{
-    calibrate, solve::rotation_angle_deg, Board, BoardPose, Nominal, Param, PupilModel, View,
+    calibrate, solve::rotation_angle_deg, Board, BoardPose, CameraModel, Fit, Nominal, Param, View,
+    RIG_PARAMS,
 };
 use scheimd::config::Config;
 use scheimd::hardware::sim_camera::SimTruth;
@@ -158,22 +159,9 @@ fn views_with_focus(
             sensor_distance_mm: config.focus(d),
         };
         let rig = truth.rig(&config.lens, &base);
-        // On the chief ray of the sensor's pivot, about d from the lens.
-        let pivot = rig.sensor_point(0.0, 0.0);
-        let ray = rig
-            .aberrated_object_ray(&pivot)
-            .or_else(|| rig.back_project(&rig.exit_pupil()?.0, &pivot))
-            .expect("the sensor's pivot sees the scene");
-        let center = ray.origin + ray.dir * (d / ray.dir.z.abs());
-        // The board faces the camera (its normal toward +z), turned about a random axis.
-        let turn = rot_xy(
-            rng.range(-35.0, 35.0).to_radians(),
-            rng.range(-35.0, 35.0).to_radians(),
-        ) * rz(rng.range(-180.0, 180.0).to_radians());
-        let pose = BoardPose {
-            rotation: turn,
-            translation: center,
-        };
+        // On the chief ray of the sensor's pivot.
+        let pose = placed_board(&rig, &rig.sensor_point(0.0, 0.0), d, &mut rng);
+        let center = pose.translation;
         let sharp = in_focus.then(|| {
             let mut axes = base;
             axes.sensor_distance_mm =
@@ -193,14 +181,7 @@ fn views_with_focus(
                 axes.sensor_swing += rng.range(-5.0, 5.0).to_radians();
                 axes.sensor_distance_mm += rng.range(-1.0, 1.0) * config.distance_step_mm;
             }
-            let corners_px = (0..board.corners())
-                .map(|id| {
-                    let p = board.corner(id);
-                    let x = center + turn * Vector3::new(p[0], p[1], p[2]);
-                    true_pixel(truth, &config.lens, &config.sensor, &axes, &x)
-                        .map(|[u, v]| [u + noise_px * rng.gauss(), v + noise_px * rng.gauss()])
-                })
-                .collect();
+            let corners_px = seen_corners(truth, config, board, &axes, &pose, noise_px, &mut rng);
             out.push((
                 View {
                     axes,
@@ -215,9 +196,52 @@ fn views_with_focus(
     out
 }
 
+/// A board `d` from the lens on the true chief ray of the sensor point `at` ({C}), facing the
+/// camera (its normal toward +z) turned up to 35 deg about a random axis and rolled at random.
+fn placed_board(
+    rig: &scheim_sim::raytrace::OpticalRig,
+    at: &Vector3<f64>,
+    d: f64,
+    rng: &mut Rng,
+) -> BoardPose {
+    let ray = rig
+        .aberrated_object_ray(at)
+        .or_else(|| rig.back_project(&rig.exit_pupil()?.0, at))
+        .expect("the sensor point sees the scene");
+    let turn = rot_xy(
+        rng.range(-35.0, 35.0).to_radians(),
+        rng.range(-35.0, 35.0).to_radians(),
+    ) * rz(rng.range(-180.0, 180.0).to_radians());
+    BoardPose {
+        rotation: turn,
+        translation: ray.origin + ray.dir * (d / ray.dir.z.abs()),
+    }
+}
+
+/// Where the truth images each corner of `board` at `pose` for the reported `axes`, with
+/// Gaussian noise of `noise_px` per coordinate (`None` off the sensor).
+fn seen_corners(
+    truth: &SimTruth,
+    config: &TestRig,
+    board: &Board,
+    axes: &Pose,
+    pose: &BoardPose,
+    noise_px: f64,
+    rng: &mut Rng,
+) -> Vec<Option<[f64; 2]>> {
+    (0..board.corners())
+        .map(|id| {
+            let p = board.corner(id);
+            let x = pose.translation + pose.rotation * Vector3::new(p[0], p[1], p[2]);
+            true_pixel(truth, &config.lens, &config.sensor, axes, &x)
+                .map(|[u, v]| [u + noise_px * rng.gauss(), v + noise_px * rng.gauss()])
+        })
+        .collect()
+}
+
 /// The truth in the fit's parameters: the sensor's orientation at axis zero is the axes' zero
 /// turns, then the mount's.
-fn truth_parameters(truth: &SimTruth, config: &TestRig) -> ([f64; 13], Matrix3<f64>) {
+fn truth_parameters(truth: &SimTruth, config: &TestRig) -> ([f64; RIG_PARAMS], Matrix3<f64>) {
     let z = &truth.axis_zero;
     let r0 = rot_xy(
         z.sensor_tilt_deg.to_radians(),
@@ -230,7 +254,7 @@ fn truth_parameters(truth: &SimTruth, config: &TestRig) -> ([f64; 13], Matrix3<f
     let s = r0[(0, 2)].asin();
     let t = (-r0[(1, 2)]).atan2(r0[(2, 2)]);
     let r = (-r0[(0, 1)]).atan2(r0[(0, 0)]);
-    let mut p = [0.0; 13];
+    let mut p = [0.0; RIG_PARAMS];
     p[Param::LensTiltZero.index()] = z.lens_tilt_deg.to_radians();
     p[Param::LensSwingZero.index()] = z.lens_swing_deg.to_radians();
     p[Param::SensorTiltZero.index()] = z.sensor_tilt_deg.to_radians();
@@ -286,7 +310,7 @@ fn check_calibration(
         lens: rig.lens,
         sensor: rig.sensor,
     };
-    let fit = calibrate(&nominal, board, &views, PupilModel::Moving, None).unwrap();
+    let fit = calibrate(&nominal, board, &views, CameraModel::MovingPupil, None).unwrap();
     let (want, r0_true) = truth_parameters(&truth, rig);
     eprintln!(
         "rms {:.4} px, sigma {:.4} px, {} iterations, warnings {:?}",
@@ -316,8 +340,8 @@ fn check_calibration(
         "sigma {}",
         fit.sigma_px
     );
-    // Every parameter within 3 sigma of the truth.
-    for p in Param::ALL {
+    // Every parameter of the model within 3 sigma of the truth.
+    for p in Param::ALL.into_iter().filter(|p| fit.model.has(*p)) {
         let k = p.index();
         let std = fit.std[k].expect("every parameter is fitted");
         assert!(
@@ -435,6 +459,7 @@ fn the_model_with_the_truths_parameters_is_the_simulators_rig() {
                 &nominal,
                 &want,
                 &view.axes,
+                CameraModel::MovingPupil,
                 &rot,
                 &t,
                 &board.corner(id),
@@ -580,6 +605,12 @@ fn calibrate_cli_finds_the_truth_in_the_example_and_writes_the_profile() {
         rms_of("fixed_pupil") > 2.0 * rms_of("moving_pupil"),
         "{cmp:?}"
     );
+    // And the classical model (a thin lens) cannot follow how a thick lens's image moves as
+    // it turns about a pivot 4 mm behind its entrance pupil and 25 mm from its exit pupil.
+    assert!(
+        rms_of("classical") > 2.0 * rms_of("moving_pupil"),
+        "{cmp:?}"
+    );
     assert!(result["provenance"]["date"]
         .as_str()
         .unwrap()
@@ -649,7 +680,7 @@ fn the_fixed_pupil_reaches_the_noise_floor_on_a_lens_whose_pupil_does_not_move()
         square_mm: 3.0,
     };
     let (views, nominal) = synthetic(&rig, &board, 5);
-    let fit = calibrate(&nominal, &board, &views, PupilModel::Fixed, None).unwrap();
+    let fit = calibrate(&nominal, &board, &views, CameraModel::FixedPupil, None).unwrap();
     eprintln!(
         "fixed: rms {} in {} iterations, rig {:?}",
         fit.rms_px, fit.iterations, fit.rig
@@ -679,24 +710,39 @@ fn the_moving_pupil_explains_radial_distortion_and_the_fixed_pupil_does_not() {
         square_mm: 25.0,
     };
     let (views, nominal) = synthetic(&rig, &board, 9);
-    let moving = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
-    let fixed = calibrate(&nominal, &board, &views, PupilModel::Fixed, Some(&moving)).unwrap();
+    let moving = calibrate(&nominal, &board, &views, CameraModel::MovingPupil, None).unwrap();
+    let fixed = calibrate(
+        &nominal,
+        &board,
+        &views,
+        CameraModel::FixedPupil,
+        Some(&moving),
+    )
+    .unwrap();
     eprintln!(
         "radial k1 = -0.1: moving pupil rms {:.4} px (eps1 {:.1} mm), fixed pupil rms {:.4} px",
         moving.rms_px,
         moving.rig[Param::Eps1.index()],
         fixed.rms_px
     );
+    fits_and_misfits(("moving pupil", &moving), ("fixed pupil", &fixed), 1.05);
+}
+
+/// `fits` reaches the noise floor of corners with 0.05 px of noise (within `slack`), and
+/// `misfits` stays over three times it.
+fn fits_and_misfits(fits: (&str, &Fit), misfits: (&str, &Fit), slack: f64) {
     let floor = 0.05 * std::f64::consts::SQRT_2;
     assert!(
-        moving.rms_px < 1.05 * floor,
-        "moving pupil rms {}",
-        moving.rms_px
+        fits.1.rms_px < slack * floor,
+        "{} rms {}",
+        fits.0,
+        fits.1.rms_px
     );
     assert!(
-        fixed.rms_px > 3.0 * floor,
-        "fixed pupil rms {}",
-        fixed.rms_px
+        misfits.1.rms_px > 3.0 * floor,
+        "{} rms {}",
+        misfits.0,
+        misfits.1.rms_px
     );
 }
 
@@ -716,8 +762,9 @@ fn views_at_best_focus_pin_the_lens_to_sensor_distance() {
         sensor: rig.sensor,
     };
     let (want, _) = truth_parameters(&rig.sim_truth, &rig);
-    let gap =
-        |p: &[f64; 13]| p[Param::SensorDistanceZero.index()] - p[Param::EntrancePupil.index()];
+    let gap = |p: &[f64; RIG_PARAMS]| {
+        p[Param::SensorDistanceZero.index()] - p[Param::EntrancePupil.index()]
+    };
     let fits: Vec<(f64, f64, f64)> = [false, true]
         .iter()
         .map(|&in_focus| {
@@ -726,7 +773,7 @@ fn views_at_best_focus_pin_the_lens_to_sensor_distance() {
                     .into_iter()
                     .map(|v| v.0)
                     .collect();
-            let fit = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
+            let fit = calibrate(&nominal, &board, &views, CameraModel::MovingPupil, None).unwrap();
             let k = Param::SensorDistanceZero.index();
             (gap(&fit.rig) - gap(&want), fit.std[k].unwrap(), fit.rms_px)
         })
@@ -743,5 +790,229 @@ fn views_at_best_focus_pin_the_lens_to_sensor_distance() {
     assert!(
         fits[1].2 < 1.02 * 0.05 * std::f64::consts::SQRT_2,
         "{fits:?}"
+    );
+}
+
+/// `placements` views of `board` from one stage pose (every axis at zero, the sensor at the
+/// middle distance's focus), as a fixed camera is calibrated: each placement's board centred
+/// anywhere in the middle 70 % of the field, `config.distance_mm` away, turned up to 35 deg off
+/// facing the camera and rolled at random.
+fn one_pose_views(
+    truth: &SimTruth,
+    config: &TestRig,
+    board: &Board,
+    placements: usize,
+    noise_px: f64,
+    seed: u64,
+) -> Vec<View> {
+    let mut rng = Rng(seed);
+    let (near, far) = config.distance_mm;
+    let axes = Pose {
+        lens_tilt: 0.0,
+        lens_swing: 0.0,
+        sensor_tilt: 0.0,
+        sensor_swing: 0.0,
+        sensor_distance_mm: config.focus(0.5 * (near + far)),
+    };
+    let rig = truth.rig(&config.lens, &axes);
+    let pitch = config.sensor.pixel_pitch_um * 1e-3;
+    let (w, h) = (
+        config.sensor.width_px as f64 * pitch,
+        config.sensor.height_px as f64 * pitch,
+    );
+    (0..placements)
+        .map(|placement| {
+            let d = rng.range(near, far);
+            let at = rig.sensor_point(rng.range(-0.35, 0.35) * w, rng.range(-0.35, 0.35) * h);
+            let pose = placed_board(&rig, &at, d, &mut rng);
+            let corners_px = seen_corners(truth, config, board, &axes, &pose, noise_px, &mut rng);
+            View {
+                axes,
+                corners_px,
+                placement,
+                in_focus: false,
+            }
+        })
+        .collect()
+}
+
+/// Seed 001's Category 1 on its home ground: a fixed camera (one stage pose), a thin lens
+/// (m_p = 1), its sensor square to it, Brown-Conrady radial distortion. The classical model
+/// fits it to the noise floor and finds its k1. The pupil-centric fixed pupil has no
+/// distortion to fit and, from one pose, cannot even be solved: a pinhole's tilted sensor and
+/// its pivot pixel are then one thing (a tilted sensor images through a homography, which a
+/// shifted principal point and a turned camera also give), and the fit says so. (The moving
+/// pupil needs m_p != 1.)
+#[test]
+fn the_classical_model_fits_a_thin_lens_that_distorts_and_the_fixed_pupil_does_not() {
+    let mut rig = TestRig::cinegon();
+    rig.lens.pupil_magnification = 1.0;
+    rig.lens.exit_pupil_mm = rig.lens.entrance_pupil_mm;
+    let truth = &mut rig.sim_truth;
+    truth.entrance_pupil_motion = None;
+    truth.radial_distortion = Some(scheim_sim::aberration::RadialDistortion { k1: -0.1, k2: 0.0 });
+    truth.sensor_tilt_error_deg = [0.0, 0.0];
+    truth.axis_zero = Default::default();
+    truth.axis_zero.sensor_distance_mm = 0.05;
+    let board = Board {
+        inner_corners: [8, 6],
+        square_mm: 25.0,
+    };
+    let views = one_pose_views(&rig.sim_truth, &rig, &board, 20, 0.05, 21);
+    let nominal = Nominal {
+        lens: rig.lens,
+        sensor: rig.sensor,
+    };
+    let classical = calibrate(&nominal, &board, &views, CameraModel::Classical, None).unwrap();
+    let refused = calibrate(&nominal, &board, &views, CameraModel::FixedPupil, None)
+        .expect_err("a tilted pinhole's pivot is not seen from one pose");
+    assert!(refused.message.contains("pivot_px"), "{refused:?}");
+    let k1 = classical.rig[Param::K1.index()];
+    eprintln!(
+        "thin lens, k1 = -0.1, one pose: classical rms {:.4} px (k1 {k1:.5} +- {:.5}); \
+         warnings {:?}; fixed pupil: {}",
+        classical.rms_px,
+        classical.std[Param::K1.index()].unwrap_or(f64::NAN),
+        classical.warnings,
+        refused.message
+    );
+    let floor = 0.05 * std::f64::consts::SQRT_2;
+    assert!(
+        classical.rms_px < 1.02 * floor,
+        "classical rms {}",
+        classical.rms_px
+    );
+    // The simulator's k1 scales the slope from the exit pupil, the model's the sensor point
+    // over the pupil-to-sensor distance: the same on a thin lens with a square sensor, up to
+    // the sensor distance's zero (0.05 mm of 8.4: 1 %).
+    let std = classical.std[Param::K1.index()].expect("k1 is fitted");
+    assert!(
+        (k1 + 0.1).abs() < 3.0 * std + 0.002,
+        "k1 {k1} against the truth's -0.1 (std {std})"
+    );
+}
+
+/// The reverse, on seed 001's own kind of rig (the Cinegon's moving pupil, its sensor 3 deg
+/// off square, every axis zero off, views at 4 stage poses of 5 placements): the moving pupil
+/// reaches the noise floor, the classical model does not.
+#[test]
+fn the_classical_model_cannot_fit_a_turning_rig_whose_pupil_moves() {
+    let rig = TestRig::cinegon();
+    let board = Board {
+        inner_corners: [8, 6],
+        square_mm: 25.0,
+    };
+    let (views, nominal) = synthetic(&rig, &board, 9);
+    let moving = calibrate(&nominal, &board, &views, CameraModel::MovingPupil, None).unwrap();
+    let classical = calibrate(&nominal, &board, &views, CameraModel::Classical, None).unwrap();
+    eprintln!(
+        "cinegon truth: moving pupil rms {:.4} px, classical rms {:.4} px (k1 {:.4}, k2 {:.4}, \
+         p1 {:.2e}, p2 {:.2e})",
+        moving.rms_px,
+        classical.rms_px,
+        classical.rig[Param::K1.index()],
+        classical.rig[Param::K2.index()],
+        classical.rig[Param::P1.index()],
+        classical.rig[Param::P2.index()],
+    );
+    fits_and_misfits(("moving pupil", &moving), ("classical", &classical), 1.02);
+}
+
+/// The corners of scripts/opencv_calibration/ (`UPDATE_EXAMPLES=1` rewrites them): 20 views of
+/// seed 001's kind of rig (the Cinegon's moving pupil, m_p != 1, its sensor 3 deg off square in
+/// tilt and swing) from one stage pose, the only kind of data OpenCV's `calibrateCamera` takes,
+/// and the sensor's true tilt off the lens axis beside them. On them the moving pupil reaches
+/// the noise floor and finds that tilt; `scripts/opencv_calibration/compare.sh` fits OpenCV's
+/// models (`CALIB_TILTED_MODEL` among them) to the same corners.
+#[test]
+fn one_pose_views_of_an_oblique_sensor_fit_to_the_noise_floor() {
+    let rig = TestRig::cinegon();
+    let board = Board {
+        inner_corners: [8, 6],
+        square_mm: 25.0,
+    };
+    let noise = 0.05;
+    let views = one_pose_views(&rig.sim_truth, &rig, &board, 20, noise, 33);
+    let axes = views[0].axes;
+    let true_rig = rig.sim_truth.rig(&rig.lens, &axes);
+    let tilt_deg = true_rig
+        .lens_axis()
+        .dot(&true_rig.sensor_normal())
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    let round = |x: f64| (x * 1e4).round() / 1e4;
+    let request = serde_json::json!({
+        "target": { "inner_corners": board.inner_corners, "square_mm": board.square_mm },
+        "lens": rig.lens,
+        "sensor": { "pixel_pitch_um": rig.sensor.pixel_pitch_um, "width_px": rig.sensor.width_px, "height_px": rig.sensor.height_px },
+        "views": views.iter().map(|v| serde_json::json!({
+            "pose": {
+                "lens_tilt_deg": 0.0, "lens_swing_deg": 0.0, "sensor_tilt_deg": 0.0,
+                "sensor_swing_deg": 0.0, "sensor_distance_mm": round(v.axes.sensor_distance_mm),
+            },
+            "corners_px": v.corners_px.iter().map(|c| c.map(|[u, w]| [round(u), round(w)])).collect::<Vec<_>>(),
+        })).collect::<Vec<_>>(),
+    });
+    let truth = serde_json::json!({
+        "sensor_tilt_off_lens_axis_deg": round(tilt_deg),
+        "noise_px": noise,
+        "pupil_magnification": rig.lens.pupil_magnification,
+        "eps_mm": rig.sim_truth.entrance_pupil_motion.map(|m| [m.eps1_mm, m.eps2_mm]),
+    });
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/opencv_calibration");
+    for (name, value) in [("views.json", &request), ("truth.json", &truth)] {
+        let path = format!("{dir}/{name}");
+        let text = serde_json::to_string_pretty(value).unwrap() + "\n";
+        if std::env::var_os("UPDATE_EXAMPLES").is_some() {
+            std::fs::write(&path, &text).unwrap();
+        }
+        assert!(
+            std::fs::read_to_string(&path).unwrap_or_default() == text,
+            "{path} is stale: UPDATE_EXAMPLES=1 cargo test --test calibration"
+        );
+    }
+    let req: scheimd::api::calibration::CalibrationRequest =
+        serde_json::from_value(request).unwrap();
+    let result = scheimd::api::calibration::calibrate(&req, std::path::Path::new(".")).unwrap();
+    let table = scheimd::api::calibration::comparison_table(&result.comparison);
+    eprint!("{table}");
+    // Seed 001's Table 1: a row per parameter, a column per model fitted. The fixed pupil is
+    // not among them: from one pose a pinhole's sensor tilt and pivot are one (see the thin
+    // lens's test), and the result says why.
+    assert_eq!(table.lines().count(), 2 + 17, "{table}");
+    assert!(table
+        .lines()
+        .next()
+        .unwrap()
+        .contains("| classical | moving_pupil |"));
+    assert!(
+        result
+            .warnings
+            .iter()
+            .any(|w| w.contains("fixed-pupil model could not be fitted")),
+        "{:?}",
+        result.warnings
+    );
+    let p = &result.parameters;
+    let (t, s) = (
+        p["sensor_tilt_deg"].as_f64().unwrap().to_radians(),
+        p["sensor_swing_deg"].as_f64().unwrap().to_radians(),
+    );
+    let fitted = (t.cos() * s.cos()).acos().to_degrees();
+    // The tilt off the axis moves at most degree for degree with either angle.
+    let std = result.std["sensor_tilt_deg"]
+        .as_f64()
+        .unwrap()
+        .hypot(result.std["sensor_swing_deg"].as_f64().unwrap());
+    eprintln!(
+        "sensor tilt off the lens axis: fitted {fitted:.4} +- {std:.4} deg, truth {tilt_deg:.4} \
+         deg"
+    );
+    let floor = noise * std::f64::consts::SQRT_2;
+    assert!(result.rms_px < 1.02 * floor, "rms {}", result.rms_px);
+    assert!(
+        (fitted - tilt_deg).abs() < 3.0 * std,
+        "tilt {fitted} vs {tilt_deg} (std {std})"
     );
 }

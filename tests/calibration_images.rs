@@ -8,7 +8,7 @@ use scheim_sim::camera::photometry::{to_digital, Photometry};
 use scheim_sim::camera::render::{FastOptions, FastRenderer, SensorSpec};
 use scheim_sim::camera::scene::{PreparedPlane, Scene, Texture, TexturedPlane};
 use scheimd::calibration::detect::{align_to, detect_board};
-use scheimd::calibration::{calibrate, Board, Nominal, Param, PupilModel, View};
+use scheimd::calibration::{calibrate, Board, CameraModel, Nominal, Param, View};
 use scheimd::config::Config;
 use scheimd::optics::{Imaging, Pose};
 
@@ -209,7 +209,7 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
         lens: config.lens,
         sensor: config.sensor,
     };
-    let fit = calibrate(&nominal, &board, &views, PupilModel::Moving, None).unwrap();
+    let fit = calibrate(&nominal, &board, &views, CameraModel::MovingPupil, None).unwrap();
     eprintln!(
         "fit: rms {:.4} px, sigma {:.4} px, per view {:?}",
         fit.rms_px,

@@ -204,6 +204,12 @@ impl ChiefRays {
         Ok(rays)
     }
 
+    /// Whether the pupils sit on the principal planes (m_p = 1), where Eq. 6-8's construction
+    /// through H and H' divides zero by zero and the chief ray is the line through E.
+    fn pupils_on_principal_planes(&self) -> bool {
+        self.a_n.abs() < 1e-9 * (1.0 + self.z_h.abs() + self.c.abs())
+    }
+
     pub fn aberrations(&self) -> &Aberrations {
         &self.aberrations
     }
@@ -226,9 +232,15 @@ impl ChiefRays {
             Some(m) => self.z_e - m.sigma(m.solve(z_l, rho.norm(), 1.0)?),
             None => self.z_e,
         };
-        let q = rho * ((z_a - self.z_h) / (z_a - x.z));
-        // From E' through q2 = q1 on H' (Eq. 7-8).
-        let ideal = q / self.c;
+        let ideal = if self.pupils_on_principal_planes() {
+            // E on H and E' on H' (m_p = 1, a thin lens's case; no pupil motion then, see
+            // `new`): the chief ray leaves E' at the slope it reached E with, over m_p.
+            -rho / (self.m_p * z_l)
+        } else {
+            let q = rho * ((z_a - self.z_h) / (z_a - x.z));
+            // From E' through q2 = q1 on H' (Eq. 7-8).
+            q / self.c
+        };
         Some(match self.aberrations.radial_distortion {
             Some(d) => ideal * d.factor(self.m_p * ideal.norm()),
             None => ideal,
@@ -243,6 +255,10 @@ impl ChiefRays {
             Some(d) if r > 0.0 => d.undistort(self.m_p * r)? / (self.m_p * r),
             _ => 1.0,
         };
+        if self.pupils_on_principal_planes() {
+            // Through E on the axis, at m_p times the image-side slope (`c / a_n -> m_p`).
+            return Some((0.0, self.m_p * g));
+        }
         let alpha = self.c * g;
         let beta = match self.aberrations.entrance_pupil_motion {
             None => alpha / self.a_n,
@@ -429,6 +445,37 @@ mod tests {
         let factor = 1.0 + d.k1 * r * r + d.k2 * r.powi(4);
         assert!((sd - si * factor).norm() < 1e-15, "{sd} vs {}", si * factor);
         assert!((factor - 1.0).abs() > 1e-3);
+    }
+
+    /// A thin lens (both pupils on both principal planes, m_p = 1) that distorts: the chief
+    /// ray is the line through its centre, its image-side slope that line's times the factor,
+    /// and the object ray of that slope is the line back through the centre to the point.
+    #[test]
+    fn a_thin_lens_that_distorts_images_along_the_line_through_its_centre() {
+        let lens = ThickLens::from_pupils(8.2, 1.0, 0.5, 0.5, 1.4);
+        let d = RadialDistortion { k1: -0.1, k2: 0.02 };
+        let rays = ChiefRays::new(
+            &lens,
+            Aberrations {
+                entrance_pupil_motion: None,
+                radial_distortion: Some(d),
+            },
+        )
+        .expect("lens");
+        for x in [
+            Vector3::new(120.0, -80.0, -400.0),
+            Vector3::new(0.0, 30.0, -250.0),
+        ] {
+            let z_l = lens.entrance_pupil - x.z;
+            let r = x.xy().norm() / z_l;
+            let want = -x.xy() / z_l * (1.0 + d.k1 * r * r + d.k2 * r.powi(4));
+            let s = rays.image_slope(&x).expect("a slope");
+            assert!((s - want).norm() < 1e-15, "{s} vs {want}");
+            let (o, dir) = rays.object_ray(&s).expect("a ray");
+            let to_x = (x - o).normalize();
+            assert!(o.xy().norm() < 1e-12 && (o.z - lens.entrance_pupil).abs() < 1e-12);
+            assert!((to_x - dir).norm() < 1e-12, "{dir} vs {to_x}");
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use super::error::ApiError;
 use crate::calibration::profile::{Covariance, Provenance};
-use crate::calibration::{self, detect, Board, Fit, Nominal, Param, PupilModel, View};
+use crate::calibration::{self, detect, Board, CameraModel, Fit, Nominal, Param, View};
 use crate::optics::{InvalidInput, Lens, Pose, SensorGrid};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -98,13 +98,62 @@ pub struct WorstCorner {
     pub error_px: f64,
 }
 
-/// One model's fit of the same corners (seed 001's Table 1).
+/// A model of seed 001's Table 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ComparedModel {
+    /// Category 1 (Heikkila, Zhang; OpenCV's default): thin lens, frontal sensor, radial and
+    /// decentering distortion (k1, k2, p1, p2) on the sensor. The rig's axes move it as they
+    /// move the others.
+    Classical,
+    FixedPupil,
+    MovingPupil,
+}
+
+impl ComparedModel {
+    fn name(self) -> &'static str {
+        match self {
+            ComparedModel::Classical => "classical",
+            ComparedModel::FixedPupil => "fixed-pupil",
+            ComparedModel::MovingPupil => "moving-pupil",
+        }
+    }
+
+    fn camera(self) -> CameraModel {
+        match self {
+            ComparedModel::Classical => CameraModel::Classical,
+            ComparedModel::FixedPupil => CameraModel::FixedPupil,
+            ComparedModel::MovingPupil => CameraModel::MovingPupil,
+        }
+    }
+
+    /// Table 1's imaging model, sensor orientation and distortion model.
+    fn described(self) -> (&'static str, &'static str, &'static str) {
+        match self {
+            ComparedModel::Classical => ("thin lens", "frontal", "radial + decentering"),
+            ComparedModel::FixedPupil => ("pupil-centric", "non-frontal", "none"),
+            ComparedModel::MovingPupil => (
+                "pupil-centric, moving entrance pupil",
+                "non-frontal",
+                "none",
+            ),
+        }
+    }
+}
+
+/// One model's fit of the same corners (a column of seed 001's Table 1, and of its Table 2's
+/// standard deviations).
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ModelFit {
-    pub model: ModelChoice,
+    pub model: ComparedModel,
+    pub imaging: String,
+    pub sensor: String,
+    pub distortion: String,
     pub rms_px: f64,
-    pub sensor_tilt_deg: f64,
-    pub sensor_swing_deg: f64,
+    /// The model's parameters, under the result's names (`k1`, `k2`, `p1`, `p2` for the
+    /// classical distortion, normalised coordinates about `pivot_px` as OpenCV's).
+    pub parameters: serde_json::Value,
+    pub std: serde_json::Value,
 }
 
 /// The result, and the profile `--out` writes.
@@ -161,6 +210,103 @@ fn nested(values: &[(Param, f64)]) -> serde_json::Value {
         top.insert("axis_zero".into(), zero.into());
     }
     top.into()
+}
+
+/// A fit's parameters (those its model has) and the standard deviations of the fitted ones.
+type Values = Vec<(Param, f64)>;
+fn values_and_std(fit: &Fit) -> (Values, Values) {
+    let params = Param::ALL
+        .iter()
+        .filter(|p| fit.model.has(**p))
+        .map(|p| (*p, fit.rig[p.index()]))
+        .collect();
+    let std = Param::ALL
+        .iter()
+        .filter_map(|p| fit.std[p.index()].map(|s| (*p, s)))
+        .collect();
+    (params, std)
+}
+
+fn model_fit(fit: &Fit, model: ComparedModel) -> ModelFit {
+    debug_assert_eq!(fit.model, model.camera());
+    let (imaging, sensor, distortion) = model.described();
+    let (params, std) = values_and_std(fit);
+    ModelFit {
+        model,
+        imaging: imaging.into(),
+        sensor: sensor.into(),
+        distortion: distortion.into(),
+        rms_px: fit.rms_px,
+        parameters: nested(&params),
+        std: nested(&std),
+    }
+}
+
+/// The comparison as seed 001's Tables 1 and 2 print it: a row per parameter, a column per
+/// model, each value with its standard deviation (a blank where the model has no such
+/// parameter, `held` where the views held it).
+pub fn comparison_table(comparison: &[ModelFit]) -> String {
+    let rows: [(&str, &str); 17] = [
+        ("imaging", ""),
+        ("sensor", ""),
+        ("distortion", ""),
+        ("pixel_aspect", "s_x / s_y - 1"),
+        (
+            "axis_zero.sensor_distance_mm",
+            "lambda at zero - nominal (mm)",
+        ),
+        ("pivot_px[0]", "CoD / principal point u (px)"),
+        ("pivot_px[1]", "CoD / principal point v (px)"),
+        ("entrance_pupil_mm", "d_e (mm)"),
+        ("k1", ""),
+        ("k2", ""),
+        ("p1", ""),
+        ("p2", ""),
+        ("eps1_mm", "epsilon_1 (mm)"),
+        ("eps2_mm", "epsilon_2 (mm)"),
+        ("sensor_tilt_deg", "sensor rotation alpha (deg)"),
+        ("sensor_swing_deg", "sensor rotation beta (deg)"),
+        ("rms_px", "re-projection error (px)"),
+    ];
+    let lookup = |v: &serde_json::Value, key: &str| -> Option<f64> {
+        match key.split_once('[') {
+            Some((k, i)) => v
+                .get(k)?
+                .get(i.trim_end_matches(']').parse::<usize>().ok()?)?
+                .as_f64(),
+            None => match key.split_once('.') {
+                Some((a, b)) => v.get(a)?.get(b)?.as_f64(),
+                None => v.get(key)?.as_f64(),
+            },
+        }
+    };
+    let mut out = String::from("| parameter |");
+    for m in comparison {
+        let name = serde_json::to_value(m.model).unwrap_or_default();
+        out += &format!(" {} |", name.as_str().unwrap_or("?"));
+    }
+    out += "\n|---|";
+    out += &"---|".repeat(comparison.len());
+    out += "\n";
+    for (key, label) in rows {
+        out += &format!("| {} |", if label.is_empty() { key } else { label });
+        for m in comparison {
+            let cell = match key {
+                "imaging" => m.imaging.clone(),
+                "sensor" => m.sensor.clone(),
+                "distortion" => m.distortion.clone(),
+                "rms_px" => format!("{:.4}", m.rms_px),
+                _ => match (lookup(&m.parameters, key), lookup(&m.std, key)) {
+                    (Some(v), Some(sd)) => format!("{v:.5} +- {sd:.2e}"),
+                    (Some(v), None) => format!("{v:.5} (held)"),
+                    _ => String::new(),
+                },
+            };
+            out += &format!(" {cell} |");
+        }
+        out += "\n";
+    }
+    out
 }
 
 /// The views as the solver takes them, corners detected in the images (paths relative to
@@ -333,53 +479,71 @@ pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<Calibratio
         lens: req.lens,
         sensor: req.sensor,
     };
-    let moving = if nominal.supports_pupil_motion() {
-        Some(calibration::calibrate(
-            &nominal,
-            &board,
-            &views,
-            PupilModel::Moving,
-            None,
-        )?)
-    } else {
-        None
+    let fit_model =
+        |model, start: Option<&Fit>| calibration::calibrate(&nominal, &board, &views, model, start);
+    // The chosen model must fit; the others are for seed 001's comparison, and one that these
+    // views cannot determine (a sensor tilt without distortion is not seen from one stage pose)
+    // is a warning, not a failure.
+    let moving = nominal
+        .supports_pupil_motion()
+        .then(|| fit_model(CameraModel::MovingPupil, None));
+    let model = match (req.model, &moving) {
+        (ModelChoice::MovingPupil, Some(_)) => ModelChoice::MovingPupil,
+        _ => ModelChoice::FixedPupil,
     };
     // The fixed pupil from the moving pupil's rig (its eps dropped): on a lens whose pupil
     // moves, the fixed model's best fit lies near it, and from the nominal rig its descent
     // wanders the long valley that lens zeros, sensor swing and pivot make for the unexplained
     // distortion.
-    let fixed =
-        calibration::calibrate(&nominal, &board, &views, PupilModel::Fixed, moving.as_ref())?;
-    let summary = |f: &Fit, model| ModelFit {
-        model,
-        rms_px: f.rms_px,
-        sensor_tilt_deg: f.rig[Param::SensorTilt.index()].to_degrees(),
-        sensor_swing_deg: f.rig[Param::SensorSwing.index()].to_degrees(),
-    };
-    let mut comparison = vec![summary(&fixed, ModelChoice::FixedPupil)];
-    if let Some(m) = &moving {
-        comparison.push(summary(m, ModelChoice::MovingPupil));
+    let fixed = fit_model(
+        CameraModel::FixedPupil,
+        moving.as_ref().and_then(|m| m.as_ref().ok()),
+    );
+    // The classical model from the nominal rig: it has no sensor tilt to start from.
+    let classical = fit_model(CameraModel::Classical, None);
+    let mut comparison = vec![];
+    let mut comparison_warnings = vec![];
+    for (fit, compared) in [
+        (Some(&classical), ComparedModel::Classical),
+        (Some(&fixed), ComparedModel::FixedPupil),
+        (moving.as_ref(), ComparedModel::MovingPupil),
+    ] {
+        let chosen = compared.camera()
+            == match model {
+                ModelChoice::MovingPupil => CameraModel::MovingPupil,
+                ModelChoice::FixedPupil => CameraModel::FixedPupil,
+            };
+        match fit {
+            Some(Ok(f)) => comparison.push(model_fit(f, compared)),
+            // The chosen model's failure is the answer's.
+            Some(Err(_)) if chosen => {}
+            Some(Err(e)) => comparison_warnings.push(format!(
+                "comparison: the {} model could not be fitted: {}",
+                compared.name(),
+                e.message
+            )),
+            None => {}
+        }
     }
-    let (fit, model) = match (req.model, moving) {
-        (ModelChoice::MovingPupil, Some(m)) => (m, ModelChoice::MovingPupil),
-        _ => (fixed, ModelChoice::FixedPupil),
+    let chosen = match model {
+        ModelChoice::MovingPupil => moving,
+        ModelChoice::FixedPupil => Some(fixed),
     };
+    let fit = chosen.unwrap_or_else(|| {
+        Err(InvalidInput::new(
+            "model",
+            "the moving pupil needs m_p != 1 (seed 001 Eq. 6-8)",
+        ))
+    })?;
     let mut warnings = fit.warnings.clone();
+    warnings.extend(comparison_warnings);
     if req.model == ModelChoice::MovingPupil && model == ModelChoice::FixedPupil {
         warnings.push(
             "model: the moving pupil needs m_p != 1 (seed 001 Eq. 6-8); fitted the fixed pupil"
                 .into(),
         );
     }
-    let params: Vec<(Param, f64)> = Param::ALL
-        .iter()
-        .filter(|p| model == ModelChoice::MovingPupil || !matches!(p, Param::Eps1 | Param::Eps2))
-        .map(|p| (*p, fit.rig[p.index()]))
-        .collect();
-    let std: Vec<(Param, f64)> = Param::ALL
-        .iter()
-        .filter_map(|p| fit.std[p.index()].map(|s| (*p, s)))
-        .collect();
+    let (params, std) = values_and_std(&fit);
     let fitted: Vec<Param> = params.iter().map(|(p, _)| *p).collect();
     let covariance = Covariance::of(&fit, &fitted);
     let corners = views

@@ -20,7 +20,7 @@ pub mod profile;
 pub mod solve;
 
 pub use model::{BoardPose, Nominal, Param, RIG_PARAMS};
-pub use solve::{calibrate, Fit, PupilModel};
+pub use solve::{calibrate, CameraModel, Fit};
 
 use crate::optics::Pose;
 

@@ -52,10 +52,17 @@ pub enum Param {
     EntrancePupil,
     Eps1,
     Eps2,
+    /// The classical model's (Brown-Conrady, as OpenCV's) radial and decentering distortion on
+    /// the sensor, in normalised coordinates about the pivot pixel: held at 0 by the
+    /// pupil-centric models, which explain distortion by the pupil instead.
+    K1,
+    K2,
+    P1,
+    P2,
 }
 
 /// How many rig parameters there are.
-pub const RIG_PARAMS: usize = 13;
+pub const RIG_PARAMS: usize = 17;
 
 impl Param {
     pub const ALL: [Param; RIG_PARAMS] = [
@@ -72,6 +79,10 @@ impl Param {
         Param::EntrancePupil,
         Param::Eps1,
         Param::Eps2,
+        Param::K1,
+        Param::K2,
+        Param::P1,
+        Param::P2,
     ];
 
     pub fn index(self) -> usize {
@@ -94,6 +105,10 @@ impl Param {
             Param::EntrancePupil => "entrance_pupil_mm",
             Param::Eps1 => "eps1_mm",
             Param::Eps2 => "eps2_mm",
+            Param::K1 => "k1",
+            Param::K2 => "k2",
+            Param::P1 => "p1",
+            Param::P2 => "p2",
         }
     }
 
@@ -116,6 +131,34 @@ impl Param {
             internal.to_degrees()
         } else {
             internal
+        }
+    }
+}
+
+/// Which camera a fit models: the rows of seed 001's Table 1 that differ in what they hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CameraModel {
+    /// Category 1 (Heikkila, Zhang: OpenCV's `calibrateCamera`): a thin lens, one centre of
+    /// projection on the lens axis (where `entrance_pupil_mm` puts it), the sensor square to the
+    /// lens at axis zero, and Brown-Conrady radial (k1, k2) and decentering (p1, p2) distortion
+    /// on the sensor, about the pivot pixel, in coordinates normalised by the pupil-to-sensor
+    /// distance. For comparison only: the daemon's optics are pupil-centric.
+    Classical,
+    /// Pupil-centric imaging with a point entrance pupil (eps1 = eps2 = 0), non-frontal sensor.
+    FixedPupil,
+    /// Seed 001's model: the entrance pupil moves with the field angle (Eq. 5), non-frontal
+    /// sensor, no distortion terms.
+    MovingPupil,
+}
+
+impl CameraModel {
+    /// Whether the model has the parameter `p` (the others it holds at 0).
+    pub fn has(self, p: Param) -> bool {
+        match p {
+            Param::Eps1 | Param::Eps2 => self == CameraModel::MovingPupil,
+            Param::K1 | Param::K2 | Param::P1 | Param::P2 => self == CameraModel::Classical,
+            Param::SensorTilt | Param::SensorSwing => self != CameraModel::Classical,
+            _ => true,
         }
     }
 }
@@ -337,14 +380,22 @@ pub struct ViewRig<T> {
     pivot: [T; 2],
     pitch_u: T,
     pitch_v: f64,
+    /// The classical model's (k1, k2, p1, p2) and its normalising distance (mm); `None` for the
+    /// pupil-centric ones.
+    brown: Option<([T; 4], T)>,
     a_n: f64,
     c: f64,
     m_p: f64,
     f: f64,
 }
 
-/// The rig `rig` (indexed by [`Param`]) at the reported axes `axes`.
-pub fn view_rig<T: Real>(nominal: &Nominal, rig: &[T; RIG_PARAMS], axes: &Pose) -> ViewRig<T> {
+/// The rig `rig` (indexed by [`Param`]) at the reported axes `axes`, as `model` images.
+pub fn view_rig<T: Real>(
+    nominal: &Nominal,
+    rig: &[T; RIG_PARAMS],
+    axes: &Pose,
+    model: CameraModel,
+) -> ViewRig<T> {
     let at = |k: Param| rig[k.index()];
     // The lens: R_l = Rx(alpha_x) Ry(alpha_y) at the true angles.
     let rl = mm(
@@ -363,21 +414,52 @@ pub fn view_rig<T: Real>(nominal: &Nominal, rig: &[T; RIG_PARAMS], axes: &Pose) 
         &mm(&rx(-zx), &r0),
     );
     let pitch = nominal.sensor.pitch_mm();
-    ViewRig {
+    let z_o = at(Param::SensorDistanceZero) + axes.sensor_distance_mm;
+    let view = ViewRig {
         rl,
         ri,
         d_e,
         d_e2: d_e + (nominal.lens.exit_pupil_mm - nominal.lens.entrance_pupil_mm),
-        z_o: at(Param::SensorDistanceZero) + axes.sensor_distance_mm,
+        z_o,
         eps: [at(Param::Eps1), at(Param::Eps2)],
         pivot: [at(Param::PivotU), at(Param::PivotV)],
         pitch_u: (at(Param::PixelAspect) + 1.0) * pitch,
         pitch_v: pitch,
+        brown: None,
         a_n: nominal.front_gap(),
         c: nominal.rear_gap(),
         m_p: nominal.lens.pupil_magnification,
         f: nominal.lens.focal_length_mm,
+    };
+    match model {
+        // A thin lens: both pupils and principal planes at one point, m_p = 1.
+        CameraModel::Classical => ViewRig {
+            d_e2: d_e,
+            brown: Some((
+                [at(Param::K1), at(Param::K2), at(Param::P1), at(Param::P2)],
+                z_o - d_e,
+            )),
+            a_n: 0.0,
+            c: 0.0,
+            m_p: 1.0,
+            ..view
+        },
+        CameraModel::FixedPupil | CameraModel::MovingPupil => view,
     }
+}
+
+/// Brown-Conrady distortion of the sensor point `(x, y)` (mm from the pivot) normalised by `d`:
+/// `x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y + p2 (r^2 + 2 x^2)` and its twin in y, OpenCV's
+/// convention.
+fn brown_conrady<T: Real>(x: T, y: T, k: &[T; 4], d: T) -> [T; 2] {
+    let (xn, yn) = (x / d, y / d);
+    let r2 = xn * xn + yn * yn;
+    let radial = T::cst(1.0) + r2 * (k[0] + k[1] * r2);
+    let two = T::cst(2.0);
+    [
+        (xn * radial + two * k[2] * xn * yn + k[3] * (r2 + two * xn * xn)) * d,
+        (yn * radial + k[2] * (r2 + two * yn * yn) + two * k[3] * xn * yn) * d,
+    ]
 }
 
 /// The image-side chief ray of the point `x` ({C}, mm): from E' (on the lens axis) toward where
@@ -459,18 +541,20 @@ pub fn defocus_in<T: Real>(view: &ViewRig<T>, x: &V3<T>) -> Option<T> {
 
 /// Where the board point `p` (board frame, mm) of a board at `R_b p + t_b` ({C}) lands on the
 /// sensor, in pixels (u along the rows, v down the columns, OPTICS.md's pixel convention), for
-/// the rig `rig` (indexed by [`Param`]) at the reported axes `axes`. `None` where the point is
-/// behind the lens, beside it beyond the field equation's root, or its ray misses the sensor.
+/// the rig `rig` (indexed by [`Param`]) at the reported axes `axes` as `model` images. `None`
+/// where the point is behind the lens, beside it beyond the field equation's root, or its ray
+/// misses the sensor.
 pub fn project<T: Real>(
     nominal: &Nominal,
     rig: &[T; RIG_PARAMS],
     axes: &Pose,
+    model: CameraModel,
     board_rotation: &M3<T>,
     board_translation: &V3<T>,
     p: &[f64; 3],
 ) -> Option<[T; 2]> {
     project_in(
-        &view_rig(nominal, rig, axes),
+        &view_rig(nominal, rig, axes, model),
         board_rotation,
         board_translation,
         p,
@@ -510,7 +594,10 @@ pub fn project_in<T: Real>(
         origin[1] + dir[1] * t,
         origin[2] + dir[2] * t - view.z_o,
     ];
-    let local = mtv(ri, &hit);
+    let mut local = mtv(ri, &hit);
+    if let Some((k, d)) = &view.brown {
+        [local[0], local[1]] = brown_conrady(local[0], local[1], k, *d);
+    }
     Some([
         view.pivot[0] + local[0] / view.pitch_u,
         view.pivot[1] + local[1] / view.pitch_v,
@@ -541,13 +628,25 @@ mod tests {
     }
 
     /// The jets' Jacobian of a pixel against central differences, in every rig parameter and
-    /// the board's pose, at a rig with every parameter away from zero.
+    /// the board's pose, at a rig with every parameter away from zero, for every model.
     #[test]
     fn the_jacobian_is_the_derivative() {
+        for model in [
+            CameraModel::Classical,
+            CameraModel::FixedPupil,
+            CameraModel::MovingPupil,
+        ] {
+            jacobian_is_the_derivative(model);
+        }
+    }
+
+    fn jacobian_is_the_derivative(model: CameraModel) {
+        const N: usize = RIG_PARAMS + 6;
         let nom = nominal();
         let mut rig = nom.initial();
         let values = [
             0.004, -0.003, 0.005, 0.01, -0.008, 0.003, 0.3, 1e-3, 3.0, -2.0, 0.8, -700.0, 300.0,
+            -0.3, 0.2, 2e-3, -1e-3,
         ];
         for (k, v) in values.iter().enumerate() {
             rig[k] += v;
@@ -562,24 +661,25 @@ mod tests {
         let rb = crate::optics::frames::rotation(0.3, -0.2);
         let tb = Vector3::new(-120.0, 90.0, -2000.0);
         let p = [4.5, -6.0, 0.0];
-        let eval = |x: &[f64; RIG_PARAMS + 6]| -> [f64; 2] {
+        let b = RIG_PARAMS;
+        let eval = |x: &[f64; N]| -> [f64; 2] {
             let r: [f64; RIG_PARAMS] = std::array::from_fn(|k| x[k]);
-            let w = [x[13], x[14], x[15]];
+            let w = [x[b], x[b + 1], x[b + 2]];
             let rot = mm(&to_m3(&rb), &exp_so3(&w));
-            let t = [tb.x + x[16], tb.y + x[17], tb.z + x[18]];
-            project(&nom, &r, &axes, &rot, &t, &p).unwrap()
+            let t = [tb.x + x[b + 3], tb.y + x[b + 4], tb.z + x[b + 5]];
+            project(&nom, &r, &axes, model, &rot, &t, &p).unwrap()
         };
-        let mut x0 = [0.0; RIG_PARAMS + 6];
+        let mut x0 = [0.0; N];
         x0[..RIG_PARAMS].copy_from_slice(&rig);
-        let jets: [Jet<19>; 19] = std::array::from_fn(|k| Jet::var(x0[k], k));
-        let r: [Jet<19>; RIG_PARAMS] = std::array::from_fn(|k| jets[k]);
-        let w = [jets[13], jets[14], jets[15]];
+        let jets: [Jet<N>; N] = std::array::from_fn(|k| Jet::var(x0[k], k));
+        let r: [Jet<N>; RIG_PARAMS] = std::array::from_fn(|k| jets[k]);
+        let w = [jets[b], jets[b + 1], jets[b + 2]];
         let rot = mm(&to_m3(&rb), &exp_so3(&w));
-        let t = [jets[16] + tb.x, jets[17] + tb.y, jets[18] + tb.z];
-        let q = project(&nom, &r, &axes, &rot, &t, &p).unwrap();
+        let t = [jets[b + 3] + tb.x, jets[b + 4] + tb.y, jets[b + 5] + tb.z];
+        let q = project(&nom, &r, &axes, model, &rot, &t, &p).unwrap();
         let base = eval(&x0);
         assert!((q[0].v - base[0]).abs() < 1e-9 && (q[1].v - base[1]).abs() < 1e-9);
-        for k in 0..19 {
+        for k in 0..N {
             // Steps large enough that the field angle's Newton tolerance is not the difference.
             let h = 1e-4 * (1.0 + x0[k].abs());
             let (mut a, mut b) = (x0, x0);
@@ -591,7 +691,7 @@ mod tests {
                 let scale = fd.abs().max(q[c].d[k].abs()).max(1e-3);
                 assert!(
                     (q[c].d[k] - fd).abs() < 1e-5 * scale,
-                    "d pixel[{c}] / d x[{k}]: jet {} vs differences {fd}",
+                    "{model:?}: d pixel[{c}] / d x[{k}]: jet {} vs differences {fd}",
                     q[c].d[k]
                 );
             }

@@ -11,6 +11,7 @@
 
 use super::init;
 use super::jet::Jet;
+pub use super::model::CameraModel;
 use super::model::{
     defocus_in, exp_so3, from_m3, mm, project_in, to_m3, view_rig, BoardPose, Nominal, Param,
     RIG_PARAMS,
@@ -19,17 +20,13 @@ use super::{Board, View};
 use crate::optics::InvalidInput;
 use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen, Vector3};
 
-/// Which of seed 001's pupil-centric models to fit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PupilModel {
-    /// The entrance pupil is a point: eps1 = eps2 = 0.
-    Fixed,
-    /// Seed 001 Eq. 5, eps1 and eps2 fitted.
-    Moving,
-}
+/// Most rig parameters a model fits at once (the moving pupil's 13: the classical model's four
+/// distortion terms stand in for the pupil's two and the sensor's tilt and swing).
+const MAX_FREE: usize = 13;
 
-/// Jet width: the rig's parameters and one view's six.
-const J: usize = RIG_PARAMS + 6;
+/// Jet width: the free rig parameters and one view's six. Held parameters ride as constants:
+/// the jets' arithmetic, most of the solver's time, grows with the square of the width.
+const J: usize = MAX_FREE + 6;
 
 /// Below this share of the largest eigenvalue (of the normal matrix scaled to unit diagonal), a
 /// direction of the parameters is not determined by the views.
@@ -38,7 +35,7 @@ const DEGENERATE: f64 = 1e-12;
 /// A fitted calibration.
 #[derive(Debug, Clone)]
 pub struct Fit {
-    pub model: PupilModel,
+    pub model: CameraModel,
     /// The rig's parameters (indexed by [`Param`]; radians, mm, px).
     pub rig: [f64; RIG_PARAMS],
     /// Their standard deviations from the covariance; `None` when held fixed.
@@ -74,6 +71,7 @@ type Corner = (usize, [f64; 3], [f64; 2]);
 /// The corners of every view, in board frame and pixels, by view.
 struct Data<'a> {
     nominal: &'a Nominal,
+    model: CameraModel,
     views: &'a [View],
     board_points: Vec<Vec<Corner>>,
 }
@@ -92,7 +90,7 @@ impl Data<'_> {
             let b = &s.boards[self.views[v].placement];
             let rot = to_m3::<f64>(&b.rotation);
             let t = [b.translation.x, b.translation.y, b.translation.z];
-            let view = view_rig(self.nominal, &s.rig, &self.views[v].axes);
+            let view = view_rig(self.nominal, &s.rig, &self.views[v].axes, self.model);
             for (_, p, obs) in pts {
                 let q = project_in(&view, &rot, &t, p)?;
                 r.push(q[0] - obs[0]);
@@ -120,26 +118,28 @@ impl Data<'_> {
     ) -> Option<(DMatrix<f64>, DVector<f64>)> {
         let mut h = DMatrix::<f64>::zeros(n, n);
         let mut g = DVector::<f64>::zeros(n);
-        let rig: [Jet<J>; RIG_PARAMS] = std::array::from_fn(|k| Jet::var(s.rig[k], k));
+        // Free parameter c's derivative is the jet's slot c, a placement's six follow MAX_FREE.
+        let rig: [Jet<J>; RIG_PARAMS] = std::array::from_fn(|k| match columns[k] {
+            Some(c) => Jet::var(s.rig[k], c),
+            None => <Jet<J> as super::jet::Real>::cst(s.rig[k]),
+        });
         let free = columns.iter().filter(|c| c.is_some()).count();
         for (v, pts) in self.board_points.iter().enumerate() {
             let placement = self.views[v].placement;
             let b = &s.boards[placement];
-            let w: [Jet<J>; 3] = std::array::from_fn(|k| Jet::var(0.0, RIG_PARAMS + k));
+            let w: [Jet<J>; 3] = std::array::from_fn(|k| Jet::var(0.0, MAX_FREE + k));
             let rot = mm(&to_m3(&b.rotation), &exp_so3(&w));
             let t: [Jet<J>; 3] =
-                std::array::from_fn(|k| Jet::var(b.translation[k], RIG_PARAMS + 3 + k));
+                std::array::from_fn(|k| Jet::var(b.translation[k], MAX_FREE + 3 + k));
             let base = free + 6 * placement;
             let mut idx = [usize::MAX; J];
-            for k in 0..RIG_PARAMS {
-                if let Some(c) = columns[k] {
-                    idx[k] = c;
-                }
+            for (slot, column) in idx.iter_mut().enumerate().take(free) {
+                *column = slot;
             }
             for k in 0..6 {
-                idx[RIG_PARAMS + k] = base + k;
+                idx[MAX_FREE + k] = base + k;
             }
-            let view = view_rig(self.nominal, &rig, &self.views[v].axes);
+            let view = view_rig(self.nominal, &rig, &self.views[v].axes, self.model);
             // The sharp-frame residual (the board centre's defocus, weighed) rides along as
             // one more observation of value 0.
             let focus = if self.views[v].in_focus {
@@ -201,7 +201,7 @@ pub fn calibrate(
     nominal: &Nominal,
     board: &Board,
     views: &[View],
-    model: PupilModel,
+    model: CameraModel,
     start: Option<&Fit>,
 ) -> Result<Fit, InvalidInput> {
     // The moving pupil starts from the fixed pupil's fit (seed 001's order): from the nominal
@@ -243,7 +243,7 @@ fn board_poses(
     nominal: &Nominal,
     board: &Board,
     views: &[View],
-    model: PupilModel,
+    model: CameraModel,
 ) -> Result<Fit, InvalidInput> {
     let direct = fit(nominal, board, views, model, None, true)?;
     let mut twins = direct.clone();
@@ -291,7 +291,7 @@ fn fit(
     nominal: &Nominal,
     board: &Board,
     views: &[View],
-    model: PupilModel,
+    model: CameraModel,
     start: Option<&Fit>,
     poses_only: bool,
 ) -> Result<Fit, InvalidInput> {
@@ -320,6 +320,7 @@ fn fit(
     }
     let data = Data {
         nominal,
+        model,
         views,
         board_points,
     };
@@ -334,9 +335,10 @@ fn fit(
     } else {
         vec![]
     };
-    if model == PupilModel::Fixed || !nominal.supports_pupil_motion() {
+    held.extend(Param::ALL.iter().filter(|p| !model.has(**p)));
+    if !nominal.supports_pupil_motion() {
         held.extend([Param::Eps1, Param::Eps2]);
-        if model == PupilModel::Moving {
+        if model == CameraModel::MovingPupil {
             warnings.push(
                 "eps1_mm, eps2_mm: held at 0: a lens with m_p = 1 has its pupils on its \
                  principal planes and seed 001's moving pupil does not apply"
@@ -353,6 +355,37 @@ fn fit(
         warnings.push(
             "axis_zero.sensor_tilt_deg: held at 0: every view has the same sensor swing, and \
              the tilt's zero is seen only through where it carries the swing axis"
+                .to_string(),
+        );
+    }
+    // With no axis turning, the lens axis is the one line the rig singles out, and turning the
+    // sensor about it with every board turns nothing in the images: of the sensor's three
+    // angles only its tilt off the lens axis and that tilt's direction on the pixel grid are
+    // seen, so its roll is held (the tilt and swing then give that tilt).
+    if ![
+        moves(|p| p.lens_tilt),
+        moves(|p| p.lens_swing),
+        moves(|p| p.sensor_tilt),
+        moves(|p| p.sensor_swing),
+    ]
+    .contains(&true)
+    {
+        held.push(Param::SensorRoll);
+        warnings.push(
+            "sensor_roll_deg: held at 0: no axis turns in these views, and turning the sensor \
+             about the lens axis with every board changes no image"
+                .to_string(),
+        );
+    }
+    // With the lens standing still, moving its centre of projection along its axis and the
+    // sensor with it, and every board by as much, leaves every image as it was: the pupil's
+    // offset is seen only in the parallax of a lens that turns (thesis 3.7).
+    if !moves(|p| p.lens_tilt) && !moves(|p| p.lens_swing) {
+        held.push(Param::EntrancePupil);
+        warnings.push(
+            "entrance_pupil_mm: held at the lens profile's: the lens never turns in these \
+             views, and where its pupil sits on its axis is seen only in the parallax of a \
+             turning lens"
                 .to_string(),
         );
     }
@@ -377,6 +410,14 @@ fn fit(
             columns[p.index()] = Some(free);
             free += 1;
         }
+    }
+    // Every model holds enough (`CameraModel::has`) to fit in the jets' slots (a unit test
+    // checks each).
+    if free > MAX_FREE {
+        return Err(InvalidInput::new(
+            "model",
+            format!("{model:?} would fit {free} rig parameters, more than {MAX_FREE}"),
+        ));
     }
     let n = free + 6 * placements;
     let corner_coordinates: usize = data.board_points.iter().map(|p| 2 * p.len()).sum();
@@ -420,8 +461,9 @@ fn fit(
             State { rig, boards }
         }
     };
-    for p in &held {
-        if matches!(p, Param::Eps1 | Param::Eps2) {
+    // What the model does not have is 0 (a start from another model's fit may carry it).
+    for p in Param::ALL {
+        if !model.has(p) || (held.contains(&p) && matches!(p, Param::Eps1 | Param::Eps2)) {
             state.rig[p.index()] = 0.0;
         }
     }
@@ -566,4 +608,21 @@ pub fn rotation_angle_deg(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
         .clamp(-1.0, 1.0)
         .acos()
         .to_degrees()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_model_fits_in_the_jets() {
+        for model in [
+            CameraModel::Classical,
+            CameraModel::FixedPupil,
+            CameraModel::MovingPupil,
+        ] {
+            let n = Param::ALL.iter().filter(|p| model.has(**p)).count();
+            assert!(n <= MAX_FREE, "{model:?}: {n}");
+        }
+    }
 }

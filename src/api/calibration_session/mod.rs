@@ -62,7 +62,7 @@ pub const MAX_SESSION_CORNERS: usize = 2000;
 #[serde(deny_unknown_fields)]
 pub struct SessionRequest {
     pub target: TargetSpec,
-    /// The pupil model to fit (`moving_pupil` by default; seed 001's comparison fits both).
+    /// The pupil model to fit (`moving_pupil` by default; seed 001's comparison fits every model).
     #[serde(default)]
     pub model: ModelChoice,
 }
