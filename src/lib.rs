@@ -16,6 +16,7 @@ pub mod config;
 pub mod hardware;
 pub(crate) mod loopback;
 pub mod optics;
+pub mod quality;
 pub mod rig;
 pub mod serve;
 pub mod service;

@@ -171,7 +171,66 @@ fn an_iris_volume_is_swept_and_every_target_is_sharpest_where_the_plan_says() {
         // And the focus really varies: the best frame is clearly sharper than the worst.
         let worst = sharpness[t].iter().cloned().fold(f64::INFINITY, f64::min);
         assert!(sharpness[t][best] > 1.5 * worst, "{:?}", sharpness[t]);
+        // The daemon's own choice by its stored focus measure (the tile the target images in)
+        // is, by this test's own measure of the pixels, as sharp as the sharpest to 10 %.
+        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/best?target={t}"), "");
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        let chosen = r.json();
+        assert_eq!(chosen["by"], "target");
+        assert_eq!(chosen["curve"].as_array().unwrap().len(), frames.len());
+        let k = chosen["index"].as_u64().unwrap() as usize;
+        assert!(
+            sharpness[t][k] >= 0.9 * sharpness[t][best],
+            "target {t}: the daemon chose frame {k}, the pixels say {best}: {chosen}"
+        );
     }
+
+    // The whole frame's sharpest is the record with the largest measure; bad queries name
+    // their parameter.
+    let best_record = (0..frames.len())
+        .max_by(|&a, &b| {
+            let f = |k: usize| frames[k]["focus"]["focus"].as_f64().unwrap();
+            f(a).total_cmp(&f(b))
+        })
+        .unwrap();
+    let r = http(addr, "GET", &format!("/v1/sweeps/{id}/best"), "").json();
+    assert_eq!(
+        (r["by"].as_str(), r["index"].as_u64()),
+        (Some("frame"), Some(best_record as u64))
+    );
+    let r = http(addr, "GET", &format!("/v1/sweeps/{id}/best?tile=3,7"), "").json();
+    assert_eq!(r["by"], "tile");
+    for (query, field) in [
+        ("tile=8,0", "tile"),
+        ("tile=three", "tile"),
+        ("target=99", "target"),
+        ("tile=1,1&target=0", "target"),
+    ] {
+        let r = http(addr, "GET", &format!("/v1/sweeps/{id}/best?{query}"), "");
+        assert_eq!(
+            r.status,
+            422,
+            "{query}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_eq!(r.json()["field"], field, "{query}");
+    }
+    let r = http(addr, "GET", "/v1/sweeps/sweep-0-0/best", "");
+    assert_eq!(r.status, 404);
+
+    // A live frame's measure in its header is the measure of the pixels delivered with it.
+    let r = http(addr, "GET", "/v1/camera/frame?quality=1", "");
+    assert_eq!(r.status, 200);
+    let header = r.header("frame-focus").expect("a Frame-Focus header");
+    let said: scheimd::quality::focus::FocusMeasure = serde_json::from_str(header).unwrap();
+    let img = image::load_from_memory(&r.body).unwrap().to_luma16();
+    let own = scheimd::quality::focus::measure(img.as_raw(), img.width(), img.height());
+    assert_eq!(said, own);
+    let r = http(addr, "GET", "/v1/camera/frame?quality=2", "");
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (422, Some("quality"))
+    );
 }
 
 /// Where the grid-stabbing planner of before left its focal sweep's gaps for this request (the

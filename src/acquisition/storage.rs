@@ -24,8 +24,8 @@ pub const MANIFEST: &str = "manifest.json";
 pub const RESERVE: &str = ".reserve.tmp";
 
 /// Manifest bytes per frame record, with room to spare (a record is about 900 bytes of pretty
-/// JSON).
-pub const MANIFEST_BYTES_PER_FRAME: u64 = 2048;
+/// JSON, and its focus measure's 64 tiles about 2 KB more).
+pub const MANIFEST_BYTES_PER_FRAME: u64 = 6144;
 
 /// Bytes a sweep of `frames` needs on disk besides its frames: every rewrite of the manifest
 /// keeps the old one until the rename, so twice the final manifest, plus its reserve.
@@ -83,6 +83,10 @@ pub struct FrameRecord {
     /// Indices into the sweep's `targets_mm` that the model says are sharp in this frame (blur
     /// diameter at most `coc_um`, at the measured pose).
     pub covers_targets: Vec<usize>,
+    /// How sharp the pixels are, whole frame and tiles (`quality::focus`); absent in sweeps
+    /// stored before it was measured.
+    #[serde(default)]
+    pub focus: Option<crate::quality::focus::FocusMeasure>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]

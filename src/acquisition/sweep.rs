@@ -49,6 +49,15 @@ pub fn encode(image: &FrameImage, format: FrameFormat) -> Result<Vec<u8>, image:
     Ok(bytes.into_inner())
 }
 
+/// A frame's focus measure, whatever its bit depth.
+pub fn frame_focus(image: &FrameImage) -> crate::quality::focus::FocusMeasure {
+    use crate::quality::focus::measure;
+    match image {
+        FrameImage::Mono8(i) => measure(i.as_raw(), i.width(), i.height()),
+        FrameImage::Mono16(i) => measure(i.as_raw(), i.width(), i.height()),
+    }
+}
+
 /// Why a sweep did not start.
 #[derive(Debug)]
 pub enum StartError {
@@ -236,6 +245,8 @@ impl Acquisition {
             let format = plan.format;
             let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
             pending = Some(tokio::task::spawn_blocking(move || {
+                // Measured here, beside the encoding, while the next move runs.
+                let focus = frame_focus(&frame.image);
                 let bytes = encode(&frame.image, format).map_err(|e| e.to_string())?;
                 write_atomic(&dir.join(&file), &bytes).map_err(|e| format!("{file}: {e}"))?;
                 Ok(FrameRecord {
@@ -259,6 +270,7 @@ impl Acquisition {
                     },
                     plane_of_sharp_focus: plane,
                     covers_targets: covers,
+                    focus: Some(focus),
                 })
             }));
         }

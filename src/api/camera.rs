@@ -5,7 +5,7 @@ use super::error::{camera_problem, motion_busy, ApiError};
 use super::json::{JsonBody, QueryParams};
 use super::state::{blocking, AppState};
 use crate::acquisition::metrics::Metrics;
-use crate::acquisition::sweep::{encode, FrameFormat};
+use crate::acquisition::sweep::{encode, frame_focus, FrameFormat};
 use crate::acquisition::{ConfigureError, FrameSource};
 use crate::hardware::camera::CameraSettings;
 use axum::body::{Body, Bytes};
@@ -53,6 +53,11 @@ pub struct FrameQuery {
     /// `png` (8 or 16 bit) or `tiff` (16-bit frames keep their depth); default by `Accept`,
     /// else PNG.
     format: Option<FrameFormat>,
+    /// `1`: measure the frame's focus too (`quality::focus`: the whole frame's and each tile's
+    /// normalised Tenengrad), given as JSON in the `Frame-Focus` header.
+    #[serde(default)]
+    #[schemars(range(max = 1))]
+    quality: Option<u8>,
 }
 
 pub async fn frame(
@@ -64,6 +69,16 @@ pub async fn frame(
         .get(header::ACCEPT)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
+    let with_quality = match q.quality {
+        None | Some(0) => false,
+        Some(1) => true,
+        Some(other) => {
+            return Err(ApiError::invalid_field(
+                "quality",
+                format!("{other}: 1 to measure the frame's focus, 0 (or nothing) not to"),
+            ))
+        }
+    };
     let format = match q.format {
         Some(f) => f,
         None if accept.contains("image/tiff") => FrameFormat::Tiff,
@@ -76,9 +91,12 @@ pub async fn frame(
             None => camera_problem(&e),
         }
     })?;
-    let bytes = blocking("Encoding", move || encode(&frame.image, format))
-        .await?
-        .map_err(|e| ApiError::internal("Encoding", e))?;
+    let (bytes, focus) = blocking("Encoding", move || {
+        let focus = with_quality.then(|| frame_focus(&frame.image));
+        encode(&frame.image, format).map(|b| (b, focus))
+    })
+    .await?
+    .map_err(|e| ApiError::internal("Encoding", e))?;
     let mime = match format {
         FrameFormat::Png => "image/png",
         FrameFormat::Tiff => "image/tiff",
@@ -87,7 +105,7 @@ pub async fn frame(
         FrameSource::Fresh => "fresh",
         FrameSource::Sweep => "sweep",
     };
-    Ok((
+    let mut response = (
         [
             (header::CONTENT_TYPE, mime),
             (header::CACHE_CONTROL, "no-store"),
@@ -95,7 +113,17 @@ pub async fn frame(
         ],
         bytes,
     )
-        .into_response())
+        .into_response();
+    if let Some(focus) = focus {
+        let json = serde_json::to_string(&focus)
+            .map_err(|e| ApiError::internal("Encoding the focus measure", e))?;
+        let value = header::HeaderValue::from_str(&json)
+            .map_err(|e| ApiError::internal("Encoding the focus measure", e))?;
+        response
+            .headers_mut()
+            .insert(header::HeaderName::from_static("frame-focus"), value);
+    }
+    Ok(response)
 }
 
 const BOUNDARY: &str = "scheimd-frame";

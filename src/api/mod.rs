@@ -8,6 +8,7 @@
 //! [`sweeps`], [`events`], [`metrics`], [`openapi`], [`sim`]) hold their handlers beside their request
 //! types and import only the leaves; only [`routes`] names every handler.
 
+pub mod best_frame;
 pub mod calibration;
 pub mod calibration_session;
 pub mod camera;

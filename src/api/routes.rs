@@ -403,6 +403,12 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::GET, "/v1/sweeps/{id}/frames/{index}", "get_sweep_frame", "One stored frame (image/tiff or image/png as stored)", || get(sweeps::frame))
         },
         Route {
+            params: &[("id", Param::Id)],
+            query: schema!(super::best_frame::BestQuery),
+            response: schema!(super::best_frame::BestFrame),
+            ..base(Method::GET, "/v1/sweeps/{id}/best", "get_sweep_best_frame", "The sweep's sharpest frame by its pixels' focus measure: the whole frame, ?tile=column,row, or ?target=index (the tile the target images into); with the focus curve", || get(super::best_frame::best))
+        },
+        Route {
             ok: &[(200, Some("text/event-stream"))],
             stream: true,
             query: schema!(events::EventsQuery),

@@ -435,7 +435,7 @@ pub async fn create(
         .into_response())
 }
 
-async fn manifest(st: &AppState, id: String) -> Result<Manifest, ApiError> {
+pub(super) async fn manifest(st: &AppState, id: String) -> Result<Manifest, ApiError> {
     let store = st.acq.store().clone();
     let key = id.clone();
     blocking("Reading a manifest", move || store.load(&key))

@@ -40,6 +40,22 @@ impl RigOptics {
     pub fn imaging_at(&self, axes: &Pose) -> Option<super::Imaging> {
         super::Imaging::new(&self.lens, &self.geometry.optical(axes)).ok()
     }
+
+    /// The pixel (centres at integer + 0.5) where the point `x` ({C}, mm) images at the
+    /// reported axes `axes`, along its chief ray: the model's {I} position turned by the
+    /// sensor's roll and put on the grid. `None` where the model refuses the pose or the ray
+    /// misses the sensor plane.
+    pub fn pixel_of(&self, axes: &Pose, x: &[f64; 3]) -> Option<Vector2<f64>> {
+        let p = self.imaging_at(axes)?.projector().project(x);
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            return None;
+        }
+        // {I} of the optical pose is R(beta) e_x, e_y; the pixel rows are those turned by the
+        // roll (`R_i = R(beta) Rz(roll)`), so a point's row coordinates are Rz(-roll) of it.
+        let (s, c) = self.geometry.roll(axes).sin_cos();
+        let local = Vector2::new(c * p[0] + s * p[1], -s * p[0] + c * p[1]);
+        Some(self.sensor.mm_to_px(&local))
+    }
 }
 
 /// Each axis's true zero and the sensor's mount (radians and mm). See the module doc.
