@@ -69,10 +69,29 @@ enum Command {
         #[arg(long)]
         table: bool,
     },
+    /// Work on a stored sweep's directory, offline (what the API's sweep products do).
+    Sweep {
+        #[command(subcommand)]
+        command: SweepCommand,
+    },
     /// Optics calculations: JSON in (stdin or --input), JSON out.
     Optics {
         #[command(subcommand)]
         command: OpticsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// The all-in-focus composite, its index map and depth from focus of the sweep in DIR,
+    /// written beside its frames and named in its manifest; prints what was made (JSON).
+    Composite {
+        /// The sweep's directory (holding manifest.json and its frames).
+        dir: PathBuf,
+        /// The rig the sweep was taken on (its lens, sensor and calibration); the built-in
+        /// simulated rig when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
 }
 
@@ -103,6 +122,57 @@ struct InputArgs {
     /// Pretty-print the response.
     #[arg(long)]
     pretty: bool,
+}
+
+/// `scheimd sweep composite`: [`scheimd::acquisition::products::make_products`] on a directory.
+fn sweep_composite(
+    dir: &std::path::Path,
+    config: Option<&std::path::Path>,
+) -> Result<(), ApiError> {
+    use scheimd::acquisition::products::{make_products, ProductError};
+    use scheimd::acquisition::storage::{write_atomic, Manifest, MANIFEST};
+    let config = match config {
+        Some(path) => scheimd::config::Config::load(path),
+        None => scheimd::config::Config::builtin(),
+    }
+    .map_err(ApiError::from)?;
+    let optics = match &config.calibration {
+        Some(active) => active.rig,
+        None => scheimd::optics::RigOptics {
+            lens: config.lens,
+            sensor: config.sensor,
+            geometry: scheimd::optics::RigGeometry::nominal(),
+        },
+    };
+    let path = dir.join(MANIFEST);
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| ApiError::invalid_field("dir", format!("{}: {e}", path.display())))?;
+    let mut manifest: Manifest = serde_json::from_str(&text).map_err(|e| {
+        ApiError::invalid_field(
+            "dir",
+            format!("{}: not a sweep manifest: {e}", path.display()),
+        )
+    })?;
+    let products = make_products(dir, &manifest, &optics).map_err(|e| match e {
+        ProductError::Unusable(m) => {
+            ApiError::problem(422, "sweep-unusable", "The sweep cannot be fused", m)
+        }
+        ProductError::Io(m) => {
+            ApiError::problem(500, "io", "Reading or writing the sweep failed", m)
+        }
+    })?;
+    manifest.products = Some(products.clone());
+    let bytes = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| ApiError::internal("Writing the manifest", e.to_string()))?;
+    write_atomic(&path, &bytes).map_err(|e| {
+        ApiError::problem(
+            500,
+            "io",
+            "Writing the manifest failed",
+            format!("{}: {e}", path.display()),
+        )
+    })?;
+    print_json(&products, true)
 }
 
 fn read_input(args: &InputArgs) -> Result<String, ApiError> {
@@ -324,6 +394,9 @@ fn main() -> ExitCode {
             Err(e) => Err(ApiError::from(e)),
         },
         Command::Calibrate { input, out, table } => calibrate(&input, out.as_deref(), table),
+        Command::Sweep {
+            command: SweepCommand::Composite { dir, config },
+        } => sweep_composite(&dir, config.as_deref()),
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
             OpticsCommand::Focus(a) => run_json(&a, focus_cli),

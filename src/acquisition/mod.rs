@@ -10,6 +10,7 @@ pub mod event_body;
 pub mod events;
 pub mod lease;
 pub mod metrics;
+pub mod products;
 pub mod storage;
 pub mod sweep;
 
@@ -38,12 +39,19 @@ pub enum OperationKind {
     Calibrate,
     /// A calibration view at best focus: a focal sweep over the board, then the view.
     Focus,
+    /// A sweep's products (`acquisition::products`), asked for as its composite.
+    Composite,
+    /// A sweep's products, asked for as its depth.
+    Depth,
 }
 
 impl OperationKind {
     /// A move, a homing or a focal search: a sweep waits for it.
     pub fn moves(self) -> bool {
-        !matches!(self, OperationKind::Calibrate)
+        !matches!(
+            self,
+            OperationKind::Calibrate | OperationKind::Composite | OperationKind::Depth
+        )
     }
 }
 

@@ -89,6 +89,19 @@ pub struct FrameRecord {
     pub focus: Option<crate::quality::focus::FocusMeasure>,
 }
 
+impl FrameRecord {
+    /// The pose the stage reported for this frame (degrees and mm in the record, the model's
+    /// radians and mm out); `None` when the record has no sensor distance. Axes a record does
+    /// not name stand at zero.
+    pub fn measured_pose(&self) -> Option<crate::optics::Pose> {
+        let mut pose = crate::optics::Pose::fronto_parallel(f64::NAN);
+        for (axis, value) in &self.measured {
+            pose.set(*axis, axis.to_internal(*value));
+        }
+        pose.sensor_distance_mm.is_finite().then_some(pose)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Manifest {
     pub id: String,
@@ -107,6 +120,10 @@ pub struct Manifest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_by: Option<StoppedBy>,
     pub frames: Vec<FrameRecord>,
+    /// The composite, index map and depth from focus made from the frames
+    /// (`acquisition::products`), once made; every file it names is whole on disk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub products: Option<super::products::SweepProducts>,
 }
 
 /// Where a sweep's frames came from: explicit poses, a scan of one axis, or a volume's planned
@@ -430,6 +447,7 @@ mod tests {
             plan: vec![],
             error: None,
             stopped_by: None,
+            products: None,
             frames: vec![],
         }
     }

@@ -107,6 +107,7 @@ impl Acquisition {
                 .collect(),
             error: None,
             stopped_by: None,
+            products: None,
             frames: Vec::new(),
         };
         // Room for every frame at its largest, and the manifest with its reserve.

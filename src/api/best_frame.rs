@@ -7,8 +7,6 @@ use super::error::ApiError;
 use super::json::QueryParams;
 use super::state::AppState;
 use super::sweeps::manifest;
-use crate::acquisition::storage::FrameRecord;
-use crate::optics::Pose;
 use axum::extract::{Path, State};
 use axum::Json;
 use serde::{Deserialize, Serialize};
@@ -56,15 +54,6 @@ pub struct BestFrame {
     pub url: String,
     /// Every frame's measure, in sweep order.
     pub curve: Vec<CurvePoint>,
-}
-
-/// The pose a frame's record measured (degrees and mm in, the model's units out).
-fn measured_pose(rec: &FrameRecord) -> Option<Pose> {
-    let mut pose = Pose::fronto_parallel(f64::NAN);
-    for (axis, value) in &rec.measured {
-        pose.set(*axis, axis.to_internal(*value));
-    }
-    pose.sensor_distance_mm.is_finite().then_some(pose)
 }
 
 fn parse_tile(text: &str) -> Result<[u32; 2], ApiError> {
@@ -129,7 +118,8 @@ pub async fn best(
         }
         let at = match (tile, target) {
             (Some(t), _) => Some(t),
-            (None, Some(x)) => measured_pose(rec)
+            (None, Some(x)) => rec
+                .measured_pose()
                 .and_then(|pose| rig.pixel_of(&pose, &x))
                 .and_then(|px| f.tile_of(rec.width_px, rec.height_px, px.x, px.y)),
             (None, None) => None,

@@ -23,6 +23,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod optics;
 pub mod present;
+pub mod products;
 pub mod routes;
 pub mod sim;
 pub mod stage;

@@ -409,6 +409,41 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::GET, "/v1/sweeps/{id}/best", "get_sweep_best_frame", "The sweep's sharpest frame by its pixels' focus measure: the whole frame, ?tile=column,row, or ?target=index (the tile the target images into); with the focus curve", || get(super::best_frame::best))
         },
         Route {
+            ok: &[(202, JSON)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            idempotent: true,
+            response: schema!(super::products::ProductsAccepted),
+            links: TO_OPERATION,
+            ..base(Method::POST, "/v1/sweeps/{id}/composite", "make_sweep_composite", "Make the sweep's all-in-focus composite, index map and depth from focus (an operation, 202; 409 while the sweep runs or another is being made); the manifest's products names them", || post(super::products::start_composite))
+        },
+        Route {
+            ok: &[(202, JSON)],
+            params: &[("id", Param::Id)],
+            access: Access::Mutate,
+            idempotent: true,
+            response: schema!(super::products::ProductsAccepted),
+            links: TO_OPERATION,
+            ..base(Method::POST, "/v1/sweeps/{id}/depth", "make_sweep_depth", "Make the sweep's depth from focus (with its composite and index map: one pass makes all; an operation, 202)", || post(super::products::start_depth))
+        },
+        Route {
+            ok: &[(200, Some("image/tiff")), (200, Some("image/png"))],
+            params: &[("id", Param::Id)],
+            query: schema!(super::products::CompositeQuery),
+            ..base(Method::GET, "/v1/sweeps/{id}/composite", "get_sweep_composite", "The sweep's all-in-focus composite (image/tiff at the frames' bit depth, or image/png; ?format= or Accept); 409 until made", || get(super::products::composite))
+        },
+        Route {
+            ok: &[(200, Some("image/png"))],
+            params: &[("id", Param::Id)],
+            ..base(Method::GET, "/v1/sweeps/{id}/composite/index", "get_sweep_composite_index", "The composite's index map: per pixel the index of the frame its detail came from (16-bit PNG; 65535 where no frame covered it)", || get(super::products::composite_index))
+        },
+        Route {
+            ok: &[(200, Some("image/tiff"))],
+            params: &[("id", Param::Id)],
+            query: schema!(super::products::DepthQuery),
+            ..base(Method::GET, "/v1/sweeps/{id}/depth", "get_sweep_depth", "Depth from focus (32-bit float TIFF: mm in front of the camera, NaN where unknown), or ?map=confidence (0 to 1); 409 until made", || get(super::products::depth))
+        },
+        Route {
             ok: &[(200, Some("text/event-stream"))],
             stream: true,
             query: schema!(events::EventsQuery),

@@ -18,6 +18,8 @@ pub struct AppState {
     pub calibrations: super::calibration_session::CalibrationSessions,
     /// The simulated camera's scene, when the camera is simulated (`/v1/sim/scene`).
     pub sim_scene: Option<crate::hardware::sim_camera::SceneHandle>,
+    /// Whether a sweep's products are being made (`/v1/sweeps/{id}/composite`).
+    pub products: super::products::ProductJobs,
 }
 
 impl AppState {
@@ -29,6 +31,7 @@ impl AppState {
             idempotency: IdempotencyCache::default(),
             calibrations: Default::default(),
             sim_scene: None,
+            products: Default::default(),
         }
     }
 

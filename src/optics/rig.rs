@@ -56,6 +56,50 @@ impl RigOptics {
         let local = Vector2::new(c * p[0] + s * p[1], -s * p[0] + c * p[1]);
         Some(self.sensor.mm_to_px(&local))
     }
+
+    /// The chief ray that images onto pixel `px` (centres at integer + 0.5) at the reported
+    /// axes `axes`: the inverse of [`RigOptics::pixel_of`]. It leaves the entrance pupil
+    /// (first, {C}, mm) along the unit direction (second, {C}) toward the object. `None` where
+    /// the model refuses the pose.
+    pub fn chief_ray_of_pixel(
+        &self,
+        axes: &Pose,
+        px: &Vector2<f64>,
+    ) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        self.pixel_rays(axes)?.ray(px)
+    }
+
+    /// [`RigOptics::chief_ray_of_pixel`] for many pixels of one pose: the model set up once.
+    pub fn pixel_rays(&self, axes: &Pose) -> Option<PixelRays> {
+        Some(PixelRays {
+            imaging: self.imaging_at(axes)?,
+            sensor: self.sensor,
+            roll: self.geometry.roll(axes).sin_cos(),
+        })
+    }
+}
+
+/// The chief rays of one pose's pixels ([`RigOptics::pixel_rays`]).
+#[derive(Debug, Clone)]
+pub struct PixelRays {
+    imaging: super::Imaging,
+    sensor: SensorGrid,
+    /// sin and cos of the sensor's roll.
+    roll: (f64, f64),
+}
+
+impl PixelRays {
+    /// Pixel `px`'s chief ray: the entrance pupil ({C}, mm) and the unit direction toward the
+    /// object ({C}); `None` if not finite.
+    pub fn ray(&self, px: &Vector2<f64>) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let local = self.sensor.px_to_mm(px);
+        let (s, c) = self.roll;
+        // pixel_of's Rz(-roll), undone.
+        let p = Vector2::new(c * local.x - s * local.y, s * local.x + c * local.y);
+        let (origin, direction) = self.imaging.chief_ray_from_sensor(&p);
+        (origin.iter().chain(direction.iter()).all(|v| v.is_finite()))
+            .then_some((origin, direction))
+    }
 }
 
 /// Each axis's true zero and the sensor's mount (radians and mm). See the module doc.

@@ -1,5 +1,17 @@
-//! What the pixels of a frame say, without the model: pure functions of an image.
+//! What the pixels of a sweep say: pure functions of images (and, for registration and depth,
+//! of the model's poses), no I/O.
 //!
 //! - [`focus`]: the focus measure, whole frame and tiles (Tenengrad, normalised).
+//! - [`register`]: each frame's homography to a reference frame, from the model.
+//! - [`stack`]: a frame warped to the reference, the per-pixel focus measure, each pixel's
+//!   focus peak over the frames.
+//! - [`pyramid`]: Gaussian and Laplacian pyramids and their blend.
+//! - [`composite`]: the all-in-focus composite and the index map.
+//! - [`depth`]: depth from focus, the peaks through the model.
 
+pub mod composite;
+pub mod depth;
 pub mod focus;
+pub mod pyramid;
+pub mod register;
+pub mod stack;

@@ -1,0 +1,232 @@
+//! A sweep's products over the API (`acquisition::products`): `POST /v1/sweeps/{id}/composite`
+//! or `/depth` starts the operation that makes them (both make all: the composite, the index
+//! map and depth from focus come from one pass over the frames), `GET .../composite`,
+//! `.../composite/index` and `.../depth` download them.
+//!
+//! One product operation runs at a time (it takes a core for seconds and some 80 MB at
+//! 1280 x 1024): a second is refused with 409, as is one on a sweep still running.
+
+use super::error::ApiError;
+use super::json::QueryParams;
+use super::state::AppState;
+use super::sweeps::manifest;
+use crate::acquisition::products::{make_products, ProductError, SweepProducts};
+use crate::acquisition::storage::FrameFormat;
+use crate::acquisition::OperationKind;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Whether a product operation runs (one at a time).
+#[derive(Debug, Clone, Default)]
+pub struct ProductJobs(Arc<AtomicBool>);
+
+/// What starting the products answers.
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct ProductsAccepted {
+    /// The operation (`GET /v1/operations/{id}`); when it succeeds the manifest's `products`
+    /// names the files.
+    pub id: u64,
+    pub url: String,
+    pub sweep: String,
+    /// Where the results will be.
+    pub composite_url: String,
+    pub depth_url: String,
+}
+
+async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response, ApiError> {
+    {
+        let m = manifest(&st, id.clone()).await?;
+        if st.acq.running_sweeps().contains(&id) || !m.state.is_final() {
+            return Err(ApiError::sweep_running(&id));
+        }
+        let dir = st
+            .acq
+            .store()
+            .dir(&id)
+            .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))?;
+        let jobs = st.products.0.clone();
+        if jobs.swap(true, Ordering::SeqCst) {
+            return Err(ApiError::problem(
+                409,
+                "products-busy",
+                "Products are being made",
+                "another sweep's composite or depth is being made; one at a time".to_string(),
+            ));
+        }
+        let optics = st.acq.rig_optics();
+        let store = st.acq.store().clone();
+        let sweep = id.clone();
+        let op = st.acq.start_job(kind, move || {
+            struct Release(Arc<AtomicBool>);
+            impl Drop for Release {
+                fn drop(&mut self) {
+                    self.0.store(false, Ordering::SeqCst);
+                }
+            }
+            let _release = Release(jobs);
+            let products = make_products(&dir, &m, &optics).map_err(|e| match e {
+                ProductError::Unusable(m) => (m, "sweep-unusable".to_string()),
+                ProductError::Io(m) => (m, "io".to_string()),
+            })?;
+            record(&store, &sweep, products)
+        });
+        let url = format!("/v1/operations/{op}");
+        Ok((
+            StatusCode::ACCEPTED,
+            [(header::LOCATION, url.clone())],
+            Json(ProductsAccepted {
+                id: op,
+                url,
+                composite_url: format!("/v1/sweeps/{id}/composite"),
+                depth_url: format!("/v1/sweeps/{id}/depth"),
+                sweep: id,
+            }),
+        )
+            .into_response())
+    }
+}
+
+/// Names the products in the sweep's manifest (read again: only `products` changes).
+fn record(
+    store: &crate::acquisition::storage::SweepStore,
+    id: &str,
+    products: SweepProducts,
+) -> Result<(), (String, String)> {
+    let io = |e: std::io::Error| {
+        (
+            format!("the manifest of sweep {id:?}: {e}"),
+            "io".to_string(),
+        )
+    };
+    let mut m = store
+        .load(id)
+        .map_err(io)?
+        .ok_or_else(|| (format!("sweep {id:?} was deleted"), "io".to_string()))?;
+    m.products = Some(products);
+    store.save(&m).map_err(io)
+}
+
+pub async fn start_composite(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    start(st, id, OperationKind::Composite).await
+}
+
+pub async fn start_depth(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    start(st, id, OperationKind::Depth).await
+}
+
+#[derive(Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CompositeQuery {
+    /// `tiff` (16-bit frames give a 16-bit composite) or `png`; default by `Accept`, else PNG.
+    format: Option<FrameFormat>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthMapKind {
+    /// Depth (mm: -z in {C}, the distance in front of the camera), NaN where unknown.
+    Depth,
+    /// The depth's confidence, 0 to 1.
+    Confidence,
+}
+
+#[derive(Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DepthQuery {
+    /// Which map: `depth` (the default) or `confidence`; both 32-bit float TIFF.
+    map: Option<DepthMapKind>,
+}
+
+/// The products of sweep `id`, or 409 when they have not been made.
+async fn products(st: &AppState, id: &str) -> Result<SweepProducts, ApiError> {
+    manifest(st, id.to_string()).await?.products.ok_or_else(|| {
+        ApiError::problem(
+            409,
+            "no-products",
+            "Not made yet",
+            format!(
+                "sweep {id:?} has no composite or depth yet: POST /v1/sweeps/{id}/composite \
+                 makes them"
+            ),
+        )
+    })
+}
+
+async fn file(
+    st: &AppState,
+    id: &str,
+    name: String,
+    mime: &'static str,
+) -> Result<Response, ApiError> {
+    let dir = st
+        .acq
+        .store()
+        .dir(id)
+        .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))?;
+    let path = dir.join(&name);
+    let bytes = super::state::blocking("Reading a product", move || std::fs::read(path))
+        .await?
+        .map_err(|e| {
+            ApiError::problem(
+                500,
+                "storage",
+                "Reading a product failed",
+                format!("{name}: {e}"),
+            )
+        })?;
+    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+}
+
+pub async fn composite(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    QueryParams(q): QueryParams<CompositeQuery>,
+) -> Result<Response, ApiError> {
+    let p = products(&st, &id).await?;
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let format = match q.format {
+        Some(f) => f,
+        None if accept.contains("image/tiff") => FrameFormat::Tiff,
+        None => FrameFormat::Png,
+    };
+    match format {
+        FrameFormat::Tiff => file(&st, &id, p.files.composite_tiff, "image/tiff").await,
+        FrameFormat::Png => file(&st, &id, p.files.composite_png, "image/png").await,
+    }
+}
+
+pub async fn composite_index(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let p = products(&st, &id).await?;
+    file(&st, &id, p.files.index_png, "image/png").await
+}
+
+pub async fn depth(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    QueryParams(q): QueryParams<DepthQuery>,
+) -> Result<Response, ApiError> {
+    let p = products(&st, &id).await?;
+    let name = match q.map.unwrap_or(DepthMapKind::Depth) {
+        DepthMapKind::Depth => p.files.depth_tiff,
+        DepthMapKind::Confidence => p.files.confidence_tiff,
+    };
+    file(&st, &id, name, "image/tiff").await
+}

@@ -1,0 +1,257 @@
+//! Gaussian and Laplacian image pyramids (Burt and Adelson 1983), the multi-scale blend of the
+//! all-in-focus composite: each band of the frames is blended with its own smoothness of the
+//! weights, so a seam between two frames' choices is sharp where the detail is fine and soft
+//! where it is coarse, and no step of a mask rings into the image.
+//!
+//! The kernel is the binomial [1 4 6 4 1] / 16, separable, with the border clamped; a level is
+//! half its parent's size, rounded up.
+
+/// One level: `width x height` values, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Level {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Level {
+    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Level {
+        debug_assert_eq!(data.len(), width * height);
+        Level {
+            width,
+            height,
+            data,
+        }
+    }
+
+    fn zeros_like(&self) -> Level {
+        Level::new(self.width, self.height, vec![0.0; self.data.len()])
+    }
+}
+
+/// Levels a pyramid of a `width x height` image gets: halving until a side would fall under 8
+/// pixels, at most `max`.
+pub fn depth_for(width: usize, height: usize, max: usize) -> usize {
+    let mut n = 1;
+    let (mut w, mut h) = (width, height);
+    while n < max && w.min(h) >= 16 {
+        w = w.div_ceil(2);
+        h = h.div_ceil(2);
+        n += 1;
+    }
+    n
+}
+
+/// Blur by the binomial kernel and keep every other sample each way.
+pub fn reduce(l: &Level) -> Level {
+    let (w, h) = (l.width, l.height);
+    let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
+    let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    // Rows first (every other column), then columns (every other row).
+    let mut rows = vec![0.0f32; nw * h];
+    for y in 0..h {
+        let src = &l.data[y * w..(y + 1) * w];
+        for x in 0..nw {
+            let c = 2 * x as isize;
+            rows[y * nw + x] = (src[at(c - 2, w)]
+                + 4.0 * src[at(c - 1, w)]
+                + 6.0 * src[at(c, w)]
+                + 4.0 * src[at(c + 1, w)]
+                + src[at(c + 2, w)])
+                / 16.0;
+        }
+    }
+    let mut out = vec![0.0f32; nw * nh];
+    for y in 0..nh {
+        let c = 2 * y as isize;
+        let r = |d: isize| &rows[at(c + d, h) * nw..at(c + d, h) * nw + nw];
+        let (a, b, m, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
+        for x in 0..nw {
+            out[y * nw + x] = (a[x] + 4.0 * b[x] + 6.0 * m[x] + 4.0 * d[x] + e[x]) / 16.0;
+        }
+    }
+    Level::new(nw, nh, out)
+}
+
+/// The inverse of [`reduce`]'s subsampling: back to `width x height` by the same kernel (on the
+/// even samples 1 6 1 / 8, between them 1 1 / 2).
+pub fn expand(l: &Level, width: usize, height: usize) -> Level {
+    let (w, h) = (l.width, l.height);
+    let at = |i: usize, n: usize| i.min(n - 1);
+    let up = |src: &dyn Fn(usize) -> f32, x: usize, n: usize| -> f32 {
+        let k = x / 2;
+        if x % 2 == 0 {
+            (src(k.saturating_sub(1)) + 6.0 * src(k) + src(at(k + 1, n))) / 8.0
+        } else {
+            (src(k) + src(at(k + 1, n))) / 2.0
+        }
+    };
+    let mut rows = vec![0.0f32; width * h];
+    for y in 0..h {
+        let src = &l.data[y * w..(y + 1) * w];
+        for x in 0..width {
+            rows[y * width + x] = up(&|k| src[k.min(w - 1)], x, w);
+        }
+    }
+    let mut out = vec![0.0f32; width * height];
+    for y in 0..height {
+        let k = y / 2;
+        let (lo, mid, hi) = (k.saturating_sub(1), k.min(h - 1), at(k + 1, h));
+        for x in 0..width {
+            let v = |r: usize| rows[r * width + x];
+            out[y * width + x] = if y % 2 == 0 {
+                (v(lo) + 6.0 * v(mid) + v(hi)) / 8.0
+            } else {
+                (v(mid) + v(hi)) / 2.0
+            };
+        }
+    }
+    Level::new(width, height, out)
+}
+
+/// The Gaussian pyramid of `image`: `levels` levels, the first the image itself.
+pub fn gaussian(image: Level, levels: usize) -> Vec<Level> {
+    let mut out = vec![image];
+    while out.len() < levels {
+        let next = reduce(out.last().expect("one level"));
+        out.push(next);
+    }
+    out
+}
+
+/// The Laplacian pyramid of `image`: each level its Gaussian level less the next one expanded;
+/// the last the coarsest Gaussian level. [`collapse`] inverts it exactly.
+pub fn laplacian(image: Level, levels: usize) -> Vec<Level> {
+    let mut g = gaussian(image, levels);
+    for i in 0..g.len() - 1 {
+        let (w, h) = (g[i].width, g[i].height);
+        let up = expand(&g[i + 1], w, h);
+        for (v, u) in g[i].data.iter_mut().zip(&up.data) {
+            *v -= u;
+        }
+    }
+    g
+}
+
+/// The image a Laplacian pyramid holds.
+pub fn collapse(mut levels: Vec<Level>) -> Level {
+    let mut image = levels.pop().expect("a pyramid has a level");
+    while let Some(mut band) = levels.pop() {
+        let up = expand(&image, band.width, band.height);
+        for (v, u) in band.data.iter_mut().zip(&up.data) {
+            *v += u;
+        }
+        image = band;
+    }
+    image
+}
+
+/// A running sum of weighted Laplacian bands and of their weights, level by level: the blend
+/// `sum_k G(w_k) L(f_k) / sum_k G(w_k)` built one frame at a time, so memory stays one
+/// pyramid's whatever the number of frames.
+#[derive(Debug, Clone)]
+pub struct Blend {
+    sum: Vec<Level>,
+    weight: Vec<Level>,
+}
+
+impl Blend {
+    pub fn new(width: usize, height: usize, levels: usize) -> Blend {
+        let sum: Vec<Level> =
+            gaussian(Level::new(width, height, vec![0.0; width * height]), levels)
+                .iter()
+                .map(Level::zeros_like)
+                .collect();
+        Blend {
+            weight: sum.clone(),
+            sum,
+        }
+    }
+
+    /// Adds `image` with per-pixel weights `weight` (same size).
+    pub fn add(&mut self, image: Level, weight: Level) {
+        let n = self.sum.len();
+        let bands = laplacian(image, n);
+        let weights = gaussian(weight, n);
+        for ((s, wsum), (b, w)) in self
+            .sum
+            .iter_mut()
+            .zip(self.weight.iter_mut())
+            .zip(bands.iter().zip(&weights))
+        {
+            for (((sv, wv), bv), ww) in s
+                .data
+                .iter_mut()
+                .zip(wsum.data.iter_mut())
+                .zip(&b.data)
+                .zip(&w.data)
+            {
+                *sv += ww * bv;
+                *wv += ww;
+            }
+        }
+    }
+
+    /// The blended image (where no weight reached a band, that band adds nothing).
+    pub fn finish(self) -> Level {
+        let bands = self
+            .sum
+            .into_iter()
+            .zip(self.weight)
+            .map(|(mut s, w)| {
+                for (v, wv) in s.data.iter_mut().zip(&w.data) {
+                    *v = if *wv > 1e-12 { *v / wv } else { 0.0 };
+                }
+                s
+            })
+            .collect();
+        collapse(bands)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(w: usize, h: usize) -> Level {
+        Level::new(
+            w,
+            h,
+            (0..w * h)
+                .map(|i| ((i % w) as f32 * 0.37 + (i / w) as f32 * 1.3).sin() * 100.0)
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn collapse_inverts_the_laplacian_pyramid_on_odd_sizes() {
+        let img = ramp(37, 23);
+        let n = depth_for(37, 23, 6);
+        assert_eq!(n, 2, "37 x 23 halves once before a side falls under 8");
+        let back = collapse(laplacian(img.clone(), 4));
+        for (a, b) in img.data.iter().zip(&back.data) {
+            assert!((a - b).abs() < 1e-3, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn a_blend_of_two_halves_keeps_each_side_away_from_the_seam() {
+        let (w, h) = (64, 32);
+        let a = Level::new(w, h, vec![10.0; w * h]);
+        let b = ramp(w, h);
+        let left: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 1.0 } else { 0.0 })
+            .collect();
+        let right = left.iter().map(|v| 1.0 - v).collect();
+        let mut blend = Blend::new(w, h, depth_for(w, h, 6));
+        blend.add(a, Level::new(w, h, left));
+        blend.add(b.clone(), Level::new(w, h, right));
+        let out = blend.finish();
+        for y in 0..h {
+            assert!((out.data[y * w + 2] - 10.0).abs() < 0.5);
+            // Far from the seam on the right the finest bands are the ramp's own.
+            let (o, r) = (out.data[y * w + w - 3], b.data[y * w + w - 3]);
+            assert!((o - r).abs() < 15.0, "{o} vs {r}");
+        }
+    }
+}

@@ -1,0 +1,300 @@
+//! The per-pixel pieces of a focus stack: a frame warped into the reference frame's pixels, the
+//! per-pixel focus measure, and the running peak of each pixel's focus curve over the frames.
+//!
+//! Per-pixel focus is the energy of the Laplacian (Pertuz et al. 2013's LAPE; the
+//! Laplacian-based measures are among the most accurate for shape from focus) of the frame
+//! after a 3 x 3 box (pixel noise adds energy at every focus alike), summed over a window of
+//! about [`WINDOW_SIGMA_PX`] (two passes of a box: the window in which one pixel's curve is
+//! judged; wider is steadier on weak texture, narrower keeps depth edges).
+
+use super::register::apply;
+use nalgebra::{Matrix3, Vector2};
+
+/// The per-pixel measure's window, as the standard deviation (px) of the two box passes.
+pub const WINDOW_SIGMA_PX: f32 = 2.8;
+/// The box passes' half-width: two boxes of 2r + 1 have the variance 2 r (r + 1) / 3.
+const WINDOW_RADIUS: usize = 3;
+
+/// Keys' cubic convolution weights (a = -1/2, Catmull-Rom) of the four samples about a point
+/// at fraction `t` past the second: interpolating, exact on quadratics, and far less of a
+/// low-pass than bilinear (at half a pixel bilinear keeps a quarter of the pixel noise's
+/// variance in 2-D, cubic 0.41; the fine texture a composite is for fares alike).
+fn cubic_weights(t: f32) -> [f32; 4] {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    [
+        -0.5 * t3 + t2 - 0.5 * t,
+        1.5 * t3 - 2.5 * t2 + 1.0,
+        -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+        0.5 * t3 - 0.5 * t2,
+    ]
+}
+
+/// `frame` (`width x height`) sampled at the pixels of the reference frame: pixel `p` of the
+/// result is `frame` at `h p` (cubic convolution, [`cubic_weights`]; the border clamped). Also
+/// returns, per pixel, whether `h p` fell inside the frame.
+pub fn warp(frame: &[f32], width: usize, height: usize, h: &Matrix3<f64>) -> (Vec<f32>, Vec<bool>) {
+    let mut out = vec![0.0f32; width * height];
+    let mut inside = vec![false; width * height];
+    let identity = (h - Matrix3::identity()).abs().max() < 1e-12;
+    if identity {
+        out.copy_from_slice(frame);
+        inside.fill(true);
+        return (out, inside);
+    }
+    let (wf, hf) = (width as f64, height as f64);
+    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    for y in 0..height {
+        for x in 0..width {
+            let Some(q) = apply(h, &Vector2::new(x as f64 + 0.5, y as f64 + 0.5)) else {
+                continue;
+            };
+            let i = y * width + x;
+            inside[i] = q.x >= 0.0 && q.y >= 0.0 && q.x <= wf && q.y <= hf;
+            let sx = (q.x - 0.5).clamp(0.0, wf - 1.0);
+            let sy = (q.y - 0.5).clamp(0.0, hf - 1.0);
+            let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
+            let wx = cubic_weights((sx - x0 as f64) as f32);
+            let wy = cubic_weights((sy - y0 as f64) as f32);
+            let columns = [-1, 0, 1, 2].map(|d| clamp(x0 + d, width));
+            let mut v = 0.0f32;
+            for (j, wyj) in wy.iter().enumerate() {
+                let row = &frame[clamp(y0 + j as isize - 1, height) * width..];
+                let r: f32 = columns.iter().zip(&wx).map(|(c, w)| row[*c] * w).sum();
+                v += wyj * r;
+            }
+            out[i] = v;
+        }
+    }
+    (out, inside)
+}
+
+/// A running box of half-width `r` along rows then columns (the border clamped). The running
+/// sums are f64: energies span many decades across an image, and an f32 sum carried along a
+/// row would leave the large values' rounding in the small ones.
+fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+    let mut tmp = vec![0.0f32; w * h];
+    let n = (2 * r + 1) as f64;
+    let r = r as isize;
+    for y in 0..h {
+        let row = &src[y * w..(y + 1) * w];
+        let at = |i: isize| row[i.clamp(0, w as isize - 1) as usize] as f64;
+        let mut sum: f64 = (-r..=r).map(at).sum();
+        for x in 0..w as isize {
+            tmp[y * w + x as usize] = (sum / n) as f32;
+            sum += at(x + r + 1) - at(x - r);
+        }
+    }
+    // Columns by running sums kept for a whole row at once (a walk down each column would
+    // stride the image and miss the cache at every step).
+    let mut out = vec![0.0f32; w * h];
+    let row = |i: isize| &tmp[i.clamp(0, h as isize - 1) as usize * w..][..w];
+    let mut sum = vec![0.0f64; w];
+    for d in -r..=r {
+        for (s, v) in sum.iter_mut().zip(row(d)) {
+            *s += *v as f64;
+        }
+    }
+    for y in 0..h {
+        for (o, s) in out[y * w..(y + 1) * w].iter_mut().zip(&sum) {
+            *o = (s / n) as f32;
+        }
+        let (add, sub) = (row(y as isize + r + 1), row(y as isize - r));
+        for ((s, a), b) in sum.iter_mut().zip(add).zip(sub) {
+            *s += *a as f64 - *b as f64;
+        }
+    }
+    out
+}
+
+/// The per-pixel focus measure of a `w x h` image: the squared 4-neighbour Laplacian of its
+/// 3 x 3 box, averaged over the window (module doc).
+pub fn focus_map(image: &[f32], w: usize, h: usize) -> Vec<f32> {
+    if w < 3 || h < 3 {
+        return vec![0.0; w * h];
+    }
+    let b = box_filter(image, w, h, 1);
+    let mut energy = vec![0.0f32; w * h];
+    for y in 0..h {
+        let (up, down) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        for x in 0..w {
+            let (left, right) = (x.saturating_sub(1), (x + 1).min(w - 1));
+            let l = b[up * w + x] + b[down * w + x] + b[y * w + left] + b[y * w + right]
+                - 4.0 * b[y * w + x];
+            energy[y * w + x] = l * l;
+        }
+    }
+    let once = box_filter(&energy, w, h, WINDOW_RADIUS);
+    box_filter(&once, w, h, WINDOW_RADIUS)
+}
+
+/// Each pixel's focus curve over the frames seen so far, reduced to its peak: the sharpest
+/// frame and the measure there and at the frames before and after it in sweep order (what a
+/// three-point fit of the peak needs), kept as frames arrive so the stack is never held whole.
+#[derive(Debug, Clone)]
+pub struct PeakTracker {
+    width: usize,
+    height: usize,
+    frames: usize,
+    best: Vec<f32>,
+    before: Vec<f32>,
+    after: Vec<f32>,
+    index: Vec<u16>,
+    previous: Vec<f32>,
+    lowest: Vec<f32>,
+}
+
+/// A peak this many decades over the curve's lowest point has confidence 1.
+pub const CONFIDENT_DECADES: f32 = 2.0;
+
+/// Where no frame covered a pixel.
+pub const NO_FRAME: u16 = u16::MAX;
+
+/// A pixel's fitted peak.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peak {
+    /// The sharpest frame's position in the stack.
+    pub frame: u16,
+    /// The fitted peak, in frames (`frame` plus an offset within half a frame).
+    pub position: f32,
+    /// How far the curve's peak stands over its lowest point (the most defocused frame's
+    /// measure), in decades over [`CONFIDENT_DECADES`], capped at 1: 0 for a flat curve.
+    /// Textured scene points swept through focus reach 1; pixel noise alone (a blank surface),
+    /// whose windowed energy varies by tens of percent from frame to frame, about a third
+    /// (tests/composite.rs).
+    pub confidence: f32,
+}
+
+impl PeakTracker {
+    pub fn new(width: usize, height: usize) -> PeakTracker {
+        let n = width * height;
+        PeakTracker {
+            width,
+            height,
+            frames: 0,
+            best: vec![f32::NEG_INFINITY; n],
+            before: vec![f32::NAN; n],
+            after: vec![f32::NAN; n],
+            index: vec![NO_FRAME; n],
+            previous: vec![f32::NAN; n],
+            lowest: vec![f32::INFINITY; n],
+        }
+    }
+
+    /// Frames added so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Adds the next frame's focus map (`inside`: where the frame covers the pixel).
+    pub fn add(&mut self, focus: &[f32], inside: &[bool]) {
+        let k = self.frames as u16;
+        for i in 0..focus.len() {
+            let f = if inside[i] { focus[i] } else { f32::NAN };
+            if f > self.best[i] {
+                self.best[i] = f;
+                self.before[i] = self.previous[i];
+                self.after[i] = f32::NAN;
+                self.index[i] = k;
+            } else if self.index[i] != NO_FRAME && self.index[i] + 1 == k {
+                self.after[i] = f;
+            }
+            self.previous[i] = f;
+            if f < self.lowest[i] {
+                self.lowest[i] = f;
+            }
+        }
+        self.frames += 1;
+    }
+
+    /// The sharpest frame per pixel ([`NO_FRAME`] where none covered it).
+    pub fn index(&self) -> &[u16] {
+        &self.index
+    }
+
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Pixel `i`'s peak: a Gaussian through the three measures about the sharpest (a parabola
+    /// through their logarithms), its vertex clamped to half a frame either way; at an end of
+    /// the stack, or with a neighbour missing, the sharpest frame itself and no confidence.
+    pub fn peak(&self, i: usize) -> Option<Peak> {
+        let k = self.index[i];
+        if k == NO_FRAME {
+            return None;
+        }
+        let (b, l, r) = (self.best[i], self.before[i], self.after[i]);
+        if !(l.is_finite() && r.is_finite() && b > 0.0) {
+            return Some(Peak {
+                frame: k,
+                position: k as f32,
+                confidence: 0.0,
+            });
+        }
+        let confidence =
+            ((b / self.lowest[i].max(b * 1e-6)).log10() / CONFIDENT_DECADES).clamp(0.0, 1.0);
+        let floor = b * 1e-6;
+        let (lb, ll, lr) = (b.ln(), l.max(floor).ln(), r.max(floor).ln());
+        let curvature = ll - 2.0 * lb + lr;
+        let offset = if curvature < 0.0 {
+            (0.5 * (ll - lr) / curvature).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        };
+        Some(Peak {
+            frame: k,
+            position: k as f32 + offset,
+            confidence,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tracker_finds_a_gaussian_curves_vertex() {
+        // One pixel, a focus curve exp(-(k - 3.3)^2 / 2) over 8 frames.
+        let mut t = PeakTracker::new(1, 1);
+        for k in 0..8 {
+            let f = (-(k as f32 - 3.3).powi(2) / 2.0).exp();
+            t.add(&[f], &[true]);
+        }
+        let p = t.peak(0).unwrap();
+        assert_eq!(p.frame, 3);
+        assert!((p.position - 3.3).abs() < 1e-4, "{p:?}");
+        assert!(p.confidence > 0.3);
+        // Flat: no confidence.
+        let mut flat = PeakTracker::new(1, 1);
+        for _ in 0..5 {
+            flat.add(&[1.0], &[true]);
+        }
+        assert_eq!(flat.peak(0).unwrap().confidence, 0.0);
+    }
+
+    #[test]
+    fn the_focus_map_is_larger_on_a_sharper_edge() {
+        let (w, h) = (40, 20);
+        let edge = |blur: f32| -> Vec<f32> {
+            (0..w * h)
+                .map(|i| 1.0 / (1.0 + (-((i % w) as f32 - 20.0) / blur).exp()))
+                .collect()
+        };
+        let sharp = focus_map(&edge(0.5), w, h);
+        let soft = focus_map(&edge(3.0), w, h);
+        let i = 10 * w + 20;
+        assert!(sharp[i] > 4.0 * soft[i], "{} vs {}", sharp[i], soft[i]);
+    }
+
+    #[test]
+    fn a_warp_by_a_shift_moves_the_pixels() {
+        let (w, h) = (6, 4);
+        let img: Vec<f32> = (0..w * h).map(|i| (i % w) as f32).collect();
+        let shift = Matrix3::new(1.0, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
+        let (out, inside) = warp(&img, w, h, &shift);
+        assert_eq!(out[1], 3.0);
+        assert!(inside[3] && !inside[5]);
+    }
+}
