@@ -180,25 +180,6 @@ fn main() {
         .zip(&homographies)
         .map(|(f, m)| warp(f, w, h, m).0)
         .collect();
-    if std::env::var("PARTS").is_ok() {
-        let t = Instant::now();
-        for (f, m) in s.frames.iter().zip(&homographies) {
-            std::hint::black_box(warp(f, w, h, m));
-        }
-        eprintln!("warp x{FRAMES}: {:.3} s", t.elapsed().as_secs_f64());
-        let t = Instant::now();
-        for f in &registered {
-            std::hint::black_box(scheimd::quality::stack::focus_map(f, w, h));
-        }
-        eprintln!("focus_map x{FRAMES}: {:.3} s", t.elapsed().as_secs_f64());
-        let t = Instant::now();
-        let mut blend = scheimd::quality::pyramid::Blend::new(w, h, 7);
-        for f in registered.iter().take(8) {
-            let l = |v: Vec<f32>| scheimd::quality::pyramid::Level::new(w, h, v);
-            blend.add(l(f.clone()), l(vec![0.5; w * h]));
-        }
-        eprintln!("blend x8: {:.3} s", t.elapsed().as_secs_f64());
-    }
     let (baseline, argmax_s) = best_of(3, || argmax_laplacian(&registered, w, h));
     let argmax_psnr = psnr(&baseline, truth_dn, inner);
     let enfused = enfuse(&registered, w, h);

@@ -10,15 +10,60 @@
 //! choice disagrees with all its neighbours' (noise on a texture too weak to judge) takes the
 //! choice most of its 3 x 3 neighbourhood made.
 //!
-//! Two passes over the frames, each frame loaded when needed and dropped after: memory is a few
-//! images and one pyramid, whatever the number of frames.
+//! Two passes over the frames. The registered frames are kept between them while they fit in
+//! [`KEEP_BYTES`] (41 frames of 1280 x 1024 take 215 MB); past that each is loaded again for
+//! the second pass, and memory is a few images and one pyramid per thread whatever the number
+//! of frames. Each pass works on up to [`MAX_THREADS`] frames at once.
 
 use super::pyramid::{depth_for, Blend, Level};
-use super::stack::{focus_map, warp, Peak, PeakTracker, NO_FRAME};
+use super::stack::{focus_map, warp, warp_rows, Peak, PeakTracker, FOCUS_SUPPORT_ROWS, NO_FRAME};
 use nalgebra::Matrix3;
 
 /// Most pyramid levels (a 1280 x 1024 frame gets 7: its coarsest band 20 x 16).
 pub const MAX_LEVELS: usize = 7;
+
+/// Threads a fuse uses at most (one frame each at a time).
+pub const MAX_THREADS: usize = 4;
+
+/// The registered frames are kept between the two passes when they fit in this many bytes;
+/// otherwise each winning frame is loaded and warped again for the blend.
+pub const KEEP_BYTES: usize = 1 << 30;
+
+/// `job` on each of `items` (with its frame `ks[i]`), the first on this thread and the others
+/// on their own; the results in order.
+fn on_threads<T: Send, R: Send>(
+    items: Vec<T>,
+    ks: &[usize],
+    job: impl Fn(T, usize) -> R + Sync,
+) -> Vec<R> {
+    let mut items = items.into_iter().zip(ks.iter().copied());
+    let Some((first, k0)) = items.next() else {
+        return vec![];
+    };
+    let job = &job;
+    std::thread::scope(|s| {
+        let others: Vec<_> = items.map(|(t, k)| s.spawn(move || job(t, k))).collect();
+        let mut out = vec![job(first, k0)];
+        for h in others {
+            match h.join() {
+                Ok(r) => out.push(r),
+                // A panic in the job is a bug here, not bad input: pass it on.
+                Err(e) => std::panic::resume_unwind(e),
+            }
+        }
+        out
+    })
+}
+
+/// `height` rows cut into `parts` bands of equal height (the last takes what is left), none
+/// empty.
+fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let per = height.div_ceil(parts.max(1)).max(1);
+    (0..height)
+        .step_by(per)
+        .map(|y| y..(y + per).min(height))
+        .collect()
+}
 
 /// Most frames in a stack (frame indices are 16-bit, one value kept for "none").
 pub const MAX_FRAMES: usize = NO_FRAME as usize;
@@ -98,13 +143,27 @@ pub fn fuse<E>(
     width: usize,
     height: usize,
     homographies: &[Matrix3<f64>],
+    load: impl FnMut(usize) -> Result<Vec<f32>, E>,
+) -> Result<FocusStack, FuseError<E>> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .clamp(1, MAX_THREADS);
+    fuse_on(threads, width, height, homographies, load)
+}
+
+/// [`fuse`] on `threads` threads (the result does not depend on how many).
+fn fuse_on<E>(
+    threads: usize,
+    width: usize,
+    height: usize,
+    homographies: &[Matrix3<f64>],
     mut load: impl FnMut(usize) -> Result<Vec<f32>, E>,
 ) -> Result<FocusStack, FuseError<E>> {
     let n = homographies.len();
     if n == 0 || n > MAX_FRAMES {
         return Err(FuseError::Count(n));
     }
-    let mut frame = |k: usize| -> Result<(Vec<f32>, Vec<bool>), FuseError<E>> {
+    let mut frame = |k: usize| -> Result<Vec<f32>, FuseError<E>> {
         let pixels = load(k).map_err(FuseError::Load)?;
         if pixels.len() != width * height {
             return Err(FuseError::Size {
@@ -113,40 +172,110 @@ pub fn fuse<E>(
                 want: (width, height),
             });
         }
-        Ok(warp(&pixels, width, height, &homographies[k]))
+        Ok(pixels)
     };
-    // Pass 1: each pixel's focus curve, to its peak.
-    let mut tracker = PeakTracker::new(width, height);
-    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    let keep = n * width * height * std::mem::size_of::<f32>() <= KEEP_BYTES;
+    let mut kept: Vec<Option<Vec<f32>>> = vec![None; n];
+    // Pass 1: each pixel's focus curve, to its peak. The image is cut into one horizontal
+    // band per thread, each with its own tracker, fed every frame in sweep order (a band
+    // warps and measures its rows and the rows its filters reach: exactly what the whole
+    // image would give); the next frame is loaded while the bands work on this one.
+    let bands = bands(height, threads);
+    let mut trackers: Vec<PeakTracker> = bands
+        .iter()
+        .map(|b| PeakTracker::new(width, b.len()))
+        .collect();
+    let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); bands.len()];
+    let mut next = Some(frame(0)?);
     for k in 0..n {
-        let (image, inside) = frame(k)?;
-        for v in &image {
-            lo = lo.min(*v);
-            hi = hi.max(*v);
+        let pixels = next.take().expect("loaded ahead");
+        let mut warped = if keep {
+            vec![0.0f32; width * height]
+        } else {
+            vec![]
+        };
+        let homography = &homographies[k];
+        let loaded = std::thread::scope(|s| {
+            let mut rows_of = if keep {
+                warped
+                    .chunks_mut(width * bands[0].len())
+                    .map(Some)
+                    .collect::<Vec<_>>()
+            } else {
+                bands.iter().map(|_| None).collect()
+            };
+            let pixels = &pixels;
+            for ((band, tracker), (range, rows)) in bands
+                .iter()
+                .zip(trackers.iter_mut())
+                .zip(ranges.iter_mut().zip(rows_of.drain(..)))
+            {
+                s.spawn(move || {
+                    let reach = band.start.saturating_sub(FOCUS_SUPPORT_ROWS)
+                        ..(band.end + FOCUS_SUPPORT_ROWS).min(height);
+                    let (image, inside) =
+                        warp_rows(pixels, width, height, homography, reach.clone());
+                    let focus = focus_map(&image, width, reach.len());
+                    let own = (band.start - reach.start) * width..(band.end - reach.start) * width;
+                    for v in &image[own.clone()] {
+                        range.0 = range.0.min(*v);
+                        range.1 = range.1.max(*v);
+                    }
+                    tracker.add(&focus[own.clone()], &inside[own.clone()]);
+                    if let Some(rows) = rows {
+                        rows.copy_from_slice(&image[own]);
+                    }
+                });
+            }
+            (k + 1 < n).then(|| frame(k + 1)).transpose()
+        })?;
+        next = loaded;
+        if keep {
+            kept[k] = Some(warped);
         }
-        tracker.add(&focus_map(&image, width, height), &inside);
     }
+    let (lo, hi) = ranges
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| {
+            (l.min(r.0), h.max(r.1))
+        });
+    let tracker = PeakTracker::stack(trackers);
     let peaks: Vec<Option<Peak>> = (0..width * height).map(|i| tracker.peak(i)).collect();
     let mut index = tracker.index().to_vec();
     despeckle(&mut index, width, height);
-    // Pass 2: every frame that won a pixel, blended by its mask.
+    // Pass 2: every frame that won a pixel, blended by its mask (the pyramids a batch at a
+    // time, one per thread; the sums in sweep order).
     let mut won = vec![false; n];
     for &k in &index {
         if k != NO_FRAME {
             won[k as usize] = true;
         }
     }
+    let winners: Vec<usize> = (0..n).filter(|&k| won[k]).collect();
     let mut blend = Blend::new(width, height, depth_for(width, height, MAX_LEVELS));
-    for (k, _) in won.iter().enumerate().filter(|(_, w)| **w) {
-        let (image, _) = frame(k)?;
-        let mask = index
+    for batch in winners.chunks(threads) {
+        let images = batch
             .iter()
-            .map(|&i| if i as usize == k { 1.0 } else { 0.0 })
-            .collect();
-        blend.add(
-            Level::new(width, height, image),
-            Level::new(width, height, mask),
-        );
+            .map(|&k| match kept[k].take() {
+                Some(image) => Ok(image),
+                None => frame(k).map(|p| warp(&p, width, height, &homographies[k]).0),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let index = &index;
+        let blend_ref = &blend;
+        let pyramids = on_threads(images, batch, |image, k| {
+            let mask = index
+                .iter()
+                .map(|&i| if i as usize == k { 1.0 } else { 0.0 })
+                .collect();
+            blend_ref.pyramids(
+                Level::new(width, height, image),
+                Level::new(width, height, mask),
+            )
+        });
+        for p in pyramids {
+            blend.accumulate(p);
+        }
     }
     let mut composite = blend.finish().data;
     for v in &mut composite {
@@ -196,6 +325,27 @@ mod tests {
                 out.composite[row + x]
             );
         }
+        // Bands and batches change nothing: one thread and three give the same stack, with
+        // frames registered by a scale (the separable warp) and by a projective map.
+        let textured: Vec<Vec<f32>> = (0..3)
+            .map(|k| {
+                (0..w * h)
+                    .map(|i| {
+                        ((i % w) as f32 * (0.9 + 0.2 * k as f32)).sin() * 40.0 + (i / w) as f32
+                    })
+                    .collect()
+            })
+            .collect();
+        let maps = [
+            Matrix3::identity(),
+            Matrix3::new(1.01, 0.0, -0.3, 0.0, 1.01, -0.2, 0.0, 0.0, 1.0),
+            Matrix3::new(1.0, 0.02, 0.5, -0.01, 0.99, 0.2, 1e-4, 2e-4, 1.0),
+        ];
+        let one = fuse_on(1, w, h, &maps, |k| Ok::<_, ()>(textured[k].clone())).unwrap();
+        let three = fuse_on(3, w, h, &maps, |k| Ok::<_, ()>(textured[k].clone())).unwrap();
+        assert_eq!(one.composite, three.composite);
+        assert_eq!(one.index, three.index);
+        assert_eq!(one.peaks, three.peaks);
         assert!(matches!(
             fuse(w, h, &[], |_| Ok::<_, ()>(vec![])),
             Err(FuseError::Count(0))

@@ -170,9 +170,19 @@ impl Blend {
 
     /// Adds `image` with per-pixel weights `weight` (same size).
     pub fn add(&mut self, image: Level, weight: Level) {
+        let pyramids = self.pyramids(image, weight);
+        self.accumulate(pyramids);
+    }
+
+    /// The two pyramids [`Blend::add`] adds for `image` and `weight`: the costly half, which
+    /// needs nothing of the running sums (so frames' pyramids can be built on several threads).
+    pub fn pyramids(&self, image: Level, weight: Level) -> (Vec<Level>, Vec<Level>) {
         let n = self.sum.len();
-        let bands = laplacian(image, n);
-        let weights = gaussian(weight, n);
+        (laplacian(image, n), gaussian(weight, n))
+    }
+
+    /// Adds pyramids from [`Blend::pyramids`].
+    pub fn accumulate(&mut self, (bands, weights): (Vec<Level>, Vec<Level>)) {
         for ((s, wsum), (b, w)) in self
             .sum
             .iter_mut()

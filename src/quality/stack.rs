@@ -7,8 +7,8 @@
 //! about [`WINDOW_SIGMA_PX`] (two passes of a box: the window in which one pixel's curve is
 //! judged; wider is steadier on weak texture, narrower keeps depth edges).
 
-use super::register::apply;
-use nalgebra::{Matrix3, Vector2};
+use nalgebra::{Matrix3, Vector3};
+use std::ops::Range;
 
 /// The per-pixel measure's window, as the standard deviation (px) of the two box passes.
 pub const WINDOW_SIGMA_PX: f32 = 2.8;
@@ -34,36 +34,176 @@ fn cubic_weights(t: f32) -> [f32; 4] {
 /// result is `frame` at `h p` (cubic convolution, [`cubic_weights`]; the border clamped). Also
 /// returns, per pixel, whether `h p` fell inside the frame.
 pub fn warp(frame: &[f32], width: usize, height: usize, h: &Matrix3<f64>) -> (Vec<f32>, Vec<bool>) {
-    let mut out = vec![0.0f32; width * height];
-    let mut inside = vec![false; width * height];
+    warp_rows(frame, width, height, h, 0..height)
+}
+
+/// [`warp`]'s rows `rows` only (`rows.len() x width`), each exactly as the whole warp has it.
+pub fn warp_rows(
+    frame: &[f32],
+    width: usize,
+    height: usize,
+    h: &Matrix3<f64>,
+    rows: Range<usize>,
+) -> (Vec<f32>, Vec<bool>) {
+    let n = rows.len() * width;
+    let mut out = vec![0.0f32; n];
+    let mut inside = vec![false; n];
     let identity = (h - Matrix3::identity()).abs().max() < 1e-12;
     if identity {
-        out.copy_from_slice(frame);
+        out.copy_from_slice(&frame[rows.start * width..rows.end * width]);
         inside.fill(true);
         return (out, inside);
     }
+    if let Some(axes) = axis_aligned(h, width, height) {
+        return warp_separable(frame, width, height, axes, rows);
+    }
     let (wf, hf) = (width as f64, height as f64);
     let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-    for y in 0..height {
+    let first = rows.start;
+    for y in rows {
+        // Along a row the homogeneous point moves by h's first column per pixel.
+        let mut q = h * Vector3::new(0.5, y as f64 + 0.5, 1.0);
+        let dq = h.column(0).into_owned();
         for x in 0..width {
-            let Some(q) = apply(h, &Vector2::new(x as f64 + 0.5, y as f64 + 0.5)) else {
+            let here = q;
+            q += dq;
+            if here.z.abs() <= 1e-12 {
                 continue;
-            };
-            let i = y * width + x;
-            inside[i] = q.x >= 0.0 && q.y >= 0.0 && q.x <= wf && q.y <= hf;
-            let sx = (q.x - 0.5).clamp(0.0, wf - 1.0);
-            let sy = (q.y - 0.5).clamp(0.0, hf - 1.0);
+            }
+            let (qx, qy) = (here.x / here.z, here.y / here.z);
+            let i = (y - first) * width + x;
+            inside[i] = qx >= 0.0 && qy >= 0.0 && qx <= wf && qy <= hf;
+            let sx = (qx - 0.5).clamp(0.0, wf - 1.0);
+            let sy = (qy - 0.5).clamp(0.0, hf - 1.0);
             let (x0, y0) = (sx.floor() as isize, sy.floor() as isize);
             let wx = cubic_weights((sx - x0 as f64) as f32);
             let wy = cubic_weights((sy - y0 as f64) as f32);
-            let columns = [-1, 0, 1, 2].map(|d| clamp(x0 + d, width));
+            let interior =
+                x0 >= 1 && y0 >= 1 && x0 + 2 < width as isize && y0 + 2 < height as isize;
             let mut v = 0.0f32;
-            for (j, wyj) in wy.iter().enumerate() {
-                let row = &frame[clamp(y0 + j as isize - 1, height) * width..];
-                let r: f32 = columns.iter().zip(&wx).map(|(c, w)| row[*c] * w).sum();
-                v += wyj * r;
+            if interior {
+                // The 4 x 4 neighbourhood, no clamping: four slices of four.
+                let (x0, y0) = (x0 as usize - 1, y0 as usize - 1);
+                for (j, wyj) in wy.iter().enumerate() {
+                    let row = &frame[(y0 + j) * width + x0..][..4];
+                    v += wyj * (row[0] * wx[0] + row[1] * wx[1] + row[2] * wx[2] + row[3] * wx[3]);
+                }
+            } else {
+                let columns = [-1, 0, 1, 2].map(|d| clamp(x0 + d, width));
+                for (j, wyj) in wy.iter().enumerate() {
+                    let row = &frame[clamp(y0 + j as isize - 1, height) * width..];
+                    let r: f32 = columns.iter().zip(&wx).map(|(c, w)| row[*c] * w).sum();
+                    v += wyj * r;
+                }
             }
             out[i] = v;
+        }
+    }
+    (out, inside)
+}
+
+/// `h` as `(x, y) -> (a x + c, e y + f)`, `[a, c, e, f]`, when that is it to 1e-3 px over the
+/// frame: a focal sweep's map (a central projection between parallel sensor planes is a scale
+/// about a point), which can be resampled one axis at a time.
+fn axis_aligned(h: &Matrix3<f64>, width: usize, height: usize) -> Option<[f64; 4]> {
+    let m = h / h[(2, 2)];
+    let axes = [m[(0, 0)], m[(0, 2)], m[(1, 1)], m[(1, 2)]];
+    let (w, ht) = (width as f64, height as f64);
+    for (x, y) in [
+        (0.0, 0.0),
+        (w, 0.0),
+        (0.0, ht),
+        (w, ht),
+        (w / 2.0, ht / 2.0),
+    ] {
+        let q = m * Vector3::new(x, y, 1.0);
+        let (qx, qy) = (q.x / q.z, q.y / q.z);
+        if !((qx - (axes[0] * x + axes[1])).abs() < 1e-3
+            && (qy - (axes[2] * y + axes[3])).abs() < 1e-3)
+        {
+            return None;
+        }
+    }
+    Some(axes)
+}
+
+/// Source indices (the first of four) and cubic weights along one axis of `n` samples, for
+/// output samples `0..n` at `a (i + 0.5) + c`; and whether each falls inside.
+fn axis_taps(n: usize, a: f64, c: f64) -> (Vec<usize>, Vec<[f32; 4]>, Vec<bool>) {
+    let nf = n as f64;
+    let mut first = Vec::with_capacity(n);
+    let mut weights = Vec::with_capacity(n);
+    let mut inside = Vec::with_capacity(n);
+    for i in 0..n {
+        let q = a * (i as f64 + 0.5) + c;
+        inside.push((0.0..=nf).contains(&q));
+        let s = (q - 0.5).clamp(0.0, nf - 1.0);
+        let i0 = s.floor() as isize;
+        let mut w = cubic_weights((s - i0 as f64) as f32);
+        // Near the border, fold the taps that fall off onto the edge sample (the clamp).
+        let mut start = i0 - 1;
+        if start < 0 || start + 4 > n as isize {
+            let lo = start.clamp(0, (n as isize - 4).max(0));
+            let mut folded = [0.0f32; 4];
+            for (t, wt) in w.iter().enumerate() {
+                let src = (start + t as isize).clamp(0, n as isize - 1);
+                let slot = ((src - lo) as usize).min(3);
+                folded[slot] += wt;
+            }
+            w = folded;
+            start = lo;
+        }
+        first.push(start as usize);
+        weights.push(w);
+    }
+    (first, weights, inside)
+}
+
+/// [`warp`] for an axis-aligned map `[a, c, e, f]`: along rows, then down columns, each output
+/// sample four taps.
+fn warp_separable(
+    frame: &[f32],
+    width: usize,
+    height: usize,
+    [a, c, e, f]: [f64; 4],
+    rows: Range<usize>,
+) -> (Vec<f32>, Vec<bool>) {
+    if width < 4 || height < 4 {
+        // Too small to fold four taps into: the general path.
+        let mut m = Matrix3::identity();
+        (m[(0, 0)], m[(0, 2)], m[(1, 1)], m[(1, 2)]) = (a, c, e, f);
+        m[(2, 2)] = 1.0 + 1e-9;
+        return warp_rows(frame, width, height, &m, rows);
+    }
+    let (xs, wx, in_x) = axis_taps(width, a, c);
+    let (ys, wy, in_y) = axis_taps(height, e, f);
+    // The source rows the output rows read, resampled along x.
+    let (lo, hi) = rows.clone().fold((usize::MAX, 0), |(l, h), y| {
+        (l.min(ys[y]), h.max(ys[y] + 4))
+    });
+    let mut along = vec![0.0f32; width * (hi - lo)];
+    for y in lo..hi {
+        let src = &frame[y * width..(y + 1) * width];
+        let dst = &mut along[(y - lo) * width..(y - lo + 1) * width];
+        for x in 0..width {
+            let s = &src[xs[x]..xs[x] + 4];
+            let w = &wx[x];
+            dst[x] = s[0] * w[0] + s[1] * w[1] + s[2] * w[2] + s[3] * w[3];
+        }
+    }
+    let n = rows.len() * width;
+    let mut out = vec![0.0f32; n];
+    let mut inside = vec![false; n];
+    for (o, y) in rows.enumerate() {
+        let w = wy[y];
+        let r = |t: usize| &along[(ys[y] + t - lo) * width..(ys[y] + t - lo + 1) * width];
+        let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
+        let dst = &mut out[o * width..(o + 1) * width];
+        for x in 0..width {
+            dst[x] = r0[x] * w[0] + r1[x] * w[1] + r2[x] * w[2] + r3[x] * w[3];
+        }
+        for (v, ix) in inside[o * width..(o + 1) * width].iter_mut().zip(&in_x) {
+            *v = *ix && in_y[y];
         }
     }
     (out, inside)
@@ -106,6 +246,11 @@ fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
     }
     out
 }
+
+/// Rows above and below a pixel that its [`focus_map`] value depends on (the 3 x 3 box, the
+/// Laplacian, the two window passes): a band of the image extended by this many rows each way
+/// gives its rows' values exactly.
+pub const FOCUS_SUPPORT_ROWS: usize = 2 + 2 * WINDOW_RADIUS;
 
 /// The per-pixel focus measure of a `w x h` image: the squared 4-neighbour Laplacian of its
 /// 3 x 3 box, averaged over the window (module doc).
@@ -179,6 +324,26 @@ impl PeakTracker {
             previous: vec![f32::NAN; n],
             lowest: vec![f32::INFINITY; n],
         }
+    }
+
+    /// Trackers of horizontal bands of an image (top to bottom, each fed every frame) as the
+    /// one tracker of the whole.
+    pub fn stack(parts: Vec<PeakTracker>) -> PeakTracker {
+        let mut parts = parts.into_iter();
+        let Some(mut whole) = parts.next() else {
+            return PeakTracker::new(0, 0);
+        };
+        for p in parts {
+            debug_assert_eq!((p.width, p.frames), (whole.width, whole.frames));
+            whole.height += p.height;
+            whole.best.extend(p.best);
+            whole.before.extend(p.before);
+            whole.after.extend(p.after);
+            whole.index.extend(p.index);
+            whole.previous.extend(p.previous);
+            whole.lowest.extend(p.lowest);
+        }
+        whole
     }
 
     /// Frames added so far.
@@ -286,6 +451,32 @@ mod tests {
         let soft = focus_map(&edge(3.0), w, h);
         let i = 10 * w + 20;
         assert!(sharp[i] > 4.0 * soft[i], "{} vs {}", sharp[i], soft[i]);
+    }
+
+    #[test]
+    fn the_separable_warp_is_the_general_one() {
+        let (w, h) = (37, 23);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| ((i % w) as f32 * 0.7).sin() * 50.0 + ((i / w) as f32 * 0.45).cos() * 30.0)
+            .collect();
+        let scale = Matrix3::new(1.013, 0.0, -0.4, 0.0, 1.013, 0.3, 0.0, 0.0, 1.0);
+        assert!(axis_aligned(&scale, w, h).is_some());
+        let (fast, fast_in) = warp(&img, w, h, &scale);
+        // The same map with a projective term too small to matter, so the general path runs.
+        let mut general = scale;
+        general[(2, 0)] = 1e-5;
+        assert!(axis_aligned(&general, w, h).is_none());
+        let (slow, slow_in) = warp(&img, w, h, &general);
+        let worst = fast
+            .iter()
+            .zip(&slow)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 0.5, "{worst}");
+        assert_eq!(
+            fast_in.iter().filter(|v| **v).count(),
+            slow_in.iter().filter(|v| **v).count()
+        );
     }
 
     #[test]
