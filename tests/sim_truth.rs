@@ -21,17 +21,7 @@ fn model_focus() -> f64 {
 
 /// The rig's frame at a sensor distance, as the daemon serves it (16 bit).
 fn frame_at(addr: std::net::SocketAddr, z: f64) -> image::ImageBuffer<image::Luma<u16>, Vec<u16>> {
-    let r = http(
-        addr,
-        "POST",
-        "/v1/stage/move",
-        &json!({ "sensor_distance_mm": z }).to_string(),
-    );
-    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
-    assert_eq!(
-        wait_op(addr, r.json()["url"].as_str().unwrap())["state"],
-        "succeeded"
-    );
+    move_stage(addr, json!({ "sensor_distance_mm": z }));
     let r = http(addr, "GET", "/v1/camera/frame?format=tiff", "");
     assert_eq!(r.status, 200);
     image::load_from_memory(&r.body).unwrap().to_luma16()

@@ -39,6 +39,9 @@ pub enum OperationKind {
     Calibrate,
     /// A calibration view at best focus: a focal sweep over the board, then the view.
     Focus,
+    /// Focus by the image (`POST /v1/autofocus`): a focus search along one axis, then a move
+    /// to its peak.
+    Autofocus,
     /// A sweep's products (`acquisition::products`), asked for as its composite.
     Composite,
     /// A sweep's products, asked for as its depth.

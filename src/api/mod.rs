@@ -8,12 +8,14 @@
 //! [`sweeps`], [`events`], [`metrics`], [`openapi`], [`sim`]) hold their handlers beside their request
 //! types and import only the leaves; only [`routes`] names every handler.
 
+pub mod autofocus;
 pub mod best_frame;
 pub mod calibration;
 pub mod calibration_session;
 pub mod camera;
 pub mod error;
 pub mod events;
+pub mod focus_search;
 pub mod guard;
 pub mod idempotency;
 pub mod json;

@@ -444,6 +444,22 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::GET, "/v1/sweeps/{id}/depth", "get_sweep_depth", "Depth from focus (32-bit float TIFF: mm in front of the camera, NaN where unknown), or ?map=confidence (0 to 1); 409 until made", || get(super::products::depth))
         },
         Route {
+            body: Body::Optional("AutofocusRequest: axis?, range?, step?, window? {center_px, half_px}"),
+            ok: &[(202, JSON)],
+            access: Access::Mutate,
+            lease: LeaseRule::Always,
+            idempotent: true,
+            request: schema!(super::autofocus::AutofocusRequest),
+            response: schema!(super::targets::Accepted),
+            links: TO_OPERATION,
+            ..base(Method::POST, "/v1/autofocus", "autofocus", "Focus by the image: a coarse then fine search along one focus axis over a window of the frame, a move to the fitted peak and a confirming frame (an operation; it moves the axis, and back on a flat curve); the curve and fit at /v1/autofocus/{id}", || post(super::autofocus::autofocus))
+        },
+        Route {
+            params: &[("id", Param::Integer(MAX_ID))],
+            response: schema!(super::autofocus::AutofocusResult),
+            ..base(Method::GET, "/v1/autofocus/{id}", "get_autofocus", "An autofocus operation's focus curve (coarse and fine), fitted peak, and the confirming frame's measure", || get(super::autofocus::result))
+        },
+        Route {
             ok: &[(200, Some("text/event-stream"))],
             stream: true,
             query: schema!(events::EventsQuery),

@@ -20,6 +20,8 @@ pub struct AppState {
     pub sim_scene: Option<crate::hardware::sim_camera::SceneHandle>,
     /// Whether a sweep's products are being made (`/v1/sweeps/{id}/composite`).
     pub products: super::products::ProductJobs,
+    /// The latest autofocus operations' curves and fits (`/v1/autofocus`).
+    pub autofocus: super::autofocus::AutofocusResults,
 }
 
 impl AppState {
@@ -32,6 +34,7 @@ impl AppState {
             calibrations: Default::default(),
             sim_scene: None,
             products: Default::default(),
+            autofocus: Default::default(),
         }
     }
 

@@ -15,7 +15,7 @@ use thiserror::Error;
 /// A focus measure at one position of the swept axis.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, schemars::JsonSchema)]
 pub struct Sample {
-    /// The axis position (mm of sensor distance, as the stage reports).
+    /// The axis position (mm or degrees, as the stage reports).
     pub position: f64,
     /// Tenengrad over the window (grey levels squared).
     pub sharpness: f64,
@@ -25,7 +25,7 @@ pub struct Sample {
 pub enum PeakError {
     #[error("fewer than 3 samples")]
     TooFew,
-    #[error("the sharpest sample is at an end of the range ({0} mm): the peak lies beyond it")]
+    #[error("the sharpest sample is at an end of the range ({0}, mm or degrees): the peak lies beyond it")]
     AtEnd(f64),
     #[error("no peak: the focus measure is flat over the range (no texture in the window?)")]
     Flat,

@@ -137,6 +137,17 @@ pub fn wait_op(addr: SocketAddr, url: &str) -> Value {
     }
 }
 
+/// Moves the stage to `targets` (`{"sensor_distance_mm": ...}`, ...) and waits for the move
+/// to succeed.
+pub fn move_stage(addr: SocketAddr, targets: Value) {
+    let r = http(addr, "POST", "/v1/stage/move", &targets.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(
+        wait_op(addr, r.json()["url"].as_str().expect("url"))["state"],
+        "succeeded"
+    );
+}
+
 /// Polls a sweep until it has ended; returns its manifest.
 pub fn wait_sweep(addr: SocketAddr, id: &str, timeout: Duration) -> Value {
     let deadline = Instant::now() + timeout;

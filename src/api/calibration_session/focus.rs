@@ -3,13 +3,14 @@
 //! moves the sensor, captures and keeps the view in the session).
 
 use super::{
-    add_view, board_of, find_board, gray, nothing_moving, room_for_view, standing_pose,
-    still_frame, NewView, RigFacts,
+    add_view, board_of, find_board, nothing_moving, room_for_view, standing_pose, still_frame,
+    NewView, RigFacts,
 };
 use crate::acquisition::{Acquisition, OperationKind};
-use crate::api::error::{motion_busy, stage_problem, ApiError};
+use crate::api::error::{motion_busy, ApiError};
+use crate::api::focus_search::FocusSweep;
 use crate::api::json::OptionalJsonBody;
-use crate::api::state::{blocking, AppState};
+use crate::api::state::AppState;
 use crate::calibration::best_focus::{self, Sample};
 use crate::calibration::Board;
 use crate::hardware::camera::Frame;
@@ -21,8 +22,6 @@ use std::sync::Arc;
 
 /// Frames of the coarse pass of a focal search, at most.
 const MAX_FOCUS_FRAMES: f64 = 81.0;
-/// Frames of the fine pass: the coarse step each side of the coarse peak, in fifths.
-const FINE_STEPS: i32 = 5;
 
 #[derive(Debug, Clone, Default, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -119,10 +118,13 @@ pub async fn focus_view(
         .start_motion_job(OperationKind::Focus, move |acq| async move {
             let search = FocusPlan {
                 board: board_of(&target),
-                center_mm: start.sensor_distance_mm,
-                range_mm: range,
-                step_mm: step,
-                limits: (lo, hi),
+                sweep: FocusSweep {
+                    axis: Axis::SensorDistance,
+                    center: start.sensor_distance_mm,
+                    range,
+                    step,
+                    limits: (lo, hi),
+                },
             };
             let (frame, pose, corners, found) = search.run(&acq).await.map_err(|e| {
                 let kind = e.kind.rsplit('/').next().unwrap_or("focus").to_string();
@@ -146,84 +148,14 @@ pub async fn focus_view(
 /// A focal search's parameters.
 struct FocusPlan {
     board: Board,
-    center_mm: f64,
-    range_mm: f64,
-    step_mm: f64,
-    limits: (f64, f64),
+    sweep: FocusSweep,
 }
 
 impl FocusPlan {
-    /// The sensor distance at `mm` (clamped into the soft limits), a still frame there, and
-    /// the focus measure in `window`.
-    async fn sample(
-        &self,
-        acq: &Acquisition,
-        mm: f64,
-        window: ([f64; 2], u32),
-    ) -> Result<(Sample, Arc<Frame>, Pose), ApiError> {
-        let target = mm.clamp(self.limits.0, self.limits.1);
-        acq.stage()
-            .move_to(&[(Axis::SensorDistance, target)])
-            .await
-            .map_err(|e| stage_problem(&e))?;
-        let (frame, pose) = still_frame(acq).await?;
-        let f = frame.clone();
-        let sharpness = blocking("Measuring focus", move || {
-            best_focus::sharpness(&gray(&f), window.0, window.1)
-        })
-        .await?
-        .ok_or_else(|| {
-            ApiError::problem(
-                422,
-                "board-not-found",
-                "The board left the frame",
-                "the board's centre is no longer in the frame",
-            )
-        })?;
-        Ok((
-            Sample {
-                position: pose.sensor_distance_mm,
-                sharpness,
-            },
-            frame,
-            pose,
-        ))
-    }
-
-    async fn pass(
-        &self,
-        acq: &Acquisition,
-        from: f64,
-        step: f64,
-        n: i32,
-        window: ([f64; 2], u32),
-    ) -> Result<Vec<Sample>, ApiError> {
-        let mut out: Vec<Sample> = Vec::new();
-        for k in 0..n {
-            let (s, _, _) = self.sample(acq, from + step * f64::from(k), window).await?;
-            // Clamped at a soft limit: the same position again adds nothing.
-            if out
-                .last()
-                .is_none_or(|l| (l.position - s.position).abs() > 1e-9)
-            {
-                out.push(s);
-            }
-        }
-        Ok(out)
-    }
-
     async fn run(
         &self,
         acq: &Acquisition,
     ) -> Result<(Arc<Frame>, Pose, Vec<Option<[f64; 2]>>, FocusSearch), ApiError> {
-        let not_found = |e: best_focus::PeakError| {
-            ApiError::problem(
-                422,
-                "no-focus-peak",
-                "No sharpest frame in the range",
-                e.to_string(),
-            )
-        };
         let (first, _) = still_frame(acq).await?;
         let corners = find_board(first, self.board).await?;
         let window = best_focus::window(&self.board, &corners).ok_or_else(|| {
@@ -234,32 +166,8 @@ impl FocusPlan {
                 "no corner near the board's centre",
             )
         })?;
-        let n = (2.0 * self.range_mm / self.step_mm).floor() as i32 + 1;
-        let coarse = self
-            .pass(acq, self.center_mm - self.range_mm, self.step_mm, n, window)
-            .await?;
-        let best = coarse
-            .iter()
-            .copied()
-            .enumerate()
-            .max_by(|a, b| a.1.sharpness.total_cmp(&b.1.sharpness))
-            .map(|(k, s)| (k, s.position))
-            .ok_or(not_found(best_focus::PeakError::TooFew))?;
-        if best.0 == 0 || best.0 == coarse.len() - 1 {
-            return Err(not_found(best_focus::PeakError::AtEnd(best.1)));
-        }
-        let fine_step = self.step_mm / f64::from(FINE_STEPS);
-        let fine = self
-            .pass(
-                acq,
-                best.1 - self.step_mm,
-                fine_step,
-                2 * FINE_STEPS + 1,
-                window,
-            )
-            .await?;
-        let peak = best_focus::peak(&fine).map_err(not_found)?;
-        let (_, frame, pose) = self.sample(acq, peak, window).await?;
+        let found = self.sweep.search(acq, window).await.map_err(|(e, _)| e)?;
+        let (_, frame, pose) = self.sweep.sample(acq, found.peak, window).await?;
         let corners = find_board(frame.clone(), self.board).await?;
         Ok((
             frame,
@@ -268,8 +176,8 @@ impl FocusPlan {
             FocusSearch {
                 window_center_px: window.0,
                 window_half_px: window.1,
-                coarse,
-                fine,
+                coarse: found.coarse,
+                fine: found.fine,
                 peak_mm: pose.sensor_distance_mm,
             },
         ))

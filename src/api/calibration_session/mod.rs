@@ -352,7 +352,7 @@ pub async fn delete(
 }
 
 /// Nothing else moves the rig: no sweep, no move, homing or focal search.
-fn nothing_moving(acq: &Acquisition) -> Result<(), ApiError> {
+pub(crate) fn nothing_moving(acq: &Acquisition) -> Result<(), ApiError> {
     if let Some(id) = acq.running_sweeps().into_iter().next() {
         return Err(motion_busy(&MotionBusy::Sweep(id)));
     }
@@ -363,7 +363,7 @@ fn nothing_moving(acq: &Acquisition) -> Result<(), ApiError> {
 }
 
 /// Where the stage stands, still, every axis homed and trusted: what a view's pose must be.
-fn standing_pose(acq: &Acquisition) -> Result<Pose, ApiError> {
+pub(crate) fn standing_pose(acq: &Acquisition) -> Result<Pose, ApiError> {
     let status = acq.stage().status();
     if let Some(a) = status.axes.iter().find(|a| a.needs_home || !a.homed) {
         return Err(ApiError::problem(
@@ -403,7 +403,7 @@ fn no_position() -> ApiError {
 
 /// A frame exposed with the stage standing still, and the pose it stood at (checked before
 /// and after the exposure).
-async fn still_frame(acq: &Acquisition) -> Result<(Arc<Frame>, Pose), ApiError> {
+pub(crate) async fn still_frame(acq: &Acquisition) -> Result<(Arc<Frame>, Pose), ApiError> {
     let before = standing_pose(acq)?;
     let frame = acq.capture().await.map_err(|e| camera_problem(&e))?;
     let after = standing_pose(acq)?;
@@ -421,7 +421,7 @@ async fn still_frame(acq: &Acquisition) -> Result<(Arc<Frame>, Pose), ApiError> 
     Ok((frame, after))
 }
 
-fn gray(frame: &Frame) -> image::GrayImage {
+pub(crate) fn gray(frame: &Frame) -> image::GrayImage {
     match &frame.image {
         FrameImage::Mono8(g) => g.clone(),
         FrameImage::Mono16(g) => detect::to_gray8(g),
