@@ -11,9 +11,12 @@ use nalgebra::{Matrix3, Vector3};
 use std::ops::Range;
 
 /// The per-pixel measure's window, as the standard deviation (px) of the two box passes.
-pub const WINDOW_SIGMA_PX: f32 = 2.8;
-/// The box passes' half-width: two boxes of 2r + 1 have the variance 2 r (r + 1) / 3.
-const WINDOW_RADIUS: usize = 3;
+pub const WINDOW_SIGMA_PX: f32 = 5.3;
+/// The box passes' half-width: two boxes of 2r + 1 have the variance 2 r (r + 1) / 3. At 6
+/// (sigma 5.3 px) depth from focus on the built-in 1280 x 1024 sensor is 1.3 mm RMS where at 3
+/// it was 6.2 mm (benches/composite.rs; the window must span the texture's features), for 0.6
+/// dB of the composite's PSNR.
+const WINDOW_RADIUS: usize = 6;
 
 /// Keys' cubic convolution weights (a = -1/2, Catmull-Rom) of the four samples about a point
 /// at fraction `t` past the second: interpolating, exact on quadratics, and far less of a
