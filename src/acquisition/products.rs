@@ -12,9 +12,10 @@
 //! only after all are on disk, so a reader that finds them named finds them whole.
 //!
 //! Every frame of the sweep enters, in sweep order; the reference frame, whose pixels the
-//! products are in, is the middle one. Memory: about a dozen frame-sized f32 buffers and one
-//! pyramid (some 80 MB at 1280 x 1024), whatever the number of frames: frames are read as
-//! needed, twice each.
+//! products are in, is the middle one. Memory: the registered frames while they fit in
+//! `quality::composite::KEEP_BYTES` (256 MiB; beyond it each frame is read twice instead),
+//! and about a dozen frame-sized buffers and a pyramid per thread (some 100 MB at
+//! 1280 x 1024).
 
 use super::storage::{write_atomic, FrameRecord, Manifest};
 use crate::optics::{Pose, RigOptics};

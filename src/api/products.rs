@@ -3,8 +3,9 @@
 //! map and depth from focus come from one pass over the frames), `GET .../composite`,
 //! `.../composite/index` and `.../depth` download them.
 //!
-//! One product operation runs at a time (it takes a core for seconds and some 80 MB at
-//! 1280 x 1024): a second is refused with 409, as is one on a sweep still running.
+//! One product operation runs at a time (it takes the cores for a second or so and up to
+//! `quality::composite::KEEP_BYTES` and some 100 MB more): a second is refused with 409, as is
+//! one on a sweep still running.
 
 use super::error::ApiError;
 use super::json::QueryParams;
@@ -39,56 +40,54 @@ pub struct ProductsAccepted {
 }
 
 async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response, ApiError> {
-    {
-        let m = manifest(&st, id.clone()).await?;
-        if st.acq.running_sweeps().contains(&id) || !m.state.is_final() {
-            return Err(ApiError::sweep_running(&id));
-        }
-        let dir = st
-            .acq
-            .store()
-            .dir(&id)
-            .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))?;
-        let jobs = st.products.0.clone();
-        if jobs.swap(true, Ordering::SeqCst) {
-            return Err(ApiError::problem(
-                409,
-                "products-busy",
-                "Products are being made",
-                "another sweep's composite or depth is being made; one at a time".to_string(),
-            ));
-        }
-        let optics = st.acq.rig_optics();
-        let store = st.acq.store().clone();
-        let sweep = id.clone();
-        let op = st.acq.start_job(kind, move || {
-            struct Release(Arc<AtomicBool>);
-            impl Drop for Release {
-                fn drop(&mut self) {
-                    self.0.store(false, Ordering::SeqCst);
-                }
-            }
-            let _release = Release(jobs);
-            let products = make_products(&dir, &m, &optics).map_err(|e| match e {
-                ProductError::Unusable(m) => (m, "sweep-unusable".to_string()),
-                ProductError::Io(m) => (m, "io".to_string()),
-            })?;
-            record(&store, &sweep, products)
-        });
-        let url = format!("/v1/operations/{op}");
-        Ok((
-            StatusCode::ACCEPTED,
-            [(header::LOCATION, url.clone())],
-            Json(ProductsAccepted {
-                id: op,
-                url,
-                composite_url: format!("/v1/sweeps/{id}/composite"),
-                depth_url: format!("/v1/sweeps/{id}/depth"),
-                sweep: id,
-            }),
-        )
-            .into_response())
+    let m = manifest(&st, id.clone()).await?;
+    if st.acq.running_sweeps().contains(&id) || !m.state.is_final() {
+        return Err(ApiError::sweep_running(&id));
     }
+    let dir = st
+        .acq
+        .store()
+        .dir(&id)
+        .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))?;
+    let jobs = st.products.0.clone();
+    if jobs.swap(true, Ordering::SeqCst) {
+        return Err(ApiError::problem(
+            409,
+            "products-busy",
+            "Products are being made",
+            "another sweep's composite or depth is being made; one at a time".to_string(),
+        ));
+    }
+    let optics = st.acq.rig_optics();
+    let store = st.acq.store().clone();
+    let sweep = id.clone();
+    let op = st.acq.start_job(kind, move || {
+        struct Release(Arc<AtomicBool>);
+        impl Drop for Release {
+            fn drop(&mut self) {
+                self.0.store(false, Ordering::SeqCst);
+            }
+        }
+        let _release = Release(jobs);
+        let products = make_products(&dir, &m, &optics).map_err(|e| match e {
+            ProductError::Unusable(m) => (m, "sweep-unusable".to_string()),
+            ProductError::Io(m) => (m, "io".to_string()),
+        })?;
+        record(&store, &sweep, products)
+    });
+    let url = format!("/v1/operations/{op}");
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, url.clone())],
+        Json(ProductsAccepted {
+            id: op,
+            url,
+            composite_url: format!("/v1/sweeps/{id}/composite"),
+            depth_url: format!("/v1/sweeps/{id}/depth"),
+            sweep: id,
+        }),
+    )
+        .into_response())
 }
 
 /// Names the products in the sweep's manifest (read again: only `products` changes).

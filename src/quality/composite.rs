@@ -11,7 +11,7 @@
 //! choice most of its 3 x 3 neighbourhood made.
 //!
 //! Two passes over the frames. The registered frames are kept between them while they fit in
-//! [`KEEP_BYTES`] (41 frames of 1280 x 1024 take 215 MB); past that each is loaded again for
+//! [`KEEP_BYTES`] (256 MiB: 41 frames of 1280 x 1024 take 215 MB); past that each is loaded again for
 //! the second pass, and memory is a few images and one pyramid per thread whatever the number
 //! of frames. Each pass works on up to [`MAX_THREADS`] frames at once.
 
@@ -27,7 +27,7 @@ pub const MAX_THREADS: usize = 4;
 
 /// The registered frames are kept between the two passes when they fit in this many bytes;
 /// otherwise each winning frame is loaded and warped again for the blend.
-pub const KEEP_BYTES: usize = 1 << 30;
+pub const KEEP_BYTES: usize = 256 << 20;
 
 /// `job` on each of `items` (with its frame `ks[i]`), the first on this thread and the others
 /// on their own; the results in order.
