@@ -129,8 +129,8 @@ fn sweep_composite(
     dir: &std::path::Path,
     config: Option<&std::path::Path>,
 ) -> Result<(), ApiError> {
-    use scheimd::acquisition::products::{make_products, ProductError};
-    use scheimd::acquisition::storage::{write_atomic, Manifest, MANIFEST};
+    use scheimd::acquisition::products::{make_products, record_products, ProductError};
+    use scheimd::acquisition::storage::SweepStore;
     let config = match config {
         Some(path) => scheimd::config::Config::load(path),
         None => scheimd::config::Config::builtin(),
@@ -144,14 +144,25 @@ fn sweep_composite(
             geometry: scheimd::optics::RigGeometry::nominal(),
         },
     };
-    let path = dir.join(MANIFEST);
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| ApiError::invalid_field("dir", format!("{}: {e}", path.display())))?;
-    let mut manifest: Manifest = serde_json::from_str(&text).map_err(|e| {
-        ApiError::invalid_field(
+    // The sweep's directory is a sweep of the store its parent is: the store reads and writes
+    // its manifest as the daemon does.
+    let (Some(root), Some(id)) = (dir.parent(), dir.file_name().and_then(|n| n.to_str())) else {
+        return Err(ApiError::invalid_field(
             "dir",
-            format!("{}: not a sweep manifest: {e}", path.display()),
+            format!("{}: not a sweep directory", dir.display()),
+        ));
+    };
+    let io = |e: std::io::Error| {
+        ApiError::problem(
+            500,
+            "io",
+            "Reading or writing the sweep failed",
+            format!("{}: {e}", dir.display()),
         )
+    };
+    let store = SweepStore::open(root).map_err(io)?;
+    let manifest = store.load(id).map_err(io)?.ok_or_else(|| {
+        ApiError::invalid_field("dir", format!("{}: no sweep manifest there", dir.display()))
     })?;
     let products = make_products(dir, &manifest, &optics).map_err(|e| match e {
         ProductError::Unusable(m) => {
@@ -161,17 +172,7 @@ fn sweep_composite(
             ApiError::problem(500, "io", "Reading or writing the sweep failed", m)
         }
     })?;
-    manifest.products = Some(products.clone());
-    let bytes = serde_json::to_vec_pretty(&manifest)
-        .map_err(|e| ApiError::internal("Writing the manifest", e.to_string()))?;
-    write_atomic(&path, &bytes).map_err(|e| {
-        ApiError::problem(
-            500,
-            "io",
-            "Writing the manifest failed",
-            format!("{}: {e}", path.display()),
-        )
-    })?;
+    record_products(&store, id, products.clone()).map_err(io)?;
     print_json(&products, true)
 }
 

@@ -83,22 +83,19 @@ pub enum ProductError {
     Io(String),
 }
 
-/// A frame as stored: its pixels as f32 in its own DN, and its bit depth.
-fn read_frame(dir: &Path, rec: &FrameRecord) -> Result<(Vec<f32>, u32, u32, u8), ProductError> {
+/// A frame as stored: its pixels as f32 in its own DN, and its size.
+fn read_frame(dir: &Path, rec: &FrameRecord) -> Result<(Vec<f32>, u32, u32), ProductError> {
     let path = dir.join(&rec.file);
     let image = image::open(&path)
         .map_err(|e| ProductError::Io(format!("frame {} ({}): {e}", rec.index, rec.file)))?;
     let (w, h) = (image.width(), image.height());
     Ok(match image {
         image::DynamicImage::ImageLuma8(i) => {
-            (i.into_raw().into_iter().map(f32::from).collect(), w, h, 8)
+            (i.into_raw().into_iter().map(f32::from).collect(), w, h)
         }
-        image::DynamicImage::ImageLuma16(i) => (
-            i.into_raw().into_iter().map(f32::from).collect(),
-            w,
-            h,
-            rec.bit_depth.clamp(9, 16),
-        ),
+        image::DynamicImage::ImageLuma16(i) => {
+            (i.into_raw().into_iter().map(f32::from).collect(), w, h)
+        }
         other => {
             return Err(ProductError::Unusable(format!(
                 "frame {} is {:?}, not a monochrome frame",
@@ -119,8 +116,7 @@ fn registration_distances(optics: &RigOptics, reference: &Pose) -> Option<[f64; 
         optics.sensor.height_px as f64 / 2.0,
     );
     let (origin, direction) = optics.chief_ray_of_pixel(reference, &centre)?;
-    let den = plane.normal.dot(&direction);
-    let t = (plane.offset_mm - plane.normal.dot(&origin)) / den;
+    let t = (plane.intersect_ray(&origin, &direction)? - origin).dot(&direction);
     (t.is_finite() && t > 0.0).then_some([0.8 * t, 1.25 * t])
 }
 
@@ -146,6 +142,13 @@ pub fn make_products(
         return Err(ProductError::Unusable(format!(
             "frame {} is {} x {} px, frame {} {w} x {h}",
             r.index, r.width_px, r.height_px, frames[0].index
+        )));
+    }
+    let bit_depth = frames[0].bit_depth;
+    if let Some(r) = frames.iter().find(|r| r.bit_depth != bit_depth) {
+        return Err(ProductError::Unusable(format!(
+            "frame {} is {}-bit, frame {} {bit_depth}-bit",
+            r.index, r.bit_depth, frames[0].index
         )));
     }
     if (w, h) != (optics.sensor.width_px, optics.sensor.height_px) {
@@ -183,16 +186,14 @@ pub fn make_products(
         })
         .collect::<Result<Vec<Registration>, _>>()?;
     let homographies: Vec<_> = registration.iter().map(Registration::matrix).collect();
-    let mut bit_depth = 8;
     let stack = fuse(w as usize, h as usize, &homographies, |k| {
-        let (pixels, fw, fh, depth) = read_frame(dir, frames[k])?;
+        let (pixels, fw, fh) = read_frame(dir, frames[k])?;
         if (fw, fh) != (w, h) {
             return Err(ProductError::Unusable(format!(
                 "frame {}'s file is {fw} x {fh} px, its record says {w} x {h}",
                 frames[k].index
             )));
         }
-        bit_depth = depth;
         Ok(pixels)
     })
     .map_err(|e| match e {
@@ -247,6 +248,23 @@ pub fn make_products(
         created_ms: crate::hardware::host_time_ms(),
         elapsed_ms: started.elapsed().as_millis() as u64,
     })
+}
+
+/// Names `products` in the manifest of sweep `id` in `store` (read again: only `products`
+/// changes), after the files are on disk. The daemon's operation and the CLI both end here.
+pub fn record_products(
+    store: &super::storage::SweepStore,
+    id: &str,
+    products: SweepProducts,
+) -> std::io::Result<()> {
+    let mut m = store.load(id)?.ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            format!("sweep {id:?} was deleted"),
+        )
+    })?;
+    m.products = Some(products);
+    store.save(&m)
 }
 
 fn io(what: &str) -> impl Fn(std::io::Error) -> ProductError + '_ {

@@ -11,7 +11,7 @@ use super::error::ApiError;
 use super::json::QueryParams;
 use super::state::AppState;
 use super::sweeps::manifest;
-use crate::acquisition::products::{make_products, ProductError, SweepProducts};
+use crate::acquisition::products::{make_products, record_products, ProductError, SweepProducts};
 use crate::acquisition::storage::FrameFormat;
 use crate::acquisition::OperationKind;
 use axum::extract::{Path, State};
@@ -73,7 +73,12 @@ async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response
             ProductError::Unusable(m) => (m, "sweep-unusable".to_string()),
             ProductError::Io(m) => (m, "io".to_string()),
         })?;
-        record(&store, &sweep, products)
+        record_products(&store, &sweep, products).map_err(|e| {
+            (
+                format!("the manifest of sweep {sweep:?}: {e}"),
+                "io".to_string(),
+            )
+        })
     });
     let url = format!("/v1/operations/{op}");
     Ok((
@@ -88,26 +93,6 @@ async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response
         }),
     )
         .into_response())
-}
-
-/// Names the products in the sweep's manifest (read again: only `products` changes).
-fn record(
-    store: &crate::acquisition::storage::SweepStore,
-    id: &str,
-    products: SweepProducts,
-) -> Result<(), (String, String)> {
-    let io = |e: std::io::Error| {
-        (
-            format!("the manifest of sweep {id:?}: {e}"),
-            "io".to_string(),
-        )
-    };
-    let mut m = store
-        .load(id)
-        .map_err(io)?
-        .ok_or_else(|| (format!("sweep {id:?} was deleted"), "io".to_string()))?;
-    m.products = Some(products);
-    store.save(&m).map_err(io)
 }
 
 pub async fn start_composite(

@@ -39,14 +39,13 @@ fn lerp_pose(a: &Pose, b: &Pose, t: f64) -> Pose {
     Pose::from_vector(&v)
 }
 
-/// Where the ray `origin + t direction` meets `plane`, as depth (`-z`, mm).
+/// Where the ray `origin + t direction` (t > 0) meets `plane`, as depth (`-z`, mm).
 fn depth_on(plane: &Plane, origin: &Vector3<f64>, direction: &Vector3<f64>) -> Option<f64> {
-    let den = plane.normal.dot(direction);
-    if den.abs() < 1e-12 {
+    if plane.normal.dot(direction).abs() < 1e-12 {
         return None;
     }
-    let t = (plane.offset_mm - plane.normal.dot(origin)) / den;
-    (t > 0.0).then(|| -(origin + direction * t).z)
+    let x = plane.intersect_ray(origin, direction)?;
+    ((x - origin).dot(direction) > 0.0).then_some(-x.z)
 }
 
 /// The depth map of `stack`, whose frames stood at the measured `poses` (stack order), seen
