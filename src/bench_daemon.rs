@@ -52,6 +52,18 @@ fn sweep(c: &mut Conn, body: &Value) -> Result<(Value, f64), String> {
     Ok((m, t0.elapsed().as_secs_f64()))
 }
 
+/// Moves the sensor to where the sweep starts (155 mm), so the bound and the sweep make the
+/// same moves.
+fn to_start(c: &mut Conn) -> Result<(), String> {
+    let op = c
+        .json("POST", "/v1/stage/move", r#"{"sensor_distance_mm": 155.0}"#)
+        .map_err(io)?;
+    wait(c, op["url"].as_str().ok_or("move refused")?, "state", |s| {
+        s != "running"
+    })?;
+    Ok(())
+}
+
 pub fn run() -> Result<Value, String> {
     let storage = std::env::temp_dir().join(format!("scheimd-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&storage);
@@ -80,15 +92,7 @@ pub fn run() -> Result<Value, String> {
     let exposure_s = settings["exposure_us"].as_f64().unwrap_or(0.0) * 1e-6;
     let body = json!({ "scan": { "axis": "sensor_distance", "start": 155.0, "stop": 165.0, "step": 0.25 }, "format": "tiff" });
     // Start where the sweep starts, so the bound and the sweep make the same moves.
-    let op = c
-        .json("POST", "/v1/stage/move", r#"{"sensor_distance_mm": 155.0}"#)
-        .map_err(io)?;
-    wait(
-        &mut c,
-        op["url"].as_str().ok_or("move refused")?,
-        "state",
-        |s| s != "running",
-    )?;
+    to_start(&mut c)?;
     let (m, wall) = sweep(&mut c, &body)?;
     let axis = sim_rig_axes()
         .into_iter()
@@ -115,6 +119,13 @@ pub fn run() -> Result<Value, String> {
         previous = target;
     }
     let id = m["id"].as_str().unwrap_or_default().to_string();
+
+    // 1b. The same sweep not measuring its frames (`"quality": false`): what the per-frame
+    // focus measure and iris detector cost the sweep.
+    to_start(&mut c)?;
+    let mut unmeasured = body.clone();
+    unmeasured["quality"] = json!(false);
+    let (_, wall_unmeasured) = sweep(&mut c, &unmeasured)?;
 
     // 2. Status requests per second, one keep-alive client, then four.
     let rps = |clients: usize| -> Result<f64, String> {
@@ -215,6 +226,8 @@ pub fn run() -> Result<Value, String> {
             "overhead_vs_bound": wall / bound - 1.0,
             "readout_s_in_bound": bound - bound_without_readout,
             "overhead_vs_bound_without_readout": wall / bound_without_readout - 1.0,
+            "wall_s_not_measuring_frames": wall_unmeasured,
+            "overhead_vs_bound_not_measuring_frames": wall_unmeasured / bound - 1.0,
             "wall_s_with_20_live_viewers": wall_watched,
         },
         "stage_driver_idle": {

@@ -166,7 +166,7 @@ fn autofocus_finds_the_truths_best_focus_on_three_scenes_and_refuses_a_blank_one
         let got = sensor_distance(addr);
         eprintln!(
             "{name}: focused at {got:.4} mm, truth {want:.4} mm (off {:+.4}, bound {bound:.4}); \
-             confirming frame {:.0} vs best coarse {:.0}",
+             confirming frame {:.5} vs best coarse {:.5}",
             got - want,
             r["confirmed_sharpness"].as_f64().unwrap(),
             r["best_coarse_sharpness"].as_f64().unwrap()

@@ -87,6 +87,11 @@ pub struct FrameRecord {
     /// stored before it was measured.
     #[serde(default)]
     pub focus: Option<crate::quality::focus::FocusMeasure>,
+    /// The iris in the frame (`quality::iris`: pupil and limbus in pixels, ISO/IEC 19794-6
+    /// grade, the ring's focus); absent where none was found or the frame was not measured
+    /// (`focus` absent too).
+    #[serde(default)]
+    pub iris: Option<crate::quality::iris::IrisMeasure>,
 }
 
 impl FrameRecord {

@@ -33,6 +33,8 @@ pub struct SweepPlan {
     pub targets_mm: Vec<[f64; 3]>,
     pub coc_um: f64,
     pub format: FrameFormat,
+    /// Measure each frame's quality (focus, iris) as it is stored.
+    pub measure_quality: bool,
 }
 
 /// Encodes a frame for storage or download.
@@ -49,12 +51,24 @@ pub fn encode(image: &FrameImage, format: FrameFormat) -> Result<Vec<u8>, image:
     Ok(bytes.into_inner())
 }
 
-/// A frame's focus measure, whatever its bit depth.
-pub fn frame_focus(image: &FrameImage) -> crate::quality::focus::FocusMeasure {
-    use crate::quality::focus::measure;
+/// A frame's quality, whatever its bit depth: its focus measure, and the iris if one is in
+/// view.
+pub fn frame_quality(
+    image: &FrameImage,
+) -> (
+    crate::quality::focus::FocusMeasure,
+    Option<crate::quality::iris::IrisMeasure>,
+) {
+    use crate::quality::{focus::measure, iris::detect};
     match image {
-        FrameImage::Mono8(i) => measure(i.as_raw(), i.width(), i.height()),
-        FrameImage::Mono16(i) => measure(i.as_raw(), i.width(), i.height()),
+        FrameImage::Mono8(i) => (
+            measure(i.as_raw(), i.width(), i.height()),
+            detect(i.as_raw(), i.width(), i.height()),
+        ),
+        FrameImage::Mono16(i) => (
+            measure(i.as_raw(), i.width(), i.height()),
+            detect(i.as_raw(), i.width(), i.height()),
+        ),
     }
 }
 
@@ -243,11 +257,17 @@ impl Acquisition {
                 outcome = Err("bad sweep id".into());
                 break;
             };
-            let format = plan.format;
+            let (format, measure_quality) = (plan.format, plan.measure_quality);
             let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
             pending = Some(tokio::task::spawn_blocking(move || {
                 // Measured here, beside the encoding, while the next move runs.
-                let focus = frame_focus(&frame.image);
+                let (focus, iris) = match measure_quality {
+                    true => {
+                        let (f, i) = frame_quality(&frame.image);
+                        (Some(f), i)
+                    }
+                    false => (None, None),
+                };
                 let bytes = encode(&frame.image, format).map_err(|e| e.to_string())?;
                 write_atomic(&dir.join(&file), &bytes).map_err(|e| format!("{file}: {e}"))?;
                 Ok(FrameRecord {
@@ -271,7 +291,8 @@ impl Acquisition {
                     },
                     plane_of_sharp_focus: plane,
                     covers_targets: covers,
-                    focus: Some(focus),
+                    focus,
+                    iris,
                 })
             }));
         }

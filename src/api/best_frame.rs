@@ -1,6 +1,6 @@
 //! `GET /v1/sweeps/{id}/best`: a sweep's sharpest frame by its pixels (the focus measure each
-//! frame's record carries, `quality::focus`): over the whole frame, in one tile, or in the tile
-//! where one of the sweep's targets images. The answer names the frame and gives the focus
+//! frame's record carries, `quality::focus`): over the whole frame, in one tile, in the tile
+//! where one of the sweep's targets images, or on the iris ring (`quality::iris`). The answer names the frame and gives the focus
 //! curve it was chosen from, so a client can see how clear the peak is.
 
 use super::error::ApiError;
@@ -23,6 +23,11 @@ pub struct BestQuery {
     /// pose, through the optics the daemon runs now.
     #[serde(default)]
     target: Option<usize>,
+    /// `1`: by the iris, the frame whose iris ring is sharpest (`quality::iris`), among the
+    /// frames where an iris was found.
+    #[serde(default)]
+    #[schemars(range(max = 1))]
+    iris: Option<u8>,
 }
 
 /// What the sharpest frame was chosen by.
@@ -32,6 +37,7 @@ pub enum Criterion {
     Frame,
     Tile,
     Target,
+    Iris,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
@@ -75,7 +81,15 @@ pub async fn best(
     QueryParams(q): QueryParams<BestQuery>,
 ) -> Result<Json<BestFrame>, ApiError> {
     let m = manifest(&st, id.clone()).await?;
+    let by_iris = super::json::query_flag("iris", q.iris, "to choose by the iris")?;
     let (by, tile, target) = match (&q.tile, q.target) {
+        _ if by_iris && (q.tile.is_some() || q.target.is_some()) => {
+            return Err(ApiError::invalid_field(
+                "iris",
+                "give one of tile, target or iris",
+            ))
+        }
+        _ if by_iris => (Criterion::Iris, None, None),
         (Some(_), Some(_)) => {
             return Err(ApiError::invalid_field(
                 "target",
@@ -126,6 +140,7 @@ pub async fn best(
         };
         let focus = match (by, at) {
             (Criterion::Frame, _) => Some(f.focus),
+            (Criterion::Iris, _) => rec.iris.as_ref().map(|i| i.focus),
             (_, Some([c, r])) => f.tile(c, r),
             (_, None) => None,
         };
@@ -145,8 +160,8 @@ pub async fn best(
                 "no-measured-frame",
                 "No frame of the sweep is measured there",
                 format!(
-                    "sweep {id:?} has no frame measured there (no frames yet, frames stored \
-                     before they were measured, or the target images in none)"
+                    "sweep {id:?} has no frame measured there (no frames yet, frames not \
+                     measured, the target images in none, or no iris found in any)"
                 ),
             )
         })?;

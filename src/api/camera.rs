@@ -5,7 +5,7 @@ use super::error::{camera_problem, motion_busy, ApiError};
 use super::json::{JsonBody, QueryParams};
 use super::state::{blocking, AppState};
 use crate::acquisition::metrics::Metrics;
-use crate::acquisition::sweep::{encode, frame_focus, FrameFormat};
+use crate::acquisition::sweep::{encode, frame_quality, FrameFormat};
 use crate::acquisition::{ConfigureError, FrameSource};
 use crate::hardware::camera::CameraSettings;
 use axum::body::{Body, Bytes};
@@ -53,8 +53,10 @@ pub struct FrameQuery {
     /// `png` (8 or 16 bit) or `tiff` (16-bit frames keep their depth); default by `Accept`,
     /// else PNG.
     format: Option<FrameFormat>,
-    /// `1`: measure the frame's focus too (`quality::focus`: the whole frame's and each tile's
-    /// normalised Tenengrad), given as JSON in the `Frame-Focus` header.
+    /// `1`: measure the frame too: its focus (`quality::focus`: the whole frame's and each
+    /// tile's normalised Tenengrad) as JSON in the `Frame-Focus` header, and the iris
+    /// (`quality::iris`: pupil and limbus circles in pixels, ISO/IEC 19794-6 grade, the ring's
+    /// focus) as JSON in `Frame-Iris`, `null` where none is found.
     #[serde(default)]
     #[schemars(range(max = 1))]
     quality: Option<u8>,
@@ -69,16 +71,8 @@ pub async fn frame(
         .get(header::ACCEPT)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    let with_quality = match q.quality {
-        None | Some(0) => false,
-        Some(1) => true,
-        Some(other) => {
-            return Err(ApiError::invalid_field(
-                "quality",
-                format!("{other}: 1 to measure the frame's focus, 0 (or nothing) not to"),
-            ))
-        }
-    };
+    let with_quality =
+        super::json::query_flag("quality", q.quality, "to measure the frame's quality")?;
     let format = match q.format {
         Some(f) => f,
         None if accept.contains("image/tiff") => FrameFormat::Tiff,
@@ -92,8 +86,8 @@ pub async fn frame(
         }
     })?;
     let (bytes, focus) = blocking("Encoding", move || {
-        let focus = with_quality.then(|| frame_focus(&frame.image));
-        encode(&frame.image, format).map(|b| (b, focus))
+        let quality = with_quality.then(|| frame_quality(&frame.image));
+        encode(&frame.image, format).map(|b| (b, quality))
     })
     .await?
     .map_err(|e| ApiError::internal("Encoding", e))?;
@@ -114,14 +108,21 @@ pub async fn frame(
         bytes,
     )
         .into_response();
-    if let Some(focus) = focus {
-        let json = serde_json::to_string(&focus)
-            .map_err(|e| ApiError::internal("Encoding the focus measure", e))?;
-        let value = header::HeaderValue::from_str(&json)
-            .map_err(|e| ApiError::internal("Encoding the focus measure", e))?;
-        response
-            .headers_mut()
-            .insert(header::HeaderName::from_static("frame-focus"), value);
+    if let Some((focus, iris)) = focus {
+        let json = |v: serde_json::Result<String>| {
+            v.ok()
+                .and_then(|j| header::HeaderValue::from_str(&j).ok())
+                .ok_or_else(|| ApiError::internal("Encoding the frame's quality", "not JSON"))
+        };
+        let headers = response.headers_mut();
+        headers.insert(
+            header::HeaderName::from_static("frame-focus"),
+            json(serde_json::to_string(&focus))?,
+        );
+        headers.insert(
+            header::HeaderName::from_static("frame-iris"),
+            json(serde_json::to_string(&iris))?,
+        );
     }
     Ok(response)
 }

@@ -1,6 +1,6 @@
 //! A search for best focus from the pixels along one axis: step the axis over a range about
 //! where it stands, a still frame at each step, the focus measure in a window
-//! (`calibration::best_focus::sharpness`: Tenengrad after a 3 x 3 box), coarse then fine about
+//! (`calibration::best_focus::sharpness`: the normalised Tenengrad of `quality::focus` in a window), coarse then fine about
 //! the sharpest coarse step, and a parabola through the logarithm of the fine samples at their
 //! peak (`best_focus::peak`). The calibration session's view at best focus runs it on the
 //! sensor distance over the board's centre; `POST /v1/autofocus` on any focus axis over any

@@ -135,6 +135,19 @@ fn url_parse(q: &str) -> form_urlencoded::Parse<'_> {
     form_urlencoded::parse(q.as_bytes())
 }
 
+/// A query flag of `0` or `1` (absent: 0), or a 422 naming `field`; `what` says what 1 asks
+/// for.
+pub fn query_flag(field: &str, value: Option<u8>, what: &str) -> Result<bool, ApiError> {
+    match value {
+        None | Some(0) => Ok(false),
+        Some(1) => Ok(true),
+        Some(other) => Err(ApiError::invalid_field(
+            field,
+            format!("{other}: 1 {what}, 0 (or nothing) not to"),
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -406,7 +406,7 @@ pub fn routes() -> Vec<Route> {
             params: &[("id", Param::Id)],
             query: schema!(super::best_frame::BestQuery),
             response: schema!(super::best_frame::BestFrame),
-            ..base(Method::GET, "/v1/sweeps/{id}/best", "get_sweep_best_frame", "The sweep's sharpest frame by its pixels' focus measure: the whole frame, ?tile=column,row, or ?target=index (the tile the target images into); with the focus curve", || get(super::best_frame::best))
+            ..base(Method::GET, "/v1/sweeps/{id}/best", "get_sweep_best_frame", "The sweep's sharpest frame by its pixels' focus measure: the whole frame, ?tile=column,row, ?target=index (the tile the target images into), or ?iris=1 (the iris ring, where an iris is found); with the focus curve", || get(super::best_frame::best))
         },
         Route {
             ok: &[(202, JSON)],

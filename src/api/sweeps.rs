@@ -52,6 +52,13 @@ pub struct SweepRequest {
     #[serde(default, deserialize_with = "present::value")]
     #[schemars(with = "f64", range(min = crate::optics::wire::MIN_COC_UM, max = crate::optics::wire::MAX_COC_UM))]
     pub coc_um: Option<f64>,
+    /// Measure each frame as it is stored (default true): its focus, whole frame and tiles,
+    /// and the iris if one is in view (about 16 ms of one core per 1280 x 1024 frame, while
+    /// the next move runs). `false` leaves the records' `focus` and `iris` out, and
+    /// `GET /v1/sweeps/{id}/best` with nothing to choose by.
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "bool")]
+    pub quality: Option<bool>,
 }
 
 #[derive(Debug, Deserialize, schemars::JsonSchema)]
@@ -206,6 +213,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
         targets_mm,
         coc_um,
         format,
+        measure_quality: req.quality.unwrap_or(true),
     })
 }
 

@@ -67,48 +67,26 @@ pub fn window(board: &Board, corners: &[Option<[f64; 2]>]) -> Option<([f64; 2], 
     Some((center, (square.round() as u32).clamp(6, 64)))
 }
 
-/// Tenengrad of the 3 x 3 box-filtered image over the window `center +- half` (clipped to the
-/// frame), or `None` when the window leaves too little of it.
+/// The focus measure (`quality::focus`: normalised Tenengrad of the 3 x 3 box-filtered image)
+/// over the window `center +- half` (clipped to the frame), or `None` when the window leaves
+/// nothing of it.
 pub fn sharpness(image: &image::GrayImage, center: [f64; 2], half: u32) -> Option<f64> {
-    let (w, h) = (i64::from(image.width()), i64::from(image.height()));
-    let (cx, cy) = (center[0].floor() as i64, center[1].floor() as i64);
-    let half = i64::from(half);
-    // Box filter needs 1 px, Sobel 1 more.
-    let (x0, x1) = ((cx - half).max(2), (cx + half).min(w - 3));
-    let (y0, y1) = ((cy - half).max(2), (cy + half).min(h - 3));
-    if x1 - x0 < 4 || y1 - y0 < 4 {
-        return None;
-    }
-    let px = |x: i64, y: i64| f64::from(image.get_pixel(x as u32, y as u32).0[0]);
-    // The box-filtered values over the window grown by one (the Sobel's reach).
-    let (bw, bh) = ((x1 - x0 + 3) as usize, (y1 - y0 + 3) as usize);
-    let mut boxed = vec![0.0; bw * bh];
-    for j in 0..bh {
-        for i in 0..bw {
-            let (x, y) = (x0 - 1 + i as i64, y0 - 1 + j as i64);
-            let mut s = 0.0;
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    s += px(x + dx, y + dy);
-                }
-            }
-            boxed[j * bw + i] = s / 9.0;
-        }
-    }
-    let b = |i: usize, j: usize| boxed[j * bw + i];
-    let mut sum = 0.0;
-    let mut n = 0usize;
-    for j in 1..bh - 1 {
-        for i in 1..bw - 1 {
-            let gx = (b(i + 1, j - 1) + 2.0 * b(i + 1, j) + b(i + 1, j + 1))
-                - (b(i - 1, j - 1) + 2.0 * b(i - 1, j) + b(i - 1, j + 1));
-            let gy = (b(i - 1, j + 1) + 2.0 * b(i, j + 1) + b(i + 1, j + 1))
-                - (b(i - 1, j - 1) + 2.0 * b(i, j - 1) + b(i + 1, j - 1));
-            sum += gx * gx + gy * gy;
-            n += 1;
-        }
-    }
-    Some(sum / n as f64)
+    let (cx, cy) = (center[0].floor(), center[1].floor());
+    let half = f64::from(half);
+    let clip = |a: f64| a.max(0.0) as usize;
+    let window = [
+        clip(cx - half),
+        clip(cy - half),
+        clip(cx + half + 1.0),
+        clip(cy + half + 1.0),
+    ];
+    crate::quality::focus::measure_region(
+        image.as_raw(),
+        image.width(),
+        image.height(),
+        window,
+        |_, _| true,
+    )
 }
 
 /// The position of the sharpest focus: a parabola fitted by least squares to the logarithm of

@@ -58,53 +58,16 @@ pub fn measure<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Fo
     let mut gradient = vec![0.0f64; tc * tr];
     let mut intensity = vec![0.0f64; tc * tr];
     let mut count = vec![0u64; tc * tr];
-    if w >= 5 && h >= 5 && pixels.len() >= w * h {
-        // The 3 x 3 box sums, separably: across the row, then down the columns.
-        let mut across = vec![0.0f32; w * h];
-        for y in 0..h {
-            let row = &pixels[y * w..(y + 1) * w];
-            for x in 1..w - 1 {
-                across[y * w + x] = row[x - 1].into() + row[x].into() + row[x + 1].into();
-            }
+    let tile_of_x: Vec<usize> = (0..w).map(|x| (x * tc / w.max(1)).min(tc - 1)).collect();
+    box_sobel(pixels, w, h, [0, 0, w, h], |y, xs, g2, mean| {
+        let tile_row = (y * tr / h).min(tr - 1) * tc;
+        for (k, x) in xs.enumerate() {
+            let t = tile_row + tile_of_x[x];
+            gradient[t] += f64::from(g2[k]);
+            intensity[t] += f64::from(mean[k]);
+            count[t] += 1;
         }
-        let mut boxed = vec![0.0f32; w * h];
-        for y in 1..h - 1 {
-            for x in 1..w - 1 {
-                let k = y * w + x;
-                boxed[k] = across[k - w] + across[k] + across[k + w];
-            }
-        }
-        // Sobel on the box sums, where all of its 3 x 3 lies inside the boxed region.
-        let tile_of_x: Vec<usize> = (0..w).map(|x| (x * tc / w).min(tc - 1)).collect();
-        for y in 2..h - 2 {
-            let tile_row = (y * tr / h).min(tr - 1) * tc;
-            let (up, mid, down) = (
-                &boxed[(y - 1) * w..y * w],
-                &boxed[y * w..(y + 1) * w],
-                &boxed[(y + 1) * w..(y + 2) * w],
-            );
-            for x in 2..w - 2 {
-                let gx = (up[x + 1] + 2.0 * mid[x + 1] + down[x + 1])
-                    - (up[x - 1] + 2.0 * mid[x - 1] + down[x - 1]);
-                let gy = (down[x - 1] + 2.0 * down[x] + down[x + 1])
-                    - (up[x - 1] + 2.0 * up[x] + up[x + 1]);
-                let t = tile_row + tile_of_x[x];
-                gradient[t] += f64::from(gx * gx + gy * gy);
-                intensity[t] += f64::from(mid[x]);
-                count[t] += 1;
-            }
-        }
-    }
-    // The box sums are 9 times the local mean and Sobel reads 8 on a ramp of slope 1: the 9s
-    // cancel in the ratio and the 8^2 is taken out, so a ramp of slope s on a mean m reads
-    // (s / m)^2.
-    let normalised = |g: f64, i: f64, n: u64| {
-        if n == 0 || !(i > 0.0) {
-            return 0.0;
-        }
-        let mean = i / n as f64;
-        round4(g / n as f64 / (64.0 * mean * mean))
-    };
+    });
     let total = normalised(
         gradient.iter().sum(),
         intensity.iter().sum(),
@@ -117,6 +80,106 @@ pub fn measure<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Fo
             .map(|t| normalised(gradient[t], intensity[t], count[t]))
             .collect(),
     }
+}
+
+/// The measure over the pixels of `window` (`[x0, y0, x1, y1)`, clipped to the frame) for
+/// which `inside(x, y)` holds: the iris ring's sharpness (`quality::iris`), a calibration
+/// board's. `None` when no pixel is left to measure or they are black. Not rounded: a focus
+/// search fits a parabola through a few of them.
+pub fn measure_region<P: Copy + Into<f32>>(
+    pixels: &[P],
+    width: u32,
+    height: u32,
+    window: [usize; 4],
+    inside: impl Fn(usize, usize) -> bool,
+) -> Option<f64> {
+    let (mut g, mut i, mut n) = (0.0f64, 0.0f64, 0u64);
+    box_sobel(
+        pixels,
+        width as usize,
+        height as usize,
+        window,
+        |y, xs, g2, mean| {
+            for (k, x) in xs.enumerate() {
+                if inside(x, y) {
+                    g += f64::from(g2[k]);
+                    i += f64::from(mean[k]);
+                    n += 1;
+                }
+            }
+        },
+    );
+    (n > 0 && i > 0.0).then(|| g * n as f64 / (i * i))
+}
+
+/// The 3 x 3 box mean, then Sobel on it (the gradient of pixel noise averaged down before it
+/// is squared): for each row `y` of `window` where the filters fit (two pixels in from the
+/// frame's edges), `visit(y, xs, g2, mean)` with the columns `xs`, each one's squared Sobel
+/// magnitude and its box mean. Sobel reads 8 s on a ramp of slope s; `g2` is divided by 64, so
+/// that a ramp reads its slope squared.
+fn box_sobel<P: Copy + Into<f32>>(
+    pixels: &[P],
+    w: usize,
+    h: usize,
+    window: [usize; 4],
+    mut visit: impl FnMut(usize, std::ops::Range<usize>, &[f32], &[f32]),
+) {
+    if w < 5 || h < 5 || pixels.len() < w * h {
+        return;
+    }
+    let (x0, y0) = (window[0].max(2), window[1].max(2));
+    let (x1, y1) = (window[2].min(w - 2), window[3].min(h - 2));
+    if x0 >= x1 || y0 >= y1 {
+        return;
+    }
+    // The box means over the window grown by the Sobel's reach, separably: across the row,
+    // then down the columns. Local column i is frame column x0 - 1 + i.
+    let (bw, bh) = (x1 - x0 + 2, y1 - y0 + 2);
+    let mut across = vec![0.0f32; bw * (bh + 2)];
+    for j in 0..bh + 2 {
+        let row = &pixels[(y0 - 2 + j) * w..(y0 - 1 + j) * w];
+        let out = &mut across[j * bw..(j + 1) * bw];
+        for (i, o) in out.iter_mut().enumerate() {
+            let x = x0 - 1 + i;
+            *o = row[x - 1].into() + row[x].into() + row[x + 1].into();
+        }
+    }
+    let mut boxed = vec![0.0f32; bw * bh];
+    for j in 0..bh {
+        for i in 0..bw {
+            boxed[j * bw + i] =
+                (across[j * bw + i] + across[(j + 1) * bw + i] + across[(j + 2) * bw + i]) / 9.0;
+        }
+    }
+    let n = x1 - x0;
+    let (mut g2, mut mean) = (vec![0.0f32; n], vec![0.0f32; n]);
+    for j in 1..bh - 1 {
+        let (up, mid, down) = (
+            &boxed[(j - 1) * bw..j * bw],
+            &boxed[j * bw..(j + 1) * bw],
+            &boxed[(j + 1) * bw..(j + 2) * bw],
+        );
+        for k in 0..n {
+            let i = k + 1;
+            let gx = (up[i + 1] + 2.0 * mid[i + 1] + down[i + 1])
+                - (up[i - 1] + 2.0 * mid[i - 1] + down[i - 1]);
+            let gy =
+                (down[i - 1] + 2.0 * down[i] + down[i + 1]) - (up[i - 1] + 2.0 * up[i] + up[i + 1]);
+            g2[k] = (gx * gx + gy * gy) / 64.0;
+            mean[k] = mid[i];
+        }
+        visit(y0 - 1 + j, x0..x1, &g2, &mean);
+    }
+}
+
+/// Mean squared gradient over the squared mean intensity: exposure and gain cancel, so a ramp
+/// of slope s on a mean m reads (s / m)^2.
+fn normalised(g: f64, i: f64, n: u64) -> f64 {
+    if n == 0 || !(i > 0.0) {
+        return 0.0;
+    }
+    let mean = i / n as f64;
+    round4(g / n as f64 / (mean * mean))
 }
 
 /// Four significant digits: what a focus curve needs, and a manifest of 2000 frames of 64

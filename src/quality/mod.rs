@@ -2,6 +2,7 @@
 //! of the model's poses), no I/O.
 //!
 //! - [`focus`]: the focus measure, whole frame and tiles (Tenengrad, normalised).
+//! - [`iris`]: the pupil and the limbus as circles, ISO/IEC 19794-6's grade, the ring's focus.
 //! - [`register`]: each frame's homography to a reference frame, from the model.
 //! - [`stack`]: a frame warped to the reference, the per-pixel focus measure, each pixel's
 //!   focus peak over the frames.
@@ -12,6 +13,7 @@
 pub mod composite;
 pub mod depth;
 pub mod focus;
+pub mod iris;
 pub mod pyramid;
 pub mod register;
 pub mod stack;

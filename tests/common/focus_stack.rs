@@ -79,14 +79,15 @@ pub fn in_focus_mm(truth: &SimTruth, config: &Config, x: &Vector3<f64>) -> f64 {
         .z
 }
 
-/// Where the truth's chief ray images `x` in `rig`'s frame on `spec` (pixel centres at + 0.5).
+/// Where the truth's chief ray images `x` in `rig`'s frame on `spec` (pixel centres at + 0.5;
+/// the sensor's pivot where `spec` puts it, its centre by default).
 pub fn truth_pixel(rig: &OpticalRig, spec: &SensorSpec, x: &Vector3<f64>) -> Option<[f64; 2]> {
     let p = rig.chief_ray_image(x)?;
     let pitch = spec.pixel_pitch_um * 1e-3;
-    Some([
-        p.x / pitch + spec.width_px as f64 / 2.0,
-        p.y / pitch + spec.height_px as f64 / 2.0,
-    ])
+    let pivot = spec
+        .pivot_px
+        .unwrap_or([spec.width_px as f64 / 2.0, spec.height_px as f64 / 2.0]);
+    Some([p.x / pitch + pivot[0], p.y / pitch + pivot[1]])
 }
 
 pub struct Sweep {

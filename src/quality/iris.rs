@@ -1,0 +1,738 @@
+//! Where the iris is in a frame and how large: the pupil and the limbus (the iris's outer
+//! boundary) as circles in pixels, the ISO/IEC 19794-6 grade of the iris's diameter, and the
+//! sharpness of the iris ring itself.
+//!
+//! The detector is Daugman's (2004) in two stages, each a search and then a fit:
+//!
+//! 1. **Pupil.** On a copy of the frame reduced to at most [`COARSE_SIDE`] px across, candidate
+//!    centres are the darkest spots (local minima of a 5 x 5 mean). From each, a hill climb on
+//!    the integro-differential operator: over circles of every radius about a centre, the step
+//!    of the mean along the circle from just inside to just outside, scored as the step times
+//!    its Michelson contrast (the pupil is the darkest, most contrasted disc of an eye in the
+//!    near infrared; the limbus has a step as large but a third of the contrast). Then on the
+//!    full frame: the edge along [`RAYS`] rays from that centre (the steepest rise of the ray's
+//!    profile, to a fraction of a pixel), and a circle fitted to those edge points by least
+//!    squares with outliers dropped (eyelashes, a specular reflection in the pupil).
+//! 2. **Limbus.** The same search for a brighter outside, about the pupil's centre (within a
+//!    fifth of its radius: the pupil sits off the iris's centre by up to that in a real eye), at
+//!    radii from 1.3 to 5 pupil radii (ISO/IEC 29794-6's pupil-to-iris ratios lie in 0.2..0.7),
+//!    and on **the lateral sectors only** (45 deg either side of the horizontal): on a real eye
+//!    the lids and lashes hide the top and bottom of the limbus. Fitted the same way.
+//!
+//! What it is not: on a real eye it would also want the lids (two parabolas) and a mask of
+//! reflections before measuring the ring, and an ellipse where the eye looks off axis; the
+//! simulator's iris is a flat disc, seen by a Scheimpflug camera nearly head on, whose image is
+//! a circle to a small fraction of a pixel. Against the simulator it finds the centre and the
+//! diameter of the iris to a small fraction of ISO's tolerances (tests/iris.rs).
+//!
+//! A frame with no iris gives `None`: each circle must hold most of its rays' edge points
+//! ([`MIN_INLIERS`]) within a pixel or so, the pupil be much darker than the ring, and the two
+//! circles nest as an eye's do.
+
+use serde::{Deserialize, Serialize};
+
+/// The reduced frame's larger side, at most (px): searches are made there.
+pub const COARSE_SIDE: usize = 320;
+/// Rays per circle in the full-resolution fit.
+pub const RAYS: usize = 96;
+/// The fraction of a circle's rays whose edge points the fitted circle must hold.
+pub const MIN_INLIERS: f64 = 0.6;
+/// ISO/IEC 19794-6 (2005, 6.3.2): an iris of at least 200 px across is of good quality, 150 to
+/// 200 px acceptable, less fails.
+pub const ISO_PASS_PX: f64 = 200.0;
+pub const ISO_MARGINAL_PX: f64 = 150.0;
+
+/// A circle in the frame: centre in pixels (the frame's pixel centres at integer + 0.5, u to
+/// the right and v down from the top-left corner) and its diameter in pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct Circle {
+    pub center_px: [f64; 2],
+    pub diameter_px: f64,
+}
+
+/// ISO/IEC 19794-6's grade of an iris by its diameter in pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum IsoGrade {
+    /// At least 200 px across.
+    Pass,
+    /// 150 to 200 px.
+    Marginal,
+    /// Under 150 px.
+    Fail,
+}
+
+impl IsoGrade {
+    pub fn of_diameter(diameter_px: f64) -> IsoGrade {
+        if diameter_px >= ISO_PASS_PX {
+            IsoGrade::Pass
+        } else if diameter_px >= ISO_MARGINAL_PX {
+            IsoGrade::Marginal
+        } else {
+            IsoGrade::Fail
+        }
+    }
+}
+
+/// An iris found in a frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct IrisMeasure {
+    /// The limbus: the iris's outer boundary.
+    pub iris: Circle,
+    pub pupil: Circle,
+    /// ISO/IEC 19794-6's grade of `iris.diameter_px`.
+    pub grade: IsoGrade,
+    /// The focus measure (`quality::focus`, normalised Tenengrad) over the ring between the
+    /// pupil and the limbus, its inner and outer tenths left out: how sharp the iris itself is,
+    /// comparable between the frames of a sweep.
+    pub focus: f64,
+    /// RMS distance of the limbus's edge points from its circle (px).
+    pub limbus_residual_px: f64,
+}
+
+/// The iris in a `width x height` frame of `pixels` (row-major, any bit depth), or `None`.
+pub fn detect<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Option<IrisMeasure> {
+    let full = Gray::new(pixels, width as usize, height as usize)?;
+    let coarse = full.reduced();
+    let short = coarse.w.min(coarse.h) as f64;
+    // 1. Pupil candidates: dark discs, 2 coarse px to a sixth of the short side in radius,
+    // best first. Something else dark and contrasted (a dark square of a chart behind) can
+    // outscore a blurred pupil, so each is taken through to the end until one makes an eye.
+    let radii = Radii {
+        lo: 2.0,
+        hi: (short / 6.0).max(3.0),
+    };
+    let mut starts: Vec<([f64; 2], f64, f64)> = coarse
+        .dark_spots(9)
+        .into_iter()
+        .filter_map(|start| coarse.climb(start, &radii, Edge::Pupil, &Sectors::Whole, None))
+        .collect();
+    starts.sort_by(|a, b| b.2.total_cmp(&a.2));
+    starts
+        .into_iter()
+        .find_map(|(c, r, _)| eye_about(&full, &coarse, pixels, c, r))
+}
+
+/// The eye whose pupil the coarse search put at `c`, radius `r` (coarse px), if it is one.
+fn eye_about<P: Copy + Into<f32>>(
+    full: &Gray,
+    coarse: &Gray,
+    pixels: &[P],
+    c: [f64; 2],
+    r: f64,
+) -> Option<IrisMeasure> {
+    let scale = full.w as f64 / coarse.w as f64;
+    let pupil = full.fit([c[0] * scale, c[1] * scale], r * scale, &Sectors::Whole)?;
+    let (pc, pr) = (pupil.center_px, 0.5 * pupil.diameter_px);
+    // Much darker inside than around it.
+    let inside = full.ring_mean(pc, 0.5 * pr, &Sectors::Whole)?;
+    let around = full.ring_mean(pc, 1.3 * pr, &Sectors::Whole)?;
+    if !(inside < 0.6 * around) {
+        return None;
+    }
+
+    // 2. The limbus, about the pupil.
+    let (cp, rp) = ([pc[0] / scale, pc[1] / scale], pr / scale);
+    let radii = Radii {
+        lo: 1.3 * rp,
+        hi: 5.0 * rp,
+    };
+    let (c, r, _) = coarse.climb(cp, &radii, Edge::Limbus, &Sectors::Lateral, Some(0.2 * rp))?;
+    let limbus = full.fit([c[0] * scale, c[1] * scale], r * scale, &Sectors::Lateral)?;
+    let (ic, ir) = (limbus.center_px, 0.5 * limbus.diameter_px);
+    // Nested as an eye's: the pupil inside the iris, near its centre, 0.15..0.8 of its size.
+    let offset = (ic[0] - pc[0]).hypot(ic[1] - pc[1]);
+    let ratio = pr / ir;
+    if !(offset < 0.25 * pr + 1.0 && (0.15..0.8).contains(&ratio)) {
+        return None;
+    }
+    let (inner, outer) = (pr + 0.1 * (ir - pr), ir - 0.1 * (ir - pr));
+    let window = [
+        (ic[0] - outer).max(0.0) as usize,
+        (ic[1] - outer).max(0.0) as usize,
+        (ic[0] + outer + 1.0).max(0.0) as usize,
+        (ic[1] + outer + 1.0).max(0.0) as usize,
+    ];
+    let focus =
+        super::focus::measure_region(pixels, full.w as u32, full.h as u32, window, |x, y| {
+            let d = (x as f64 + 0.5 - ic[0]).hypot(y as f64 + 0.5 - ic[1]);
+            d >= inner && d <= outer
+        })?;
+    Some(IrisMeasure {
+        iris: limbus.circle(),
+        pupil: pupil.circle(),
+        grade: IsoGrade::of_diameter(limbus.diameter_px),
+        focus,
+        limbus_residual_px: limbus.residual_px,
+    })
+}
+
+/// Which boundary: both are darker inside than out; they differ in how much.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Edge {
+    Pupil,
+    Limbus,
+}
+
+impl Edge {
+    /// A step from `inner` to `outer` mean scored: the pupil's by the step times its Michelson
+    /// contrast (dark and contrasted wins over merely large), the limbus's by the step alone.
+    fn score(self, inner: f64, outer: f64) -> f64 {
+        let step = outer - inner;
+        if !(step > 0.0) {
+            return 0.0;
+        }
+        match self {
+            Edge::Pupil => step * step / (outer + inner),
+            Edge::Limbus => step,
+        }
+    }
+}
+
+/// The angles a circle is sampled at: all round, or the two lateral sectors (45 deg either
+/// side of the horizontal) where no lid hides the limbus.
+enum Sectors {
+    Whole,
+    Lateral,
+}
+
+impl Sectors {
+    /// The angle the sectors cover (radians).
+    fn span(&self) -> f64 {
+        match self {
+            Sectors::Whole => std::f64::consts::TAU,
+            Sectors::Lateral => std::f64::consts::PI,
+        }
+    }
+
+    /// `n` unit directions (u right, v down) spread over the sectors.
+    fn directions(&self, n: usize) -> Vec<[f64; 2]> {
+        use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI, TAU};
+        (0..n)
+            .map(|k| {
+                let t = (k as f64 + 0.5) / n as f64;
+                let theta = match self {
+                    Sectors::Whole => TAU * t,
+                    // The right sector, then the left one.
+                    Sectors::Lateral => {
+                        let s = 2.0 * t;
+                        if s < 1.0 {
+                            -FRAC_PI_4 + FRAC_PI_2 * s
+                        } else {
+                            PI - FRAC_PI_4 + FRAC_PI_2 * (s - 1.0)
+                        }
+                    }
+                };
+                [theta.cos(), theta.sin()]
+            })
+            .collect()
+    }
+}
+
+/// Radii searched (px of the image searched).
+struct Radii {
+    lo: f64,
+    hi: f64,
+}
+
+/// A fitted circle and how well its edge points sit on it.
+struct Fit {
+    center_px: [f64; 2],
+    diameter_px: f64,
+    residual_px: f64,
+}
+
+impl Fit {
+    fn circle(&self) -> Circle {
+        let r2 = |x: f64| (x * 100.0).round() / 100.0;
+        Circle {
+            center_px: [r2(self.center_px[0]), r2(self.center_px[1])],
+            diameter_px: r2(self.diameter_px),
+        }
+    }
+}
+
+/// A grey image in f32, with bilinear samples at continuous pixel coordinates (pixel centres at
+/// integer + 0.5).
+struct Gray {
+    w: usize,
+    h: usize,
+    data: Vec<f32>,
+}
+
+impl Gray {
+    fn new<P: Copy + Into<f32>>(pixels: &[P], w: usize, h: usize) -> Option<Gray> {
+        (w >= 16 && h >= 16 && pixels.len() >= w * h).then(|| Gray {
+            w,
+            h,
+            data: pixels[..w * h].iter().map(|&p| p.into()).collect(),
+        })
+    }
+
+    /// Box-averaged by the least power of two that brings the larger side to at most
+    /// [`COARSE_SIDE`] (pixel noise averaged away with it); at full size, a 3 x 3 box.
+    fn reduced(&self) -> Gray {
+        let mut f = 1;
+        while self.w.max(self.h) / f > COARSE_SIDE {
+            f *= 2;
+        }
+        if f == 1 {
+            return self.boxed(1);
+        }
+        let (w, h) = (self.w / f, self.h / f);
+        let mut data = vec![0.0f32; w * h];
+        for y in 0..h * f {
+            let row = &self.data[y * self.w..y * self.w + w * f];
+            let out = &mut data[(y / f) * w..(y / f + 1) * w];
+            for (x, v) in row.iter().enumerate() {
+                out[x / f] += v;
+            }
+        }
+        let n = (f * f) as f32;
+        data.iter_mut().for_each(|v| *v /= n);
+        Gray { w, h, data }
+    }
+
+    /// The mean over a (2 r + 1)^2 box about each pixel (the box clipped at the edges).
+    fn boxed(&self, r: usize) -> Gray {
+        let (w, h) = (self.w, self.h);
+        let mut across = vec![0.0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
+                across[y * w + x] =
+                    self.data[y * w + a..=y * w + b].iter().sum::<f32>() / (b - a + 1) as f32;
+            }
+        }
+        let mut data = vec![0.0f32; w * h];
+        for y in 0..h {
+            let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
+            for x in 0..w {
+                data[y * w + x] =
+                    (a..=b).map(|j| across[j * w + x]).sum::<f32>() / (b - a + 1) as f32;
+            }
+        }
+        Gray { w, h, data }
+    }
+
+    /// Bilinear sample at `(u, v)`, `None` off the image.
+    #[inline]
+    fn at(&self, u: f64, v: f64) -> Option<f64> {
+        let (x, y) = (u - 0.5, v - 0.5);
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.w - 1) as f64 && y <= (self.h - 1) as f64) {
+            return None;
+        }
+        let (x0, y0) = ((x as usize).min(self.w - 2), (y as usize).min(self.h - 2));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let k = y0 * self.w + x0;
+        let d = &self.data;
+        let top = f64::from(d[k]) * (1.0 - fx) + f64::from(d[k + 1]) * fx;
+        let bottom = f64::from(d[k + self.w]) * (1.0 - fx) + f64::from(d[k + self.w + 1]) * fx;
+        Some(top * (1.0 - fy) + bottom * fy)
+    }
+
+    /// The mean along the circle of radius `r` about `c` over `sectors`, `None` when less than
+    /// half of it lies in the image.
+    fn ring_mean(&self, c: [f64; 2], r: f64, sectors: &Sectors) -> Option<f64> {
+        let n = ((std::f64::consts::TAU * r) as usize).clamp(16, 128);
+        self.ring_mean_with(c, r, &sectors.directions(n))
+    }
+
+    fn ring_mean_with(&self, c: [f64; 2], r: f64, dirs: &[[f64; 2]]) -> Option<f64> {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for d in dirs {
+            if let Some(v) = self.at(c[0] + r * d[0], c[1] + r * d[1]) {
+                sum += v;
+                n += 1;
+            }
+        }
+        (2 * n >= dirs.len()).then(|| sum / n as f64)
+    }
+
+    /// Up to `n` candidate pupil centres, darkest first: the centroids of the dark regions
+    /// (the 5 x 5 mean under a quarter of the way from its lowest to its median, each region
+    /// at least a disc of 2 px radius), then the darkest local minima of the 5 x 5 mean (a
+    /// pupil whose dark region runs into other dark things), all at least 8 px apart.
+    fn dark_spots(&self, n: usize) -> Vec<[f64; 2]> {
+        let b = self.boxed(2);
+        let (w, h) = (self.w, self.h);
+        let mut sorted = b.data.clone();
+        let mid = sorted.len() / 2;
+        let median = *sorted.select_nth_unstable_by(mid, f32::total_cmp).1;
+        let lowest = b.data.iter().copied().fold(f32::INFINITY, f32::min);
+        let threshold = lowest + 0.25 * (median - lowest);
+        let mut label = vec![false; w * h];
+        let mut regions: Vec<(f64, [f64; 2])> = Vec::new();
+        let mut stack = Vec::new();
+        for start in 0..w * h {
+            if label[start] || b.data[start] > threshold {
+                continue;
+            }
+            label[start] = true;
+            stack.push(start);
+            let (mut count, mut sum, mut su, mut sv) = (0usize, 0.0f64, 0.0f64, 0.0f64);
+            while let Some(k) = stack.pop() {
+                let (x, y) = (k % w, k / w);
+                count += 1;
+                sum += f64::from(b.data[k]);
+                su += x as f64 + 0.5;
+                sv += y as f64 + 0.5;
+                let mut visit = |j: usize| {
+                    if !label[j] && b.data[j] <= threshold {
+                        label[j] = true;
+                        stack.push(j);
+                    }
+                };
+                if x > 0 {
+                    visit(k - 1);
+                }
+                if x + 1 < w {
+                    visit(k + 1);
+                }
+                if y > 0 {
+                    visit(k - w);
+                }
+                if y + 1 < h {
+                    visit(k + w);
+                }
+            }
+            if count >= 12 {
+                let c = count as f64;
+                regions.push((sum / c, [su / c, sv / c]));
+            }
+        }
+        regions.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut minima: Vec<(f32, [f64; 2])> = Vec::new();
+        for y in (2..h.saturating_sub(2)).step_by(2) {
+            for x in (2..w.saturating_sub(2)).step_by(2) {
+                let v = b.data[y * w + x];
+                let lowest =
+                    (y - 2..=y + 2).all(|j| (x - 2..=x + 2).all(|i| b.data[j * w + i] >= v));
+                if lowest {
+                    minima.push((v, [x as f64 + 0.5, y as f64 + 0.5]));
+                }
+            }
+        }
+        minima.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut spots: Vec<[f64; 2]> = Vec::new();
+        let regions = regions.into_iter().map(|r| r.1).take(n - n / 3);
+        for p in regions.chain(minima.into_iter().map(|m| m.1)) {
+            if spots
+                .iter()
+                .all(|s| (s[0] - p[0]).hypot(s[1] - p[1]) >= 8.0)
+            {
+                spots.push(p);
+                if spots.len() == n {
+                    break;
+                }
+            }
+        }
+        spots
+    }
+
+    /// The best circle about `c`: its radius (1 px steps over `radii`) and score, the step of
+    /// the ring mean from 1-2 px inside to 1-2 px outside scored by `edge`.
+    fn best_radius(
+        &self,
+        c: [f64; 2],
+        radii: &Radii,
+        edge: Edge,
+        dirs: &[[f64; 2]],
+    ) -> Option<(f64, f64)> {
+        let (lo, hi) = (radii.lo.max(2.0), radii.hi);
+        if !(hi > lo) {
+            return None;
+        }
+        let first = lo - 2.0;
+        let count = (hi - lo).ceil() as usize + 5;
+        let means: Vec<Option<f64>> = (0..count)
+            .map(|k| self.ring_mean_with(c, first + k as f64, dirs))
+            .collect();
+        let mut best: Option<(f64, f64)> = None;
+        for k in 2..count - 2 {
+            let (Some(a), Some(b), Some(d), Some(e)) =
+                (means[k - 2], means[k - 1], means[k + 1], means[k + 2])
+            else {
+                continue;
+            };
+            let s = edge.score(0.5 * (a + b), 0.5 * (d + e));
+            if best.is_none_or(|(_, bs)| s > bs) {
+                best = Some((first + k as f64, s));
+            }
+        }
+        best.filter(|b| b.1 > 0.0)
+    }
+
+    /// A hill climb of the best circle's score over its centre, from `start`, to the best of
+    /// its eight neighbours in steps of 4, 2 then 1 px; with `leash`, the centre stays within that of `start`. The centre, radius and
+    /// score reached.
+    fn climb(
+        &self,
+        start: [f64; 2],
+        radii: &Radii,
+        edge: Edge,
+        sectors: &Sectors,
+        leash: Option<f64>,
+    ) -> Option<([f64; 2], f64, f64)> {
+        let dirs = sectors.directions(48);
+        let mut c = start;
+        let (mut r, mut score) = self
+            .best_radius(c, radii, edge, &dirs)
+            .unwrap_or((0.0, 0.0));
+        for step in [4.0, 2.0, 1.0] {
+            for _ in 0..64 {
+                let mut moved = false;
+                for (du, dv) in [
+                    (-1.0, 0.0),
+                    (1.0, 0.0),
+                    (0.0, -1.0),
+                    (0.0, 1.0),
+                    (-1.0, -1.0),
+                    (1.0, -1.0),
+                    (-1.0, 1.0),
+                    (1.0, 1.0),
+                ] {
+                    let p = [c[0] + du * step, c[1] + dv * step];
+                    if leash.is_some_and(|l| (p[0] - start[0]).hypot(p[1] - start[1]) > l) {
+                        continue;
+                    }
+                    if let Some((pr, ps)) = self.best_radius(p, radii, edge, &dirs) {
+                        if ps > score {
+                            (c, r, score, moved) = (p, pr, ps, true);
+                        }
+                    }
+                }
+                if !moved {
+                    break;
+                }
+            }
+        }
+        (score > 0.0).then_some((c, r, score))
+    }
+
+    /// The circle fitted to the boundary near the circle `(c, r)`: along each of [`RAYS`] rays
+    /// of `sectors` from `c`, the steepest rise of the profile between 0.7 and 1.3 r (a central
+    /// difference over 2 px, located to a fraction of a pixel by a parabola); a circle through
+    /// them by least squares, points over 2.5 sigma (at least 1 px) from it dropped and the fit
+    /// repeated, then the rays cast again from the new centre. `None` unless [`MIN_INLIERS`] of
+    /// the rays have their edge point within 1.5 % of the radius (at least 1.5 px, and a tenth
+    /// of the edge's median width where it is blurred) of it.
+    fn fit(&self, c: [f64; 2], r: f64, sectors: &Sectors) -> Option<Fit> {
+        let rays = sectors.directions(RAYS);
+        let spacing = sectors.span() / RAYS as f64;
+        let (mut c, mut r) = (c, r);
+        let mut fit = None;
+        for _pass in 0..2 {
+            let (lo, hi) = (0.7 * r, 1.3 * r + 3.0);
+            let step = 0.5;
+            let n = ((hi - lo) / step) as usize + 1;
+            let mut points = Vec::with_capacity(rays.len());
+            let mut strengths = Vec::with_capacity(rays.len());
+            let mut widths = Vec::with_capacity(rays.len());
+            for d in &rays {
+                // Each ray's profile is the mean over a wedge as wide as the rays' spacing:
+                // the iris's fibres run radially, and the wedge averages them out of the
+                // limbus's edge.
+                let wedge: Vec<[f64; 2]> = (-2..=2)
+                    .map(|j| {
+                        let (sn, cs) = (f64::from(j) * spacing / 5.0).sin_cos();
+                        [d[0] * cs - d[1] * sn, d[0] * sn + d[1] * cs]
+                    })
+                    .collect();
+                let profile: Vec<Option<f64>> = (0..n)
+                    .map(|k| {
+                        let t = lo + k as f64 * step;
+                        let mut sum = 0.0;
+                        for e in &wedge {
+                            sum += self.at(c[0] + t * e[0], c[1] + t * e[1])?;
+                        }
+                        Some(sum / wedge.len() as f64)
+                    })
+                    .collect();
+                // Derivative over +-1 px (2 samples each side).
+                let mut best: Option<(usize, f64)> = None;
+                let deriv = |k: usize| match (profile[k - 2], profile[k + 2]) {
+                    (Some(a), Some(b)) => Some(b - a),
+                    _ => None,
+                };
+                for k in 2..n.saturating_sub(2) {
+                    if let Some(g) = deriv(k) {
+                        if best.is_none_or(|(_, bg)| g > bg) {
+                            best = Some((k, g));
+                        }
+                    }
+                }
+                let Some((k, g)) = best.filter(|b| b.1 > 0.0) else {
+                    continue;
+                };
+                // Located at the centroid of the rise over its half-maximum width: to a
+                // fraction of a pixel when sharp, and not at the mercy of one noisy sample
+                // when blurred.
+                let half = |j: &usize| deriv(*j).is_none_or(|v| v < 0.5 * g);
+                let left = (2..k).rev().find(half).unwrap_or(1);
+                let right = (k + 1..n.saturating_sub(2)).find(half).unwrap_or(n - 2);
+                let (mut sw, mut st) = (0.0, 0.0);
+                for j in left + 1..right {
+                    if let Some(v) = deriv(j) {
+                        sw += v;
+                        st += v * j as f64;
+                    }
+                }
+                let t = lo + (st / sw) * step;
+                points.push([c[0] + t * d[0], c[1] + t * d[1]]);
+                strengths.push(g);
+                // The edge's width: where the rise falls to half its steepest either side.
+                widths.push((right - left) as f64 * step);
+            }
+            // Weak edges (under a third of the median's) are lashes, glints or nothing.
+            let mut sorted = strengths.clone();
+            sorted.sort_by(f64::total_cmp);
+            let median = *sorted.get(sorted.len() / 2)?;
+            let strong: Vec<[f64; 2]> = points
+                .iter()
+                .zip(&strengths)
+                .filter(|(_, &g)| g >= median / 3.0)
+                .map(|(p, _)| *p)
+                .collect();
+            let mut kept = strong.clone();
+            let mut circle = fit_circle(&kept)?;
+            for _ in 0..3 {
+                let dist = |p: &[f64; 2]| {
+                    ((p[0] - circle.0[0]).hypot(p[1] - circle.0[1]) - circle.1).abs()
+                };
+                let rms =
+                    (kept.iter().map(|p| dist(p).powi(2)).sum::<f64>() / kept.len() as f64).sqrt();
+                let limit = (2.5 * rms).max(1.0);
+                kept = strong
+                    .iter()
+                    .filter(|p| dist(p) <= limit)
+                    .copied()
+                    .collect();
+                circle = fit_circle(&kept)?;
+            }
+            let dist = |p: &[f64; 2]| (p[0] - circle.0[0]).hypot(p[1] - circle.0[1]) - circle.1;
+            // The test of a circle: its rays' edge points on it to within a fixed tolerance
+            // (the rejection above adapts to the spread, so it would keep a square's).
+            // A blurred edge is found less precisely: a tenth of its width is allowed.
+            widths.sort_by(f64::total_cmp);
+            let width = widths.get(widths.len() / 2).copied().unwrap_or(0.0);
+            let tolerance = (0.015 * circle.1).max(1.5).max(0.1 * width);
+            let on = kept.iter().filter(|p| dist(p).abs() <= tolerance).count();
+            if (on as f64) < MIN_INLIERS * rays.len() as f64 {
+                return None;
+            }
+            let residual =
+                (kept.iter().map(|p| dist(p).powi(2)).sum::<f64>() / kept.len() as f64).sqrt();
+            (c, r) = circle;
+            fit = Some(Fit {
+                center_px: c,
+                diameter_px: 2.0 * r,
+                residual_px: residual,
+            });
+        }
+        fit
+    }
+}
+
+/// The least-squares circle through `points` (Kasa's algebraic fit: u^2 + v^2 + D u + E v + F
+/// = 0 linear in D, E, F), about their centroid for conditioning: centre and radius.
+fn fit_circle(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
+    if points.len() < 5 {
+        return None;
+    }
+    let n = points.len() as f64;
+    let mu = points
+        .iter()
+        .fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    for p in points {
+        let (x, y) = (p[0] - mu[0], p[1] - mu[1]);
+        let row = nalgebra::Vector3::new(x, y, 1.0);
+        a += row * row.transpose();
+        b -= row * (x * x + y * y);
+    }
+    let s = a.lu().solve(&b)?;
+    let (cx, cy) = (-0.5 * s[0], -0.5 * s[1]);
+    let r2 = cx * cx + cy * cy - s[2];
+    (r2 > 0.0).then(|| ([mu[0] + cx, mu[1] + cy], r2.sqrt()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A drawn eye: pupil, ring, sclera, each pixel the area-weighted mean of its 4 x 4
+    /// sub-samples.
+    fn eye(w: u32, h: u32, c: [f64; 2], rp: f64, ri: f64) -> Vec<u8> {
+        (0..w * h)
+            .map(|k| {
+                let (x, y) = ((k % w) as f64, (k / w) as f64);
+                let mut s = 0.0;
+                for j in 0..4 {
+                    for i in 0..4 {
+                        let (u, v) = (x + (i as f64 + 0.5) / 4.0, y + (j as f64 + 0.5) / 4.0);
+                        let d = (u - c[0]).hypot(v - c[1]);
+                        // Fibres in the ring, so it is not flat.
+                        let theta = (v - c[1]).atan2(u - c[0]);
+                        s += if d < rp {
+                            10.0
+                        } else if d < ri {
+                            100.0 + 20.0 * (theta * 30.0).sin()
+                        } else {
+                            200.0
+                        };
+                    }
+                }
+                (s / 16.0).round() as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_drawn_eye_is_found_where_it_was_drawn() {
+        let (w, h) = (640u32, 480u32);
+        let c = [301.3, 247.8];
+        let m = detect(&eye(w, h, c, 40.0, 110.0), w, h).expect("an iris");
+        for (got, want) in [(m.iris, 220.0), (m.pupil, 80.0)] {
+            assert!((got.center_px[0] - c[0]).abs() < 0.3, "{got:?}");
+            assert!((got.center_px[1] - c[1]).abs() < 0.3, "{got:?}");
+            assert!((got.diameter_px / want - 1.0).abs() < 0.005, "{got:?}");
+        }
+        assert_eq!(m.grade, IsoGrade::Pass);
+        assert!(m.focus > 0.0);
+    }
+
+    #[test]
+    fn no_eye_no_iris() {
+        let (w, h) = (320u32, 240u32);
+        assert!(detect(&vec![128u8; (w * h) as usize], w, h).is_none());
+        // A dark disc on grey with no ring about it is a pupil without an iris.
+        let disc: Vec<u8> = eye(w, h, [160.0, 120.0], 30.0, 0.0)
+            .iter()
+            .map(|&v| if v > 150 { 120 } else { v })
+            .collect();
+        assert!(detect(&disc, w, h).is_none());
+    }
+
+    #[test]
+    fn the_grade_follows_iso_19794_6() {
+        assert_eq!(IsoGrade::of_diameter(250.0), IsoGrade::Pass);
+        assert_eq!(IsoGrade::of_diameter(200.0), IsoGrade::Pass);
+        assert_eq!(IsoGrade::of_diameter(199.9), IsoGrade::Marginal);
+        assert_eq!(IsoGrade::of_diameter(150.0), IsoGrade::Marginal);
+        assert_eq!(IsoGrade::of_diameter(149.0), IsoGrade::Fail);
+    }
+
+    #[test]
+    fn a_circle_through_points_on_it() {
+        let pts: Vec<[f64; 2]> = (0..12)
+            .map(|k| {
+                let t = k as f64 * 0.3;
+                [5.0 + 7.0 * t.cos(), -3.0 + 7.0 * t.sin()]
+            })
+            .collect();
+        let (c, r) = fit_circle(&pts).unwrap();
+        assert!((c[0] - 5.0).abs() < 1e-9 && (c[1] + 3.0).abs() < 1e-9 && (r - 7.0).abs() < 1e-9);
+    }
+}
