@@ -193,3 +193,138 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
         );
     }
 }
+
+/// A tilt sweep the model gets wrong: the truth's lens turns about a point 1 mm behind its
+/// entrance pupil (the config's lens turns about its pupil) and its tilt axis homes 0.2 deg
+/// off, over a wall of random texture 2 m away. Judged by where the truth's chief rays image
+/// points of the wall: the model's homographies misplace it by pixels; the pixels measure
+/// that to within a quarter of a pixel of the truth's figure, correct it, and after the
+/// correction the truth puts the frames within 0.25 px of each other. The ideal focal sweep's
+/// frames (the model right) are measured right and left alone.
+#[test]
+fn the_pixels_correct_a_registration_the_model_gets_wrong() {
+    use scheimd::quality::align::CORRECT_ABOVE_PX;
+    let config = Config::builtin().expect("the built-in rig");
+    let mut truth = SimTruth {
+        entrance_pupil_mm: Some(config.lens.entrance_pupil_mm + 1.0),
+        ..SimTruth::default()
+    };
+    truth.axis_zero.lens_tilt_deg = 0.2;
+    let wall = plate([0.0, 0.0, -2000.0], 0.0, [300.0, 300.0], random(0.5, 7));
+    let scene = scheim_sim::camera::scene::Scene {
+        background: 0.1,
+        planes: vec![wall],
+    };
+    let spec = sensor(4);
+    let d = in_focus_mm(&truth, &config, &Vector3::new(0.0, 0.0, -2000.0));
+    let poses: Vec<scheimd::optics::Pose> = (0..7)
+        .map(|k| scheimd::optics::Pose {
+            lens_tilt: (k as f64 - 3.0).to_radians(),
+            ..scheimd::optics::Pose::fronto_parallel(d)
+        })
+        .collect();
+    let mut renderer = scheim_sim::camera::render::FastRenderer::default();
+    let rigs: Vec<_> = poses.iter().map(|p| truth.rig(&config.lens, p)).collect();
+    let frames: Vec<Vec<f32>> = rigs
+        .iter()
+        .enumerate()
+        .map(|(k, rig)| {
+            let r = renderer.render_with(
+                rig,
+                &spec,
+                &scene,
+                scheim_sim::camera::render::FastOptions { supersample: 2 },
+            );
+            scheim_sim::camera::photometry::to_digital(
+                &r.radiance,
+                &photometry(30 + k as u64, true),
+            )
+            .iter()
+            .map(|&v| v as f32)
+            .collect()
+        })
+        .collect();
+    let optics = daemon_optics(&config, &spec);
+    let r = 3;
+    // The truth's misregistration of `h` for frame k: RMS over points of the wall.
+    let truth_error = |k: usize, h: &nalgebra::Matrix3<f64>| {
+        let (mut sum, mut n) = (0.0, 0);
+        for j in -4..=4 {
+            for i in -5..=5 {
+                let x = Vector3::new(i as f64 * 4.5, j as f64 * 4.5, -2000.0);
+                let (Some(a), Some(b)) = (
+                    truth_pixel(&rigs[r], &spec, &x),
+                    truth_pixel(&rigs[k], &spec, &x),
+                ) else {
+                    continue;
+                };
+                let q = scheimd::quality::register::apply(h, &nalgebra::Vector2::new(a[0], a[1]))
+                    .expect("a finite map");
+                sum += (q.x - b[0]).powi(2) + (q.y - b[1]).powi(2);
+                n += 1;
+            }
+        }
+        (sum / n as f64).sqrt()
+    };
+    let mut worst_model = 0.0f64;
+    for k in 0..poses.len() {
+        let mut reg = model_registration(&optics, k, &poses[r], &poses[k], [1900.0, 2100.0])
+            .expect("a registration");
+        let model = truth_error(k, &reg.matrix());
+        reg.check_on_pixels(&frames[r], &frames[k], W as usize, H as usize);
+        let check = reg.image.clone().expect("checked");
+        let after = truth_error(k, &reg.matrix());
+        eprintln!(
+            "frame {k}: the truth says the model is off {model:.2} px, the pixels {:.2} px \
+             ({} tiles); corrected {}: the truth {after:.3} px, the pixels {:?}",
+            check.measured_px.unwrap_or(f64::NAN),
+            check.tiles,
+            check.corrected,
+            check.after_px
+        );
+        assert!(check.tiles >= 30, "frame {k}: {check:?}");
+        let measured = check.measured_px.expect("judged");
+        assert!(
+            (measured - model).abs() < 0.25,
+            "frame {k}: measured {measured} px, truth {model} px"
+        );
+        if model > 2.0 * CORRECT_ABOVE_PX {
+            assert!(check.corrected, "frame {k}: {check:?}");
+        }
+        assert!(
+            after < 0.25,
+            "frame {k}: after the correction {after} px off"
+        );
+        worst_model = worst_model.max(model);
+    }
+    assert!(
+        worst_model > 2.0,
+        "the model must be wrong here: {worst_model} px"
+    );
+
+    // The ideal focal sweep: the model right. Frames in like focus to the reference are
+    // judged and agree; frames far out of focus from it cannot be judged (their correlation a
+    // plateau as wide as the blur); none is corrected.
+    let ideal = SimTruth::default();
+    let (scene, _) = focus_stack::scene();
+    let s = sweep(&config, &ideal, &scene, &spec, 9);
+    let r = s.poses.len() / 2;
+    for (k, pose) in s.poses.iter().enumerate() {
+        let mut reg = model_registration(&optics, k, &s.poses[r], pose, [1800.0, 2200.0])
+            .expect("a registration");
+        let model = reg.matrix();
+        reg.check_on_pixels(&s.frames[r], &s.frames[k], W as usize, H as usize);
+        let check = reg.image.clone().expect("checked");
+        eprintln!("focal frame {k}: {check:?}");
+        assert!(
+            !check.corrected && reg.matrix() == model,
+            "focal frame {k}: {check:?}"
+        );
+        if k.abs_diff(r) <= 1 {
+            assert!(
+                check.tiles >= 20 && check.measured_px.is_some_and(|m| m < 0.1),
+                "focal frame {k}: {check:?}"
+            );
+        }
+    }
+}

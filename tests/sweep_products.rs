@@ -144,6 +144,19 @@ fn a_focal_sweep_gives_a_composite_sharp_on_every_plate_and_their_depths() {
         residual < 1e-3,
         "a focal sweep registers exactly: {residual} px"
     );
+    // The pixels agree with the model: judged where they can be, corrected nowhere.
+    assert_eq!(products["frames_corrected"], 0, "{products:#}");
+    let judged = products["registration"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|g| g["image"]["measured_px"].is_f64())
+        .count();
+    assert!(judged >= 2, "{products:#}");
+    assert!(
+        products["max_measured_px"].as_f64().unwrap() < 0.25,
+        "{products:#}"
+    );
     eprintln!("products: {products:#}");
 
     // The frames, and where each plate images in the reference frame (its pixels are the

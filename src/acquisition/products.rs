@@ -42,10 +42,18 @@ pub const CONFIDENT: f32 = 0.5;
 pub struct SweepProducts {
     /// The frame whose pixels the products are in (its `index`).
     pub reference_frame: usize,
-    /// Each frame's model registration to the reference (sweep order).
+    /// Each frame's registration to the reference (sweep order): the model's, checked on the
+    /// pixels and corrected where they disagreed (`image`).
     pub registration: Vec<Registration>,
-    /// The worst frame's registration residual (px).
+    /// The worst frame's model registration residual (px).
     pub max_residual_px: f64,
+    /// The worst frame's registration error as the pixels measured it (px), after any
+    /// correction; none when no frame could be judged.
+    #[serde(default)]
+    pub max_measured_px: Option<f64>,
+    /// Frames whose homography the pixels corrected.
+    #[serde(default)]
+    pub frames_corrected: usize,
     /// How many frames gave detail to the composite.
     pub frames_used: usize,
     /// Depth over the confident pixels, nearest and farthest (mm; none when no pixel is).
@@ -185,8 +193,7 @@ pub fn make_products(
             })
         })
         .collect::<Result<Vec<Registration>, _>>()?;
-    let homographies: Vec<_> = registration.iter().map(Registration::matrix).collect();
-    let stack = fuse(w as usize, h as usize, &homographies, |k| {
+    let load = |k: usize| {
         let (pixels, fw, fh) = read_frame(dir, frames[k])?;
         if (fw, fh) != (w, h) {
             return Err(ProductError::Unusable(format!(
@@ -195,8 +202,19 @@ pub fn make_products(
             )));
         }
         Ok(pixels)
-    })
-    .map_err(|e| match e {
+    };
+    // The model's registration checked on the pixels, frame by frame against the reference
+    // (one frame in memory besides it), and corrected where they disagree.
+    let mut registration = registration;
+    let reference = load(r)?;
+    for (k, reg) in registration.iter_mut().enumerate() {
+        if k != r {
+            reg.check_on_pixels(&reference, &load(k)?, w as usize, h as usize);
+        }
+    }
+    drop(reference);
+    let homographies: Vec<_> = registration.iter().map(Registration::matrix).collect();
+    let stack = fuse(w as usize, h as usize, &homographies, load).map_err(|e| match e {
         FuseError::Load(e) => e,
         other => ProductError::Unusable(other.to_string()),
     })?;
@@ -237,6 +255,15 @@ pub fn make_products(
             .iter()
             .map(|g| g.residual_px)
             .fold(0.0, f64::max),
+        max_measured_px: registration
+            .iter()
+            .filter_map(|g| g.image.as_ref())
+            .filter_map(|c| c.after_px.or(c.measured_px))
+            .reduce(f64::max),
+        frames_corrected: registration
+            .iter()
+            .filter(|g| g.image.as_ref().is_some_and(|c| c.corrected))
+            .count(),
         registration,
         frames_used: used.iter().filter(|u| **u).count(),
         depth_range_mm,

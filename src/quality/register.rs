@@ -36,9 +36,32 @@ pub struct Registration {
     pub residual_px: f64,
     /// The largest such distance (px).
     pub max_residual_px: f64,
+    /// The registration as the pixels measure it (`quality::align`), when they were asked;
+    /// where it says `corrected`, `homography` is the model's corrected by the image.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<super::align::ImageCheck>,
 }
 
 impl Registration {
+    /// Checks the registration on the pixels of the reference frame and this one and
+    /// corrects it where they say so (`quality::align::check_and_correct`).
+    pub fn check_on_pixels(
+        &mut self,
+        reference: &[f32],
+        frame: &[f32],
+        width: usize,
+        height: usize,
+    ) {
+        let (h, check) =
+            super::align::check_and_correct(reference, frame, width, height, &self.matrix());
+        self.homography = [
+            [h[(0, 0)], h[(0, 1)], h[(0, 2)]],
+            [h[(1, 0)], h[(1, 1)], h[(1, 2)]],
+            [h[(2, 0)], h[(2, 1)], h[(2, 2)]],
+        ];
+        self.image = Some(check);
+    }
+
     pub fn matrix(&self) -> Matrix3<f64> {
         let h = &self.homography;
         Matrix3::new(
@@ -109,6 +132,7 @@ pub fn model_registration(
         ],
         residual_px: (sum / pairs.len() as f64).sqrt(),
         max_residual_px: max,
+        image: None,
     })
 }
 
