@@ -746,4 +746,17 @@ fn events_replay_from_last_event_id_and_metrics_count() {
     let text = String::from_utf8_lossy(&metrics.body);
     assert!(text.contains("scheimd_sweeps_completed_total 1"), "{text}");
     assert!(text.contains("scheimd_frames_stored_total 2"), "{text}");
+    // Counters end in _total (scrapers rename those that do not); the build is named.
+    for line in text.lines().filter(|l| l.starts_with("# TYPE ")) {
+        let mut parts = line.split_whitespace().skip(2);
+        let (name, kind) = (parts.next().unwrap(), parts.next().unwrap());
+        assert_eq!(kind == "counter", name.ends_with("_total"), "{line}");
+    }
+    assert!(
+        text.contains(&format!(
+            "scheimd_build_info{{version=\"{}\"}} 1",
+            env!("CARGO_PKG_VERSION")
+        )),
+        "{text}"
+    );
 }

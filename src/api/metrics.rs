@@ -139,8 +139,8 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
         ),
         (
             "scheimd_events_last_id",
-            "counter",
-            "Id of the newest event.",
+            "gauge",
+            "Id of the newest event (a label, not a count: ids need not start at 1).",
             st.acq.events().last_id() as f64,
         ),
         (
@@ -156,11 +156,16 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
             c(&m.connections_open),
         ),
     ];
-    let out: String = rows
+    let mut out: String = rows
         .iter()
         .map(|(name, kind, help, value)| {
             format!("# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n")
         })
         .collect();
+    out.push_str(&format!(
+        "# HELP scheimd_build_info The daemon's version.\n# TYPE scheimd_build_info gauge\n\
+         scheimd_build_info{{version=\"{}\"}} 1\n",
+        env!("CARGO_PKG_VERSION")
+    ));
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

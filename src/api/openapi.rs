@@ -187,7 +187,7 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
             .or_insert_with(|| Value::Object(Map::new()));
         entry[r.method.as_str().to_ascii_lowercase()] = op;
     }
-    json!({
+    let mut document = json!({
         "openapi": "3.1.0",
         "info": {
             "title": "scheimd",
@@ -200,7 +200,84 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
             "schemas": for_rig(problem_and(generator.take_definitions(true)), rig),
             "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer", "description": "http.token; required for the calls that change state, but the stops, when one is configured" } },
         },
-    })
+    });
+    plain_enums(&mut document);
+    document
+}
+
+/// Every `oneOf` whose alternatives are all string constants (schemars's form of a unit enum
+/// with documented values) made a plain `{"type": "string", "enum": [...]}`, the values'
+/// descriptions moved into its description: code generators (openapi-python-client among
+/// them) read a `oneOf` of `const`s as its first value only, and crash on the others.
+fn plain_enums(schema: &mut Value) {
+    match schema {
+        Value::Object(map) => {
+            if let Some(values) = map.get("oneOf").and_then(string_constants) {
+                let lines: Vec<String> = values
+                    .iter()
+                    .filter_map(|(v, d)| {
+                        d.as_ref()
+                            .map(|d| format!("- `{v}`: {}", d.replace('\n', " ")))
+                    })
+                    .collect();
+                let mut description = map
+                    .get("description")
+                    .and_then(Value::as_str)
+                    .unwrap_or_default()
+                    .to_string();
+                if !lines.is_empty() {
+                    if !description.is_empty() {
+                        description.push_str("\n\n");
+                    }
+                    description.push_str(&lines.join("\n"));
+                }
+                map.remove("oneOf");
+                map.insert("type".into(), json!("string"));
+                map.insert(
+                    "enum".into(),
+                    Value::Array(values.into_iter().map(|(v, _)| Value::String(v)).collect()),
+                );
+                if !description.is_empty() {
+                    map.insert("description".into(), Value::String(description));
+                }
+            }
+            for v in map.values_mut() {
+                plain_enums(v);
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(plain_enums),
+        _ => {}
+    }
+}
+
+/// The values (and their descriptions) of a `oneOf` of string constants and string enums,
+/// or `None` when any alternative is something else.
+fn string_constants(alternatives: &Value) -> Option<Vec<(String, Option<String>)>> {
+    let mut out = Vec::new();
+    for alt in alternatives.as_array()? {
+        let alt = alt.as_object()?;
+        if alt
+            .keys()
+            .any(|k| !matches!(k.as_str(), "const" | "enum" | "type" | "description"))
+            || alt.get("type").is_some_and(|t| t != "string")
+        {
+            return None;
+        }
+        let description = alt
+            .get("description")
+            .and_then(Value::as_str)
+            .map(str::to_string);
+        match (alt.get("const"), alt.get("enum")) {
+            (Some(Value::String(c)), None) => out.push((c.clone(), description)),
+            (None, Some(Value::Array(values))) => {
+                for v in values {
+                    out.push((v.as_str()?.to_string(), description.clone()));
+                }
+            }
+            _ => return None,
+        }
+    }
+    (!out.is_empty()).then_some(out)
 }
 
 /// The schemas, narrowed to `rig`'s axes, soft limits and sensor.
@@ -298,6 +375,57 @@ pub async fn document(State(st): State<AppState>) -> Json<Value> {
 
 #[cfg(test)]
 mod tests {
+    /// Unit enums are plain string enums with every value (a `oneOf` of `const`s is read by
+    /// generators as its first value), their values' descriptions kept; no `oneOf` of string
+    /// constants is left anywhere in the document.
+    #[test]
+    fn unit_enums_are_plain_string_enums() {
+        let doc = super::generate();
+        let schemas = &doc["components"]["schemas"];
+        let values = |name: &str| -> Vec<String> {
+            let s = &schemas[name];
+            assert_eq!(s["type"], "string", "{name}: {s}");
+            assert!(s.get("oneOf").is_none(), "{name}: {s}");
+            s["enum"]
+                .as_array()
+                .unwrap_or_else(|| panic!("{name}: {s}"))
+                .iter()
+                .map(|v| v.as_str().unwrap().to_string())
+                .collect()
+        };
+        let axes: Vec<String> = crate::optics::Axis::ALL
+            .iter()
+            .map(|a| a.name().to_string())
+            .collect();
+        assert_eq!(values("Axis"), axes);
+        for (name, value) in [
+            ("MoveState", "accepted"),
+            ("MoveState", "idle"),
+            ("SweepState", "cancelled"),
+            ("SweepState", "running"),
+            ("TriggerMode", "software"),
+        ] {
+            assert!(values(name).contains(&value.to_string()), "{name} {value}");
+        }
+        assert!(schemas["Axis"]["description"]
+            .as_str()
+            .unwrap()
+            .contains("- `lens_tilt`: "));
+        fn no_constant_one_of(v: &serde_json::Value) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    if let Some(alts) = m.get("oneOf") {
+                        assert!(super::string_constants(alts).is_none(), "{v}");
+                    }
+                    m.values().for_each(no_constant_one_of);
+                }
+                serde_json::Value::Array(a) => a.iter().for_each(no_constant_one_of),
+                _ => {}
+            }
+        }
+        no_constant_one_of(&doc);
+    }
+
     #[test]
     fn bodies_have_schemas_that_resolve() {
         let doc = super::generate();
