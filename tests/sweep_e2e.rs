@@ -760,3 +760,55 @@ fn events_replay_from_last_event_id_and_metrics_count() {
         "{text}"
     );
 }
+
+/// Ids survive a restart: the daemon stopped and started again on the same storage issues
+/// event and operation ids all above the first boot's. The first boot's last event id, given
+/// as `Last-Event-ID`, is answered with a `reset` marker, then the second boot's events; the
+/// first boot's operation id names nothing (404), not one of the second boot's operations.
+#[test]
+fn event_and_operation_ids_survive_a_restart() {
+    let storage = temp_storage("restart-ids");
+    let (last_event, first_op) = {
+        let s = serve_rig(SimRigOptions::new(&storage));
+        let r = http(
+            s.addr,
+            "POST",
+            "/v1/stage/move",
+            r#"{"sensor_distance_mm": 158.0}"#,
+        );
+        assert_eq!(r.status, 202);
+        let url = r.json()["url"].as_str().unwrap().to_string();
+        assert_eq!(wait_op(s.addr, &url)["state"], "succeeded");
+        let events = read_events(s.addr, None);
+        let op: u64 = url.rsplit('/').next().unwrap().parse().unwrap();
+        (events.last().expect("events").0, op)
+    };
+    std::thread::sleep(Duration::from_millis(5));
+    let s = serve_rig(SimRigOptions::new(&storage));
+    let text = read_event_text(s.addr, Some(last_event));
+    let first_kind = text
+        .lines()
+        .find_map(|l| l.strip_prefix("event: "))
+        .expect("an event");
+    assert_eq!(first_kind.trim(), "reset", "{text}");
+    let events = read_events(s.addr, Some(last_event));
+    assert!(!events.is_empty(), "the new boot's events are replayed");
+    assert!(events.iter().all(|e| e.0 > last_event), "{events:?}");
+    // This boot's own ids resume as ever.
+    let mid = events[events.len() / 2].0;
+    assert!(!read_event_text(s.addr, Some(mid)).contains("event: reset"));
+    let r = http(
+        s.addr,
+        "POST",
+        "/v1/stage/move",
+        r#"{"sensor_distance_mm": 159.0}"#,
+    );
+    let url = r.json()["url"].as_str().unwrap().to_string();
+    let op: u64 = url.rsplit('/').next().unwrap().parse().unwrap();
+    assert!(op > first_op, "{op} after {first_op}");
+    assert_eq!(
+        http(s.addr, "GET", &format!("/v1/operations/{first_op}"), "").status,
+        404
+    );
+    let _ = std::fs::remove_dir_all(&storage);
+}

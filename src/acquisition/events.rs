@@ -24,10 +24,24 @@ pub const REPLAY_CAP: u64 = 1024;
 /// Events read from the log at a time for a replay.
 pub const REPLAY_CHUNK: usize = 64;
 
+/// Ids a boot may issue before they could meet the next boot's, per millisecond between the
+/// two boots' starts.
+pub const IDS_PER_MS: u64 = 2048;
+
+/// The base of the ids (events, operations) a daemon started at `host_ms` (ms since the Unix
+/// epoch) issues: its ids are the base plus a count from 1, so they never repeat across
+/// restarts (a later boot's ids are all larger, unless a boot issues 2048 of them per
+/// millisecond it ran) and a client can tell another boot's id from this one's. Under 2^53 (a
+/// JSON number a JavaScript client reads exactly) until the year 2109.
+pub fn id_base(host_ms: u64) -> u64 {
+    host_ms.saturating_mul(IDS_PER_MS)
+}
+
 /// One event: its id and time, its kind and its data (`EventBody`).
 #[derive(Debug, Clone, Serialize, schemars::JsonSchema)]
 pub struct Event {
-    /// Strictly increasing from 1 for the life of the daemon.
+    /// Strictly increasing, and never repeated across restarts: the boot's start (ms since the
+    /// Unix epoch) times 2048, plus a count from 1.
     pub id: u64,
     pub host_time_ms: u64,
     #[serde(flatten)]
@@ -35,6 +49,8 @@ pub struct Event {
 }
 
 struct Log {
+    /// This boot's ids are over it.
+    base: u64,
     next_id: u64,
     events: VecDeque<Event>,
 }
@@ -54,8 +70,9 @@ pub enum Resume {
     /// Events after the id given are no longer all retained, or more than [`REPLAY_CAP`] were
     /// missed: the client should re-read `/v1/status`; the replay starts later.
     Gap,
-    /// The id given lies in the future (another boot's id, or garbage): the client must
-    /// resynchronise; nothing is replayed.
+    /// The id given is not this boot's: an earlier boot's (the retained events are replayed,
+    /// from this boot's first), or one from the future (garbage: nothing is replayed). Either
+    /// way the client must resynchronise.
     Reset,
 }
 
@@ -80,11 +97,18 @@ impl Default for EventBus {
 }
 
 impl EventBus {
+    /// The bus of a daemon starting now.
     pub fn new() -> EventBus {
+        EventBus::with_base(id_base(crate::hardware::host_time_ms()))
+    }
+
+    /// A bus whose first event is `base + 1`.
+    pub fn with_base(base: u64) -> EventBus {
         let (tx, _) = broadcast::channel(1024);
         EventBus {
             log: Arc::new(Mutex::new(Log {
-                next_id: 1,
+                base,
+                next_id: base + 1,
                 events: VecDeque::with_capacity(RETAINED),
             })),
             tx,
@@ -119,16 +143,15 @@ impl EventBus {
         let live = self.tx.subscribe();
         let upto = log.next_id - 1;
         let oldest = log.events.front().map(|e| e.id).unwrap_or(log.next_id);
+        let from_start = oldest.max(upto.saturating_sub(REPLAY_CAP) + 1);
         let (next, resume) = match last_seen {
             Some(id) if id > upto => (upto + 1, Resume::Reset),
+            Some(id) if id < log.base => (from_start, Resume::Reset),
             Some(id) if id + 1 < oldest || upto - id > REPLAY_CAP => {
                 (oldest.max(upto.saturating_sub(REPLAY_CAP) + 1), Resume::Gap)
             }
             Some(id) => (id + 1, Resume::Whole),
-            None => (
-                oldest.max(upto.saturating_sub(REPLAY_CAP) + 1),
-                Resume::Whole,
-            ),
+            None => (from_start, Resume::Whole),
         };
         drop(log);
         Subscription {
@@ -140,9 +163,14 @@ impl EventBus {
         }
     }
 
-    /// Id of the newest event (0 before the first).
+    /// Id of the newest event (this boot's base before the first).
     pub fn last_id(&self) -> u64 {
         self.lock().next_id - 1
+    }
+
+    /// This boot's base: its ids are over it.
+    pub fn base(&self) -> u64 {
+        self.lock().base
     }
 }
 
@@ -198,7 +226,7 @@ mod tests {
 
     #[tokio::test]
     async fn replay_then_live_without_gaps_or_repeats() {
-        let bus = EventBus::new();
+        let bus = EventBus::with_base(0);
         for _ in 0..5 {
             bus.publish(news());
         }
@@ -211,7 +239,7 @@ mod tests {
 
     #[test]
     fn a_client_that_missed_too_much_is_told_and_replayed_at_most_the_cap() {
-        let bus = EventBus::new();
+        let bus = EventBus::with_base(0);
         for _ in 0..RETAINED + 10 {
             bus.publish(news());
         }
@@ -233,9 +261,39 @@ mod tests {
         assert!(replay_all(&mut future).is_empty());
     }
 
+    /// Ids never repeat across restarts: a later boot's are all larger, and an earlier boot's
+    /// id resets the client and replays this boot's events from its first.
+    #[test]
+    fn another_boots_id_resets_and_replays_this_boots_events() {
+        let before = EventBus::with_base(id_base(1_000_000));
+        for _ in 0..300 {
+            before.publish(news());
+        }
+        let last_before = before.last_id();
+        let after = EventBus::with_base(id_base(1_000_001));
+        for _ in 0..200 {
+            after.publish(news());
+        }
+        assert!(
+            after.base() >= last_before,
+            "{} {last_before}",
+            after.base()
+        );
+        let mut sub = after.subscribe(Some(last_before));
+        assert_eq!(sub.resume, Resume::Reset);
+        let ids = replay_all(&mut sub);
+        assert_eq!(ids.first(), Some(&(after.base() + 1)));
+        assert_eq!(ids.len(), 200);
+        // This boot's own ids resume as before.
+        assert_eq!(
+            after.subscribe(Some(after.base() + 5)).resume,
+            Resume::Whole
+        );
+    }
+
     #[test]
     fn a_slow_reader_whose_replay_was_overwritten_is_told() {
-        let bus = EventBus::new();
+        let bus = EventBus::with_base(0);
         for _ in 0..10 {
             bus.publish(news());
         }

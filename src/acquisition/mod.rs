@@ -237,7 +237,11 @@ impl Acquisition {
             lease: MotionLease::default(),
             metrics,
             ops: Arc::default(),
-            next_op: Arc::new(AtomicU64::new(1)),
+            // Operation ids are over the boot's base, as event ids are: `/v1/operations/{id}`
+            // never names another boot's operation.
+            next_op: Arc::new(AtomicU64::new(
+                events::id_base(crate::hardware::host_time_ms()) + 1,
+            )),
             sweeps: Arc::default(),
             sweep_tasks: Arc::default(),
             latest: Arc::new(watch::channel(None).0),

@@ -417,6 +417,30 @@ pub fn frames_are_whole(addr: SocketAddr, id: &str, m: &Value) -> Vec<u64> {
 /// given): (id, SSE event name, the data as JSON) each.
 #[allow(dead_code)]
 pub fn read_events(addr: SocketAddr, last: Option<u64>) -> Vec<(u64, String, Value)> {
+    let text = read_event_text(addr, last);
+    let mut out = Vec::new();
+    let (mut cur_id, mut kind) = (None, String::new());
+    for line in text.lines() {
+        if let Some(v) = line.strip_prefix("id: ") {
+            cur_id = v.trim().parse().ok();
+        } else if let Some(v) = line.strip_prefix("event: ") {
+            kind = v.trim().to_string();
+        } else if let Some(v) = line.strip_prefix("data: ") {
+            if let Some(i) = cur_id.take() {
+                out.push((
+                    i,
+                    kind.clone(),
+                    serde_json::from_str(v).unwrap_or(Value::Null),
+                ));
+            }
+        }
+    }
+    out
+}
+
+/// The event stream's raw text for a moment (markers such as `gap` and `reset` included),
+/// resumed after `last` when given.
+pub fn read_event_text(addr: SocketAddr, last: Option<u64>) -> String {
     use std::io::{Read, Write};
     let mut sock = std::net::TcpStream::connect(addr).expect("connect");
     sock.set_read_timeout(Some(Duration::from_millis(700)))
@@ -437,25 +461,7 @@ pub fn read_events(addr: SocketAddr, last: Option<u64>) -> Vec<(u64, String, Val
         }
         raw.extend_from_slice(&buf[..n]);
     }
-    let text = String::from_utf8_lossy(&raw).to_string();
-    let mut out = Vec::new();
-    let (mut cur_id, mut kind) = (None, String::new());
-    for line in text.lines() {
-        if let Some(v) = line.strip_prefix("id: ") {
-            cur_id = v.trim().parse().ok();
-        } else if let Some(v) = line.strip_prefix("event: ") {
-            kind = v.trim().to_string();
-        } else if let Some(v) = line.strip_prefix("data: ") {
-            if let Some(i) = cur_id.take() {
-                out.push((
-                    i,
-                    kind.clone(),
-                    serde_json::from_str(v).unwrap_or(Value::Null),
-                ));
-            }
-        }
-    }
-    out
+    String::from_utf8_lossy(&raw).to_string()
 }
 
 /// Checks `v` against a JSON Schema of the OpenAPI document `doc`, for the keywords the
