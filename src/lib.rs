@@ -21,3 +21,4 @@ pub mod rig;
 pub mod serve;
 pub mod service;
 pub mod soak;
+pub mod utc;

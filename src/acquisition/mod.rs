@@ -8,6 +8,7 @@
 
 pub mod event_body;
 pub mod events;
+pub mod frame_file;
 pub mod lease;
 pub mod metrics;
 pub mod products;

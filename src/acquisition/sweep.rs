@@ -22,6 +22,7 @@ pub const MAX_FRAMES: usize = 2000;
 /// Captures tried per frame before the sweep fails (a dropped or incomplete frame is retried).
 const CAPTURE_TRIES: usize = 5;
 
+use super::frame_file::{encode_tagged, FrameTags};
 pub use super::storage::FrameFormat;
 
 /// A validated sweep: setpoints per frame (degrees or mm, axes of this rig, inside the soft
@@ -90,9 +91,11 @@ pub enum StartError {
 }
 
 /// Bytes a frame of `width x height` takes on disk at `bytes_per_pixel`, at most (an
-/// uncompressed TIFF or a PNG that did not compress, and their headers).
-fn frame_bytes(width: u32, height: u32, bytes_per_pixel: u64) -> u64 {
-    width as u64 * height as u64 * bytes_per_pixel + 4096
+/// uncompressed TIFF or a PNG that did not compress, and their headers), in a sweep of
+/// `targets` targets: its file carries its record (`frame_file`), 16 KiB and a few bytes per
+/// covered target at most.
+fn frame_bytes(width: u32, height: u32, bytes_per_pixel: u64, targets: usize) -> u64 {
+    width as u64 * height as u64 * bytes_per_pixel + 16 * 1024 + 8 * targets as u64
 }
 
 impl Acquisition {
@@ -132,7 +135,7 @@ impl Acquisition {
                 crate::hardware::camera::PixelFormat::Mono8 => 1,
                 crate::hardware::camera::PixelFormat::Mono16 => 2,
             };
-            frame_bytes(s.roi.width, s.roi.height, bpp)
+            frame_bytes(s.roi.width, s.roi.height, bpp, plan.targets_mm.len())
         };
         let needed = per_frame * plan.frames.len() as u64
             + super::storage::manifest_bytes(plan.frames.len());
@@ -258,6 +261,10 @@ impl Acquisition {
                 break;
             };
             let (format, measure_quality) = (plan.format, plan.measure_quality);
+            let (camera, pixel_pitch_um) = (
+                self.camera_view().0,
+                self.rig_optics().sensor.pixel_pitch_um,
+            );
             let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
             pending = Some(tokio::task::spawn_blocking(move || {
                 // Measured here, beside the encoding, while the next move runs.
@@ -268,9 +275,7 @@ impl Acquisition {
                     }
                     false => (None, None),
                 };
-                let bytes = encode(&frame.image, format).map_err(|e| e.to_string())?;
-                write_atomic(&dir.join(&file), &bytes).map_err(|e| format!("{file}: {e}"))?;
-                Ok(FrameRecord {
+                let record = FrameRecord {
                     index,
                     file,
                     setpoints,
@@ -293,7 +298,20 @@ impl Acquisition {
                     covers_targets: covers,
                     focus,
                     iris,
-                })
+                };
+                // The file carries its record (and the camera, the time, the pitch): a frame
+                // copied out of the sweep still says what it is.
+                let json = serde_json::to_string(&record).map_err(|e| e.to_string())?;
+                let tags = FrameTags {
+                    record_json: &json,
+                    host_time_ms: record.host_time_ms,
+                    camera: &camera,
+                    pixel_pitch_um,
+                };
+                let bytes = encode_tagged(&frame.image, format, &tags)?;
+                write_atomic(&dir.join(&record.file), &bytes)
+                    .map_err(|e| format!("{}: {e}", record.file))?;
+                Ok(record)
             }));
         }
         if let Some(h) = pending.take() {

@@ -430,27 +430,6 @@ fn views(
     Ok(out)
 }
 
-/// RFC 3339 UTC of a Unix time (Howard Hinnant's days-to-civil).
-fn rfc3339(unix_s: u64) -> String {
-    let days = (unix_s / 86_400) as i64;
-    let secs = unix_s % 86_400;
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
-        secs / 3600,
-        secs / 60 % 60,
-        secs % 60
-    )
-}
-
 /// The fit for a request (image paths relative to `base_dir`): the chosen model, and every
 /// model for the comparison.
 pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<CalibrationResult, ApiError> {
@@ -595,21 +574,10 @@ pub fn calibrate(req: &CalibrationRequest, base_dir: &Path) -> Result<Calibratio
         lens: req.lens,
         sensor: req.sensor,
         provenance: Provenance {
-            date: rfc3339(now),
+            date: crate::utc::rfc3339(now),
             software: format!("scheimd {}", env!("CARGO_PKG_VERSION")),
             views: views.len(),
             corners,
         },
     })
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn rfc3339_of_known_instants() {
-        assert_eq!(super::rfc3339(0), "1970-01-01T00:00:00Z");
-        // 2026-12-16T14:36:18Z
-        assert_eq!(super::rfc3339(1_797_431_778), "2026-12-16T14:36:18Z");
-        assert_eq!(super::rfc3339(951_782_400), "2000-02-29T00:00:00Z");
-    }
 }

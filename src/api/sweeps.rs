@@ -512,16 +512,33 @@ pub async fn frame(
         let Some((path, rec)) = store.frame_path(&key, index)? else {
             return Ok(None);
         };
-        std::fs::read(path).map(|b| Some((b, rec)))
+        let modified = std::fs::metadata(&path)?
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_secs());
+        std::fs::read(path).map(|b| Some((b, rec, modified)))
     })
     .await?
     .map_err(|e| storage_problem(&id, e))?;
-    let (bytes, rec) = found
+    let (bytes, rec, modified) = found
         .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} has no stored frame {index}")))?;
     let mime = if rec.file.ends_with(".png") {
         "image/png"
     } else {
         "image/tiff"
     };
-    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+    // A stored frame never changes: its sweep, index, size and time name it.
+    let etag = format!("\"{id}-{index}-{}-{modified}\"", bytes.len());
+    let disposition = format!("inline; filename=\"{id}-{}\"", rec.file);
+    Ok((
+        [
+            (header::CONTENT_TYPE, mime.to_string()),
+            (header::ETAG, etag),
+            (header::LAST_MODIFIED, crate::utc::http_date(modified)),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
 }
