@@ -30,3 +30,7 @@ RUST_LOG=warn cargo run --quiet --features aravis,v4l2 --bin scheimd -- soak --m
 
 # The API against its own OpenAPI document (PyPI schemathesis, in a venv under target/).
 ./scripts/schemathesis.sh
+
+# Acquisition software's flow through a Python client generated from the same document
+# (PyPI openapi-python-client, in a venv under target/).
+./scripts/generated_client.sh

@@ -205,10 +205,12 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
     document
 }
 
-/// Every `oneOf` whose alternatives are all string constants (schemars's form of a unit enum
-/// with documented values) made a plain `{"type": "string", "enum": [...]}`, the values'
-/// descriptions moved into its description: code generators (openapi-python-client among
-/// them) read a `oneOf` of `const`s as its first value only, and crash on the others.
+/// The document as code generators read it. Every `oneOf` whose alternatives are all string
+/// constants (schemars's form of a unit enum with documented values) made a plain
+/// `{"type": "string", "enum": [...]}`, the values' descriptions moved into its description:
+/// generators (openapi-python-client among them) read a `oneOf` of `const`s as its first value
+/// only, and crash on the others. And boolean schemas where a property's or an item's schema
+/// goes written as objects, which they refuse.
 fn plain_enums(schema: &mut Value) {
     match schema {
         Value::Object(map) => {
@@ -241,11 +243,37 @@ fn plain_enums(schema: &mut Value) {
                     map.insert("description".into(), Value::String(description));
                 }
             }
+            // A boolean schema (`true`: anything, schemars's form of a JSON value) where a
+            // generator expects an object: the same as `{}`.
+            for key in ["items", "additionalItems", "not"] {
+                if let Some(v) = map.get_mut(key) {
+                    object_schema(v);
+                }
+            }
+            for key in ["properties", "$defs", "patternProperties"] {
+                if let Some(Value::Object(props)) = map.get_mut(key) {
+                    props.values_mut().for_each(object_schema);
+                }
+            }
+            for key in ["anyOf", "oneOf", "allOf", "prefixItems"] {
+                if let Some(Value::Array(alts)) = map.get_mut(key) {
+                    alts.iter_mut().for_each(object_schema);
+                }
+            }
             for v in map.values_mut() {
                 plain_enums(v);
             }
         }
         Value::Array(items) => items.iter_mut().for_each(plain_enums),
+        _ => {}
+    }
+}
+
+/// `true` as `{}`, `false` as `{"not": {}}`.
+fn object_schema(v: &mut Value) {
+    match v {
+        Value::Bool(true) => *v = json!({}),
+        Value::Bool(false) => *v = json!({ "not": {} }),
         _ => {}
     }
 }

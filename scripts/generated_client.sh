@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# A Python client generated from the daemon's own OpenAPI document (PyPI openapi-python-client,
+# pinned, in a venv of its own under target/), then acquisition software's flow through it
+# (tests/generated_client/flow.py) against `scheimd serve` on the built-in simulated rig. Fails
+# if the generator cannot read the document or any step's answer does not parse.
+# Usage: scripts/generated_client.sh [path to a built scheimd binary]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+target="${CARGO_TARGET_DIR:-$PWD/target}"
+bin="${1:-$target/debug/scheimd}"
+[ -x "$bin" ] || cargo build --bin scheimd
+venv="$target/generated-client-venv"
+if [ ! -x "$venv/bin/openapi-python-client" ]; then
+  if ! python3 -m venv "$venv" 2>/dev/null; then
+    sudo=""
+    [ "$(id -u)" = 0 ] || sudo="sudo"
+    $sudo apt-get update
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y --no-install-recommends python3-venv
+    rm -rf "$venv"
+    python3 -m venv "$venv"
+  fi
+  "$venv/bin/pip" install --quiet "openapi-python-client==0.29.1"
+fi
+work=$(mktemp -d)
+port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+"$bin" serve --bind "127.0.0.1:$port" --storage "$work/sweeps" > "$work/daemon.out" 2> "$work/daemon.log" &
+daemon=$!
+trap 'kill $daemon 2>/dev/null; wait $daemon 2>/dev/null; rm -rf "$work"' EXIT
+for _ in $(seq 100); do
+  grep -q http:// "$work/daemon.out" 2>/dev/null && break
+  sleep 0.1
+done
+"$venv/bin/python" -c "import urllib.request, sys; sys.stdout.buffer.write(urllib.request.urlopen('http://127.0.0.1:$port/v1/openapi.json').read())" > "$work/openapi.json"
+out="$target/generated-client"
+rm -rf "$out"
+mkdir -p "$out"
+# The generator formats its output with ruff, which its venv holds.
+PATH="$venv/bin:$PATH" "$venv/bin/openapi-python-client" generate --path "$work/openapi.json" \
+  --output-path "$out/scheimd_client" --meta none --config tests/generated_client/config.yaml \
+  > "$work/generate.log" 2>&1 || { cat "$work/generate.log" >&2; exit 1; }
+if grep -q "WARNING" "$work/generate.log" && grep "WARNING" "$work/generate.log" | grep -v -q "GET /v1/camera/live"; then
+  # Only the MJPEG stream (multipart/x-mixed-replace) is beyond a generated client.
+  cat "$work/generate.log" >&2
+  echo "the generator skipped parts of the document" >&2
+  exit 1
+fi
+PYTHONPATH="$out" "$venv/bin/python" tests/generated_client/flow.py "http://127.0.0.1:$port"
+if ! kill -0 $daemon 2>/dev/null; then
+  echo "scheimd died during the run:" >&2
+  tail -20 "$work/daemon.log" >&2
+  exit 1
+fi
