@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# A Python client generated from the daemon's own OpenAPI document (PyPI openapi-python-client,
-# pinned, in a venv of its own under target/), then acquisition software's flow through it
+# The daemon's OpenAPI document checked by openapi-spec-validator, a Python client generated
+# from it (PyPI openapi-python-client; both pinned, in a venv of its own under target/), then
+# acquisition software's flow through it
 # (tests/generated_client/flow.py) against `scheimd serve` on the built-in simulated rig. Fails
 # if the generator cannot read the document or any step's answer does not parse.
 # Usage: scripts/generated_client.sh [path to a built scheimd binary]
@@ -19,7 +20,7 @@ if [ ! -x "$venv/bin/openapi-python-client" ]; then
     rm -rf "$venv"
     python3 -m venv "$venv"
   fi
-  "$venv/bin/pip" install --quiet "openapi-python-client==0.29.1"
+  "$venv/bin/pip" install --quiet "openapi-python-client==0.29.1" "openapi-spec-validator==0.9.0"
 fi
 work=$(mktemp -d)
 port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
@@ -31,6 +32,8 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 "$venv/bin/python" -c "import urllib.request, sys; sys.stdout.buffer.write(urllib.request.urlopen('http://127.0.0.1:$port/v1/openapi.json').read())" > "$work/openapi.json"
+# The document is valid OpenAPI 3.1 by the specification's own schema.
+"$venv/bin/openapi-spec-validator" "$work/openapi.json"
 out="$target/generated-client"
 rm -rf "$out"
 mkdir -p "$out"

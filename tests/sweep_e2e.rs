@@ -780,6 +780,24 @@ fn event_and_operation_ids_survive_a_restart() {
         let url = r.json()["url"].as_str().unwrap().to_string();
         assert_eq!(wait_op(s.addr, &url)["state"], "succeeded");
         let events = read_events(s.addr, None);
+        // The move's end is a stage event carrying where the axis ended.
+        let ended = events
+            .iter()
+            .rev()
+            .find(|(_, kind, _)| kind == "stage")
+            .expect("a stage event");
+        let axis = ended.2["data"]["axes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["axis"] == "sensor_distance")
+            .unwrap()
+            .clone();
+        assert_eq!(axis["state"], "settled", "{axis}");
+        assert!(
+            (axis["measured"].as_f64().unwrap() - 158.0).abs() < 0.01,
+            "{axis}"
+        );
         let op: u64 = url.rsplit('/').next().unwrap().parse().unwrap();
         (events.last().expect("events").0, op)
     };

@@ -76,6 +76,9 @@ pub struct AxisSummary {
     pub state: MoveState,
     pub homed: bool,
     pub needs_home: bool,
+    /// Where the device last reported the axis when the event was made (degrees or mm): a
+    /// move's end carries where it ended.
+    pub measured: f64,
 }
 
 impl StageSummary {
@@ -92,9 +95,22 @@ impl StageSummary {
                     state: a.state,
                     homed: a.homed,
                     needs_home: a.needs_home,
+                    measured: a.measured,
                 })
                 .collect(),
         }
+    }
+
+    /// The same link, faults, resets and axis states, whatever the positions: a stage event is
+    /// news of a change of state, not of every position report.
+    pub fn same_state(&self, other: &StageSummary) -> bool {
+        self.link_up == other.link_up
+            && self.faults == other.faults
+            && self.resets == other.resets
+            && self.axes.len() == other.axes.len()
+            && self.axes.iter().zip(&other.axes).all(|(a, b)| {
+                (a.axis, a.state, a.homed, a.needs_home) == (b.axis, b.state, b.homed, b.needs_home)
+            })
     }
 }
 

@@ -349,7 +349,7 @@ impl Acquisition {
             loop {
                 let status = rx.borrow_and_update().clone();
                 let now = StageSummary::of(&status);
-                if last.as_ref() != Some(&now) {
+                if !last.as_ref().is_some_and(|l| l.same_state(&now)) {
                     let fault =
                         now.faults != 0 && last.as_ref().is_none_or(|l| l.faults != now.faults);
                     let news = StageNews::Summary(now.clone());

@@ -22,6 +22,7 @@ pub struct BestQuery {
     /// An index into the sweep's `targets_mm`: the tile it images into at each frame's measured
     /// pose, through the optics the daemon runs now.
     #[serde(default)]
+    #[schemars(range(max = 9999))]
     target: Option<usize>,
     /// `1`: by the iris, the frame whose iris ring is sharpest (`quality::iris`), among the
     /// frames where an iris was found.

@@ -101,10 +101,9 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
             let params: Map<String, Value> = l
                 .parameters
                 .iter()
-                .map(|(k, v)| {
-                    let v = v.parse::<u64>().map(Value::from).unwrap_or(json!(v));
-                    (k.to_string(), v)
-                })
+                // Strings, constants too: the OpenAPI 3.1 schema types a link's parameters so
+                // (openapi-spec-validator refuses a number), and a path parameter is text.
+                .map(|(k, v)| (k.to_string(), json!(v)))
                 .collect();
             if let Some(entry) = responses.get_mut(&l.status.to_string()) {
                 entry["links"][l.name] =
