@@ -759,6 +759,40 @@ fn events_replay_from_last_event_id_and_metrics_count() {
         )),
         "{text}"
     );
+    // Histograms: the sweep's duration, and each operation's latency.
+    assert!(
+        text.contains("scheimd_sweep_duration_seconds_count 1\n"),
+        "{text}"
+    );
+    assert!(
+        text.contains("scheimd_http_request_duration_seconds_bucket{operation=\"start_sweep\",le=\"+Inf\"} 1\n"),
+        "{text}"
+    );
+    assert!(
+        text.contains("scheimd_http_request_duration_seconds_count{operation=\"get_sweep\"}"),
+        "{text}"
+    );
+    // OpenMetrics when asked: a counter's family without _total, its sample with, # EOF.
+    let r = request(
+        addr,
+        "GET",
+        "/metrics",
+        &[("Accept", "application/openmetrics-text; version=1.0.0")],
+        "",
+    );
+    let om = String::from_utf8_lossy(&r.body);
+    assert!(
+        r.header("content-type")
+            .is_some_and(|c| c.starts_with("application/openmetrics-text")),
+        "{:?}",
+        r.header("content-type")
+    );
+    assert!(
+        om.contains("# TYPE scheimd_http_requests counter\n"),
+        "{om}"
+    );
+    assert!(om.contains("\nscheimd_http_requests_total "), "{om}");
+    assert!(om.ends_with("# EOF\n"), "{om}");
 }
 
 /// Ids survive a restart: the daemon stopped and started again on the same storage issues

@@ -338,6 +338,8 @@ impl Acquisition {
             _ => &self.metrics.sweeps_failed,
         };
         Metrics::inc(counter);
+        self.metrics
+            .observe_sweep(host_time_ms().saturating_sub(manifest.created_ms) as f64 / 1000.0);
         // The store answers with this state even when it cannot be written.
         match self.store.save(&manifest) {
             Ok(()) => self.store.finish(&manifest.id),

@@ -212,6 +212,19 @@ pub async fn timeout(req: Request, next: Next) -> Response {
     }
 }
 
+/// Times the route's answer (to its head: a stream's body is not waited for) into its
+/// latency histogram, by operation id.
+pub async fn timed(
+    State((metrics, operation)): State<(std::sync::Arc<Metrics>, &'static str)>,
+    req: Request,
+    next: Next,
+) -> Response {
+    let started = std::time::Instant::now();
+    let response = next.run(req).await;
+    metrics.observe_request(operation, started.elapsed().as_secs_f64());
+    response
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

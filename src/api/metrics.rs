@@ -1,4 +1,5 @@
-//! `GET /metrics`: the controller's counters and gauges in the Prometheus text format.
+//! `GET /metrics`: the controller's counters, gauges and histograms (sweep duration, each
+//! route's latency) in the Prometheus text format, or OpenMetrics when the scraper asks.
 
 use super::state::AppState;
 use crate::acquisition::metrics::Metrics;
@@ -6,7 +7,13 @@ use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 
-pub async fn metrics(State(st): State<AppState>) -> Response {
+pub async fn metrics(State(st): State<AppState>, headers: axum::http::HeaderMap) -> Response {
+    // OpenMetrics when the scraper asks for it (Prometheus does, first): the same samples, a
+    // counter's family named without its `_total`, and `# EOF` at the end.
+    let open_metrics = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|a| a.contains("application/openmetrics-text"));
     let m = &st.acq.metrics();
     let s = st.acq.stage().status();
     let c = |counter: &std::sync::atomic::AtomicU64| Metrics::get(counter) as f64;
@@ -159,7 +166,11 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
     let mut out: String = rows
         .iter()
         .map(|(name, kind, help, value)| {
-            format!("# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n")
+            let family = match (open_metrics, *kind) {
+                (true, "counter") => name.trim_end_matches("_total"),
+                _ => name,
+            };
+            format!("# HELP {family} {help}\n# TYPE {family} {kind}\n{name} {value}\n")
         })
         .collect();
     out.push_str(&format!(
@@ -167,5 +178,36 @@ pub async fn metrics(State(st): State<AppState>) -> Response {
          scheimd_build_info{{version=\"{}\"}} 1\n",
         env!("CARGO_PKG_VERSION")
     ));
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+    let sweeps = m
+        .sweep_seconds
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .clone();
+    out.push_str(
+        "# HELP scheimd_sweep_duration_seconds Wall time of ended sweeps, start to end.\n\
+         # TYPE scheimd_sweep_duration_seconds histogram\n",
+    );
+    out.push_str(&sweeps.render("scheimd_sweep_duration_seconds", ""));
+    let requests = m
+        .request_seconds
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .clone();
+    out.push_str(
+        "# HELP scheimd_http_request_duration_seconds Time to each answer's head, by \
+         operation.\n# TYPE scheimd_http_request_duration_seconds histogram\n",
+    );
+    for (operation, h) in &requests {
+        out.push_str(&h.render(
+            "scheimd_http_request_duration_seconds",
+            &format!("operation=\"{operation}\","),
+        ));
+    }
+    let content_type = if open_metrics {
+        out.push_str("# EOF\n");
+        "application/openmetrics-text; version=1.0.0; charset=utf-8"
+    } else {
+        "text/plain; version=0.0.4"
+    };
+    ([(header::CONTENT_TYPE, content_type)], out).into_response()
 }

@@ -84,7 +84,9 @@ pub fn generate_for(rig: Option<&RigFacts>) -> Value {
                 let schema = match (media, r.response) {
                     ("application/json", Some(f)) => f(&mut generator).to_value(),
                     ("application/json", None) => json!({}),
-                    ("text/plain", _) => json!({ "type": "string" }),
+                    ("text/plain" | "application/openmetrics-text", _) => {
+                        json!({ "type": "string" })
+                    }
                     (m, _) => {
                         json!({ "type": "string", "format": "binary", "contentMediaType": m })
                     }

@@ -540,14 +540,14 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::GET, "/v1/openapi.json", "get_openapi", "This document", || get(openapi::document))
         },
         Route {
-            ok: &[(200, Some("text/plain"))],
-            ..base(Method::GET, "/metrics", "get_metrics", "Prometheus text format", || get(metrics::metrics))
+            ok: &[(200, Some("text/plain")), (200, Some("application/openmetrics-text"))],
+            ..base(Method::GET, "/metrics", "get_metrics", "Prometheus text format (counters, gauges, the sweep-duration and per-operation latency histograms), or OpenMetrics 1.0 when Accept asks for application/openmetrics-text", || get(metrics::metrics))
         },
     ]
 }
 
-/// The route's handler behind the layers its flags ask for: (outermost) the token, the lease,
-/// idempotency, the request timeout.
+/// The route's handler behind the layers its flags ask for: (outermost) its latency's
+/// histogram, the token, the lease, idempotency, the request timeout.
 fn layered(r: &Route, st: &AppState) -> MethodRouter<AppState> {
     let mut mr = (r.handler)();
     // route_layer, not layer: a method the route lacks gets its 405 without passing these.
@@ -567,6 +567,11 @@ fn layered(r: &Route, st: &AppState) -> MethodRouter<AppState> {
     if r.access == Access::Mutate {
         mr = mr.route_layer(from_fn_with_state(st.clone(), guard::auth));
     }
+    // Outermost of the route's layers: the time to the answer's head, refusals included.
+    mr = mr.route_layer(from_fn_with_state(
+        (st.acq.metrics().clone(), r.operation_id),
+        guard::timed,
+    ));
     mr
 }
 
