@@ -24,7 +24,9 @@ pub fn parse_json<T: DeserializeOwned>(body: &str) -> Result<T, ApiError> {
     let value: T = serde_path_to_error::deserialize(Strict(&mut *de)).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let field = (path != "." && !path.is_empty()).then_some(path);
+        // A syntax error is the body's, not a field's: serde's path there reads "?".
+        let field = (inner.is_data() && path != "." && !path.is_empty() && !path.contains('?'))
+            .then_some(path);
         ApiError::malformed(inner.to_string(), field)
     })?;
     de.end()
@@ -167,6 +169,17 @@ mod tests {
         inner: Option<Inner>,
         #[serde(default)]
         list: Vec<Inner>,
+    }
+
+    /// A syntax error names no field ("?" was serde's path there); a bad value names its own.
+    #[test]
+    fn a_syntax_error_names_no_field() {
+        for body in [r#"{"x": 1,"#, r#"{"inner": {"a": }"#, "{x: 1}"] {
+            let e = parse_json::<Outer>(body).unwrap_err();
+            assert_eq!(e.field, None, "{body}");
+        }
+        let e = parse_json::<Outer>(r#"{"inner": {"a": "two"}}"#).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("inner.a"));
     }
 
     #[test]

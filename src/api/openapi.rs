@@ -481,6 +481,11 @@ mod tests {
         }
         // Pose is described in degrees, as it is on the wire.
         assert!(schemas["Pose"]["properties"]["lens_tilt_deg"].is_object());
+        let said = schemas["Pose"]["description"].as_str().unwrap_or_default();
+        assert!(
+            said.contains("degrees") && !said.contains("Radians"),
+            "{said}"
+        );
         // Operation ids are unique.
         let mut ids: Vec<String> = Vec::new();
         for (_, methods) in doc["paths"].as_object().unwrap() {

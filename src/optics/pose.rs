@@ -97,9 +97,10 @@ impl fmt::Display for Axis {
     }
 }
 
-/// Positions of the five focus axes. Radians and mm.
+/// Positions of the five focus axes. Radians and mm (inside); on the wire [`PoseDeg`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(from = "PoseDeg", into = "PoseDeg")]
+#[schemars(description = "Positions of the five focus axes: degrees and mm.")]
 pub struct Pose {
     /// alpha_x (rad).
     pub lens_tilt: f64,
