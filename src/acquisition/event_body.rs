@@ -77,8 +77,8 @@ pub struct AxisSummary {
     pub homed: bool,
     pub needs_home: bool,
     /// Where the device last reported the axis when the event was made (degrees or mm): a
-    /// move's end carries where it ended.
-    pub measured: f64,
+    /// move's end carries where it ended. Null before the device has reported it.
+    pub measured: Option<f64>,
 }
 
 impl StageSummary {
@@ -95,7 +95,7 @@ impl StageSummary {
                     state: a.state,
                     homed: a.homed,
                     needs_home: a.needs_home,
-                    measured: a.measured,
+                    measured: a.measured.is_finite().then_some(a.measured),
                 })
                 .collect(),
         }
