@@ -191,6 +191,9 @@ impl Acquisition {
         // One rig describes every frame: a calibration is not activated while a sweep runs.
         let rig = self.rig_optics();
         let imaging_at = |p: &crate::optics::Pose| rig.imaging_at(p);
+        // And one camera: its settings are not changed while a sweep runs.
+        let camera = std::sync::Arc::new(self.camera_view().0);
+        let pixel_pitch_um = rig.sensor.pixel_pitch_um;
         for (index, setpoints) in plan.frames.iter().enumerate() {
             let asked = *stop.borrow();
             if asked.is_some() {
@@ -261,10 +264,7 @@ impl Acquisition {
                 break;
             };
             let (format, measure_quality) = (plan.format, plan.measure_quality);
-            let (camera, pixel_pitch_um) = (
-                self.camera_view().0,
-                self.rig_optics().sensor.pixel_pitch_um,
-            );
+            let camera = camera.clone();
             let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
             pending = Some(tokio::task::spawn_blocking(move || {
                 // Measured here, beside the encoding, while the next move runs.
