@@ -159,17 +159,6 @@ fn sample(img: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
     Some(top * (1.0 - fy) + bottom * fy)
 }
 
-/// Each counted tile's offset between the reference and `frame` warped by `homography`.
-pub fn tile_offsets_of(
-    reference: &[f32],
-    frame: &[f32],
-    width: usize,
-    height: usize,
-    homography: &Matrix3<f64>,
-) -> Vec<TileOffset> {
-    tile_offsets(&Smoothed::new(reference, width, height), frame, homography)
-}
-
 fn tile_offsets(reference: &Smoothed, frame: &[f32], homography: &Matrix3<f64>) -> Vec<TileOffset> {
     let (w, h) = (reference.w, reference.h);
     let side = (w.min(h) / (TILES + 1)).clamp(16, 96);
