@@ -139,7 +139,7 @@ fn rendered_view(board: &Board) -> image::GrayImage {
         pivot_px: truth.pivot_px,
     };
     let mut renderer = FastRenderer::default();
-    let rendered = renderer.render_with(&rig, &sensor, &scene, FastOptions { supersample: 4 });
+    let rendered = renderer.render_with(&rig, &sensor, &scene, FastOptions::supersampled(4));
     let dn = to_digital(
         &rendered.radiance,
         &Photometry {

@@ -38,7 +38,7 @@ fn eye_frame() -> Vec<u8> {
             &optical_rig(&lens, &pose),
             &spec,
             &scheimd::rig::sim::sim_scene(),
-            FastOptions { supersample: 2 },
+            FastOptions::supersampled(2),
         )
         .clone();
     let photometry = Photometry {

@@ -142,6 +142,9 @@ pub struct SimConfig {
     /// simulated camera renders it, so the rig, like a real one, is not its data sheet.
     #[serde(default)]
     pub truth: crate::hardware::sim_camera::SimTruth,
+    /// `[sim.camera]`: how the simulated camera renders (shutter, occlusion, diffraction).
+    #[serde(default)]
+    pub camera: crate::hardware::sim_camera::SimCameraOptions,
 }
 
 /// A validated configuration, the lens resolved.
@@ -162,6 +165,8 @@ pub struct Config {
     pub limits: crate::serve::ServeLimits,
     /// `[sim.truth]`, for the simulated camera only.
     pub sim_truth: crate::hardware::sim_camera::SimTruth,
+    /// `[sim.camera]`, for the simulated camera only.
+    pub sim_camera: crate::hardware::sim_camera::SimCameraOptions,
 }
 
 /// Shortest bearer token accepted.
@@ -310,6 +315,7 @@ impl Config {
         }
         file.sim.truth.validate("sim.truth")?;
         file.sim.truth.check_with(&lens, "sim.truth")?;
+        file.sim.camera.validate("sim.camera")?;
         let c = &file.camera;
         if !(c.exposure_us.is_finite() && c.exposure_us > 0.0) {
             return Err(InvalidInput::new("camera.exposure_us", "must be > 0"));
@@ -412,6 +418,7 @@ impl Config {
                 header_read_timeout: std::time::Duration::from_secs_f64(t),
             },
             sim_truth: file.sim.truth,
+            sim_camera: file.sim.camera,
         })
     }
 
@@ -659,6 +666,10 @@ mod tests {
             (
                 format!("{good}\n[sim.truth]\nentrance_pupil_motion = {{ eps1_mm = 1.0 }}\n"),
                 "sim.truth.entrance_pupil_motion",
+            ),
+            (
+                good.replace("shutter = \"global\"", "shutter = \"global\"\ndiffraction_nm = 5.0"),
+                "sim.camera.diffraction_nm",
             ),
             (
                 format!("{good}\n[sim.truth]\nradial_distortion = {{ k1 = nan, k2 = 0.0 }}\n"),

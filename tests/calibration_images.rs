@@ -109,7 +109,7 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
             }
             let rig = truth.rig(&config.lens, &axes);
             let rendered =
-                renderer.render_with(&rig, &sensor, &scene, FastOptions { supersample: 4 });
+                renderer.render_with(&rig, &sensor, &scene, FastOptions::supersampled(4));
             frame += 1;
             let dn = to_digital(
                 &rendered.radiance,

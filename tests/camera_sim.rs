@@ -250,27 +250,48 @@ fn a_reused_renderer_leaves_nothing_of_the_previous_frame() {
         lens_tilt: 4f64.to_radians(),
         ..focus_on(&plane_centres()[2])
     };
-    let mut renderer = FastRenderer::default();
+    use scheim_sim::camera::render::FastOptions;
     // A scene with a different background and fewer planes first, then the real one.
     let mut other = scene();
     other.background = 0.9;
     other.planes.truncate(1);
-    let first = renderer.render(&rig(&near), &SENSOR, &other).clone();
-    let reused = renderer.render(&rig(&far), &SENSOR, &scene()).clone();
-    let fresh = render_fast(&rig(&far), &SENSOR, &scene());
     let same = |a: &[f32], b: &[f32]| {
         a.len() == b.len()
             && a.iter()
                 .zip(b)
                 .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()))
     };
-    assert!(same(&reused.sharp, &fresh.sharp));
-    assert!(same(&reused.radiance, &fresh.radiance));
-    assert!(same(&reused.depth_mm, &fresh.depth_mm));
-    assert!(same(&reused.blur_px, &fresh.blur_px));
-    // The first frame really was different, so stale contents would have shown.
-    assert!(!same(&first.sharp, &fresh.sharp));
-    assert!(!same(&first.blur_px, &fresh.blur_px));
+    // One ray a pixel, and supersampled (whose passes sum into the kept buffers: a stale sum
+    // once carried a quarter of the last frame's blur into the next).
+    let gather = |k| FastOptions {
+        occlusion: scheim_sim::camera::render::Occlusion::Gather,
+        ..FastOptions::supersampled(k)
+    };
+    for options in [
+        FastOptions::default(),
+        FastOptions::supersampled(2),
+        gather(1),
+        gather(2),
+    ] {
+        let mut renderer = FastRenderer::default();
+        // (Its plate out of focus, so that its blur map is not zero.)
+        let first = renderer
+            .render_with(&rig(&far), &SENSOR, &other, options)
+            .clone();
+        let reused = renderer
+            .render_with(&rig(&near), &SENSOR, &scene(), options)
+            .clone();
+        let fresh = FastRenderer::default()
+            .render_with(&rig(&near), &SENSOR, &scene(), options)
+            .clone();
+        assert!(same(&reused.sharp, &fresh.sharp), "{options:?}");
+        assert!(same(&reused.radiance, &fresh.radiance), "{options:?}");
+        assert!(same(&reused.depth_mm, &fresh.depth_mm), "{options:?}");
+        assert!(same(&reused.blur_px, &fresh.blur_px), "{options:?}");
+        // The first frame really was different, so stale contents would have shown.
+        assert!(!same(&first.sharp, &fresh.sharp));
+        assert!(!same(&first.blur_px, &fresh.blur_px));
+    }
 }
 
 /// The disc diameter (px) that best turns `sharp` into `blurred` on the window of half-size
@@ -425,7 +446,12 @@ fn chessboard_corners_in_a_supersampled_render_sit_where_the_model_images_them()
     let w = SENSOR.width_px as usize;
     let rms_error = |supersample: u32| {
         let mut renderer = FastRenderer::default();
-        let frame = renderer.render_with(&rig(&pose), &SENSOR, &scene, FastOptions { supersample });
+        let frame = renderer.render_with(
+            &rig(&pose),
+            &SENSOR,
+            &scene,
+            FastOptions::supersampled(supersample),
+        );
         let mut sq = 0.0;
         let mut n = 0;
         for r in 0..rows {

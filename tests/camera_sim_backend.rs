@@ -236,3 +236,110 @@ fn bad_settings_name_the_field_and_change_nothing() {
         assert_eq!(cam.settings(), before);
     }
 }
+
+/// A camera looking at a vertical edge while the lens swings at `deg_per_s`, with `shutter`.
+fn moving_edge_camera(
+    shutter: scheimd::hardware::sim_camera::Shutter,
+    deg_per_s: f64,
+) -> SimCamera {
+    let lens = scheimd::bench::iris_lens();
+    let scene = Scene {
+        background: 0.1,
+        planes: vec![TexturedPlane {
+            rotation_deg: 0.0,
+            center_mm: [0.0, 0.0, -2000.0],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 800.0,
+            height_mm: 800.0,
+            texture: Texture::SlantedEdge { angle_deg: 90.0 },
+        }],
+    };
+    let sensor = SensorSpec {
+        pixel_pitch_um: 10.0,
+        width_px: 160,
+        height_px: 128,
+        pivot_px: None,
+    };
+    // The swing starts from zero at the camera's first look at the stage (the exposure's
+    // start), so a still frame sees the edge upright.
+    let start = std::sync::OnceLock::new();
+    let mut cam = SimCamera::new(
+        lens,
+        sensor,
+        scene,
+        Arc::new(move || {
+            let start = start.get_or_init(std::time::Instant::now);
+            let mut p = Pose::fronto_parallel(161.0);
+            p.lens_swing = (deg_per_s * start.elapsed().as_secs_f64()).to_radians();
+            p
+        }),
+    )
+    .with_options(scheimd::hardware::sim_camera::SimCameraOptions {
+        shutter,
+        ..Default::default()
+    });
+    let s = CameraSettings {
+        pixel_format: PixelFormat::Mono16,
+        exposure_us: 10_000.0,
+        ..cam.settings()
+    };
+    cam.configure(&s).unwrap();
+    cam
+}
+
+/// Mean column where the edge crosses rows `rows`: the rows' bright part measured as its area,
+/// `sum (v - dark) / (bright - dark)` over the middle columns, the levels the means of the
+/// rows' first and last 30 pixels (noise averages out, where a first crossing would jump).
+fn edge_column(image: &FrameImage, rows: std::ops::Range<u32>) -> f64 {
+    let FrameImage::Mono16(img) = image else {
+        panic!("a 16-bit frame")
+    };
+    let w = img.width();
+    let v = |x: u32, y: u32| img.get_pixel(x, y).0[0] as f64;
+    let n = rows.len() as f64;
+    let level = |xs: std::ops::Range<u32>| {
+        let count = xs.len() as f64 * n;
+        xs.flat_map(|x| rows.clone().map(move |y| (x, y)))
+            .map(|(x, y)| v(x, y))
+            .sum::<f64>()
+            / count
+    };
+    let (left, right) = (level(0..30), level(w - 30..w));
+    let (dark, bright) = (left.min(right), left.max(right));
+    // Over the 80 middle columns, where the edge is: the rest is level and only adds noise.
+    let (x0, x1) = (w / 2 - 40, w / 2 + 40);
+    x0 as f64
+        + rows
+            .clone()
+            .map(|y| {
+                (x0..x1)
+                    .map(|x| (v(x, y) - dark) / (bright - dark))
+                    .sum::<f64>()
+            })
+            .sum::<f64>()
+            / n
+}
+
+#[test]
+fn a_rolling_shutter_shows_a_moving_stage_row_by_row_and_a_global_one_does_not() {
+    use scheimd::hardware::sim_camera::Shutter;
+    // 400 deg/s: over the 2 ms the 128 rows take to read out, 0.8 deg, some 7 px of image.
+    let mut shear = Vec::new();
+    for shutter in [Shutter::Global, Shutter::Rolling] {
+        let mut cam = moving_edge_camera(shutter, 400.0);
+        let f = cam.snap(T).unwrap();
+        let s = edge_column(&f.image, 112..124) - edge_column(&f.image, 4..16);
+        println!("{shutter:?} shutter: the edge moves {s:.2} px from the top rows to the bottom");
+        shear.push(s);
+    }
+    assert!(
+        shear[0].abs() < 0.5,
+        "a global shutter sees one pose: {}",
+        shear[0]
+    );
+    assert!(
+        shear[1].abs() > 3.0,
+        "a rolling shutter shears: {}",
+        shear[1]
+    );
+}

@@ -107,16 +107,65 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
         let (x, y) = (i % w, i / w);
         x >= margin && y >= margin && x < w - margin && y < h - margin
     };
+    // The halo band: pixels a defocused nearer plate's blur reaches across one of its edges in
+    // some frame (within that frame's blur radius of a depth edge, the nearer side's blur).
+    // There no frame holds the farther plate sharp and unveiled, so no composite can give the
+    // truth back; it is reported, and the composite is held to the truth off it.
     let truth_ref = &s.sharp_dn[r];
-    let fused = psnr(&stack.composite, truth_ref, inner);
+    let mut halo = vec![false; w * h];
+    let true_depth_r: Vec<f32> = s.truth[r].depth_mm.clone();
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            let z = true_depth_r[i];
+            let step = [i - 1, i + 1, i - w, i + w]
+                .iter()
+                .any(|&j| (true_depth_r[j] - z).abs() > 5.0);
+            if !step {
+                continue;
+            }
+            let reach = s
+                .truth
+                .iter()
+                .map(|t| t.blur_px[i])
+                .fold(0f32, f32::max)
+                .ceil() as usize
+                / 2
+                + 2;
+            for yy in y.saturating_sub(reach)..(y + reach + 1).min(h) {
+                for xx in x.saturating_sub(reach)..(x + reach + 1).min(w) {
+                    halo[yy * w + xx] = true;
+                }
+            }
+        }
+    }
+    let off_halo = |i: usize| inner(i) && !halo[i];
+    let in_halo = |i: usize| inner(i) && halo[i];
+    let fused = psnr(&stack.composite, truth_ref, off_halo);
     let single: Vec<f64> = (0..s.frames.len())
-        .map(|k| psnr(&s.frames[k], &s.sharp_dn[k], inner))
+        .map(|k| psnr(&s.frames[k], &s.sharp_dn[k], off_halo))
         .collect();
     let best = single.iter().cloned().fold(f64::MIN, f64::max);
-    eprintln!("PSNR: composite {fused:.2} dB, best single frame {best:.2} dB ({single:.1?})");
+    let halo_share = (0..w * h).filter(|&i| in_halo(i)).count() as f64
+        / (0..w * h).filter(|&i| inner(i)).count() as f64;
+    let fused_halo = psnr(&stack.composite, truth_ref, in_halo);
+    let best_halo = (0..s.frames.len())
+        .map(|k| psnr(&s.frames[k], &s.sharp_dn[k], in_halo))
+        .fold(f64::MIN, f64::max);
+    eprintln!(
+        "PSNR off the halo band: composite {fused:.2} dB, best single frame {best:.2} dB \
+         ({single:.1?}); in the band ({:.0} % of the frame): composite {fused_halo:.2} dB, best \
+         frame {best_halo:.2} dB",
+        halo_share * 100.0
+    );
     assert!(
         fused > best + 8.0,
         "composite {fused:.2} dB, best frame {best:.2} dB"
+    );
+    assert!(
+        fused_halo > best_halo,
+        "in the halo band the composite should still beat any one frame: {fused_halo:.2} dB \
+         against {best_halo:.2} dB"
     );
 
     // Depth from focus against the truth's depth map, on textured pixels away from depth
@@ -233,7 +282,7 @@ fn the_pixels_correct_a_registration_the_model_gets_wrong() {
                 rig,
                 &spec,
                 &scene,
-                scheim_sim::camera::render::FastOptions { supersample: 2 },
+                scheim_sim::camera::render::FastOptions::supersampled(2),
             );
             scheim_sim::camera::photometry::to_digital(
                 &r.radiance,

@@ -27,7 +27,7 @@ fn sensor() -> SensorSpec {
 fn frame(rig: &OpticalRig, scene: &Scene, seed: u64) -> FocusMeasure {
     let s = sensor();
     let mut renderer = FastRenderer::default();
-    let rendered = renderer.render_with(rig, &s, scene, FastOptions { supersample: 2 });
+    let rendered = renderer.render_with(rig, &s, scene, FastOptions::supersampled(2));
     let dn = to_digital(
         &rendered.radiance,
         &Photometry {

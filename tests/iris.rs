@@ -83,7 +83,7 @@ fn shoot(config: &Config, scene: &Scene, axes: &Pose, seed: u64) -> Shot {
     };
     let rig = truth.rig(&config.lens, axes);
     let rendered = FastRenderer::default()
-        .render_with(&rig, &spec, scene, FastOptions { supersample: 2 })
+        .render_with(&rig, &spec, scene, FastOptions::supersampled(2))
         .clone();
     let mut p = photometry(seed, true);
     p.bit_depth = 8;

@@ -166,7 +166,7 @@ fn distorted_corners_sit_where_seed_001_puts_them() {
         &rig(moving, distance),
         &SENSOR,
         &scene,
-        FastOptions { supersample: 6 },
+        FastOptions::supersampled(6),
     );
     let w = SENSOR.width_px as usize;
     let (mut sq_seed, mut sq_ideal, mut worst_shift) = (0.0, 0.0, 0f64);

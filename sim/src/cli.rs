@@ -21,7 +21,8 @@ enum Command {
     Stage(StageArgs),
     /// Render one frame of a scene through the thick-lens ray tracer: by default the fast
     /// renderer (one chief ray per pixel, or per subsample with --supersample, the blur as a
-    /// box of the disc's second moment), with --exact N the exact one (N pupil rays a pixel).
+    /// box of the disc's second moment, layered across depth edges), with --exact N the exact
+    /// one (N pupil rays a pixel).
     Render(RenderArgs),
     /// Render speed and the fast renderer's error against the exact one, as JSON.
     BenchRender,
@@ -34,7 +35,9 @@ struct RenderArgs {
     scene: String,
     /// Lens JSON (file or inline): scheimd's pupil form or its data-sheet form (as in
     /// config/lenses), optionally with "entrance_pupil_motion": {"eps1_mm", "eps2_mm"} (seed
-    /// 001's moving entrance pupil) or "radial_distortion": {"k1", "k2"}.
+    /// 001's moving entrance pupil), "radial_distortion": {"k1", "k2"}, or "front_rim":
+    /// {"radius_mm", "distance_mm"} (a rim that far in front of the entrance pupil clips
+    /// off-axis bundles: the lens's own vignetting).
     #[arg(long)]
     lens: String,
     /// Pose JSON in degrees and mm (file or inline).
@@ -62,6 +65,15 @@ struct RenderArgs {
     /// optics images them, at about K^2 times the ray pass's cost).
     #[arg(long, default_value_t = 1)]
     supersample: u32,
+    /// Fast renderer: how blur meets occlusion. "layered" (the default): each plane a layer
+    /// blurred by its own blur, so a defocused near plane spreads over what lies behind it;
+    /// "gather": one image of nearest hits, each pixel blurred by its own blur (cheaper).
+    #[arg(long, default_value = "layered", value_parser = ["layered", "gather"])]
+    occlusion: String,
+    /// Fast renderer: diffraction, the Airy pattern of the pupil at this wavelength (nm; 850
+    /// is the iris band). Off unless given: it costs a convolution of the frame.
+    #[arg(long)]
+    diffraction_nm: Option<f64>,
 }
 
 #[derive(clap::Args, Clone)]
@@ -153,6 +165,12 @@ pub fn main() -> ExitCode {
                 truth: r.truth.as_deref(),
                 exact_samples: r.exact,
                 supersample: r.supersample,
+                occlusion: if r.occlusion == "gather" {
+                    crate::camera::render::Occlusion::Gather
+                } else {
+                    crate::camera::render::Occlusion::Layered
+                },
+                diffraction_nm: r.diffraction_nm,
             })
         }
         Some(Command::BenchRender) => crate::camera::cli::bench_command(),

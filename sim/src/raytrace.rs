@@ -79,7 +79,7 @@ impl Ray {
 
 /// The rig's optical state: the lens at its tilt and swing about the pivot, the sensor at its
 /// tilt and swing about its own pivot at `(0, 0, sensor_distance)`.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OpticalRig {
     pub lens: ThickLens,
     lens_rotation: Matrix3<f64>,
@@ -87,6 +87,60 @@ pub struct OpticalRig {
     pub sensor_distance: f64,
     /// The lens's chief-ray aberrations; `None` for the ideal lens.
     chief: Option<ChiefRays>,
+    /// The lens's front rim, where it clips off-axis bundles; `None`: nothing but the stop.
+    rim: Option<FrontRim>,
+}
+
+/// A lens's front rim: a circular aperture coaxial with the lens, `distance_mm` in front of the
+/// entrance pupil (towards the scene), `radius_mm` across. On the axis it passes the whole
+/// bundle the stop admits; off the axis the bundle's section there slides sideways, by the
+/// field angle's tangent times the distance, until the rim cuts it: the lens's own (mechanical,
+/// or pupil) vignetting, which adds to the natural cos^4 falloff and is what makes a short lens
+/// dark in its corners wide open.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrontRim {
+    pub radius_mm: f64,
+    pub distance_mm: f64,
+}
+
+impl FrontRim {
+    /// The fraction of a scene point's bundle through the entrance pupil (radius `pupil_mm`)
+    /// that the rim passes, for the point at field tangent `tan_field` and at `distance_mm`
+    /// from the pupil along the axis (infinite: a distant point). At the rim the bundle's
+    /// section is the pupil disc scaled by `1 - a/D` and centred `a tan(field)` off the axis;
+    /// the fraction is the two discs' common area over the section's (the lens of two circles).
+    pub fn transmission(&self, pupil_mm: f64, tan_field: f64, distance_mm: f64) -> f64 {
+        let a = self.distance_mm;
+        let scale = if distance_mm.is_finite() && distance_mm > a {
+            1.0 - a / distance_mm
+        } else {
+            1.0
+        };
+        let r = pupil_mm * scale;
+        let big_r = self.radius_mm;
+        let d = a * tan_field.abs();
+        if r <= 0.0 {
+            return 1.0;
+        }
+        if d >= r + big_r {
+            return 0.0;
+        }
+        if d <= (big_r - r).abs() {
+            return (big_r.min(r) / r).powi(2);
+        }
+        let alpha = ((d * d + r * r - big_r * big_r) / (2.0 * d * r))
+            .clamp(-1.0, 1.0)
+            .acos();
+        let beta = ((d * d + big_r * big_r - r * r) / (2.0 * d * big_r))
+            .clamp(-1.0, 1.0)
+            .acos();
+        let k = ((-d + r + big_r) * (d + r - big_r) * (d - r + big_r) * (d + r + big_r))
+            .max(0.0)
+            .sqrt();
+        let common = r * r * alpha + big_r * big_r * beta - 0.5 * k;
+        common / (std::f64::consts::PI * r * r)
+    }
 }
 
 /// How a pixel's bundle of object-space rays is the ideal one moved onto the aberrated chief
@@ -122,7 +176,36 @@ impl OpticalRig {
             sensor_rotation: intrinsic_xy(sensor_tilt, sensor_swing),
             sensor_distance,
             chief: None,
+            rim: None,
         }
+    }
+
+    /// The rig with the lens's front rim clipping off-axis bundles ([`FrontRim`]).
+    pub fn with_front_rim(mut self, rim: FrontRim) -> OpticalRig {
+        self.rim = Some(rim);
+        self
+    }
+
+    /// The lens's front rim, if it has one.
+    pub fn front_rim(&self) -> Option<&FrontRim> {
+        self.rim.as_ref()
+    }
+
+    /// Whether an object-space ray ({C}) passes inside the front rim (always, without one):
+    /// where it crosses the rim's plane, `distance_mm` in front of the entrance pupil.
+    pub fn passes_front_rim(&self, ray: &Ray) -> bool {
+        let Some(rim) = &self.rim else {
+            return true;
+        };
+        let o = self.camera_to_lens(&ray.origin);
+        let d = self.camera_to_lens(&ray.dir);
+        if d.z.abs() < 1e-300 {
+            return false;
+        }
+        // The scene lies towards -z in {L}: the rim's plane is nearer it than the pupil.
+        let z = self.lens.entrance_pupil - rim.distance_mm;
+        let p = o + d * ((z - o.z) / d.z);
+        p.x * p.x + p.y * p.y <= rim.radius_mm * rim.radius_mm
     }
 
     /// The rig with a lens that has `aberrations` (an error names what cannot be modelled).

@@ -9,9 +9,9 @@ use super::camera::{
 use crate::optics::{Lens, Pose};
 use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
 use scheim_sim::camera::photometry::{to_digital, Photometry};
-use scheim_sim::camera::render::{FastRenderer, SensorSpec};
+use scheim_sim::camera::render::{Diffraction, FastOptions, FastRenderer, Occlusion, SensorSpec};
 use scheim_sim::camera::scene::Scene;
-use scheim_sim::raytrace::{OpticalRig, ThickLens};
+use scheim_sim::raytrace::{FrontRim, OpticalRig, ThickLens};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -80,6 +80,78 @@ impl ExposureLog {
 /// frame in 16 ms. The simulated camera delivers a frame exposure + rows x this after it
 /// starts, as such a sensor would.
 pub const LINE_TIME_US: f64 = 16.0;
+
+/// Row bands of a rolling-shutter frame, each rendered at the pose of its mid-exposure.
+pub const ROLLING_BANDS: usize = 16;
+
+/// How the simulated sensor exposes its rows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Shutter {
+    /// Every row exposed over the same interval: a moving stage blurs nothing but is seen at
+    /// one pose (the one at the exposure's start).
+    #[default]
+    Global,
+    /// Row `r` starts exposing `r` line times after the first ([`LINE_TIME_US`]), so a stage
+    /// that moves during the readout shears the frame: [`ROLLING_BANDS`] bands of rows, each
+    /// seen at the pose the stage truly holds at its mid-exposure.
+    Rolling,
+}
+
+/// `[sim.camera]`: how the simulated camera renders. Physics the renderer can leave out for
+/// speed, or the sensor's kind; not truth (the daemon may know it), so not in `[sim.truth]`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimCameraOptions {
+    pub shutter: Shutter,
+    /// `"layered"` (the default: a defocused near plane's blur spreads over what lies behind
+    /// it) or `"gather"` (cheaper, one image of nearest hits).
+    pub occlusion: Occlusion,
+    /// The Airy pattern of the pupil at this wavelength (nm); absent: none. Costs a
+    /// convolution of each frame (`scheim-sim bench-render` states it).
+    pub diffraction_nm: Option<f64>,
+    /// The lens's front rim, `{ radius_mm, distance_mm }` in front of the entrance pupil: it
+    /// clips off-axis bundles (the lens's own vignetting, beyond the natural cos^4).
+    pub front_rim: Option<FrontRim>,
+}
+
+impl SimCameraOptions {
+    /// Checks the wavelength; the error names the field under `prefix`.
+    pub fn validate(&self, prefix: &str) -> Result<(), crate::optics::InvalidInput> {
+        if let Some(nm) = self.diffraction_nm {
+            if !(200.0..=2000.0).contains(&nm) {
+                return Err(crate::optics::InvalidInput::new(
+                    format!("{prefix}.diffraction_nm"),
+                    "a wavelength from 200 to 2000 nm",
+                ));
+            }
+        }
+        if let Some(rim) = &self.front_rim {
+            for (name, v) in [
+                ("radius_mm", rim.radius_mm),
+                ("distance_mm", rim.distance_mm),
+            ] {
+                if !(v.is_finite() && v > 0.0 && v <= 1e4) {
+                    return Err(crate::optics::InvalidInput::new(
+                        format!("{prefix}.front_rim.{name}"),
+                        "a length from 0 to 10 m (mm, > 0)",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn render_options(&self) -> FastOptions {
+        FastOptions {
+            occlusion: self.occlusion,
+            diffraction: self
+                .diffraction_nm
+                .map(|wavelength_nm| Diffraction { wavelength_nm }),
+            ..FastOptions::default()
+        }
+    }
+}
 
 /// How the simulated rig truly differs from its config: what calibration must find, and what
 /// the daemon is never told. Only the simulated camera reads it (`[sim.truth]` in a config).
@@ -274,6 +346,7 @@ pub struct SimCamera {
     rng: u64,
     /// Keeps the render buffers from frame to frame.
     renderer: FastRenderer,
+    options: SimCameraOptions,
     pub faults: Arc<CameraFaults>,
     pub exposures: Arc<ExposureLog>,
 }
@@ -304,6 +377,7 @@ impl SimCamera {
             started: Instant::now(),
             rng: 0x5EED,
             renderer: FastRenderer::default(),
+            options: SimCameraOptions::default(),
             faults: Arc::new(CameraFaults::default()),
             exposures: Arc::default(),
         }
@@ -325,6 +399,12 @@ impl SimCamera {
         self
     }
 
+    /// How it renders: shutter, occlusion, diffraction.
+    pub fn with_options(mut self, options: SimCameraOptions) -> SimCamera {
+        self.options = options;
+        self
+    }
+
     fn chance(&mut self, p: f64) -> bool {
         self.rng ^= self.rng << 13;
         self.rng ^= self.rng >> 7;
@@ -332,10 +412,26 @@ impl SimCamera {
         ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
     }
 
-    fn render(&mut self, axes: &Pose) -> FrameImage {
-        let rig = self.truth.rig(&self.lens, axes);
+    /// Renders at the poses of the frame's row bands (one pose: a global shutter).
+    fn render(&mut self, axes: &[Pose]) -> FrameImage {
+        let rim = self.options.front_rim;
+        let rigs: Vec<OpticalRig> = axes
+            .iter()
+            .map(|a| {
+                let rig = self.truth.rig(&self.lens, a);
+                rim.map_or(rig, |r| rig.with_front_rim(r))
+            })
+            .collect();
         let scene = self.scene.get();
-        let frame = self.renderer.render(&rig, &self.sensor, &scene);
+        let options = self.options.render_options();
+        let frame = match rigs.as_slice() {
+            [rig] => self
+                .renderer
+                .render_with(rig, &self.sensor, &scene, options),
+            bands => self
+                .renderer
+                .render_rolling(bands, &self.sensor, &scene, options),
+        };
         let bit_depth = match self.settings.pixel_format {
             PixelFormat::Mono8 => 8,
             PixelFormat::Mono16 => 16,
@@ -441,9 +537,31 @@ impl Camera for SimCamera {
         // before a real sensor would have exposed and read it out, so sweeps take their
         // physical time.
         let exposing = Instant::now();
-        let pose = (self.pose)();
-        let image = self.render(&pose);
         let readout_us = self.settings.roi.height as f64 * LINE_TIME_US;
+        let poses = match self.options.shutter {
+            Shutter::Global => vec![(self.pose)()],
+            Shutter::Rolling => {
+                // Each band's pose where the stage is at its mid-exposure: the band's middle
+                // row starts (row - roi.y) line times after the first row read, and exposes for
+                // the exposure time. The stage moves in real time, so this waits for it.
+                let h = self.sensor.height_px as f64;
+                (0..ROLLING_BANDS)
+                    .map(|b| {
+                        let row = (b as f64 + 0.5) * h / ROLLING_BANDS as f64;
+                        let delay = (row - self.settings.roi.y as f64).max(0.0) * LINE_TIME_US
+                            + 0.5 * self.settings.exposure_us;
+                        let at = exposing + Duration::from_secs_f64(delay * 1e-6);
+                        if let Some(wait) = at.checked_duration_since(Instant::now()) {
+                            std::thread::sleep(wait);
+                        }
+                        (self.pose)()
+                    })
+                    .collect()
+            }
+        };
+        // The truth a test reads: the pose of the frame's middle (all of it, globally).
+        let pose = poses[poses.len() / 2];
+        let image = self.render(&poses);
         let physical = Duration::from_secs_f64((self.settings.exposure_us + readout_us) * 1e-6);
         if let Some(rest) = physical.checked_sub(exposing.elapsed()) {
             std::thread::sleep(rest);

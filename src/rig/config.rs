@@ -46,6 +46,7 @@ pub fn from_config(
         options.allowed_hosts = config.allowed_hosts.clone();
         options.sensor = sensor_spec(&config.sensor);
         options.truth = config.sim_truth;
+        options.camera = config.sim_camera;
         options.lens = config.lens;
         options.calibration = config.calibration.clone();
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
@@ -74,7 +75,8 @@ pub fn from_config(
                 crate::acquisition::measured_pose(&s).unwrap_or(Pose::fronto_parallel(160.0))
             });
             let camera = SimCamera::new(config.lens, sensor_spec(&config.sensor), sim_scene(), pose)
-                .with_truth(config.sim_truth);
+                .with_truth(config.sim_truth)
+                .with_options(config.sim_camera);
             let handle = camera.scene_handle();
             (Box::new(camera), Some(handle))
         }

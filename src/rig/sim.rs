@@ -6,7 +6,9 @@ use crate::acquisition::storage::SweepStore;
 use crate::acquisition::Acquisition;
 use crate::api::{AppState, Security};
 use crate::hardware::serial_stage::SerialOptions;
-use crate::hardware::sim_camera::{CameraFaults, ExposureLog, SimCamera, SimTruth};
+use crate::hardware::sim_camera::{
+    CameraFaults, ExposureLog, SimCamera, SimCameraOptions, SimTruth,
+};
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
 use crate::optics::{Lens, Pose, SensorGrid};
@@ -73,6 +75,8 @@ pub struct SimRigOptions {
     /// How the rig truly differs from its config (the camera renders it; the daemon is never
     /// told): ideal by default.
     pub truth: SimTruth,
+    /// How its camera renders (`[sim.camera]`).
+    pub camera: SimCameraOptions,
     /// The calibration the daemon's optics run with (measured of this rig, or none): the
     /// daemon's side, apart from `truth`.
     pub calibration: Option<crate::calibration::profile::ActiveCalibration>,
@@ -98,6 +102,7 @@ impl SimRigOptions {
             time_scale: 1.0,
             link: None,
             truth: SimTruth::default(),
+            camera: SimCameraOptions::default(),
             calibration: None,
         }
     }
@@ -154,8 +159,9 @@ impl SimRig {
         });
         let security = options.security();
         let sensor = options.sensor;
-        let camera =
-            SimCamera::new(options.lens, sensor, options.scene, pose).with_truth(options.truth);
+        let camera = SimCamera::new(options.lens, sensor, options.scene, pose)
+            .with_truth(options.truth)
+            .with_options(options.camera);
         let scene = camera.scene_handle();
         let camera_faults = camera.faults.clone();
         let exposures = camera.exposures.clone();

@@ -127,7 +127,7 @@ pub fn sweep(
         };
         let rig = truth.rig(&config.lens, &axes);
         let r = renderer
-            .render_with(&rig, spec, scene, FastOptions { supersample: 2 })
+            .render_with(&rig, spec, scene, FastOptions::supersampled(2))
             .clone();
         let dn = to_digital(&r.radiance, &photometry(10 + k as u64, true));
         s.frames.push(dn.iter().map(|&v| v as f32).collect());

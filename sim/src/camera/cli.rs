@@ -1,10 +1,13 @@
 //! `scheim-sim render` and `scheim-sim bench-render`.
 
 use super::photometry::{to_digital, Photometry};
-use super::render::{render_exact, render_exact_region, FastOptions, FastRenderer, SensorSpec};
+use super::render::{
+    render_exact, render_exact_region, Diffraction, FastOptions, FastRenderer, Occlusion,
+    SensorSpec,
+};
 use super::scene::{Scene, Texture, TexturedPlane};
 use crate::aberration::{Aberrations, PupilMotion, RadialDistortion};
-use crate::raytrace::{OpticalRig, ThickLens};
+use crate::raytrace::{FrontRim, OpticalRig, ThickLens};
 use serde::Deserialize;
 use std::path::Path;
 use std::time::Instant;
@@ -28,6 +31,8 @@ pub struct LensFile {
     pub entrance_pupil_motion: Option<PupilMotion>,
     /// Brown-Conrady radial distortion of the chief ray's image-side slope.
     pub radial_distortion: Option<RadialDistortion>,
+    /// The front rim that vignettes off-axis bundles (the lens's own vignetting).
+    pub front_rim: Option<FrontRim>,
 }
 
 impl LensFile {
@@ -210,6 +215,10 @@ pub fn rig_with_sensor(
         }
     }
     check("pose.sensor_distance_mm", pose.sensor_distance_mm, true)?;
+    if let Some(rim) = &lens.front_rim {
+        check("lens.front_rim.radius_mm", rim.radius_mm, true)?;
+        check("lens.front_rim.distance_mm", rim.distance_mm, true)?;
+    }
     if let Some([u, v]) = sensor.pivot_px {
         check("sensor.pivot_px[0]", u, false)?;
         check("sensor.pivot_px[1]", v, false)?;
@@ -228,6 +237,10 @@ pub fn rig_with_sensor(
         sensor.roll_error_deg.to_radians(),
     )
     .with_aberrations(lens.aberrations())
+    .map(|rig| match lens.front_rim {
+        Some(rim) => rig.with_front_rim(rim),
+        None => rig,
+    })
     .map_err(|e| format!("lens: {e}"))
 }
 
@@ -284,6 +297,9 @@ pub struct RenderArgs<'a> {
     pub exact_samples: Option<usize>,
     /// The fast renderer's K (K x K chief rays per pixel).
     pub supersample: u32,
+    pub occlusion: super::render::Occlusion,
+    /// Diffraction at this wavelength (nm), if given.
+    pub diffraction_nm: Option<f64>,
 }
 
 /// Renders one frame; writes the frame and, with `truth`, the ground truth: `sharp.png`
@@ -319,9 +335,25 @@ pub fn render_command(a: &RenderArgs) -> Result<(), String> {
     if !(1..=16).contains(&k) {
         return Err("supersample: 1 to 16 (K x K rays a pixel)".into());
     }
+    if let Some(nm) = a.diffraction_nm {
+        if !(200.0..=2000.0).contains(&nm) {
+            return Err("diffraction-nm: a wavelength from 200 to 2000 nm".into());
+        }
+    }
     let mut renderer = FastRenderer::default();
     let frame = renderer
-        .render_with(&rig, &sensor, &scene, FastOptions { supersample: k })
+        .render_with(
+            &rig,
+            &sensor,
+            &scene,
+            FastOptions {
+                supersample: k,
+                occlusion: a.occlusion,
+                diffraction: a
+                    .diffraction_nm
+                    .map(|wavelength_nm| Diffraction { wavelength_nm }),
+            },
+        )
         .clone();
     let radiance = match a.exact_samples {
         Some(n) => render_exact(&rig, &sensor, &scene, n),
@@ -459,7 +491,15 @@ pub fn bench_command() -> Result<(), String> {
         let mut times: Vec<f64> = (0..3)
             .map(|_| {
                 let t0 = Instant::now();
-                renderer.render_with(&rig, &sensor, &scene, FastOptions { supersample: k });
+                renderer.render_with(
+                    &rig,
+                    &sensor,
+                    &scene,
+                    FastOptions {
+                        supersample: k,
+                        ..FastOptions::default()
+                    },
+                );
                 t0.elapsed().as_secs_f64() * 1e3
             })
             .collect();
@@ -489,10 +529,85 @@ pub fn bench_command() -> Result<(), String> {
     };
     let ideal_ms = median_ms(&rig, &mut renderer);
     let moving_ms = median_ms(&distorting, &mut renderer);
+    // Each optional effect's cost at 1280 x 1024, and the occlusion model's error against the
+    // exact renderer: a near plate 200 mm in front of the focused one, covering half the view.
+    let occluded = Scene {
+        background: 0.1,
+        planes: vec![
+            scene.planes[0].clone(),
+            TexturedPlane {
+                rotation_deg: 0.0,
+                center_mm: [-100.0, 0.0, -1800.0],
+                normal: [0.0, 0.0, 1.0],
+                width_mm: 200.0,
+                height_mm: 400.0,
+                texture: Texture::Random {
+                    feature_mm: 1.0,
+                    seed: 9,
+                },
+            },
+        ],
+    };
+    let timed = |scene: &Scene, options: FastOptions, renderer: &mut FastRenderer| {
+        let mut times: Vec<f64> = (0..5)
+            .map(|_| {
+                let t0 = Instant::now();
+                renderer.render_with(&rig, &sensor, scene, options);
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        times[2]
+    };
+    let gather = FastOptions {
+        occlusion: Occlusion::Gather,
+        ..FastOptions::default()
+    };
+    let diffraction = FastOptions {
+        diffraction: Some(Diffraction::default()),
+        ..FastOptions::default()
+    };
+    let one_plane_gather_ms = timed(&scene, gather, &mut renderer);
+    let one_plane_layered_ms = timed(&scene, FastOptions::default(), &mut renderer);
+    let two_planes_gather_ms = timed(&occluded, gather, &mut renderer);
+    let two_planes_layered_ms = timed(&occluded, FastOptions::default(), &mut renderer);
+    let diffraction_ms = timed(&scene, diffraction, &mut renderer);
+    // The edge of the near plate's image: where the depth map changes along the middle row.
+    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+    let mut edge_error = serde_json::Map::new();
+    for (name, options) in [("layered", FastOptions::default()), ("gather", gather)] {
+        let frame = renderer.render_with(&rig, &sensor, &occluded, options);
+        let row = &frame.depth_mm[(h / 2) * w..(h / 2 + 1) * w];
+        let edge = (1..w)
+            .find(|&i| (row[i] - row[i - 1]).abs() > 100.0)
+            .ok_or("the near plate's edge is not in view")?;
+        let x0 = edge.saturating_sub(48).min(w - 96);
+        let window = (x0, h / 2 - 4, 96, 8);
+        let exact = render_exact_region(&rig, &sensor, &occluded, 256, window);
+        let worst = exact
+            .iter()
+            .enumerate()
+            .map(|(q, e)| {
+                let (x, y) = (x0 + q % 96, h / 2 - 4 + q / 96);
+                (frame.radiance[y * w + x] - e).abs() as f64
+            })
+            .fold(0.0, f64::max);
+        edge_error.insert(format!("{name}_max_abs_8bit_dn"), (255.0 * worst).into());
+    }
+    let blur_ratio = blur_against_exact(&lens, &pose)?;
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
             "single_thread": true,
+            "blur_width_fast_over_exact": blur_ratio,
+            "effects_1280x1024_ms": {
+                "one_plane": { "gather": one_plane_gather_ms, "layered": one_plane_layered_ms },
+                "two_planes_occluding": { "gather": two_planes_gather_ms, "layered": two_planes_layered_ms },
+                "diffraction_850nm": diffraction_ms,
+                "diffraction_over_default": diffraction_ms / one_plane_layered_ms,
+                "rolling_shutter": "one render per band whose pose differs (16 bands in the daemon's camera): 1x at rest, up to 16x while the stage moves",
+            },
+            "occlusion_edge_vs_exact": edge_error,
             "frames": rows,
             "supersampling_1280x1024": supersampled,
             "moving_pupil_1280x1024": {
@@ -504,4 +619,85 @@ pub fn bench_command() -> Result<(), String> {
         .map_err(|e| e.to_string())?
     );
     Ok(())
+}
+
+/// The fast renderer's blur against the exact renderer's, for blur diameters of 2 to 20 px: a
+/// vertical edge on a plate at 2 m, the sensor moved off focus until the plate's blur (the
+/// renderer's map) is the target; along each row of a window across the edge, the line
+/// spread's standard deviation (the derivative of the edge's profile), fast over exact (the
+/// box keeps the disc's second moment, so 1 is right), averaged over the rows.
+fn blur_against_exact(lens: &LensFile, pose: &PoseFile) -> Result<serde_json::Value, String> {
+    let sensor = SensorSpec {
+        pixel_pitch_um: 3.45,
+        width_px: 160,
+        height_px: 64,
+        pivot_px: None,
+    };
+    let z = -2000.0;
+    let scene = Scene {
+        background: 0.1,
+        planes: vec![TexturedPlane {
+            rotation_deg: 0.0,
+            center_mm: [0.0, 0.0, z],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 1000.0,
+            height_mm: 1000.0,
+            texture: Texture::SlantedEdge { angle_deg: 90.0 },
+        }],
+    };
+    let flat = PoseFile {
+        lens_tilt_deg: 0.0,
+        ..*pose
+    };
+    let focus = rig_from(lens, &flat)?
+        .conjugate(&nalgebra::Vector3::new(0.0, 0.0, z))
+        .ok_or("no conjugate")?
+        .z;
+    let mut renderer = FastRenderer::default();
+    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+    let blur_at = |renderer: &mut FastRenderer, offset: f64| -> Result<(OpticalRig, f64), String> {
+        let rig = rig_from(
+            lens,
+            &PoseFile {
+                sensor_distance_mm: focus + offset,
+                ..flat
+            },
+        )?;
+        let d = renderer.render(&rig, &sensor, &scene).blur_px[(h / 2) * w + w / 2] as f64;
+        Ok((rig, d))
+    };
+    // The blur grows linearly with the sensor's distance from focus.
+    let per_mm = blur_at(&mut renderer, 0.1)?.1 / 0.1;
+    let spread = |row: &[f32]| {
+        let lsf: Vec<f64> = row.windows(2).map(|p| (p[1] - p[0]).abs() as f64).collect();
+        let total: f64 = lsf.iter().sum();
+        let mean = lsf
+            .iter()
+            .enumerate()
+            .map(|(i, v)| i as f64 * v)
+            .sum::<f64>()
+            / total;
+        (lsf.iter()
+            .enumerate()
+            .map(|(i, v)| (i as f64 - mean).powi(2) * v)
+            .sum::<f64>()
+            / total)
+            .sqrt()
+    };
+    let mut out = Vec::new();
+    for target in [2.0, 5.0, 10.0, 20.0] {
+        let (rig, d) = blur_at(&mut renderer, target / per_mm)?;
+        let half = (d as usize + 8).min(w / 2 - 1);
+        let window = (w / 2 - half, h / 2 - 4, 2 * half, 8);
+        let fast = renderer.render(&rig, &sensor, &scene);
+        let exact = render_exact_region(&rig, &sensor, &scene, 400, window);
+        let mut ratio = 0.0;
+        for y in 0..8 {
+            let f_row = &fast.radiance[(h / 2 - 4 + y) * w + w / 2 - half..][..2 * half];
+            let e_row = &exact[y * 2 * half..(y + 1) * 2 * half];
+            ratio += spread(f_row) / spread(e_row) / 8.0;
+        }
+        out.push(serde_json::json!({ "blur_px": d, "ratio": ratio }));
+    }
+    Ok(serde_json::Value::Array(out))
 }

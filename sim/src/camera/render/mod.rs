@@ -13,9 +13,15 @@
 //!   that vectorise. [`FastRenderer`] keeps the buffers between frames. Its error against the
 //!   exact render is measured by `scheim-sim bench-render` and the tests.
 
+mod box_blur;
+pub mod diffraction;
+mod layers;
+
 use super::scene::{random_texture, PreparedPlane, Scene, Texture, TextureCache, FRAC_SCALE};
 use crate::aberration::{ChiefRays, ScaleTable};
-use crate::raytrace::OpticalRig;
+use crate::raytrace::{FrontRim, OpticalRig};
+use box_blur::SummedArea;
+pub use diffraction::Diffraction;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -62,12 +68,27 @@ pub struct Rendered {
 }
 
 /// What the renderer precomputes for a rig.
+#[derive(Clone)]
 struct Setup {
     planes: Vec<PreparedPlane>,
     background: f64,
     exit_z: f64,
     exit_radius: f64,
     exit_center: Vector3<f64>,
+    /// One plane rendered as a layer: its blur diameter is given wherever the chief ray meets
+    /// the plane's unbounded extension, not only inside its rectangle, so that the layer's
+    /// defocused edge spreads outwards as far as it truly does.
+    unbounded_blur: bool,
+}
+
+impl Setup {
+    /// The lens's part of the setup, with no planes (a layer adds its own).
+    fn clone_without_planes(&self) -> Setup {
+        Setup {
+            planes: Vec::new(),
+            ..self.clone()
+        }
+    }
 }
 
 fn setup(rig: &OpticalRig, scene: &Scene) -> Setup {
@@ -80,6 +101,7 @@ fn setup(rig: &OpticalRig, scene: &Scene) -> Setup {
         exit_z: exit_center.dot(&rig.lens_axis()),
         exit_radius,
         exit_center,
+        unbounded_blur: false,
     }
 }
 
@@ -218,14 +240,26 @@ pub struct FastRenderer {
     sat: Vec<u32>,
     /// One pass of a supersampled render (kept like the rest).
     fine: Rendered,
+    /// The layered render's buffers: one plane's pass, its coverage, a blurred image, and
+    /// the coverage composited so far (blurred, for the image; sharp, for the truth).
+    layer: Rendered,
+    coverage: Vec<f32>,
+    blurred: Vec<f32>,
+    acc_alpha: Vec<f32>,
+    truth_alpha: Vec<f32>,
     /// The aberrated lens's chief-ray table, for the lens and the slope range it was made for
     /// (a sweep keeps the lens and nearly the range: one table serves it).
     table: Option<(ChiefRays, f64, ScaleTable)>,
 }
 
 /// Options of the fast renderer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FastOptions {
+    /// How blur meets occlusion: see [`Occlusion`].
+    pub occlusion: Occlusion,
+    /// The Airy pattern of the pupil at a wavelength ([`diffraction`]); off by default (it
+    /// costs a convolution of the frame, `scheim-sim bench-render` states it).
+    pub diffraction: Option<Diffraction>,
     /// Subsamples per pixel along each axis, k: 1 samples each pixel at its centre, so a
     /// sharp edge snaps to the pixel grid; k > 1 averages k^2 chief rays spread over the
     /// pixel's area (its radiance, depth and blur), so an edge falls where it is, for about
@@ -235,12 +269,41 @@ pub struct FastOptions {
 
 impl Default for FastOptions {
     fn default() -> Self {
-        FastOptions { supersample: 1 }
+        FastOptions {
+            occlusion: Occlusion::Layered,
+            diffraction: None,
+            supersample: 1,
+        }
     }
 }
 
+impl FastOptions {
+    /// The defaults with `k` x `k` chief rays a pixel.
+    pub fn supersampled(k: u32) -> FastOptions {
+        FastOptions {
+            supersample: k,
+            ..FastOptions::default()
+        }
+    }
+}
+
+/// How the fast renderer's blur meets the edges between planes at different depths.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Occlusion {
+    /// Each plane is a layer (its radiance and its coverage blurred by its own blur), the
+    /// layers composited front to back ([`layers`]): a defocused near plane's blur spreads over
+    /// whatever lies behind it, and past its own edge, as the pupil's rays do.
+    #[default]
+    Layered,
+    /// One image of the nearest hits, each pixel blurred by its own blur: cheaper, but a
+    /// defocused near plane's edge stays sharp against a sharp far one (the old renderer's
+    /// behaviour, kept for comparison).
+    Gather,
+}
+
 /// `v` as `n` copies of `x`, reusing its allocation.
-fn refill<T: Copy>(v: &mut Vec<T>, n: usize, x: T) {
+pub(crate) fn refill<T: Copy>(v: &mut Vec<T>, n: usize, x: T) {
     v.clear();
     v.resize(n, x);
 }
@@ -271,8 +334,8 @@ impl FastRenderer {
         let k = options.supersample.max(1) as usize;
         // The lens's pupils and the scene's planes, once for every pass.
         let s = setup(rig, scene);
-        let table = match rig.aberrated_chief_rays() {
-            None => None,
+        let aberrated = match rig.aberrated_chief_rays() {
+            None => false,
             Some(chief) => {
                 let need = max_image_slope(rig, sensor, s.exit_z);
                 let fresh = !matches!(&self.table, Some((c, r, _)) if c == chief && *r >= need);
@@ -281,63 +344,162 @@ impl FastRenderer {
                     let r_max = need * 1.05;
                     self.table = Some((*chief, r_max, ScaleTable::new(chief, r_max)));
                 }
-                self.table.as_ref().map(|(.., t)| t)
+                true
             }
         };
+        // Held outside `self` while the passes borrow the renderer's buffers.
+        let kept = self.table.take();
+        let table = kept.as_ref().map(|(.., t)| t).filter(|_| aberrated);
+        match options.occlusion {
+            Occlusion::Gather => {
+                let f = &mut self.frame;
+                chief_pass(rig, sensor, &s, table, k, f, &mut self.fine, &mut sat, None);
+                (f.width, f.height) = (w, h);
+                sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
+            }
+            Occlusion::Layered => {
+                sat = layers::render(self, rig, sensor, &s, table, k, sat);
+            }
+        }
         let f = &mut self.frame;
-        // Sized only: each row is cleared as it is rendered (in cache, not in a pass of its own).
-        for v in [&mut f.sharp, &mut f.depth_mm, &mut f.blur_px] {
+        if let Some(d) = &options.diffraction {
+            diffraction::apply(d, rig, sensor, &s, &mut f.radiance, &mut self.blurred);
+        }
+        vignette(rig, sensor, &s, (0, 0, w, h), &mut f.radiance);
+        if let Some(rim) = rig.front_rim() {
+            rim_vignette(rig, sensor, &s, rim, &f.depth_mm, &mut f.radiance);
+        }
+        self.sat = sat.sat;
+        self.table = kept;
+        &self.frame
+    }
+}
+
+impl FastRenderer {
+    /// A rolling shutter: the sensor's rows exposed one after another, so a stage that moves
+    /// during the readout is seen by each row where it then was. The rows are cut into
+    /// `rigs.len()` equal bands (the last takes the remainder), band `b` rendered through
+    /// `rigs[b]`, the rig at that band's mid-exposure; each distinct rig costs one frame's
+    /// render (a band whose rig equals the one before reuses it), so a frame taken at rest costs
+    /// what a global-shutter one does. Within a band the pose is one: bands of a few rows make
+    /// the shear smooth to a pixel for any speed a sweep reaches (the caller's choice).
+    pub fn render_rolling(
+        &mut self,
+        rigs: &[OpticalRig],
+        sensor: &SensorSpec,
+        scene: &Scene,
+        options: FastOptions,
+    ) -> &Rendered {
+        let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+        let bands = rigs.len().clamp(1, h.max(1));
+        let mut out = Rendered {
+            width: w,
+            height: h,
+            ..Rendered::default()
+        };
+        for v in [
+            &mut out.radiance,
+            &mut out.sharp,
+            &mut out.depth_mm,
+            &mut out.blur_px,
+        ] {
             v.resize(w * h, 0.0);
         }
-        if k == 1 {
-            render_fast_rows(rig, sensor, &s, f, Some(&mut sat), (0.0, 0.0), table);
-        } else {
-            // k^2 passes, each with the pixel grid shifted to one point of a multi-jittered
-            // pattern (Chiu, Shirley and Wang's canonical arrangement): k x k cells, and every
-            // point at a distinct x and a distinct y, so an edge along a pixel row or column
-            // is resolved to 1/k^2 of a pixel rather than 1/k.
-            let g = &mut self.fine;
-            let mut hits = vec![0f32; w * h];
-            f.sharp.fill(0.0);
-            f.depth_mm.fill(0.0);
-            for a in 0..k {
-                for b in 0..k {
-                    let dx = (a as f64 + (b as f64 + 0.5) / k as f64) / k as f64 - 0.5;
-                    let dy = (b as f64 + (a as f64 + 0.5) / k as f64) / k as f64 - 0.5;
-                    for v in [&mut g.sharp, &mut g.depth_mm, &mut g.blur_px] {
-                        v.resize(w * h, 0.0);
-                    }
-                    render_fast_rows(rig, sensor, &s, g, None, (dx, dy), table);
-                    for q in 0..w * h {
-                        f.sharp[q] += g.sharp[q];
-                        f.blur_px[q] += g.blur_px[q];
-                        if g.depth_mm[q].is_finite() {
-                            f.depth_mm[q] += g.depth_mm[q];
-                            hits[q] += 1.0;
-                        }
+        let band_rows = h / bands;
+        let mut last: Option<&OpticalRig> = None;
+        for (b, rig) in rigs.iter().take(bands).enumerate() {
+            if last != Some(rig) {
+                self.render_with(rig, sensor, scene, options);
+                last = Some(rig);
+            }
+            let r0 = b * band_rows;
+            let r1 = if b + 1 == bands { h } else { r0 + band_rows };
+            let f = &self.frame;
+            let span = r0 * w..r1 * w;
+            out.radiance[span.clone()].copy_from_slice(&f.radiance[span.clone()]);
+            out.sharp[span.clone()].copy_from_slice(&f.sharp[span.clone()]);
+            out.depth_mm[span.clone()].copy_from_slice(&f.depth_mm[span.clone()]);
+            out.blur_px[span.clone()].copy_from_slice(&f.blur_px[span]);
+        }
+        self.frame = out;
+        &self.frame
+    }
+}
+
+/// The chief-ray pass, or with `k > 1` its k^2 supersampling passes: fills `f.sharp`,
+/// `f.depth_mm` and `f.blur_px`, pushes `f.sharp` into `sat` (empty on entry), and with
+/// `coverage` gives each pixel's fraction of rays that met a plane.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+fn chief_pass(
+    rig: &OpticalRig,
+    sensor: &SensorSpec,
+    s: &Setup,
+    table: Option<&ScaleTable>,
+    k: usize,
+    f: &mut Rendered,
+    fine: &mut Rendered,
+    sat: &mut SummedArea,
+    coverage: Option<&mut Vec<f32>>,
+) {
+    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+    // Sized only: each row is cleared as it is rendered (in cache, not in a pass of its own).
+    for v in [&mut f.sharp, &mut f.depth_mm, &mut f.blur_px] {
+        v.resize(w * h, 0.0);
+    }
+    if k == 1 {
+        render_fast_rows(rig, sensor, s, f, Some(sat), (0.0, 0.0), table);
+        if let Some(c) = coverage {
+            c.clear();
+            c.extend(f.depth_mm.iter().map(|d| d.is_finite() as u8 as f32));
+        }
+    } else {
+        // k^2 passes, each with the pixel grid shifted to one point of a multi-jittered
+        // pattern (Chiu, Shirley and Wang's canonical arrangement): k x k cells, and every
+        // point at a distinct x and a distinct y, so an edge along a pixel row or column
+        // is resolved to 1/k^2 of a pixel rather than 1/k.
+        let g = fine;
+        let mut hits = vec![0f32; w * h];
+        // Every sum starts from zero (a kept buffer holds the last frame's values).
+        f.sharp.fill(0.0);
+        f.depth_mm.fill(0.0);
+        f.blur_px.fill(0.0);
+        for a in 0..k {
+            for b in 0..k {
+                let dx = (a as f64 + (b as f64 + 0.5) / k as f64) / k as f64 - 0.5;
+                let dy = (b as f64 + (a as f64 + 0.5) / k as f64) / k as f64 - 0.5;
+                for v in [&mut g.sharp, &mut g.depth_mm, &mut g.blur_px] {
+                    v.resize(w * h, 0.0);
+                }
+                render_fast_rows(rig, sensor, s, g, None, (dx, dy), table);
+                for q in 0..w * h {
+                    f.sharp[q] += g.sharp[q];
+                    f.blur_px[q] += g.blur_px[q];
+                    if g.depth_mm[q].is_finite() {
+                        f.depth_mm[q] += g.depth_mm[q];
+                        hits[q] += 1.0;
                     }
                 }
             }
-            let n = (k * k) as f32;
-            for q in 0..w * h {
-                f.sharp[q] /= n;
-                f.blur_px[q] /= n;
-                f.depth_mm[q] = if hits[q] > 0.0 {
-                    f.depth_mm[q] / hits[q]
-                } else {
-                    f32::NAN
-                };
-            }
-            for j in 0..h {
-                sat.push_row(&f.sharp[j * w..(j + 1) * w]);
-            }
         }
-        (f.width, f.height) = (w, h);
-        sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
-        vignette(rig, sensor, &s, (0, 0, w, h), &mut f.radiance);
-        self.sat = sat.sat;
-        &self.frame
+        let n = (k * k) as f32;
+        for q in 0..w * h {
+            f.sharp[q] /= n;
+            f.blur_px[q] /= n;
+            f.depth_mm[q] = if hits[q] > 0.0 {
+                f.depth_mm[q] / hits[q]
+            } else {
+                f32::NAN
+            };
+        }
+        for j in 0..h {
+            sat.push_row(&f.sharp[j * w..(j + 1) * w]);
+        }
+        if let Some(c) = coverage {
+            c.clear();
+            c.extend(hits.iter().map(|n_hit| n_hit / n));
+        }
     }
+    (f.width, f.height) = (w, h);
 }
 
 /// The per-row work of [`render_fast`]: fills `out.sharp`, `out.depth_mm`, `out.blur_px`
@@ -425,6 +587,9 @@ fn render_fast_rows(
     let mut row_b = vec![0f64; w];
     let mut row_inv_m = vec![0f64; w];
     let mut row_plane = vec![u32::MAX; w];
+    // A layer's plane hit ignoring its rectangle (ray parameter; infinite where behind).
+    let mut row_free = vec![f64::INFINITY; w];
+    debug_assert!(!s.unbounded_blur || s.planes.len() == 1);
     // The aberrated path's per-pixel s'_x, s'_y, alpha, beta.
     let mut row_s = [vec![0f64; w], vec![0f64; w], vec![0f64; w], vec![0f64; w]];
     // On an aberrated lens, the planes in {L}: normal, offset, centre, in-plane axes.
@@ -447,6 +612,7 @@ fn render_fast_rows(
     for j in 0..h {
         let row = j * w;
         row_t.fill(f64::INFINITY);
+        row_free.fill(f64::INFINITY);
         row_plane.fill(u32::MAX);
         depth[row..row + w].fill(f32::NAN);
         blur[row..row + w].fill(0.0);
@@ -482,6 +648,7 @@ fn render_fast_rows(
                     // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
                     let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
                     row_t[i] = if hit { t } else { row_t[i] };
+                    row_free[i] = if t > 0.0 { t } else { row_free[i] };
                     row_a[i] = if hit { a } else { row_a[i] };
                     row_b[i] = if hit { b } else { row_b[i] };
                     row_plane[i] = if hit { k as u32 } else { row_plane[i] };
@@ -495,14 +662,17 @@ fn render_fast_rows(
                 let lateral = alpha - t * beta;
                 let z = zh - t;
                 let depth_mm = lateral * (z_row.x * sx + z_row.y * sy) + z_row.z * z;
+                let mine = row_plane[i] != u32::MAX;
+                // A layer's blur where its unbounded plane is met, else the nearest hit's.
+                let spread = s.unbounded_blur && row_free[i].is_finite();
+                let t = if spread { row_free[i] } else { t };
                 // The exit-pupil cone through the hit's Newton conjugate (x_N = z - (z_H - f)
                 // = f - t), cut at the pixel's place along the axis (Dz from E').
                 let zc = zh2 + f - f * f / (f - t);
                 let ddz = dz0 + dz.ci * index[i];
                 let blur_px = blur_scale * (ddz / (zc - ez) - 1.0).abs();
-                let mine = row_plane[i] != u32::MAX;
                 depth_row[i] = if mine { depth_mm as f32 } else { f32::NAN };
-                blur_row[i] = if mine && blur_px.is_finite() {
+                blur_row[i] = if (mine || spread) && blur_px.is_finite() {
                     blur_px as f32
                 } else {
                     0.0
@@ -559,9 +729,11 @@ fn render_fast_rows(
             let (d0, di) = (p.depth.at_row(j), p.depth.ci);
             let (m0, mi) = (p.m.at_row(j), p.m.ci);
             let (z0, zi) = (p.z_lens.at_row(j), p.z_lens.ci);
+            let (n0, ni) = (p.n.at_row(j), p.n.ci);
             for i in 0..w {
                 let x = index[i];
                 let mine = row_plane[i] == k as u32;
+                // A layer's blur wherever its unbounded plane lies ahead (t = N/M > 0).
                 let depth_mm = (d0 + di * x) * row_inv_m[i];
                 // Newton's conjugate of the hit lies on the chief ray, xi = E' + s D, and the
                 // pupil cone through it, cut by the sensor at the pixel, has diameter
@@ -572,9 +744,10 @@ fn render_fast_rows(
                 let l = z0 + zi * x - (zh - f) * m;
                 let g = (zh2 + f - ez) * l - f * f * m;
                 let blur_px = blur_scale * ((dz0 + dz.ci * x) * l / g - 1.0).abs();
+                let spread = s.unbounded_blur && (n0 + ni * x) / m > 0.0;
                 depth_row[i] = if mine { depth_mm as f32 } else { depth_row[i] };
                 // A conjugate at infinity (g = 0) has no finite blur; it stays 0 as before.
-                blur_row[i] = if mine && blur_px.is_finite() {
+                blur_row[i] = if (mine || spread) && blur_px.is_finite() {
                     blur_px as f32
                 } else {
                     blur_row[i]
@@ -667,6 +840,48 @@ fn vignette(
     }
 }
 
+/// The lens's own vignetting ([`FrontRim`]): each pixel's light times the fraction of its
+/// scene point's bundle the rim passes, from the chief ray's object-space field tangent
+/// (`m_p` times the image side's, the pupils' angular magnification: exact for the ideal lens,
+/// the ideal lens's on an aberrated one) and the point's distance from the pupil (the depth
+/// map; a distant point where there is none). A pixel whose bundle the rim cannot reach costs
+/// one comparison.
+fn rim_vignette(
+    rig: &OpticalRig,
+    sensor: &SensorSpec,
+    s: &Setup,
+    rim: &FrontRim,
+    depth_mm: &[f32],
+    out: &mut [f32],
+) {
+    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+    let pitch = sensor.pixel_pitch_um * 1e-3;
+    let rlt = rig.lens_rotation().transpose();
+    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
+    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
+    let d00 = rlt * pixel_center(rig, sensor, 0, 0) - Vector3::new(0.0, 0.0, s.exit_z);
+    let pupil = rig.lens.entrance_pupil_radius;
+    let m_p = s.exit_radius / pupil;
+    // Bundles within this field tangent pass whole (even at the pupil's full size).
+    let clear = (rim.radius_mm - pupil).max(0.0) / rim.distance_mm.max(1e-12);
+    for j in 0..h {
+        for i in 0..w {
+            let d = d00 + du * i as f64 + dv * j as f64;
+            let tan_field = m_p * d.xy().norm() / d.z.abs();
+            if tan_field <= clear {
+                continue;
+            }
+            let z = depth_mm[j * w + i] as f64;
+            let distance = if z.is_finite() {
+                rig.lens.entrance_pupil - z
+            } else {
+                f64::INFINITY
+            };
+            out[j * w + i] *= rim.transmission(pupil, tan_field, distance) as f32;
+        }
+    }
+}
+
 /// Applies the blur to the sharp image and packs the ground truth with it.
 fn finish(
     sharp: Vec<f32>,
@@ -688,135 +903,6 @@ fn finish(
         sharp,
         depth_mm,
         blur_px,
-    }
-}
-
-/// Fixed-point scale of the summed-area table: radiance (0..1) times 2^12, summed in u32 with
-/// wrapping arithmetic. A box sum is exact whenever the true sum fits in 32 bits, which holds
-/// for any box of up to 2^20 pixels (the side is capped at [`MAX_BOX_SIDE`]); the quantum,
-/// 2.4e-4 of full scale, is a sixteenth of one 8-bit level and far below the shot noise of a
-/// 16-bit frame. Half the memory of an f64 table, and integer additions.
-const SAT_SCALE: f32 = 4096.0;
-const MAX_BOX_SIDE: usize = 1023;
-
-/// A summed-area table of an image, filled a row at a time.
-struct SummedArea {
-    width: usize,
-    height: usize,
-    rows_done: usize,
-    /// (height + 1) x (width + 1), first row and column zero.
-    sat: Vec<u32>,
-}
-
-impl SummedArea {
-    /// An empty table in `buffer`'s allocation.
-    fn reuse(width: usize, height: usize, mut buffer: Vec<u32>) -> SummedArea {
-        refill(&mut buffer, (width + 1) * (height + 1), 0);
-        SummedArea {
-            width,
-            height,
-            rows_done: 0,
-            sat: buffer,
-        }
-    }
-
-    fn push_row(&mut self, src: &[f32]) {
-        let stride = self.width + 1;
-        let j = self.rows_done;
-        let (above, below) = self.sat.split_at_mut((j + 1) * stride);
-        let above = &above[j * stride..];
-        let mut row = 0u32;
-        for (i, v) in src.iter().enumerate() {
-            // Through i32: the x86-64 baseline converts floats to signed integers in one step.
-            row = row.wrapping_add((v.clamp(0.0, 1.0) * SAT_SCALE) as i32 as u32);
-            below[i + 1] = above[i + 1].wrapping_add(row);
-        }
-        self.rows_done += 1;
-    }
-
-    /// Per-pixel box filter with the blur disc's second moment (a disc of diameter d has
-    /// variance d^2 / 16 along each axis, a box of side s has s^2 / 12: s = d sqrt(3) / 2; a box
-    /// of the disc's area, side d sqrt(pi) / 2, measured 6 % too wide at 2 px), centred on the
-    /// pixel centre and continuous in its side: with `r + 1/2 = n + phi` (n whole), the
-    /// box covers 2n - 1 pixels fully and a fraction `phi` of the ring around them, so its
-    /// integral is `(1-phi)^2 A + phi^2 B + phi (1-phi) (C + D)` over the four whole-pixel
-    /// rectangles with sides 2n - 1 and 2n + 1 (A, B) and the two mixed ones (C, D): 16 reads of
-    /// the table, sharing corners. A box whose side was rounded to an odd number of pixels made
-    /// the blur a staircase in 2 px steps, 68 % too large at 2 px.
-    fn box_blur_into(&self, img: &[f32], diameter_px: &[f32], out: &mut Vec<f32>) {
-        let (w, h) = (self.width, self.height);
-        let stride = w + 1;
-        let sat = &self.sat;
-        let half_side = (3f64.sqrt() / 4.0) as f32;
-        let max_r = (MAX_BOX_SIDE / 2) as f32 - 1.0;
-        // Every pixel is written once below (a copy first would be one more pass over the frame).
-        out.resize(w * h, 0.0);
-        // The table at (x, y), clamped to the image (a box past an edge is cut by it).
-        let at = |x: isize, y: isize| -> u32 {
-            let x = x.clamp(0, w as isize) as usize;
-            let y = y.clamp(0, h as isize) as usize;
-            sat[y * stride + x]
-        };
-        let rect = |x0: isize, x1: isize, y0: isize, y1: isize| -> (f32, f32) {
-            let s = at(x1, y1)
-                .wrapping_add(at(x0, y0))
-                .wrapping_sub(at(x0, y1))
-                .wrapping_sub(at(x1, y0));
-            let cx = (x1.clamp(0, w as isize) - x0.clamp(0, w as isize)) as f32;
-            let cy = (y1.clamp(0, h as isize) - y0.clamp(0, h as isize)) as f32;
-            (s as f32, cx * cy)
-        };
-        for j in 0..h {
-            for i in 0..w {
-                let r = diameter_px[j * w + i] * half_side;
-                // A box inside the pixel averages the pixel itself (and NaN is no blur).
-                if r.is_nan() || r <= 0.5 {
-                    out[j * w + i] = img[j * w + i];
-                    continue;
-                }
-                let t = r.min(max_r) + 0.5;
-                let n = t.floor();
-                let phi = t - n;
-                let q = 1.0 - phi;
-                let n = n as usize;
-                // Inner: pixels i-n+1 ..= i+n-1, i.e. table columns i-n+1 .. i+n; outer: one more.
-                if i >= n && j >= n && i + n < w && j + n < h {
-                    // Inside the image: the 4 x 4 table entries directly, the area known.
-                    // Each table row's four entries are read together; with x0 = i - n the
-                    // columns are x0, x0 + 1, x0 + 2n, x0 + 2n + 1.
-                    let x0 = i - n;
-                    let row = |y: usize| {
-                        let r = &sat[y * stride + x0..y * stride + x0 + 2 * n + 2];
-                        [r[0], r[1], r[2 * n], r[2 * n + 1]]
-                    };
-                    let (r0, r1, r2, r3) = (row(j - n), row(j + 1 - n), row(j + n), row(j + n + 1));
-                    let rect = |top: &[u32; 4], bottom: &[u32; 4], c0: usize, c1: usize| {
-                        bottom[c1]
-                            .wrapping_add(top[c0])
-                            .wrapping_sub(top[c1])
-                            .wrapping_sub(bottom[c0]) as f32
-                    };
-                    let sa = rect(&r1, &r2, 1, 2);
-                    let sb = rect(&r0, &r3, 0, 3);
-                    let sc = rect(&r1, &r2, 0, 3);
-                    let sd = rect(&r0, &r3, 1, 2);
-                    let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
-                    let side = 2.0 * t - 1.0;
-                    out[j * w + i] = sum / (SAT_SCALE * side * side);
-                    continue;
-                }
-                let (ii, jj, n) = (i as isize, j as isize, n as isize);
-                let (xi0, xi1, xo0, xo1) = (ii - n + 1, ii + n, ii - n, ii + n + 1);
-                let (yi0, yi1, yo0, yo1) = (jj - n + 1, jj + n, jj - n, jj + n + 1);
-                let (sa, aa) = rect(xi0, xi1, yi0, yi1);
-                let (sb, ab) = rect(xo0, xo1, yo0, yo1);
-                let (sc, ac) = rect(xo0, xo1, yi0, yi1);
-                let (sd, ad) = rect(xi0, xi1, yo0, yo1);
-                let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
-                let area = q * q * aa + phi * phi * ab + phi * q * (ac + ad);
-                out[j * w + i] = sum / (SAT_SCALE * area);
-            }
-        }
     }
 }
 
@@ -876,7 +962,11 @@ pub fn render_exact_region(
             for p in &pupil {
                 if let Some(ray) = rig.back_project(p, &px) {
                     let ray = bundle.map_or(ray, |b| b.apply(&ray));
-                    sum += cast(&s, &ray.origin, &ray.dir).0;
+                    // A ray the lens's front rim stops carries no light (the lens's own
+                    // vignetting, traced ray by ray here, a closed form in the fast path).
+                    if rig.passes_front_rim(&ray) {
+                        sum += cast(&s, &ray.origin, &ray.dir).0;
+                    }
                 }
             }
             out[j * w + i] = (sum / pupil.len() as f64) as f32;
