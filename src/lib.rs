@@ -14,7 +14,8 @@ pub mod bench_daemon;
 pub mod calibration;
 pub mod config;
 pub mod hardware;
-pub(crate) mod loopback;
+/// The plain HTTP/1.1 client the soak and the daemon benchmark drive the API with.
+pub mod loopback;
 pub mod optics;
 pub mod quality;
 pub mod rig;

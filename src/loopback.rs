@@ -11,7 +11,16 @@ use std::time::Duration;
 pub struct Conn {
     reader: BufReader<TcpStream>,
     addr: SocketAddr,
+    /// When the last answer was read: the daemon closes a keep-alive connection idle for its
+    /// header timeout (10 s by default), so one idle for half that is opened afresh first.
+    last_used: std::time::Instant,
+    idle_reopen: Duration,
 }
+
+/// How long a kept connection may sit idle before [`Conn::call`] opens a new one: half the
+/// daemon's keep-alive timeout, so a starved client never writes into a closed socket (a
+/// request must not be resent: it may not be idempotent).
+const IDLE_REOPEN: Duration = Duration::from_secs(5);
 
 impl Conn {
     pub fn open(addr: SocketAddr) -> std::io::Result<Conn> {
@@ -21,7 +30,16 @@ impl Conn {
         Ok(Conn {
             reader: BufReader::new(s),
             addr,
+            last_used: std::time::Instant::now(),
+            idle_reopen: IDLE_REOPEN,
         })
+    }
+
+    /// The same connection, opened afresh before a request once idle for `idle` (against a
+    /// daemon whose keep-alive timeout is not the default).
+    pub fn reopening_after(mut self, idle: Duration) -> Conn {
+        self.idle_reopen = idle;
+        self
     }
 
     /// Sends a request and reads the whole response; returns status and body.
@@ -32,13 +50,22 @@ impl Conn {
         body: &str,
     ) -> std::io::Result<(u16, Vec<u8>)> {
         let addr = self.addr;
+        if self.last_used.elapsed() >= self.idle_reopen {
+            let idle = self.idle_reopen;
+            *self = Conn::open(addr)?.reopening_after(idle);
+        }
         write!(
             self.reader.get_mut(),
             "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
             body.len()
         )?;
         let mut line = String::new();
-        self.reader.read_line(&mut line)?;
+        if self.reader.read_line(&mut line)? == 0 {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::UnexpectedEof,
+                "the daemon closed the connection before answering",
+            ));
+        }
         let status = line
             .split_whitespace()
             .nth(1)
@@ -57,6 +84,7 @@ impl Conn {
         }
         let mut body = vec![0; length];
         self.reader.read_exact(&mut body)?;
+        self.last_used = std::time::Instant::now();
         Ok((status, body))
     }
 

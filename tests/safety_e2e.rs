@@ -508,3 +508,30 @@ fn status_and_camera_settings_do_not_wait_for_the_camera() {
     assert_eq!(capture.join().expect("capture"), 200);
     let _ = std::fs::remove_dir_all(storage);
 }
+
+/// The soak's and the benchmark's kept connection: the daemon closes it once idle for its
+/// header timeout, so the client opens a new one first when it has sat idle (a starved soak
+/// once wrote into a closed socket: "Broken pipe"), and a connection closed under it is an
+/// error, never a status of 0.
+#[test]
+fn a_kept_loopback_connection_is_opened_afresh_after_sitting_idle() {
+    use scheimd::loopback::Conn;
+    let limits = scheimd::serve::ServeLimits {
+        max_connections: 16,
+        header_read_timeout: Duration::from_millis(800),
+    };
+    let s = serve_rig_with(SimRigOptions::new(temp_storage("idle-conn")), limits);
+    let mut kept = Conn::open(s.addr)
+        .unwrap()
+        .reopening_after(Duration::from_millis(300));
+    assert_eq!(kept.call("GET", "/v1/status", "").unwrap().0, 200);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(kept.call("GET", "/v1/status", "").unwrap().0, 200);
+    // One that does not reopen in time finds the daemon gone from the other end.
+    let mut stale = Conn::open(s.addr)
+        .unwrap()
+        .reopening_after(Duration::from_secs(60));
+    assert_eq!(stale.call("GET", "/v1/status", "").unwrap().0, 200);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(stale.call("GET", "/v1/status", "").is_err());
+}
