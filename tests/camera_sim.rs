@@ -4,8 +4,8 @@
 
 mod common;
 
-use common::images::refine_corner;
 use nalgebra::Vector3;
+use scheim_sim::camera::measure::refine_corner;
 use scheim_sim::camera::render::{
     render_exact_region, render_fast, render_fast_reference, SensorSpec,
 };

@@ -10,9 +10,9 @@
 
 mod common;
 
-use common::images::refine_corner;
 use nalgebra::Vector3;
 use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
+use scheim_sim::camera::measure::refine_corner;
 use scheim_sim::camera::render::{
     render_exact_region, render_fast_reference, FastOptions, FastRenderer, SensorSpec,
 };

@@ -595,11 +595,13 @@ pub fn bench_command() -> Result<(), String> {
         edge_error.insert(format!("{name}_max_abs_8bit_dn"), (255.0 * worst).into());
     }
     let blur_ratio = blur_against_exact(&lens, &pose)?;
+    let corners = corners_against_tracer(&lens, &pose)?;
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
             "single_thread": true,
             "blur_width_fast_over_exact": blur_ratio,
+            "sharp_corner_rms_px": corners,
             "effects_1280x1024_ms": {
                 "one_plane": { "gather": one_plane_gather_ms, "layered": one_plane_layered_ms },
                 "two_planes_occluding": { "gather": two_planes_gather_ms, "layered": two_planes_layered_ms },
@@ -700,4 +702,79 @@ fn blur_against_exact(lens: &LensFile, pose: &PoseFile) -> Result<serde_json::Va
         out.push(serde_json::json!({ "blur_px": d, "ratio": ratio }));
     }
     Ok(serde_json::Value::Array(out))
+}
+
+/// Corners of a sharp chessboard (9 x 6 inner corners of 2 mm, 2 m away, turned 7 deg in its
+/// plane, in focus) found in the fast render against where the tracer's chief rays image
+/// them: RMS over the corners, per supersampling K (1, the default, snaps edges to the pixel
+/// grid).
+fn corners_against_tracer(lens: &LensFile, pose: &PoseFile) -> Result<serde_json::Value, String> {
+    let sensor = SensorSpec {
+        pixel_pitch_um: 3.45,
+        width_px: 640,
+        height_px: 512,
+        pivot_px: None,
+    };
+    let z = -2000.0;
+    let (cols, rows, square) = (9u32, 6u32, 2.0);
+    let rotation = 7f64;
+    let scene = Scene {
+        background: 0.1,
+        planes: vec![TexturedPlane {
+            rotation_deg: rotation,
+            center_mm: [0.0, 0.0, z],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: 30.0,
+            height_mm: 24.0,
+            texture: Texture::Chessboard {
+                inner_corners: [cols, rows],
+                square_mm: square,
+            },
+        }],
+    };
+    let flat = PoseFile {
+        lens_tilt_deg: 0.0,
+        ..*pose
+    };
+    let focus = rig_from(lens, &flat)?
+        .conjugate(&nalgebra::Vector3::new(0.0, 0.0, z))
+        .ok_or("no conjugate")?
+        .z;
+    let rig = rig_from(
+        lens,
+        &PoseFile {
+            sensor_distance_mm: focus,
+            ..flat
+        },
+    )?;
+    let pitch = sensor.pixel_pitch_um * 1e-3;
+    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
+    // The board's axes: u along x turned by the rotation about the normal (+z), v = n x u.
+    let (sin, cos) = rotation.to_radians().sin_cos();
+    let (u, v) = ((cos, sin), (-sin, cos));
+    let mut out = serde_json::Map::new();
+    let mut renderer = FastRenderer::default();
+    for k in [1u32, 2, 4, 6] {
+        let frame = renderer.render_with(&rig, &sensor, &scene, FastOptions::supersampled(k));
+        let (mut sq, mut n) = (0.0, 0);
+        for r in 0..rows {
+            for c in 0..cols {
+                let a = (c as f64 - (cols - 1) as f64 / 2.0) * square;
+                let b = (r as f64 - (rows - 1) as f64 / 2.0) * square;
+                let x = nalgebra::Vector3::new(a * u.0 + b * v.0, a * u.1 + b * v.1, z);
+                let p = rig.chief_ray_image(&x).ok_or("a corner does not image")?;
+                let truth = (p.x / pitch + w as f64 / 2.0, p.y / pitch + h as f64 / 2.0);
+                let found = super::measure::refine_corner(
+                    &frame.radiance,
+                    w,
+                    (truth.0 + 0.6, truth.1 - 0.4),
+                    4,
+                );
+                sq += (found.0 - truth.0).powi(2) + (found.1 - truth.1).powi(2);
+                n += 1;
+            }
+        }
+        out.insert(format!("supersample_{k}"), (sq / n as f64).sqrt().into());
+    }
+    Ok(serde_json::Value::Object(out))
 }

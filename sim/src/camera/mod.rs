@@ -2,6 +2,7 @@
 //! the sensor's electronics ([`photometry`]).
 
 pub mod cli;
+pub mod measure;
 pub mod photometry;
 pub mod render;
 pub mod scene;
