@@ -12,6 +12,10 @@
 //!   (`PlaneForms`), so the hot loop is additions and one reciprocal per pixel, in row passes
 //!   that vectorise. [`FastRenderer`] keeps the buffers between frames. Its error against the
 //!   exact render is measured by `scheim-sim bench-render` and the tests.
+//! * Across depth edges the fast renderer works in layers (`layers.rs`, the default
+//!   [`Occlusion`]); [`diffraction`] adds the Airy pattern, [`FastRenderer::render_rolling`] a
+//!   rolling shutter's row bands, and a lens's [`FrontRim`] its own vignetting (a closed form
+//!   here, ray by ray in the exact renderer).
 
 mod box_blur;
 pub mod diffraction;
