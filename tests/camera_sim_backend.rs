@@ -8,28 +8,27 @@ use scheimd::hardware::sim_camera::SimCamera;
 use scheimd::hardware::{
     Camera, CameraError, CameraSettings, FrameImage, PixelFormat, TriggerMode,
 };
-use scheimd::optics::{Lens, Pose};
+use scheimd::optics::Pose;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
-fn camera() -> SimCamera {
-    let lens = Lens {
-        focal_length_mm: 150.0,
-        pupil_magnification: 0.85,
-        entrance_pupil_mm: -5.0,
-        exit_pupil_mm: 20.0,
-        f_number: 4.0,
-    };
+/// The iris lens 2 m from a square plate of `texture`, `side_mm` across, on a 160 x 128
+/// sensor of 10 um pixels, the axes where `pose` says.
+fn camera_seeing(
+    texture: Texture,
+    side_mm: f64,
+    pose: scheimd::hardware::sim_camera::PoseSource,
+) -> SimCamera {
     let scene = Scene {
         background: 0.1,
         planes: vec![TexturedPlane {
             rotation_deg: 0.0,
             center_mm: [0.0, 0.0, -2000.0],
             normal: [0.0, 0.0, 1.0],
-            width_mm: 500.0,
-            height_mm: 500.0,
-            texture: Texture::Uniform { radiance: 0.3 },
+            width_mm: side_mm,
+            height_mm: side_mm,
+            texture,
         }],
     };
     let sensor = SensorSpec {
@@ -38,10 +37,13 @@ fn camera() -> SimCamera {
         height_px: 128,
         pivot_px: None,
     };
-    SimCamera::new(
-        lens,
-        sensor,
-        scene,
+    SimCamera::new(scheimd::bench::iris_lens(), sensor, scene, pose)
+}
+
+fn camera() -> SimCamera {
+    camera_seeing(
+        Texture::Uniform { radiance: 0.3 },
+        500.0,
         Arc::new(|| Pose::fronto_parallel(159.9)),
     )
 }
@@ -242,31 +244,12 @@ fn moving_edge_camera(
     shutter: scheimd::hardware::sim_camera::Shutter,
     deg_per_s: f64,
 ) -> SimCamera {
-    let lens = scheimd::bench::iris_lens();
-    let scene = Scene {
-        background: 0.1,
-        planes: vec![TexturedPlane {
-            rotation_deg: 0.0,
-            center_mm: [0.0, 0.0, -2000.0],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 800.0,
-            height_mm: 800.0,
-            texture: Texture::SlantedEdge { angle_deg: 90.0 },
-        }],
-    };
-    let sensor = SensorSpec {
-        pixel_pitch_um: 10.0,
-        width_px: 160,
-        height_px: 128,
-        pivot_px: None,
-    };
     // The swing starts from zero at the camera's first look at the stage (the exposure's
     // start), so a still frame sees the edge upright.
     let start = std::sync::OnceLock::new();
-    let mut cam = SimCamera::new(
-        lens,
-        sensor,
-        scene,
+    let mut cam = camera_seeing(
+        Texture::SlantedEdge { angle_deg: 90.0 },
+        800.0,
         Arc::new(move || {
             let start = start.get_or_init(std::time::Instant::now);
             let mut p = Pose::fronto_parallel(161.0);

@@ -50,6 +50,21 @@ fn scene(near_z: f64, far: Texture) -> Scene {
     }
 }
 
+/// One square plate of `texture`, `side_mm` across, facing the camera on the axis at `z`.
+fn facing_plate(z: f64, side_mm: f64, texture: Texture, background: f64) -> Scene {
+    Scene {
+        background,
+        planes: vec![TexturedPlane {
+            rotation_deg: 0.0,
+            center_mm: [0.0, 0.0, z],
+            normal: [0.0, 0.0, 1.0],
+            width_mm: side_mm,
+            height_mm: side_mm,
+            texture,
+        }],
+    }
+}
+
 /// The pose (sensor distance only) that focuses the far plate.
 fn focused_pose() -> Pose {
     focus_at(&scheimd::bench::iris_lens(), -2040.0)
@@ -248,19 +263,14 @@ fn diffraction_spreads_an_edge_as_the_airy_pattern_does() {
     };
     let z = -2000.0;
     let angle = 5f64.to_radians();
-    let scene = Scene {
-        background: 0.1,
-        planes: vec![TexturedPlane {
-            rotation_deg: 0.0,
-            center_mm: [0.0, 0.0, z],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 400.0,
-            height_mm: 400.0,
-            texture: Texture::SlantedEdge {
-                angle_deg: 90.0 - angle.to_degrees(),
-            },
-        }],
-    };
+    let scene = facing_plate(
+        z,
+        400.0,
+        Texture::SlantedEdge {
+            angle_deg: 90.0 - angle.to_degrees(),
+        },
+        0.1,
+    );
     let pitch = EDGE.pixel_pitch_um * 1e-3;
     for f_number in [16.0, 8.0] {
         let lens = Lens {
@@ -373,17 +383,7 @@ fn a_rolling_shutter_shears_a_frame_taken_while_the_lens_swings() {
     let lens = scheimd::bench::iris_lens();
     let z = -2000.0;
     let still = focus_at(&lens, z);
-    let scene = Scene {
-        background: 0.1,
-        planes: vec![TexturedPlane {
-            rotation_deg: 0.0,
-            center_mm: [0.0, 0.0, z],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 600.0,
-            height_mm: 600.0,
-            texture: Texture::SlantedEdge { angle_deg: 90.0 },
-        }],
-    };
+    let scene = facing_plate(z, 600.0, Texture::SlantedEdge { angle_deg: 90.0 }, 0.1);
     let rig_at = |b: usize| {
         let mut pose = still;
         pose.lens_swing = (3.0 * b as f64 / (bands - 1) as f64).to_radians();
@@ -493,17 +493,7 @@ fn the_lens_rim_darkens_the_corners_as_traced_rays_find() {
         distance_mm: 10.0,
     };
     let rimmed = ideal.with_front_rim(rim);
-    let scene = Scene {
-        background: 0.0,
-        planes: vec![TexturedPlane {
-            rotation_deg: 0.0,
-            center_mm: [0.0, 0.0, z],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 1e5,
-            height_mm: 1e5,
-            texture: Texture::Uniform { radiance: 0.5 },
-        }],
-    };
+    let scene = facing_plate(z, 1e5, Texture::Uniform { radiance: 0.5 }, 0.0);
     let mut renderer = FastRenderer::default();
     let plain = renderer.render(&ideal, &WIDE, &scene).clone();
     let cut = renderer.render(&rimmed, &WIDE, &scene).clone();

@@ -173,7 +173,7 @@ pub fn main() -> ExitCode {
                 diffraction_nm: r.diffraction_nm,
             })
         }
-        Some(Command::BenchRender) => crate::camera::cli::bench_command(),
+        Some(Command::BenchRender) => crate::camera::bench::bench_command(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

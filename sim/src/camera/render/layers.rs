@@ -46,12 +46,19 @@ pub(super) fn render(
     if s.planes.len() <= 1 {
         // One layer over the background: one image, blurred once (with the plane's blur past
         // its edge), straight into the frame.
-        let one = Setup {
-            unbounded_blur: !s.planes.is_empty(),
-            ..s.clone()
-        };
+        let one = s.planes.first().map(|p| s.layer(p, s.background));
         let f = &mut r.frame;
-        chief_pass(rig, sensor, &one, table, k, f, &mut r.fine, &mut sat, None);
+        chief_pass(
+            rig,
+            sensor,
+            one.as_ref().unwrap_or(s),
+            table,
+            k,
+            f,
+            &mut r.fine,
+            &mut sat,
+            None,
+        );
         sat.box_blur_into(&f.sharp, &f.blur_px, &mut f.radiance);
         return sat;
     }
@@ -74,12 +81,7 @@ pub(super) fn render(
         // and blurred as one image, `P + (1 - A) bg` in one blur (the same box blurs both), so
         // it needs no coverage of its own. A scene of one plane costs one blur, as before.
         let last = rank + 1 == count;
-        let layer = Setup {
-            planes: vec![s.planes[i].clone()],
-            background: if last { s.background } else { 0.0 },
-            unbounded_blur: true,
-            ..s.clone_without_planes()
-        };
+        let layer = s.layer(&s.planes[i], if last { s.background } else { 0.0 });
         sat = SummedArea::reuse(w, h, sat.sat);
         let l = &mut r.layer;
         chief_pass(

@@ -14,20 +14,24 @@
 //!   exact render is measured by `scheim-sim bench-render` and the tests.
 //! * Across depth edges the fast renderer works in layers (`layers.rs`, the default
 //!   [`Occlusion`]); [`diffraction`] adds the Airy pattern, [`FastRenderer::render_rolling`] a
-//!   rolling shutter's row bands, and a lens's [`FrontRim`] its own vignetting (a closed form
+//!   rolling shutter's row bands, and a lens's [`FrontRim`](crate::raytrace::FrontRim) its own vignetting (a closed form
 //!   here, ray by ray in the exact renderer).
 
 mod box_blur;
 pub mod diffraction;
+mod exact;
 mod layers;
+mod vignetting;
 
 use super::scene::{random_texture, PreparedPlane, Scene, Texture, TextureCache, FRAC_SCALE};
 use crate::aberration::{ChiefRays, ScaleTable};
-use crate::raytrace::{FrontRim, OpticalRig};
+use crate::raytrace::OpticalRig;
 use box_blur::SummedArea;
 pub use diffraction::Diffraction;
+pub use exact::{render_exact, render_exact_region, render_fast_reference};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
+use vignetting::{rim_vignette, vignette};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -72,7 +76,6 @@ pub struct Rendered {
 }
 
 /// What the renderer precomputes for a rig.
-#[derive(Clone)]
 struct Setup {
     planes: Vec<PreparedPlane>,
     background: f64,
@@ -86,11 +89,16 @@ struct Setup {
 }
 
 impl Setup {
-    /// The lens's part of the setup, with no planes (a layer adds its own).
-    fn clone_without_planes(&self) -> Setup {
+    /// One of its planes alone, as a layer over `background`: the lens's part copied, the
+    /// plane's blur given over its unbounded extension.
+    fn layer(&self, plane: &PreparedPlane, background: f64) -> Setup {
         Setup {
-            planes: Vec::new(),
-            ..self.clone()
+            planes: vec![plane.clone()],
+            background,
+            exit_z: self.exit_z,
+            exit_radius: self.exit_radius,
+            exit_center: self.exit_center,
+            unbounded_blur: true,
         }
     }
 }
@@ -106,23 +114,6 @@ fn setup(rig: &OpticalRig, scene: &Scene) -> Setup {
         exit_radius,
         exit_center,
         unbounded_blur: false,
-    }
-}
-
-/// Nearest plane hit by a ray: radiance and the point.
-#[inline]
-fn cast(s: &Setup, origin: &Vector3<f64>, dir: &Vector3<f64>) -> (f64, Option<Vector3<f64>>) {
-    let mut best: Option<(f64, f64, f64, usize)> = None;
-    for (i, p) in s.planes.iter().enumerate() {
-        if let Some((t, a, b)) = p.hit(origin, dir) {
-            if best.is_none_or(|(bt, ..)| t < bt) {
-                best = Some((t, a, b, i));
-            }
-        }
-    }
-    match best {
-        Some((t, a, b, i)) => (s.planes[i].texture.radiance(a, b), Some(origin + dir * t)),
-        None => (s.background, None),
     }
 }
 
@@ -759,223 +750,4 @@ fn render_fast_rows(
             }
         }
     }
-}
-
-/// [`render_fast`] through the rig's general methods ({C} throughout), kept as its check.
-pub fn render_fast_reference(rig: &OpticalRig, sensor: &SensorSpec, scene: &Scene) -> Rendered {
-    let s = setup(rig, scene);
-    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
-    let pitch = sensor.pixel_pitch_um * 1e-3;
-    let mut sharp = vec![0f32; w * h];
-    let mut depth = vec![f32::NAN; w * h];
-    let mut blur = vec![0f32; w * h];
-    let e = s.exit_center;
-    for j in 0..h {
-        for i in 0..w {
-            let px = pixel_center(rig, sensor, i, j);
-            let ray = match rig.aberrated_chief_rays() {
-                Some(_) => rig.aberrated_object_ray(&px),
-                None => rig.back_project(&e, &px),
-            };
-            let Some(ray) = ray else {
-                continue;
-            };
-            let (radiance, point) = cast(&s, &ray.origin, &ray.dir);
-            let k = j * w + i;
-            sharp[k] = radiance as f32;
-            if let Some(x) = point {
-                depth[k] = x.z as f32;
-                if let Some(xi) = rig.newton_conjugate(&x) {
-                    // The exit-pupil cone through the conjugate, cut where the pixel lies along
-                    // the axis (on the ideal lens the pixel, the conjugate and E' are on one line).
-                    let axis = rig.lens_axis();
-                    let d = 2.0
-                        * s.exit_radius
-                        * ((px - e).dot(&axis) / (xi - e).dot(&axis) - 1.0).abs();
-                    blur[k] = (d / pitch) as f32;
-                }
-            }
-        }
-    }
-    let mut out = finish(sharp, depth, blur, w, h);
-    vignette(rig, sensor, &s, (0, 0, w, h), &mut out.radiance);
-    out
-}
-
-/// Natural vignetting: scales the radiance each pixel sees to the irradiance the exit pupil
-/// puts on it. A small pupil of area A at distance d from the pixel gives `L A cos(t_p)
-/// cos(t_s) / d^2`, with t_p the chief ray's angle to the lens axis (the pupil's normal) and
-/// t_s its angle to the sensor's normal: the cos^4 law on a sensor square to the axis, and on a
-/// tilted one the tilt's foreshortening too. It is taken relative to the irradiance on the axis
-/// of a lens focused at infinity (the pupil at `m_p f`, where `L pi / (4 N^2)` holds), so a lens
-/// focused closer darkens by the bellows factor as a real one does. With `D` the vector from
-/// the exit pupil's centre to the pixel ({L}), the factor is `Dz (n.D) (m_p f)^2 / |D|^4`.
-/// `region` is `(x0, y0, w, h)` of the pixels in `out`.
-fn vignette(
-    rig: &OpticalRig,
-    sensor: &SensorSpec,
-    s: &Setup,
-    (x0, y0, w, h): (usize, usize, usize, usize),
-    out: &mut [f32],
-) {
-    let pitch = sensor.pixel_pitch_um * 1e-3;
-    let rlt = rig.lens_rotation().transpose();
-    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
-    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
-    let normal = rlt * rig.sensor_normal();
-    let d00 = rlt * pixel_center(rig, sensor, x0, y0) - Vector3::new(0.0, 0.0, s.exit_z);
-    let m_p = s.exit_radius / rig.lens.entrance_pupil_radius;
-    let reference = (m_p * rig.lens.focal_length).powi(2);
-    // In f32, a row at a time, so that the pass vectorises (the factor is smooth and near 1:
-    // f32's 1e-7 is far below any photometric effect).
-    let (du, dv) = (du.cast::<f32>(), dv.cast::<f32>());
-    let normal = normal.cast::<f32>();
-    let reference = reference as f32;
-    for j in 0..h {
-        let start = (d00 + dv.cast::<f64>() * j as f64).cast::<f32>();
-        let row = &mut out[j * w..(j + 1) * w];
-        for (i, v) in row.iter_mut().enumerate() {
-            let x = i as f32;
-            let (dx, dy, dz) = (start.x + du.x * x, start.y + du.y * x, start.z + du.z * x);
-            let d2 = dx * dx + dy * dy + dz * dz;
-            let cos_product = dz * (normal.x * dx + normal.y * dy + normal.z * dz);
-            *v *= cos_product.abs() * reference / (d2 * d2);
-        }
-    }
-}
-
-/// The lens's own vignetting ([`FrontRim`]): each pixel's light times the fraction of its
-/// scene point's bundle the rim passes, from the chief ray's object-space field tangent
-/// (`m_p` times the image side's, the pupils' angular magnification: exact for the ideal lens,
-/// the ideal lens's on an aberrated one) and the point's distance from the pupil (the depth
-/// map; a distant point where there is none). A pixel whose bundle the rim cannot reach costs
-/// one comparison.
-fn rim_vignette(
-    rig: &OpticalRig,
-    sensor: &SensorSpec,
-    s: &Setup,
-    rim: &FrontRim,
-    depth_mm: &[f32],
-    out: &mut [f32],
-) {
-    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
-    let pitch = sensor.pixel_pitch_um * 1e-3;
-    let rlt = rig.lens_rotation().transpose();
-    let du = rlt * (rig.sensor_rotation() * Vector3::x()) * pitch;
-    let dv = rlt * (rig.sensor_rotation() * Vector3::y()) * pitch;
-    let d00 = rlt * pixel_center(rig, sensor, 0, 0) - Vector3::new(0.0, 0.0, s.exit_z);
-    let pupil = rig.lens.entrance_pupil_radius;
-    let m_p = s.exit_radius / pupil;
-    // Bundles within this field tangent pass whole (even at the pupil's full size).
-    let clear = (rim.radius_mm - pupil).max(0.0) / rim.distance_mm.max(1e-12);
-    for j in 0..h {
-        for i in 0..w {
-            let d = d00 + du * i as f64 + dv * j as f64;
-            let tan_field = m_p * d.xy().norm() / d.z.abs();
-            if tan_field <= clear {
-                continue;
-            }
-            let z = depth_mm[j * w + i] as f64;
-            let distance = if z.is_finite() {
-                rig.lens.entrance_pupil - z
-            } else {
-                f64::INFINITY
-            };
-            out[j * w + i] *= rim.transmission(pupil, tan_field, distance) as f32;
-        }
-    }
-}
-
-/// Applies the blur to the sharp image and packs the ground truth with it.
-fn finish(
-    sharp: Vec<f32>,
-    depth_mm: Vec<f32>,
-    blur_px: Vec<f32>,
-    width: usize,
-    height: usize,
-) -> Rendered {
-    let mut sat = SummedArea::reuse(width, height, Vec::new());
-    for row in sharp.chunks_exact(width) {
-        sat.push_row(row);
-    }
-    let mut radiance = Vec::new();
-    sat.box_blur_into(&sharp, &blur_px, &mut radiance);
-    Rendered {
-        width,
-        height,
-        radiance,
-        sharp,
-        depth_mm,
-        blur_px,
-    }
-}
-
-/// Points of a disc of radius 1 in concentric rings (equal area per sample).
-fn pupil_samples(n: usize) -> Vec<(f64, f64)> {
-    let rings = ((n as f64 / std::f64::consts::PI).sqrt().ceil() as usize).max(1);
-    let mut out = Vec::new();
-    for r in 0..rings {
-        let r0 = r as f64 / rings as f64;
-        let r1 = (r + 1) as f64 / rings as f64;
-        let rho = ((r0 * r0 + r1 * r1) / 2.0).sqrt();
-        let count = ((2 * r + 1) as f64 * n as f64 / (rings * rings) as f64)
-            .round()
-            .max(1.0) as usize;
-        for k in 0..count {
-            let t = std::f64::consts::TAU * (k as f64 + 0.5 * (r % 2) as f64) / count as f64;
-            out.push((rho * t.cos(), rho * t.sin()));
-        }
-    }
-    out
-}
-
-/// The reference render: each pixel averages `samples` rays over the exit pupil.
-pub fn render_exact(
-    rig: &OpticalRig,
-    sensor: &SensorSpec,
-    scene: &Scene,
-    samples: usize,
-) -> Vec<f32> {
-    let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
-    render_exact_region(rig, sensor, scene, samples, (0, 0, w, h))
-}
-
-/// [`render_exact`] for the pixels `x0..x0+w`, `y0..y0+h` only (row-major, `w * h` values).
-pub fn render_exact_region(
-    rig: &OpticalRig,
-    sensor: &SensorSpec,
-    scene: &Scene,
-    samples: usize,
-    (x0, y0, w, h): (usize, usize, usize, usize),
-) -> Vec<f32> {
-    let s = setup(rig, scene);
-    let disc = pupil_samples(samples.max(1));
-    let pupil: Vec<Vector3<f64>> = disc
-        .iter()
-        .map(|&(a, b)| rig.exit_pupil_point(s.exit_z, a * s.exit_radius, b * s.exit_radius))
-        .collect();
-    let mut out = vec![0f32; w * h];
-    for j in 0..h {
-        for i in 0..w {
-            let px = pixel_center(rig, sensor, x0 + i, y0 + j);
-            // An aberrated lens moves the pixel's ideal bundle onto its chief ray.
-            let bundle = rig
-                .aberrated_chief_rays()
-                .and_then(|_| rig.pixel_bundle(&s.exit_center, &px));
-            let mut sum = 0.0;
-            for p in &pupil {
-                if let Some(ray) = rig.back_project(p, &px) {
-                    let ray = bundle.map_or(ray, |b| b.apply(&ray));
-                    // A ray the lens's front rim stops carries no light (the lens's own
-                    // vignetting, traced ray by ray here, a closed form in the fast path).
-                    if rig.passes_front_rim(&ray) {
-                        sum += cast(&s, &ray.origin, &ray.dir).0;
-                    }
-                }
-            }
-            out[j * w + i] = (sum / pupil.len() as f64) as f32;
-        }
-    }
-    vignette(rig, sensor, &s, (x0, y0, w, h), &mut out);
-    out
 }
