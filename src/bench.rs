@@ -163,6 +163,9 @@ pub struct OpticsBenchReport {
     /// 20 x 20 x 20 grid, best pose + focal sweep + tilt sweep, on a 300 x 200 x 400 mm box at
     /// 2 m (wider than the field of view, so planned where it is seen).
     pub volume_plan_20_ms: f64,
+    /// The best single pose and its coverage alone, without sweeps, on the same grid: what the
+    /// operator's page asks for while the volume is dragged (`"sweeps": false`).
+    pub volume_single_pose_20_ms: f64,
     /// The same for config/examples/volume.json's box (60 x 40 x 300 mm, within the view).
     pub volume_plan_example_ms: f64,
     /// Frames of each planned sweep against its lower bound, for [`iris_volumes`].
@@ -209,6 +212,9 @@ pub fn run_optics_bench(points: usize, budget: Duration) -> OpticsBenchReport {
     let volume = time_per_call(budget, || {
         black_box(plan_volume(black_box(&vp)));
     }) * 1e3;
+    let single_pose = time_per_call(budget, || {
+        black_box(crate::optics::volume::plan_single_pose(black_box(&vp)));
+    }) * 1e3;
     let volumes = iris_volumes();
     let example = time_per_call(budget, || {
         black_box(plan_volume(black_box(&volumes[0].1)));
@@ -250,6 +256,7 @@ pub fn run_optics_bench(points: usize, budget: Duration) -> OpticsBenchReport {
         ]),
         focus_general_5_axes_us: solve(&Axis::ALL),
         volume_plan_20_ms: volume,
+        volume_single_pose_20_ms: single_pose,
         volume_plan_example_ms: example,
         sweep_lengths,
     }

@@ -34,6 +34,7 @@ pub mod status;
 pub mod strict;
 pub mod sweeps;
 pub mod targets;
+pub mod web;
 
 pub use error::ApiError;
 pub use routes::router;

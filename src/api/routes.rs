@@ -259,6 +259,11 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::POST, "/v1/optics/volume", "plan_volume", "Best pose, coverage, iris resolution and sweeps for an iris volume; with \"apply\": true the rig moves to the pose (202)", || post(optics::http::volume))
         },
         Route {
+            query: schema!(optics::current::CurrentQuery),
+            response: schema!(optics::current::CurrentOptics),
+            ..base(Method::GET, "/v1/optics/current", "get_optics_current", "The optics where the axes stand, in {C} (mm): the lens's axis and pupils, the sensor's corners, the plane of sharp focus, its hinge line, the depth of field's near and far planes (for ?coc_um, default 20), the soft limits", || get(optics::current::current))
+        },
+        Route {
             body: Body::Optional("{\"axes\": [axis, ...]}, or empty for every axis"),
             ok: &[(202, JSON)],
             access: Access::Mutate,
@@ -588,6 +593,7 @@ pub fn router(state: AppState) -> Router {
     by_path
         .into_iter()
         .fold(Router::new(), |router, (path, mr)| router.route(path, mr))
+        .merge(super::web::router())
         .fallback(|| async {
             ApiError::not_found("no route has this path (GET /v1/openapi.json lists them)")
         })

@@ -101,6 +101,11 @@ impl HostPolicy {
         *self.bind.read().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// Whether the daemon listens on a loopback address only.
+    pub fn loopback_only(&self) -> bool {
+        self.addr().ip().is_loopback()
+    }
+
     /// Whether `authority` (`host[:port]`) names this daemon. Allowed: IP literals this daemon
     /// listens on (any IP when bound to all interfaces: a literal cannot be rebound), any
     /// loopback address and `localhost` when it listens on loopback or everywhere, and the

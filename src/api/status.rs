@@ -22,6 +22,16 @@ pub struct StatusResponse {
     sweeps_running: Vec<String>,
     lease: Option<crate::acquisition::lease::LeaseInfo>,
     last_event_id: u64,
+    access: Access,
+}
+
+/// How the daemon may be reached, for a client that has to say so (the operator's page).
+#[derive(Serialize, schemars::JsonSchema)]
+pub struct Access {
+    /// Mutating calls need `Authorization: Bearer <http.token>`.
+    token_required: bool,
+    /// It listens on a loopback address only; false: other machines can reach it.
+    loopback_only: bool,
 }
 
 pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
@@ -42,5 +52,9 @@ pub async fn status(State(st): State<AppState>) -> Json<StatusResponse> {
         sweeps_running: st.acq.running_sweeps(),
         lease: st.acq.lease().current(),
         last_event_id: st.acq.events().last_id(),
+        access: Access {
+            token_required: st.security.token.is_some(),
+            loopback_only: st.security.hosts.loopback_only(),
+        },
     })
 }

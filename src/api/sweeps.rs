@@ -250,6 +250,8 @@ pub fn volume_request(
         framing_px: None,
         overlap,
         apply: false,
+        sweeps: Some(true),
+        samples: false,
     };
     (request, rig)
 }

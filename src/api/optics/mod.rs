@@ -3,13 +3,16 @@
 //! {C} unless they say `image` (then {I}, mm) or `px` (pixels). A leaf for the rest of `api`:
 //! the sweep planner calls [`volume`] too.
 
+pub mod current;
 pub mod http;
 pub mod rig;
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
 use crate::optics::solve::SolveMethod;
-use crate::optics::volume::{SweepFigures, SweepKind, IRIS_DIAMETER_MM};
+use crate::optics::volume::{
+    coverage_samples, plan_single_pose, CoverageSample, SweepFigures, SweepKind, IRIS_DIAMETER_MM,
+};
 use crate::optics::{
     plan_volume, solve_focus, Axis, AxisLimits, AxisSet, CaptureVolume, Coverage, FocusProblem,
     FocusTarget, Imaging, InvalidInput, Lens, Limits, Line, Plane, PlaneSpec, Pose, SensorGrid,
@@ -193,6 +196,16 @@ pub struct VolumeRequest {
     /// `applied`).
     #[serde(default)]
     pub apply: bool,
+    /// Plan the focal and tilt sweeps (default true). `false` answers the single pose and its
+    /// coverage alone, in about a sixth of the time (`volume_single_pose_20_ms` against
+    /// `volume_plan_20_ms` in `scheimd optics bench`): what a picture that follows a drag can
+    /// ask on every move. Both sweeps are then null.
+    #[serde(default)]
+    pub sweeps: Option<bool>,
+    /// Also answer every grid sample's verdict under the single pose (`samples`: where it is,
+    /// sharp or not, in frame, pixels across an 11 mm iris, blur), for a heat map. Default false.
+    #[serde(default)]
+    pub samples: bool,
 }
 
 /// Largest `overlap` a volume request may ask for: at 0.95 a sweep already has 20 times the
@@ -226,6 +239,22 @@ pub struct DepthOfFieldResponse {
     pub effective_f_number: f64,
 }
 
+impl DepthOfFieldResponse {
+    /// The wedge of `im` for a circle of `coc_mm`, its extent along z measured at `at` ({C}).
+    pub fn of(im: &Imaging, coc_mm: f64, at: &Vector3<f64>) -> Option<DepthOfFieldResponse> {
+        depth_of_field(im, coc_mm, at).map(|d| {
+            let (near, far) = d.extent_along(at, &Vector3::z());
+            DepthOfFieldResponse {
+                near: Some(plane_spec(&d.near)),
+                far: d.far.as_ref().map(plane_spec),
+                near_extent_mm: near.is_finite().then_some(near),
+                far_extent_mm: far.is_finite().then_some(far),
+                effective_f_number: d.effective_f_number,
+            }
+        })
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct VolumeResponse {
     pub pose: Pose,
@@ -248,6 +277,10 @@ pub struct VolumeResponse {
     /// positions, and this is the optical pose of the answer's `pose`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rig: Option<RigAnswer>,
+    /// With `"samples": true`: each grid sample's verdict under `pose`, x fastest, then y, then
+    /// z (the order of `coverage`'s counts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<Vec<CoverageSample>>,
 }
 
 /// Which capture the planner prefers: `single_pose` when one pose covers every point, else the
@@ -652,18 +685,22 @@ fn volume_model(
         framing_mm: framing,
         overlap,
     };
-    let plan = plan_volume(&problem);
-    let im = Imaging::new_unchecked(lens, &plan.focus.pose);
-    let dof = depth_of_field(&im, problem.coc_mm, &center).map(|d| {
-        let (near, far) = d.extent_along(&center, &Vector3::z());
-        DepthOfFieldResponse {
-            near: Some(plane_spec(&d.near)),
-            far: d.far.as_ref().map(plane_spec),
-            near_extent_mm: near.is_finite().then_some(near),
-            far_extent_mm: far.is_finite().then_some(far),
-            effective_f_number: d.effective_f_number,
-        }
+    let plan = if req.sweeps.unwrap_or(true) {
+        plan_volume(&problem)
+    } else {
+        plan_single_pose(&problem)
+    };
+    let samples = req.samples.then(|| {
+        coverage_samples(
+            lens,
+            sensor,
+            &plan.focus.pose,
+            problem.coc_mm,
+            &problem.volume.grid(grid),
+        )
     });
+    let im = Imaging::new_unchecked(lens, &plan.focus.pose);
+    let dof = DepthOfFieldResponse::of(&im, problem.coc_mm, &center);
     let shorter_sweep = shorter(
         &plan.coverage,
         plan.focal_sweep.as_ref(),
@@ -683,5 +720,6 @@ fn volume_model(
         focal_sweep: plan.focal_sweep.as_ref().map(|s| sweep_response(lens, s)),
         tilt_sweep: plan.tilt_sweep.as_ref().map(|s| sweep_response(lens, s)),
         rig: None,
+        samples,
     })
 }

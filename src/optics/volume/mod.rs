@@ -141,6 +141,50 @@ fn evaluate_point(im: &Imaging, sensor: &SensorGrid, coc_mm: f64, x: &Vector3<f6
     }
 }
 
+/// One grid sample's verdict under one pose, for a picture of the coverage (the operator's page
+/// draws these as a heat map).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct CoverageSample {
+    /// The sample point ({C}, mm).
+    pub at_mm: [f64; 3],
+    /// Held sharp: in frame, and its blur within the circle.
+    pub sharp: bool,
+    /// Its chief ray lands on the active area.
+    pub in_frame: bool,
+    /// Pixels across an 11 mm iris there (0 when it does not image).
+    pub iris_px: f64,
+    /// Its blur diameter on the sensor (um); null when it has none (no conjugate).
+    pub blur_um: Option<f64>,
+}
+
+/// Each of `points`' verdict under one pose ([`coverage`] counts the same verdicts).
+pub fn coverage_samples(
+    lens: &Lens,
+    sensor: &SensorGrid,
+    pose: &Pose,
+    coc_mm: f64,
+    points: &[Vector3<f64>],
+) -> Vec<CoverageSample> {
+    let im = Imaging::new_unchecked(lens, pose);
+    points
+        .iter()
+        .map(|x| {
+            let s = evaluate_point(&im, sensor, coc_mm, x);
+            CoverageSample {
+                at_mm: [x.x, x.y, x.z],
+                sharp: s.sharp,
+                in_frame: s.in_frame,
+                iris_px: if s.iris_px.is_finite() {
+                    s.iris_px
+                } else {
+                    0.0
+                },
+                blur_um: s.blur_mm.is_finite().then_some(s.blur_mm * 1e3),
+            }
+        })
+        .collect()
+}
+
 /// Coverage of the box by one pose: the volume measured line by line, and the grid `points`.
 pub fn coverage(
     lens: &Lens,
@@ -268,8 +312,40 @@ fn candidate_planes(v: &CaptureVolume) -> Vec<Plane> {
     out
 }
 
-/// Plans a volume: best single pose, its coverage, and both sweeps.
+/// Plans a volume: best single pose, its coverage, and both sweeps. (Planning the two sweeps on
+/// two threads was tried and gained nothing: the tilt sweep is about three quarters of the work.)
 pub fn plan_volume(p: &VolumeProblem) -> VolumePlan {
+    let mut plan = plan_single_pose(p);
+    let points = p.volume.grid(p.grid);
+    plan.focal_sweep = planned_focal_sweep(p, &plan.focus.pose, &points);
+    plan.tilt_sweep = planned_tilt_sweep(p, &plan.focus.pose, &points);
+    plan
+}
+
+/// The focal sweep when the rig can make one: it needs a sensor-distance axis.
+fn planned_focal_sweep(
+    p: &VolumeProblem,
+    base: &Pose,
+    points: &[Vector3<f64>],
+) -> Option<SweepPlan> {
+    p.axes
+        .contains(Axis::SensorDistance)
+        .then(|| focal_sweep(p, base, points))
+}
+
+/// The tilt sweep when the rig can make one: it needs lens tilt and sensor distance.
+fn planned_tilt_sweep(
+    p: &VolumeProblem,
+    base: &Pose,
+    points: &[Vector3<f64>],
+) -> Option<SweepPlan> {
+    (p.axes.contains(Axis::SensorDistance) && p.axes.contains(Axis::LensTilt))
+        .then(|| tilt_sweep(p, base, points))
+}
+
+/// The best single pose and its coverage, without sweeps (a quarter of [`plan_volume`]'s work:
+/// what a picture that follows a drag can afford on every move).
+pub fn plan_single_pose(p: &VolumeProblem) -> VolumePlan {
     let points = p.volume.grid(p.grid);
     let half_extent = 0.5 * p.volume.size.x.max(p.volume.size.y).max(10.0);
     let mut best: Option<(Plane, FocusSolution, f64)> = None;
@@ -322,18 +398,12 @@ pub fn plan_volume(p: &VolumeProblem) -> VolumePlan {
         let plane = Plane::through(&p.volume.center, &Vector3::z()).expect("unit normal");
         (plane, sol, cov)
     });
-    let focal_sweep = p
-        .axes
-        .contains(Axis::SensorDistance)
-        .then(|| focal_sweep(p, &focus.pose, &points));
-    let tilt_sweep = (p.axes.contains(Axis::SensorDistance) && p.axes.contains(Axis::LensTilt))
-        .then(|| tilt_sweep(p, &focus.pose, &points));
     VolumePlan {
         target_plane,
         focus,
         coverage: cov,
-        focal_sweep,
-        tilt_sweep,
+        focal_sweep: None,
+        tilt_sweep: None,
     }
 }
 
