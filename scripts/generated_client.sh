@@ -7,30 +7,16 @@
 # Usage: scripts/generated_client.sh [path to a built scheimd binary]
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/lib.sh
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 bin="${1:-$target/debug/scheimd}"
 [ -x "$bin" ] || cargo build --bin scheimd
 venv="$target/generated-client-venv"
-if [ ! -x "$venv/bin/openapi-python-client" ]; then
-  if ! python3 -m venv "$venv" 2>/dev/null; then
-    sudo=""
-    [ "$(id -u)" = 0 ] || sudo="sudo"
-    $sudo apt-get update
-    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y --no-install-recommends python3-venv
-    rm -rf "$venv"
-    python3 -m venv "$venv"
-  fi
-  "$venv/bin/pip" install --quiet "openapi-python-client==0.29.1" "openapi-spec-validator==0.9.0"
-fi
+python_venv "$venv" openapi-python-client "openapi-python-client==0.29.1" "openapi-spec-validator==0.9.0"
 work=$(mktemp -d)
-port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-"$bin" serve --bind "127.0.0.1:$port" --storage "$work/sweeps" > "$work/daemon.out" 2> "$work/daemon.log" &
-daemon=$!
-trap 'kill $daemon 2>/dev/null; wait $daemon 2>/dev/null; rm -rf "$work"' EXIT
-for _ in $(seq 100); do
-  grep -q http:// "$work/daemon.out" 2>/dev/null && break
-  sleep 0.1
-done
+port=$(free_port)
+trap 'stop_daemon; rm -rf "$work"' EXIT
+start_daemon "$bin" "$work" "$port"
 "$venv/bin/python" -c "import urllib.request, sys; sys.stdout.buffer.write(urllib.request.urlopen('http://127.0.0.1:$port/v1/openapi.json').read())" > "$work/openapi.json"
 # The document is valid OpenAPI 3.1 by the specification's own schema.
 "$venv/bin/openapi-spec-validator" "$work/openapi.json"
@@ -48,8 +34,4 @@ if grep -q "WARNING" "$work/generate.log" && grep "WARNING" "$work/generate.log"
   exit 1
 fi
 PYTHONPATH="$out" "$venv/bin/python" tests/generated_client/flow.py "http://127.0.0.1:$port"
-if ! kill -0 $daemon 2>/dev/null; then
-  echo "scheimd died during the run:" >&2
-  tail -20 "$work/daemon.log" >&2
-  exit 1
-fi
+daemon_survived "$work"

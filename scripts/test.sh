@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Runs every test, the hardware backends included (features aravis and v4l2), a one-minute
-# fault soak, then schemathesis against the daemon's OpenAPI document. Installs the Debian
+# fault soak, schemathesis against the daemon's OpenAPI document, a generated client's flow,
+# then the operator's page in headless Chromium (which scripts/browser_test.sh installs,
+# with playwright-core from npm, when missing). Installs the Debian
 # packages first when they are missing: libaravis-dev and libusb-1.0-0-dev to build the
 # Aravis backend, aravis-tools for the fake GigE Vision camera the tests run, libclang-dev for
 # nokhwa's V4L2 bindings.
@@ -34,3 +36,8 @@ RUST_LOG=warn cargo run --quiet --features aravis,v4l2 --bin scheimd -- soak --m
 # Acquisition software's flow through a Python client generated from the same document
 # (PyPI openapi-python-client, in a venv under target/).
 ./scripts/generated_client.sh
+
+# The operator's page (GET /) in headless Chromium (Debian chromium, npm playwright-core):
+# home, jog, drag the volume, a planned sweep, the stage unplugged and back; screenshots in
+# target/browser-shots/.
+./scripts/browser_test.sh
