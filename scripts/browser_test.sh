@@ -54,9 +54,23 @@ sed -e "s|^port = \"sim\"|port = \"$work/stage\"|" \
     -e "s|profile = \"lenses/|profile = \"$PWD/config/lenses/|" config/sim.toml > "$work/rig.toml"
 port=$(free_port)
 start_daemon "$bin" "$work" "$port" --config "$work/rig.toml"
+first=$daemon
+# A second daemon, the built-in rig asking for a bearer token.
+token="browser-test-token-$(date +%s)-$$"
+sed -e "s|^\[http\]|[http]\ntoken = \"$token\"|" \
+    -e "s|profile = \"lenses/|profile = \"$PWD/config/lenses/|" config/sim.toml > "$work/token.toml"
+mkdir -p "$work/second"
+token_port=$(free_port)
+start_daemon "$bin" "$work/second" "$token_port" --config "$work/token.toml"
+second=$daemon
+trap 'kill "$first" "$second" 2>/dev/null; [ -n "${stage:-}" ] && kill "$stage" 2>/dev/null; rm -rf "$work"' EXIT
 shots="$target/browser-shots"
 rm -rf "$shots"
 mkdir -p "$shots"
 SCHEIMD_URL="http://127.0.0.1:$port" SIM_CONTROL="$work/control" SHOTS_DIR="$shots" \
+  TOKEN_URL="http://127.0.0.1:$token_port" TOKEN="$token" \
   CHROMIUM="$chromium" node tests/browser/page.test.mjs
+daemon=$first
 daemon_survived "$work"
+daemon=$second
+daemon_survived "$work/second"

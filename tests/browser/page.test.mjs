@@ -4,7 +4,8 @@
 // runs a planned sweep to its end with the gallery filled, then unplugs the simulated stage
 // (its control socket) and sees the banner come and go. A screenshot of each step is kept.
 //
-// Environment: SCHEIMD_URL, SIM_CONTROL (the scheim-sim control socket), SHOTS_DIR, CHROMIUM.
+// Environment: SCHEIMD_URL, SIM_CONTROL (the scheim-sim control socket), SHOTS_DIR, CHROMIUM;
+// TOKEN_URL and TOKEN: a second daemon, one that asks for a bearer token.
 import { chromium } from 'playwright-core';
 import fs from 'node:fs';
 import net from 'node:net';
@@ -175,6 +176,37 @@ try {
       null, { timeout: 30000 });
     check((await page.textContent('#conn')) === 'stage linked', 'the link pill is back');
   });
+
+  // A daemon that asks for a bearer token (TOKEN_URL, TOKEN): the page asks for it once, keeps
+  // it for the tab, and its changes then go through.
+  if (process.env.TOKEN_URL) {
+    await page.goto('about:blank');
+    await step('token-asked', async () => {
+      await page.goto(`${process.env.TOKEN_URL}/`);
+      await page.waitForSelector('#token-form', { state: 'visible', timeout: 10000 });
+      check((await page.textContent('#message')).includes('bearer token'), 'the page says why it asks');
+      await page.fill('#token', process.env.TOKEN);
+      await page.click('#token-form button[type=submit]');
+      // The coverage, a POST, waited for the token.
+      await page.waitForFunction(() => document.getElementById('coverage').textContent.includes('single pose'), null, { timeout: 20000 });
+      await page.click('#home');
+      await page.waitForFunction(
+        () => [...document.querySelectorAll('#axes tbody tr .state')].every((e) => e.textContent === 'homed'),
+        null, { timeout: 60000 });
+    });
+    await step('token-kept', async () => {
+      await page.reload();
+      await page.waitForFunction(() => document.querySelectorAll('#axes tbody tr').length === 5);
+      await page.waitForTimeout(1500);
+      check(await page.isHidden('#token-form'), 'not asked again in the same tab');
+      // A change that needs the token, after the reload: a jog.
+      const before = await measured('lens_tilt');
+      await page.click('#axes tr[data-axis="lens_tilt"] .jog-plus');
+      await page.waitForFunction(
+        (b) => Math.abs(parseFloat(document.querySelector('#axes tr[data-axis="lens_tilt"] .measured').textContent) - b - 1) < 0.01,
+        before, { timeout: 20000 });
+    });
+  }
 
   check(errors.length === 0, `console errors: ${JSON.stringify(errors)}`);
   figures.console_errors = errors.length;

@@ -144,6 +144,7 @@ function setupToken() {
     sessionStorage.setItem('scheimd-token', state.token);
     $('token-form').hidden = true;
     say(state.token ? 'token kept for this tab' : 'token cleared');
+    if (state.token) requestCoverage(true);
   };
 }
 
@@ -266,7 +267,12 @@ async function pollStatus() {
     ]);
     state.status = st;
     state.current = cur;
-    if (state.resetsSeen === null) state.resetsSeen = st.stage.resets;
+    if (state.resetsSeen === null) {
+      state.resetsSeen = st.stage.resets;
+      // The first coverage, once it is known whether a token must come first (planning is a
+      // POST, which a daemon with a token refuses without it).
+      if (!(st.access.token_required && !state.token)) requestCoverage(true);
+    }
     renderStage(st);
     drawOptics();
   } catch (e) {
@@ -570,7 +576,8 @@ function drawOptics() {
   const cur = state.current;
   for (const view of VIEWS) {
     const svg = $(view.id);
-    const win = windowOf(svg, view.v, state.viewMode);
+    // While a drag runs the windows stay where it started: the box moves, not the picture.
+    const win = (state.frozen && state.frozen[view.id]) || windowOf(svg, view.v, state.viewMode);
     svg.textContent = '';
     const g = el('g', {}, svg);
     drawHeat(g, view.v, win);
@@ -639,6 +646,7 @@ function setupDrag() {
       drag = { kind, at, center: [...state.volume.center], size: [...state.volume.size],
                win: at.win };
       state.dragging = true;
+      state.frozen = Object.fromEntries(VIEWS.map((w) => [w.id, windowOf($(w.id), w.v, state.viewMode)]));
     });
     svg.addEventListener('pointermove', (ev) => {
       if (!drag) return;
@@ -667,6 +675,8 @@ function setupDrag() {
       if (!drag) return;
       drag = null;
       state.dragging = false;
+      state.frozen = null;
+      drawOptics();
       requestCoverage(true);
     };
     svg.addEventListener('pointerup', end);
@@ -1050,7 +1060,6 @@ function setup() {
   setupEvents();
   pollStatus();
   pollQuality();
-  requestCoverage(true);
   refreshSweepList().catch((e) => say(e.message, true));
 }
 
