@@ -15,20 +15,13 @@ mod common;
 
 use common::{http, serve_rig, temp_storage};
 
-/// The page's three files, as the daemon serves them.
-const PAGE: [(&str, &str); 3] = [
-    ("/", "text/html"),
-    ("/ui/app.js", "text/javascript"),
-    ("/ui/style.css", "text/css"),
-];
-
 #[test]
 fn the_page_is_unframeable_small_and_calls_only_the_documented_api() {
     let s = serve_rig(SimRigOptions::new(temp_storage("page-files")));
     let mut bytes = 0;
     let mut script = String::new();
     let mut html = String::new();
-    for (path, mime) in PAGE {
+    for (path, mime, _) in scheimd::api::web::FILES {
         let r = http(s.addr, "GET", path, "");
         assert_eq!(r.status, 200, "{path}");
         assert!(
@@ -51,8 +44,8 @@ fn the_page_is_unframeable_small_and_calls_only_the_documented_api() {
             "{path}"
         );
         bytes += r.body.len();
-        if path == "/ui/app.js" {
-            script = r.text();
+        if path.ends_with(".js") {
+            script.push_str(&r.text());
         }
         if path == "/" {
             // Nothing from elsewhere: every src and href is this daemon's.

@@ -1,7 +1,7 @@
-//! The operator's page (`GET /`): one HTML file, one script and one style sheet, embedded in
-//! the binary as they are in `src/api/web/` (no CDN, no build step, no dependency). The page uses
+//! The operator's page (`GET /`): one HTML file, one style sheet and six small ES modules,
+//! embedded in the binary as they are in `src/api/web/` (no CDN, no build step, no dependency). The page uses
 //! only the public API and its event stream, so it is one more client of the daemon, with no
-//! route of its own beyond these three files.
+//! route of its own beyond these files.
 //!
 //! The page can move motors, so it must never be usable from another site: besides the API's own
 //! guards (a request from another origin may change nothing, [`super::guard::site`]), it refuses
@@ -14,9 +14,28 @@ use axum::response::IntoResponse;
 use axum::routing::get;
 use axum::Router;
 
-const INDEX: &str = include_str!("web/index.html");
-const SCRIPT: &str = include_str!("web/app.js");
-const STYLE: &str = include_str!("web/style.css");
+/// The page's files: path, media type, body. The script is six ES modules, one per panel
+/// (`main.js` imports the rest); a browser loads them as they are, with no bundler.
+pub const FILES: [(&str, &str, &str); 8] = [
+    (
+        "/",
+        "text/html; charset=utf-8",
+        include_str!("web/index.html"),
+    ),
+    (
+        "/ui/style.css",
+        "text/css; charset=utf-8",
+        include_str!("web/style.css"),
+    ),
+    ("/ui/main.js", JS, include_str!("web/main.js")),
+    ("/ui/api.js", JS, include_str!("web/api.js")),
+    ("/ui/stage.js", JS, include_str!("web/stage.js")),
+    ("/ui/live.js", JS, include_str!("web/live.js")),
+    ("/ui/optics.js", JS, include_str!("web/optics.js")),
+    ("/ui/sweeps.js", JS, include_str!("web/sweeps.js")),
+];
+
+const JS: &str = "text/javascript; charset=utf-8";
 
 /// Everything the page may load or call: this daemon, and nothing inline.
 const POLICY: &str = "default-src 'none'; script-src 'self'; style-src 'self'; \
@@ -38,22 +57,22 @@ fn asset(mime: &'static str, body: &'static str) -> impl IntoResponse {
     )
 }
 
-/// The page's three files, at `/`, `/ui/app.js` and `/ui/style.css`.
+/// The page's files, each at its path.
 pub fn router<S: Clone + Send + Sync + 'static>() -> Router<S> {
-    Router::new()
-        .route(
-            "/",
-            get(|| async { asset("text/html; charset=utf-8", INDEX) }),
-        )
-        .route(
-            "/ui/app.js",
-            get(|| async { asset("text/javascript; charset=utf-8", SCRIPT) }),
-        )
-        .route(
-            "/ui/style.css",
-            get(|| async { asset("text/css; charset=utf-8", STYLE) }),
-        )
+    FILES
+        .iter()
+        .fold(Router::new(), |router, &(path, mime, body)| {
+            router.route(path, get(move || async move { asset(mime, body) }))
+        })
 }
 
-/// The page's weight (bytes, uncompressed): its three files.
-pub const PAGE_BYTES: usize = INDEX.len() + SCRIPT.len() + STYLE.len();
+/// The page's weight (bytes, uncompressed): all its files.
+pub const PAGE_BYTES: usize = {
+    let mut total = 0;
+    let mut i = 0;
+    while i < FILES.len() {
+        total += FILES[i].2.len();
+        i += 1;
+    }
+    total
+};

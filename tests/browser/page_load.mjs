@@ -87,9 +87,9 @@ const browser = await chromium.launch({
 });
 const out = { runs: [] };
 try {
-  // The page's weight: its three files as served.
+  // The page's weight: its files as served (src/api/web.rs FILES).
   let bytes = 0;
-  for (const p of ['/', '/ui/app.js', '/ui/style.css']) bytes += (await (await fetch(`${base}${p}`)).arrayBuffer()).byteLength;
+  for (const p of ['/', '/ui/style.css', '/ui/main.js', '/ui/api.js', '/ui/stage.js', '/ui/live.js', '/ui/optics.js', '/ui/sweeps.js']) bytes += (await (await fetch(`${base}${p}`)).arrayBuffer()).byteLength;
   out.page_bytes = bytes;
   await waitOp((await call('POST', '/v1/stage/home')).url);
   const page = await browser.newPage({ viewport: { width: 1400, height: 1600 } });
