@@ -343,6 +343,7 @@ fn serve(
             };
             let rig = if sim { "the built-in simulated rig" } else { "the configured rig" };
             say(format!("scheimd on {rig}: http://{addr}/v1/status (sweeps in {})", storage.display()));
+            say(format!("the operator's page: http://{addr}/ (open it in a browser)"));
             say(format!("try: curl -s http://{addr}/v1/status"));
             say(format!("     curl -s -X POST http://{addr}/v1/stage/home"));
             say(format!("     curl -s --json '{{\"sensor_distance_mm\": 160}}' http://{addr}/v1/stage/move"));
