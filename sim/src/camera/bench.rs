@@ -252,14 +252,12 @@ fn blur_against_exact(lens: &LensFile, pose: &PoseFile) -> Result<serde_json::Va
     let z = -2000.0;
     let scene = Scene {
         background: 0.1,
-        planes: vec![TexturedPlane {
-            rotation_deg: 0.0,
-            center_mm: [0.0, 0.0, z],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 1000.0,
-            height_mm: 1000.0,
-            texture: Texture::SlantedEdge { angle_deg: 90.0 },
-        }],
+        planes: vec![TexturedPlane::facing(
+            [0.0, 0.0, z],
+            [1000.0, 1000.0],
+            0.0,
+            Texture::SlantedEdge { angle_deg: 90.0 },
+        )],
     };
     let mut renderer = FastRenderer::default();
     let (w, h) = (sensor.width_px as usize, sensor.height_px as usize);
@@ -320,17 +318,15 @@ fn corners_against_tracer(lens: &LensFile, pose: &PoseFile) -> Result<serde_json
     let rotation = 7f64;
     let scene = Scene {
         background: 0.1,
-        planes: vec![TexturedPlane {
-            rotation_deg: rotation,
-            center_mm: [0.0, 0.0, z],
-            normal: [0.0, 0.0, 1.0],
-            width_mm: 30.0,
-            height_mm: 24.0,
-            texture: Texture::Chessboard {
+        planes: vec![TexturedPlane::facing(
+            [0.0, 0.0, z],
+            [30.0, 24.0],
+            rotation,
+            Texture::Chessboard {
                 inner_corners: [cols, rows],
                 square_mm: square,
             },
-        }],
+        )],
     };
     let rig = focused_flat(lens, pose, z, 0.0)?;
     let pitch = sensor.pixel_pitch_um * 1e-3;

@@ -143,6 +143,26 @@ pub struct TexturedPlane {
     pub rotation_deg: f64,
 }
 
+impl TexturedPlane {
+    /// A plate square to the camera (normal +z) centred at `center_mm`, `size_mm` wide and
+    /// high, turned by `rotation_deg` in its plane.
+    pub fn facing(
+        center_mm: [f64; 3],
+        size_mm: [f64; 2],
+        rotation_deg: f64,
+        texture: Texture,
+    ) -> TexturedPlane {
+        TexturedPlane {
+            center_mm,
+            normal: [0.0, 0.0, 1.0],
+            width_mm: size_mm[0],
+            height_mm: size_mm[1],
+            texture,
+            rotation_deg,
+        }
+    }
+}
+
 fn default_normal() -> [f64; 3] {
     [0.0, 0.0, 1.0]
 }

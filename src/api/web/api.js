@@ -82,32 +82,24 @@ export const LEASE_TTL_S = 120;
 export async function ensureLease() {
   const now = Date.now();
   if (state.lease && state.lease.expires - now > 30_000) return state.lease.id;
-  const headers = { 'Content-Type': 'application/json' };
-  if (state.token) headers.Authorization = `Bearer ${state.token}`;
   if (state.lease) {
-    const r = await fetch(`/v1/lease/${encodeURIComponent(state.lease.id)}`, {
-      method: 'PUT', headers, body: JSON.stringify({ ttl_s: LEASE_TTL_S }),
-    });
-    if (r.ok) {
+    try {
+      await api('PUT', `/v1/lease/${encodeURIComponent(state.lease.id)}`, { ttl_s: LEASE_TTL_S });
       state.lease.expires = now + LEASE_TTL_S * 1000;
       return state.lease.id;
+    } catch (e) {
+      // Lapsed or taken back: take a new one.
+      state.lease = null;
     }
-    state.lease = null;
   }
-  const r = await fetch('/v1/lease', {
-    method: 'POST', headers, body: JSON.stringify({ holder: 'operator page', ttl_s: LEASE_TTL_S }),
-  });
-  const data = await r.json().catch(() => null);
-  if (r.status === 401) showTokenForm('This daemon asks for its bearer token for any change.');
-  if (!r.ok) throw new ApiError(r.status, data);
+  const data = await api('POST', '/v1/lease', { holder: 'operator page', ttl_s: LEASE_TTL_S });
   state.lease = { id: data.id, expires: now + LEASE_TTL_S * 1000 };
   return data.id;
 }
 
 export async function releaseLease() {
   if (!state.lease) return;
-  const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
-  await fetch(`/v1/lease/${encodeURIComponent(state.lease.id)}`, { method: 'DELETE', headers });
+  await api('DELETE', `/v1/lease/${encodeURIComponent(state.lease.id)}`);
   state.lease = null;
   say('lease given back');
 }

@@ -315,8 +315,8 @@ fn candidate_planes(v: &CaptureVolume) -> Vec<Plane> {
 /// Plans a volume: best single pose, its coverage, and both sweeps. (Planning the two sweeps on
 /// two threads was tried and gained nothing: the tilt sweep is about three quarters of the work.)
 pub fn plan_volume(p: &VolumeProblem) -> VolumePlan {
-    let mut plan = plan_single_pose(p);
     let points = p.volume.grid(p.grid);
+    let mut plan = single_pose_on(p, &points);
     plan.focal_sweep = planned_focal_sweep(p, &plan.focus.pose, &points);
     plan.tilt_sweep = planned_tilt_sweep(p, &plan.focus.pose, &points);
     plan
@@ -346,7 +346,11 @@ fn planned_tilt_sweep(
 /// The best single pose and its coverage, without sweeps (a quarter of [`plan_volume`]'s work:
 /// what a picture that follows a drag can afford on every move).
 pub fn plan_single_pose(p: &VolumeProblem) -> VolumePlan {
-    let points = p.volume.grid(p.grid);
+    single_pose_on(p, &p.volume.grid(p.grid))
+}
+
+/// [`plan_single_pose`] with the grid's points already made.
+fn single_pose_on(p: &VolumeProblem, points: &[Vector3<f64>]) -> VolumePlan {
     let half_extent = 0.5 * p.volume.size.x.max(p.volume.size.y).max(10.0);
     let mut best: Option<(Plane, FocusSolution, f64)> = None;
     for plane in candidate_planes(&p.volume) {
@@ -381,7 +385,7 @@ pub fn plan_single_pose(p: &VolumeProblem) -> VolumePlan {
         }
     }
     let best = best.map(|(plane, sol, _)| {
-        let cov = coverage(&p.lens, &p.sensor, &sol.pose, p.coc_mm, &p.volume, &points);
+        let cov = coverage(&p.lens, &p.sensor, &sol.pose, p.coc_mm, &p.volume, points);
         (plane, sol, cov)
     });
     let (target_plane, focus, cov) = best.unwrap_or_else(|| {
@@ -394,7 +398,7 @@ pub fn plan_single_pose(p: &VolumeProblem) -> VolumePlan {
             framing_error_mm: None,
             iterations: 0,
         };
-        let cov = coverage(&p.lens, &p.sensor, &p.current, p.coc_mm, &p.volume, &points);
+        let cov = coverage(&p.lens, &p.sensor, &p.current, p.coc_mm, &p.volume, points);
         let plane = Plane::through(&p.volume.center, &Vector3::z()).expect("unit normal");
         (plane, sol, cov)
     });
