@@ -259,6 +259,20 @@ impl Device {
         position: i32,
         code: u8,
     ) -> u16 {
+        self.emit_at(kind, axis, move_id, position, code, 0)
+    }
+
+    /// [`Device::emit`] with the device time the event happened at (us since boot): what a
+    /// `Triggered` event carries on the wire.
+    pub fn emit_at(
+        &mut self,
+        kind: EventKind,
+        axis: u8,
+        move_id: u16,
+        position: i32,
+        code: u8,
+        time_us: u64,
+    ) -> u16 {
         let e = Event {
             seq: self.next_event,
             kind,
@@ -266,6 +280,7 @@ impl Device {
             move_id,
             position,
             code,
+            time_us,
         };
         self.next_event = self.next_event.wrapping_add(1);
         self.history.push_overwrite(e);

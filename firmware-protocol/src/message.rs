@@ -4,6 +4,16 @@
 /// Axis number meaning "every axis" (Stop).
 pub const ALL_AXES: u8 = 0xFF;
 
+/// Most axes one [`Request::QueueStep`] can move (its axis mask is one byte).
+pub const STEP_AXES: usize = 8;
+
+/// Steps a device holds queued for its trigger output (PROTOCOL.md, "Triggered runs"): a host
+/// keeps at most this many queued and not yet fired.
+pub const STEP_QUEUE: usize = 16;
+
+/// The `axis` of a [`EventKind::Triggered`] event whose step moved no axis.
+pub const NO_AXIS: u8 = 0xFF;
+
 /// Host to device.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Request {
@@ -28,6 +38,27 @@ pub enum Request {
     EmergencyStop,
     /// 0x14: clear latched faults.
     ClearFaults,
+    /// 0x15: configure the trigger output: which line, its polarity and pulse width, how long
+    /// the axes of a step stand still before it fires, and how long after it fires the next
+    /// step may start moving (the camera's exposure, and its readout on a rolling shutter).
+    TriggerSetup {
+        line: u8,
+        /// 0: the pulse is high (rising edge), 1: low (falling edge).
+        polarity: u8,
+        pulse_us: u16,
+        settle_us: u32,
+        dwell_us: u32,
+    },
+    /// 0x16: append one step to the trigger queue: move the axes whose bit is set in `axes` to
+    /// `targets[axis]` (absolute steps), together; when all stand still and `settle_us` has
+    /// passed, fire the trigger; `dwell_us` later, start the next queued step. Its `step` id
+    /// names the step's `MotionDone` and `Triggered` events.
+    QueueStep {
+        step: u16,
+        axes: u8,
+        /// Indexed by axis; only the entries whose bit is set in `axes` are on the wire.
+        targets: [i32; STEP_AXES],
+    },
 }
 
 /// Result codes of [`DeviceMessage::Ack`] and friends.
@@ -45,6 +76,8 @@ pub enum Status {
     NotSynced = 7,
     /// GetEvents asked for events older than the device still holds.
     EventsLost = 8,
+    /// The trigger output does not exist (TriggerSetup) or is not configured (QueueStep).
+    NoTrigger = 9,
 }
 
 impl Status {
@@ -60,6 +93,7 @@ impl Status {
             6 => BadMessage,
             7 => NotSynced,
             8 => EventsLost,
+            9 => NoTrigger,
             _ => return None,
         })
     }
@@ -93,6 +127,10 @@ pub enum EventKind {
     Fault = 4,
     /// A Stop or EmergencyStop ended a move before its target.
     Stopped = 5,
+    /// The trigger output fired for step `move_id`: `axis` is the step's lowest axis (or
+    /// [`NO_AXIS`]) and `position` its measured position at the edge, `code` the low byte of
+    /// the pulses fired since the last TriggerSetup, `time_us` the device time of the edge.
+    Triggered = 6,
 }
 
 impl EventKind {
@@ -103,6 +141,7 @@ impl EventKind {
             3 => EventKind::LimitHit,
             4 => EventKind::Fault,
             5 => EventKind::Stopped,
+            6 => EventKind::Triggered,
             _ => return None,
         })
     }
@@ -117,6 +156,9 @@ pub struct Event {
     pub move_id: u16,
     pub position: i32,
     pub code: u8,
+    /// Device time of the event (us since boot). On the wire for [`EventKind::Triggered`]
+    /// only (the edge's time, to match it with the camera's exposure); 0 for other kinds.
+    pub time_us: u64,
 }
 
 /// Axis kinds (AxisInfoReply.kind): the unit of `steps_per_kilounit`.
@@ -302,6 +344,32 @@ impl Request {
             Request::Stop { axis } => w.u8(0x12).u8(axis),
             Request::EmergencyStop => w.u8(0x13),
             Request::ClearFaults => w.u8(0x14),
+            Request::TriggerSetup {
+                line,
+                polarity,
+                pulse_us,
+                settle_us,
+                dwell_us,
+            } => w
+                .u8(0x15)
+                .u8(line)
+                .u8(polarity)
+                .u16(pulse_us)
+                .u32(settle_us)
+                .u32(dwell_us),
+            Request::QueueStep {
+                step,
+                axes,
+                targets,
+            } => {
+                w.u8(0x16).u16(step).u8(axes);
+                for (i, t) in targets.iter().enumerate() {
+                    if axes & (1 << i) != 0 {
+                        w.i32(*t);
+                    }
+                }
+                &mut w
+            }
         };
         w.done()
     }
@@ -326,6 +394,31 @@ impl Request {
             0x12 => Request::Stop { axis: r.u8()? },
             0x13 => Request::EmergencyStop,
             0x14 => Request::ClearFaults,
+            0x15 => Request::TriggerSetup {
+                line: r.u8()?,
+                polarity: match r.u8()? {
+                    p @ (0 | 1) => p,
+                    _ => return Err(DecodeError::BadValue),
+                },
+                pulse_us: r.u16()?,
+                settle_us: r.u32()?,
+                dwell_us: r.u32()?,
+            },
+            0x16 => {
+                let step = r.u16()?;
+                let axes = r.u8()?;
+                let mut targets = [0i32; STEP_AXES];
+                for (i, t) in targets.iter_mut().enumerate() {
+                    if axes & (1 << i) != 0 {
+                        *t = r.i32()?;
+                    }
+                }
+                Request::QueueStep {
+                    step,
+                    axes,
+                    targets,
+                }
+            }
             id => return Err(DecodeError::UnknownId(id)),
         };
         r.end()?;
@@ -400,14 +493,19 @@ impl DeviceMessage {
                 .u64(device_time_us)
                 .u8(flags),
             DeviceMessage::Ack { req, status } => w.u8(0x8F).u8(req).u8(status as u8),
-            DeviceMessage::Event(e) => w
-                .u8(0xC0)
-                .u16(e.seq)
-                .u8(e.kind as u8)
-                .u8(e.axis)
-                .u16(e.move_id)
-                .i32(e.position)
-                .u8(e.code),
+            DeviceMessage::Event(e) => {
+                w.u8(0xC0)
+                    .u16(e.seq)
+                    .u8(e.kind as u8)
+                    .u8(e.axis)
+                    .u16(e.move_id)
+                    .i32(e.position)
+                    .u8(e.code);
+                if e.kind == EventKind::Triggered {
+                    w.u64(e.time_us);
+                }
+                &mut w
+            }
         };
         w.done()
     }
@@ -452,14 +550,24 @@ impl DeviceMessage {
                 req: r.u8()?,
                 status: Status::from_u8(r.u8()?).ok_or(DecodeError::BadValue)?,
             },
-            0xC0 => DeviceMessage::Event(Event {
-                seq: r.u16()?,
-                kind: EventKind::from_u8(r.u8()?).ok_or(DecodeError::BadValue)?,
-                axis: r.u8()?,
-                move_id: r.u16()?,
-                position: r.i32()?,
-                code: r.u8()?,
-            }),
+            0xC0 => {
+                let seq = r.u16()?;
+                let kind = EventKind::from_u8(r.u8()?).ok_or(DecodeError::BadValue)?;
+                let (axis, move_id, position, code) = (r.u8()?, r.u16()?, r.i32()?, r.u8()?);
+                let time_us = match kind {
+                    EventKind::Triggered => r.u64()?,
+                    _ => 0,
+                };
+                DeviceMessage::Event(Event {
+                    seq,
+                    kind,
+                    axis,
+                    move_id,
+                    position,
+                    code,
+                    time_us,
+                })
+            }
             id => return Err(DecodeError::UnknownId(id)),
         };
         r.end()?;

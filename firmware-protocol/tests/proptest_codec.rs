@@ -23,11 +23,40 @@ fn request() -> impl Strategy<Value = Request> {
         any::<u8>().prop_map(|axis| Request::Stop { axis }),
         Just(Request::EmergencyStop),
         Just(Request::ClearFaults),
+        (
+            any::<u8>(),
+            0u8..=1,
+            any::<u16>(),
+            any::<u32>(),
+            any::<u32>()
+        )
+            .prop_map(|(line, polarity, pulse_us, settle_us, dwell_us)| {
+                Request::TriggerSetup {
+                    line,
+                    polarity,
+                    pulse_us,
+                    settle_us,
+                    dwell_us,
+                }
+            }),
+        // Entries off the mask are not on the wire, so they decode as 0.
+        (any::<u16>(), any::<u8>(), any::<[i32; 8]>()).prop_map(|(step, axes, mut targets)| {
+            for (i, t) in targets.iter_mut().enumerate() {
+                if axes & (1 << i) == 0 {
+                    *t = 0;
+                }
+            }
+            Request::QueueStep {
+                step,
+                axes,
+                targets,
+            }
+        }),
     ]
 }
 
 fn status() -> impl Strategy<Value = Status> {
-    (0u8..=8).prop_map(|v| Status::from_u8(v).unwrap())
+    (0u8..=9).prop_map(|v| Status::from_u8(v).unwrap())
 }
 
 fn device_message() -> impl Strategy<Value = DeviceMessage> {
@@ -120,22 +149,30 @@ fn device_message() -> impl Strategy<Value = DeviceMessage> {
         (any::<u8>(), status()).prop_map(|(req, status)| DeviceMessage::Ack { req, status }),
         (
             any::<u16>(),
-            1u8..=5,
+            1u8..=6,
             any::<u8>(),
             any::<u16>(),
             any::<i32>(),
-            any::<u8>()
+            any::<u8>(),
+            any::<u64>()
         )
-            .prop_map(
-                |(seq, kind, axis, move_id, position, code)| DeviceMessage::Event(Event {
+            .prop_map(|(seq, kind, axis, move_id, position, code, time_us)| {
+                let kind = EventKind::from_u8(kind).unwrap();
+                DeviceMessage::Event(Event {
                     seq,
-                    kind: EventKind::from_u8(kind).unwrap(),
+                    kind,
                     axis,
                     move_id,
                     position,
-                    code
+                    code,
+                    // Only a Triggered event carries its time on the wire.
+                    time_us: if kind == EventKind::Triggered {
+                        time_us
+                    } else {
+                        0
+                    },
                 })
-            ),
+            }),
     ]
 }
 

@@ -69,6 +69,8 @@ fn every_vector_in_the_spec_decodes_and_round_trips() {
         "Stop",
         "EmergencyStop",
         "ClearFaults",
+        "TriggerSetup",
+        "QueueStep",
         "IdentifyReply",
         "Pong",
         "AxisInfoReply",

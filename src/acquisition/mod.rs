@@ -746,6 +746,7 @@ pub fn stage_error_kind(e: &StageError) -> &'static str {
         StageError::Busy { .. } => "busy",
         StageError::Shutdown => "shutdown",
         StageError::ConfigMismatch { .. } => "config_mismatch",
+        StageError::NoTriggerOutput(_) => "no_trigger_output",
     }
 }
 

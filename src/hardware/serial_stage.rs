@@ -13,7 +13,8 @@
 
 use super::motion::{self, Command, Completion, MotionCore, Outcome, Ticket};
 use super::stage::{
-    AxisConfig, DeviceInfo, MoveReport, Stage, StageError, StageFuture, StageStatus,
+    AxisConfig, DeviceInfo, MoveReport, Stage, StageError, StageFuture, StageStatus, TriggerFired,
+    TriggerSink, TriggerTiming,
 };
 use crate::optics::Axis;
 use firmware_protocol::host::HostConfig;
@@ -61,6 +62,8 @@ const WRITE_TIMEOUT: Duration = Duration::from_millis(100);
 enum Reply {
     Motion(oneshot::Sender<Result<MoveReport, StageError>>),
     Answer(oneshot::Sender<Result<(), StageError>>),
+    /// A triggered run: its end, and where its pulses go as they come.
+    Run(oneshot::Sender<Result<MoveReport, StageError>>, TriggerSink),
 }
 
 enum Request {
@@ -280,6 +283,28 @@ impl Stage for SerialStage {
         Box::pin(self.answer(Command::ClearFaults))
     }
 
+    fn run_triggered<'a>(
+        &'a self,
+        timing: TriggerTiming,
+        steps: &'a [Vec<(Axis, f64)>],
+        fired: TriggerSink,
+    ) -> StageFuture<'a, MoveReport> {
+        Box::pin(async move {
+            let mut checked = Vec::with_capacity(steps.len());
+            for step in steps {
+                checked.push(self.checked_targets(step)?);
+            }
+            let (tx, rx) = oneshot::channel();
+            let command = Command::Run {
+                timing,
+                steps: checked,
+            };
+            self.shared
+                .post(Request::Command(command, Reply::Run(tx, fired)))?;
+            rx.await.map_err(|_| StageError::Shutdown)?
+        })
+    }
+
     fn status(&self) -> StageStatus {
         self.shared.status.borrow().clone()
     }
@@ -455,26 +480,42 @@ impl PortLoop {
         self.core.handle_port_lost(now);
     }
 
-    /// The status first, then the answers (the core holds them back until it is taken).
+    /// The status first, then the pulses, then the answers (the core holds them back until
+    /// the status is taken).
     fn publish(&mut self) {
         loop {
             if let Some(s) = self.core.poll_status() {
                 self.status.send_replace(s);
             }
+            while let Some(p) = self.core.poll_pulse() {
+                if let Some(Reply::Run(_, sink)) = self.replies.get(&p.ticket) {
+                    let measured = p
+                        .measured
+                        .iter()
+                        .filter_map(|&(i, v)| self.core.axis(i).map(|c| (c.axis, v)))
+                        .collect();
+                    let _ = sink.send(TriggerFired {
+                        step: p.step,
+                        device_time_us: p.device_time_us,
+                        pulse: p.pulse,
+                        measured,
+                    });
+                }
+            }
             let Some(Completion { ticket, result }) = self.core.poll_completion() else {
                 break;
             };
             match (self.replies.remove(&ticket), result) {
-                (Some(Reply::Motion(tx)), Ok(Outcome::Motion(report))) => {
+                (Some(Reply::Motion(tx) | Reply::Run(tx, _)), Ok(Outcome::Motion(report))) => {
                     let _ = tx.send(Ok(report));
                 }
                 (Some(Reply::Answer(tx)), Ok(_)) => {
                     let _ = tx.send(Ok(()));
                 }
-                (Some(Reply::Motion(tx)), Ok(Outcome::Answered)) => {
+                (Some(Reply::Motion(tx) | Reply::Run(tx, _)), Ok(Outcome::Answered)) => {
                     let _ = tx.send(Err(StageError::Shutdown));
                 }
-                (Some(Reply::Motion(tx)), Err(e)) => {
+                (Some(Reply::Motion(tx) | Reply::Run(tx, _)), Err(e)) => {
                     let _ = tx.send(Err(e));
                 }
                 (Some(Reply::Answer(tx)), Err(e)) => {

@@ -206,7 +206,37 @@ pub enum StageError {
     Shutdown,
     #[error("{axis}: the config disagrees with the device: {detail}")]
     ConfigMismatch { axis: Axis, detail: String },
+    #[error("the stage has no trigger output: {0}")]
+    NoTriggerOutput(String),
 }
+
+/// How the stage's trigger output fires in a triggered run (PROTOCOL.md section 5a).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TriggerTiming {
+    /// Every axis of a step stands still this long before the pulse (the axes' settle time).
+    pub settle: std::time::Duration,
+    /// The pose is held this long after the edge: the exposure on a global shutter, exposure
+    /// and readout on a rolling one.
+    pub dwell: std::time::Duration,
+    /// The pulse's width.
+    pub pulse: std::time::Duration,
+}
+
+/// One pulse of the trigger output in a triggered run, as the device reported it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TriggerFired {
+    /// The step's index in the run.
+    pub step: usize,
+    /// The device's clock at the edge (us since its boot).
+    pub device_time_us: u64,
+    /// The low byte of the device's pulse count since the run's setup.
+    pub pulse: u8,
+    /// Where the step's axes were measured when they stood still for it (degrees or mm).
+    pub measured: Vec<(Axis, f64)>,
+}
+
+/// Where a triggered run reports its pulses, in order.
+pub type TriggerSink = tokio::sync::mpsc::UnboundedSender<TriggerFired>;
 
 /// What the async calls of a [`Stage`] return: boxed, so that the controller can hold any
 /// backend as `Arc<dyn Stage>`.
@@ -239,4 +269,23 @@ pub trait Stage: Send + Sync {
     fn clear_faults(&self) -> StageFuture<'_, ()>;
     fn status(&self) -> StageStatus;
     fn subscribe(&self) -> watch::Receiver<StageStatus>;
+
+    /// A triggered run: the stage works through `steps` by itself (each moves its axes
+    /// together), pulses its trigger output when each has settled, reports each pulse on
+    /// `fired`, and holds the pose for `timing.dwell` before the next; returns when the last
+    /// has fired. A stage without a trigger output refuses with
+    /// [`StageError::NoTriggerOutput`] (the caller falls back to a software trigger).
+    fn run_triggered<'a>(
+        &'a self,
+        timing: TriggerTiming,
+        steps: &'a [Vec<(Axis, f64)>],
+        fired: TriggerSink,
+    ) -> StageFuture<'a, MoveReport> {
+        let _ = (timing, steps, fired);
+        Box::pin(async {
+            Err(StageError::NoTriggerOutput(
+                "this stage backend has none".into(),
+            ))
+        })
+    }
 }

@@ -1,10 +1,28 @@
 //! The simulated stage firmware: the axes behind the protocol's [`Firmware`] trait.
 
 use super::axis::{AxisEvent, AxisSpec, StepperAxis};
+use super::trigger::{RunnerAction, Step, TriggerConfig, TriggerOutput};
 use firmware_protocol::device::{EventSink, Firmware};
 use firmware_protocol::message::{
-    axis_kind, fault, flag, DeviceMessage, EventKind, Request, Status, ALL_AXES,
+    axis_kind, fault, flag, DeviceMessage, EventKind, Request, Status, ALL_AXES, NO_AXIS,
+    STEP_AXES, STEP_QUEUE,
 };
+
+/// An event the firmware raises: kind, axis, move id, position, code, and the device time it
+/// happened at (us since boot; on the wire for `Triggered` only).
+pub type Raised = (EventKind, u8, u16, i32, u8, u64);
+
+/// The trigger lines the simulated controller has (line 0).
+pub const TRIGGER_LINES: u8 = 1;
+
+/// A pulse the trigger output fired: the device time of its edge and the step it fired for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Edge {
+    pub time_us: u64,
+    pub step: u16,
+    /// The pulse's number since the last TriggerSetup.
+    pub pulse: u32,
+}
 
 /// Firmware version the simulator reports.
 pub const FIRMWARE_VERSION: [u8; 3] = [0, 1, 0];
@@ -48,6 +66,10 @@ pub struct SimFirmware {
     pub faults: u8,
     /// Moves started, per axis: what tests count to prove exactly-once execution.
     pub moves_started: Vec<u64>,
+    /// The trigger output and its queue of steps.
+    pub trigger: TriggerOutput,
+    /// Pulses fired and not yet taken by whoever listens on the line (the simulated camera).
+    pub edges: Vec<Edge>,
 }
 
 impl SimFirmware {
@@ -61,49 +83,123 @@ impl SimFirmware {
                 .collect(),
             faults: 0,
             moves_started: vec![0; specs.len()],
+            trigger: TriggerOutput::default(),
+            edges: Vec::new(),
         }
     }
 
-    /// Advances every axis by `dt` seconds, in steps of at most 0.2 ms so that switches and
-    /// targets are not jumped over; returns the protocol events to raise.
-    pub fn tick(&mut self, dt: f64) -> Vec<(EventKind, u8, u16, i32, u8)> {
+    /// Advances every axis by `dt` seconds up to device time `end_us`, in steps of at most
+    /// 0.2 ms so that switches and targets are not jumped over, and the trigger queue with
+    /// them; returns the protocol events to raise.
+    pub fn tick(&mut self, dt: f64, end_us: u64) -> Vec<Raised> {
         let mut out = Vec::new();
         let steps = (dt / 2e-4).ceil().max(1.0) as usize;
-        for _ in 0..steps.min(100_000) {
-            self.tick_once(dt / steps as f64, &mut out);
+        let steps = steps.min(100_000);
+        let sub = dt / steps as f64;
+        for k in 0..steps {
+            let now_us = end_us as f64 - dt * 1e6 + (k + 1) as f64 * sub * 1e6;
+            self.tick_once(sub, now_us.max(0.0), &mut out);
         }
         out
     }
 
-    fn tick_once(&mut self, dt: f64, out: &mut Vec<(EventKind, u8, u16, i32, u8)>) {
+    fn tick_once(&mut self, dt: f64, now_us: f64, out: &mut Vec<Raised>) {
+        let t = now_us as u64;
+        let mut faulted = false;
         for (i, a) in self.axes.iter_mut().enumerate() {
             let axis = i as u8;
             match a.tick(dt) {
                 Some(AxisEvent::Done { move_id, position }) => {
-                    out.push((EventKind::MotionDone, axis, move_id, position, 0))
+                    out.push((EventKind::MotionDone, axis, move_id, position, 0, t))
                 }
                 Some(AxisEvent::Stopped { move_id, position }) => {
-                    out.push((EventKind::Stopped, axis, move_id, position, 0))
+                    out.push((EventKind::Stopped, axis, move_id, position, 0, t))
                 }
                 Some(AxisEvent::Homed { move_id }) => {
-                    out.push((EventKind::HomingDone, axis, move_id, 0, 0))
+                    out.push((EventKind::HomingDone, axis, move_id, 0, 0, t))
                 }
                 Some(AxisEvent::LimitHit { move_id, position }) => {
                     self.faults |= fault::LIMIT;
-                    out.push((EventKind::LimitHit, axis, move_id, position, fault::LIMIT));
+                    faulted = true;
+                    out.push((
+                        EventKind::LimitHit,
+                        axis,
+                        move_id,
+                        position,
+                        fault::LIMIT,
+                        t,
+                    ));
                 }
                 Some(AxisEvent::Stalled { move_id, position }) => {
                     self.faults |= fault::STALL;
-                    out.push((EventKind::Fault, axis, move_id, position, fault::STALL));
+                    faulted = true;
+                    out.push((EventKind::Fault, axis, move_id, position, fault::STALL, t));
+                }
+                None => {}
+            }
+        }
+        if faulted || self.faults != 0 {
+            self.trigger.abort();
+            return;
+        }
+        self.run_trigger(now_us, out);
+    }
+
+    /// One turn of the trigger queue at `now_us`: start the next step, or pulse the line.
+    fn run_trigger(&mut self, now_us: f64, out: &mut Vec<Raised>) {
+        // Two turns: a step that fires may let the next one start in the same tick.
+        for _ in 0..2 {
+            let axes = &self.axes;
+            let still = |s: &Step| {
+                s.targets
+                    .iter()
+                    .all(|&(a, _)| axes.get(a as usize).is_some_and(|x| !x.is_moving()))
+            };
+            match self.trigger.poll(now_us, still) {
+                Some(RunnerAction::Start(step)) => {
+                    for &(axis, target) in &step.targets {
+                        if let Some(a) = self.axes.get_mut(axis as usize) {
+                            a.start_move(step.id, target as f64);
+                            self.moves_started[axis as usize] += 1;
+                        }
+                    }
+                }
+                Some(RunnerAction::Fire(step)) => {
+                    let t = now_us as u64;
+                    let (axis, position) = match step.targets.first() {
+                        Some(&(a, _)) => (
+                            a,
+                            self.axes
+                                .get(a as usize)
+                                .map_or(0, |x| x.measured().round() as i32),
+                        ),
+                        None => (NO_AXIS, 0),
+                    };
+                    let pulse = self.trigger.pulses;
+                    self.edges.push(Edge {
+                        time_us: t,
+                        step: step.id,
+                        pulse,
+                    });
+                    out.push((
+                        EventKind::Triggered,
+                        axis,
+                        step.id,
+                        position,
+                        pulse as u8,
+                        t,
+                    ));
                 }
                 None => {}
             }
         }
     }
 
-    /// Stops every axis dead and latches `code` (emergency stop, host timeout).
-    pub fn halt_all(&mut self, code: u8, events: &mut Vec<(EventKind, u8, u16, i32, u8)>) {
+    /// Stops every axis dead and latches `code` (emergency stop, host timeout); the trigger
+    /// queue is emptied.
+    pub fn halt_all(&mut self, code: u8, events: &mut Vec<Raised>) {
         self.faults |= code;
+        self.trigger.abort();
         for (i, a) in self.axes.iter_mut().enumerate() {
             if let Some(move_id) = a.halt() {
                 events.push((
@@ -112,9 +208,49 @@ impl SimFirmware {
                     move_id,
                     a.measured().round() as i32,
                     code,
+                    0,
                 ));
             }
         }
+    }
+
+    /// Checks a `QueueStep` and queues it (PROTOCOL.md section 5a).
+    fn queue_step(&mut self, step: u16, mask: u8, targets: &[i32; STEP_AXES]) -> Status {
+        if self.trigger.config.is_none() {
+            return Status::NoTrigger;
+        }
+        let mut planned = Vec::new();
+        for (i, &target) in targets.iter().enumerate() {
+            if mask & (1 << i) == 0 {
+                continue;
+            }
+            let Some(a) = self.axes.get(i) else {
+                return Status::UnknownAxis;
+            };
+            if !a.homed {
+                return Status::NotHomed;
+            }
+            if target < a.spec.min_steps || target > a.spec.max_steps {
+                return Status::OutOfTravel;
+            }
+            // Moving on its own (a Move or a Home, not the queue's current step).
+            let queue_owns = self.trigger.running_axes().contains(&(i as u8));
+            if a.is_moving() && !queue_owns {
+                return Status::Busy;
+            }
+            planned.push((i as u8, target));
+        }
+        if self.faults != 0 {
+            return Status::Faulted;
+        }
+        if self.trigger.queue.len() >= STEP_QUEUE {
+            return Status::Busy;
+        }
+        self.trigger.queue.push_back(Step {
+            id: step,
+            targets: planned,
+        });
+        Status::Ok
     }
 
     pub fn any_moving(&self) -> bool {
@@ -177,7 +313,7 @@ impl Firmware for SimFirmware {
                     ack(Status::NotHomed)
                 } else if target < a.spec.min_steps || target > a.spec.max_steps {
                     ack(Status::OutOfTravel)
-                } else if a.is_moving() {
+                } else if a.is_moving() || self.trigger.running_axes().contains(&axis) {
                     ack(Status::Busy)
                 } else {
                     a.start_move(move_id, target as f64);
@@ -200,6 +336,8 @@ impl Firmware for SimFirmware {
                 }
             }
             Request::Stop { axis } => {
+                // Any stop ends the queued run: its next step would move again.
+                self.trigger.abort();
                 if axis == ALL_AXES {
                     self.axes.iter_mut().for_each(|a| a.stop());
                     ack(Status::Ok)
@@ -213,7 +351,7 @@ impl Firmware for SimFirmware {
             Request::EmergencyStop => {
                 let mut raised = Vec::new();
                 self.halt_all(fault::ESTOP, &mut raised);
-                for (kind, axis, move_id, position, code) in raised {
+                for (kind, axis, move_id, position, code, _) in raised {
                     events.push(kind, axis, move_id, position, code);
                 }
                 ack(Status::Ok)
@@ -222,6 +360,33 @@ impl Firmware for SimFirmware {
                 self.faults = 0;
                 ack(Status::Ok)
             }
+            Request::TriggerSetup {
+                line,
+                polarity,
+                pulse_us,
+                settle_us,
+                dwell_us,
+            } => {
+                if line >= TRIGGER_LINES {
+                    ack(Status::NoTrigger)
+                } else if self.trigger.busy() {
+                    ack(Status::Busy)
+                } else {
+                    self.trigger.setup(TriggerConfig {
+                        line,
+                        polarity,
+                        pulse_us,
+                        settle_us,
+                        dwell_us,
+                    });
+                    ack(Status::Ok)
+                }
+            }
+            Request::QueueStep {
+                step,
+                axes,
+                ref targets,
+            } => ack(self.queue_step(step, axes, targets)),
             // Identify, Ping and GetEvents are answered by the protocol endpoint itself.
             Request::Identify | Request::Ping | Request::GetEvents { .. } => {
                 ack(Status::BadMessage)
@@ -231,5 +396,158 @@ impl Firmware for SimFirmware {
 
     fn faults(&self) -> u8 {
         self.faults
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::axis::move_time;
+
+    /// A firmware with every axis homed at 0.
+    fn homed() -> SimFirmware {
+        let mut fw = SimFirmware::new(&default_axes(), &[0.0; 5]);
+        for a in &mut fw.axes {
+            a.homed = true;
+        }
+        fw
+    }
+
+    fn run(fw: &mut SimFirmware, seq: u8, req: Request) -> DeviceMessage {
+        fw.execute(0, seq, &req, &mut EventSink::default())
+    }
+
+    fn step(step: u16, axis: usize, target: i32) -> Request {
+        let mut targets = [0; STEP_AXES];
+        targets[axis] = target;
+        Request::QueueStep {
+            step,
+            axes: 1 << axis,
+            targets,
+        }
+    }
+
+    fn ok(m: DeviceMessage) -> Status {
+        match m {
+            DeviceMessage::Ack { status, .. } => status,
+            other => panic!("not an ack: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn queued_steps_fire_after_settling_and_the_next_waits_out_the_dwell() {
+        let mut fw = homed();
+        assert_eq!(ok(run(&mut fw, 0, step(1, 4, 1000))), Status::NoTrigger);
+        let setup = Request::TriggerSetup {
+            line: 0,
+            polarity: 0,
+            pulse_us: 100,
+            settle_us: 3000,
+            dwell_us: 10_000,
+        };
+        assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
+        assert_eq!(ok(run(&mut fw, 2, step(1, 4, 1000))), Status::Ok);
+        assert_eq!(ok(run(&mut fw, 3, step(2, 4, 2000))), Status::Ok);
+        let mut events = Vec::new();
+        let mut t = 0u64;
+        let mut started_second = None;
+        while t < 1_000_000 {
+            t += 500;
+            let was_moving = fw.axes[4].is_moving();
+            events.extend(fw.tick(5e-4, t));
+            if !was_moving && fw.axes[4].is_moving() && !events.is_empty() {
+                started_second.get_or_insert(t);
+            }
+        }
+        let fired: Vec<_> = events
+            .iter()
+            .filter(|e| e.0 == EventKind::Triggered)
+            .collect();
+        let done: Vec<_> = events
+            .iter()
+            .filter(|e| e.0 == EventKind::MotionDone)
+            .collect();
+        assert_eq!(fired.len(), 2, "{events:?}");
+        assert_eq!(done.len(), 2);
+        // 1 mm at 20 mm/s, 100 mm/s^2: the edge comes one settle after the move's end.
+        let profile_us = move_time(1000.0, 20000.0, 100000.0) * 1e6;
+        let (first, second) = (fired[0], fired[1]);
+        assert_eq!((first.1, first.2, first.3, first.4), (4, 1, 1000, 1));
+        assert_eq!((second.2, second.3, second.4), (2, 2000, 2));
+        assert!(
+            first.5 >= done[0].5 + 3000 && first.5 <= done[0].5 + 3600,
+            "{first:?}"
+        );
+        assert!(
+            (done[0].5 as f64 - profile_us).abs() < 5000.0,
+            "{done:?} vs {profile_us}"
+        );
+        // The second step moves one dwell after the first edge, not before.
+        let second_start = started_second.expect("the second step started");
+        assert!(
+            second_start >= first.5 + 10_000,
+            "{second_start} vs {}",
+            first.5
+        );
+        assert!(second_start <= first.5 + 10_600);
+        assert_eq!(fw.edges.len(), 2);
+        assert_eq!(fw.moves_started[4], 2);
+    }
+
+    #[test]
+    fn a_stop_empties_the_queue_and_bad_steps_are_refused() {
+        let mut fw = homed();
+        let setup = Request::TriggerSetup {
+            line: 0,
+            polarity: 1,
+            pulse_us: 10,
+            settle_us: 0,
+            dwell_us: 0,
+        };
+        let other_line = Request::TriggerSetup {
+            line: 1,
+            polarity: 1,
+            pulse_us: 10,
+            settle_us: 0,
+            dwell_us: 0,
+        };
+        assert_eq!(ok(run(&mut fw, 0, other_line)), Status::NoTrigger);
+        assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
+        assert_eq!(ok(run(&mut fw, 2, step(1, 4, 90_000))), Status::OutOfTravel);
+        let mut bad = step(1, 4, 1000);
+        if let Request::QueueStep { ref mut axes, .. } = bad {
+            *axes |= 1 << 6;
+        }
+        assert_eq!(ok(run(&mut fw, 3, bad)), Status::UnknownAxis);
+        for i in 0..STEP_QUEUE as u16 {
+            assert_eq!(
+                ok(run(&mut fw, 4, step(10 + i, 4, 1000 + i as i32))),
+                Status::Ok
+            );
+        }
+        assert_eq!(ok(run(&mut fw, 5, step(99, 4, 500))), Status::Busy);
+        fw.tick(0.01, 10_000);
+        assert!(fw.axes[4].is_moving());
+        // A Move of the step's own axis is refused while the queue owns it.
+        let mv = Request::Move {
+            move_id: 7,
+            axis: 4,
+            target: 10,
+        };
+        assert_eq!(ok(run(&mut fw, 6, mv)), Status::Busy);
+        assert_eq!(
+            ok(run(&mut fw, 7, Request::Stop { axis: ALL_AXES })),
+            Status::Ok
+        );
+        let events = fw.tick(1.0, 1_010_000);
+        assert!(
+            events.iter().all(|e| e.0 != EventKind::Triggered),
+            "{events:?}"
+        );
+        assert!(events
+            .iter()
+            .any(|e| e.0 == EventKind::Stopped && e.2 == 10));
+        assert!(fw.trigger.queue.is_empty() && !fw.trigger.busy());
+        assert_eq!(fw.moves_started[4], 1);
     }
 }

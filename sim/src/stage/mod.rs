@@ -4,3 +4,4 @@
 pub mod axis;
 pub mod firmware;
 pub mod serve;
+pub mod trigger;

@@ -13,11 +13,13 @@
 //! | `drop-rate P`      | probability that a byte is lost, each direction                  |
 //! | `corrupt-rate P`   | probability that a byte has a bit flipped, each direction        |
 //! | `latency-ms N`     | one-way delay of every byte                                      |
+//! | `miss-trigger K`   | the K-th trigger pulse from now never reaches the camera         |
 //! | `truth`            | JSON: physical and measured positions, homed, moving, faults     |
 //! | `stats`            | JSON: protocol counters of the device endpoint                   |
 
 use super::axis::AxisSpec;
 use super::firmware::{SimFirmware, FIRMWARE_VERSION};
+use super::trigger::{LineEdge, PoseHistory, TriggerLine};
 use firmware_protocol::device::{Device, DeviceIdentity};
 use firmware_protocol::message::fault;
 use std::collections::VecDeque;
@@ -308,6 +310,11 @@ pub struct StageSim {
     /// Moves started per axis in the boots before this one (the firmware's count restarts at a
     /// reset): with the current boot's, every move the device ever executed.
     moves_before: Vec<u64>,
+    /// Trigger pulses fired and not yet put on the line, at this machine's clock.
+    pub edges: Vec<LineEdge>,
+    /// `miss-trigger K`: the K-th pulse from now does not reach the camera (a loose trigger
+    /// cable); the device still reports it.
+    pub miss_pulse: Option<u32>,
 }
 
 impl StageSim {
@@ -328,6 +335,8 @@ impl StageSim {
             started: Instant::now(),
             boot_us: 0,
             moves_before: vec![0; options.axes.len()],
+            edges: Vec::new(),
+            miss_pulse: None,
             options,
         }
     }
@@ -404,7 +413,28 @@ impl StageSim {
         self.to_device.push(now, from_host, &mut self.rng);
         let due = self.to_device.take_due(now);
         self.device.handle_bytes(t, &due, &mut self.firmware);
-        let mut raised = self.firmware.tick(dt_s);
+        let mut raised = self.firmware.tick(dt_s, t);
+        for e in self.firmware.edges.drain(..) {
+            if let Some(k) = self.miss_pulse {
+                self.miss_pulse = k.checked_sub(1).filter(|k| *k > 0);
+                if k <= 1 {
+                    continue;
+                }
+            }
+            // The edge on this machine's clock: `now` is device time `t`.
+            let back = (t.saturating_sub(e.time_us)) as f64 / self.options.time_scale.max(1e-9);
+            self.edges.push(LineEdge {
+                at: now
+                    .checked_sub(Duration::from_secs_f64(back * 1e-6))
+                    .unwrap_or(now),
+                device_time_us: e.time_us,
+                pulse: e.pulse,
+            });
+        }
+        if self.edges.len() > 1024 {
+            let extra = self.edges.len() - 1024;
+            self.edges.drain(..extra);
+        }
         // The watchdog counts real time: a time-scaled simulation must not time the host out
         // faster than a real link would.
         let silent = self.device.last_rx_us().map_or(t, |r| t.saturating_sub(r));
@@ -413,8 +443,9 @@ impl StageSim {
         {
             self.firmware.halt_all(fault::HOST_TIMEOUT, &mut raised);
         }
-        for (kind, axis, move_id, position, code) in raised {
-            self.device.emit(kind, axis, move_id, position, code);
+        for (kind, axis, move_id, position, code, time_us) in raised {
+            self.device
+                .emit_at(kind, axis, move_id, position, code, time_us);
         }
         let mut buf = [0u8; 4096];
         let n = self.device.poll_transmit(&mut buf);
@@ -479,6 +510,13 @@ impl StageSim {
                 }
                 None => "error: latency-ms needs milliseconds".into(),
             },
+            "miss-trigger" => match arg.and_then(|a| a.parse::<u32>().ok()).filter(|k| *k > 0) {
+                Some(k) => {
+                    self.miss_pulse = Some(k);
+                    "ok".into()
+                }
+                None => "error: miss-trigger needs which pulse from now (1: the next)".into(),
+            },
             "truth" => self.truth_json(),
             "stats" => self.stats_json(),
             "" => "error: empty command".into(),
@@ -532,6 +570,8 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
             }
         }
         let to_host = sim.step(now, &from_host, dt);
+        // No camera on this process's line: the pulses go nowhere.
+        sim.edges.clear();
         if let Some(p) = &pty {
             p.write(&to_host);
         }
@@ -592,6 +632,10 @@ type Queued = (String, Option<std::sync::mpsc::Sender<String>>);
 pub struct InProcessStage {
     pub path: PathBuf,
     truth: std::sync::Arc<std::sync::Mutex<Vec<f64>>>,
+    /// The cable from the controller's trigger output to the camera.
+    pub trigger_line: std::sync::Arc<TriggerLine>,
+    /// Where the axes physically were, sample by sample.
+    pub history: std::sync::Arc<PoseHistory>,
     /// Control-socket commands waiting for the simulator's thread (fault injection, queries),
     /// each with where its answer goes.
     commands: std::sync::Arc<std::sync::Mutex<Vec<Queued>>>,
@@ -615,7 +659,10 @@ impl InProcessStage {
         let truth = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
         let stop = std::sync::Arc::new(AtomicBool::new(false));
         let commands = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Queued>::new()));
+        let trigger_line = std::sync::Arc::new(TriggerLine::default());
+        let history = std::sync::Arc::new(PoseHistory::default());
         let (t, s, c) = (truth.clone(), stop.clone(), commands.clone());
+        let (line, hist) = (trigger_line.clone(), history.clone());
         let thread = std::thread::Builder::new()
             .name("scheim-sim-stage".into())
             .spawn(move || {
@@ -652,8 +699,14 @@ impl InProcessStage {
                     if let Some(p) = &pty {
                         p.write(&out);
                     }
+                    let physical: Vec<f64> =
+                        sim.firmware.axes.iter().map(|a| a.physical()).collect();
+                    hist.record(now, physical.clone());
                     if let Ok(mut guard) = t.lock() {
-                        *guard = sim.firmware.axes.iter().map(|a| a.physical()).collect();
+                        *guard = physical;
+                    }
+                    for e in sim.edges.drain(..) {
+                        line.raise(e);
                     }
                     // Without a link path the daemon could not find the new pty: no unplug.
                     if let (Some(d), Some(_)) = (unplug, &options.link) {
@@ -677,6 +730,8 @@ impl InProcessStage {
         Ok(InProcessStage {
             path,
             truth,
+            trigger_line,
+            history,
             commands,
             stop,
             thread: Some(thread),

@@ -20,10 +20,15 @@
 //!   arrive after the move it predates.
 
 mod replies;
+mod run;
 #[cfg(test)]
 mod tests;
 
-use super::stage::{AxisConfig, AxisStatus, MoveReport, MoveState, StageError, StageStatus};
+pub use run::Pulse;
+
+use super::stage::{
+    AxisConfig, AxisStatus, MoveReport, MoveState, StageError, StageStatus, TriggerTiming,
+};
 use firmware_protocol::host::{Host, HostConfig, HostEvent, RequestId};
 use firmware_protocol::message::Request;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -32,7 +37,7 @@ use std::time::{Duration, Instant};
 /// Slack on a move's deadline beyond twice its profile time: the link's worst case (a
 /// `MotionDone` retransmitted through a line dropping frames, the probes at a round trip each)
 /// and a device that starts the move late. Past the deadline the axis is not trusted.
-const MOVE_DEADLINE_SLACK: Duration = Duration::from_secs(2);
+pub(super) const MOVE_DEADLINE_SLACK: Duration = Duration::from_secs(2);
 
 /// Slack on a homing's deadline beyond four times the profile time over twice the travel (the
 /// search may cross the whole travel, back off and approach slowly).
@@ -61,6 +66,12 @@ pub enum Command {
     /// Decelerated stop of every axis.
     Stop,
     ClearFaults,
+    /// A triggered run (`run.rs`): the trigger output set up with `timing`, then the steps
+    /// queued in the device, each firing its pulse once settled.
+    Run {
+        timing: TriggerTiming,
+        steps: Vec<Vec<(usize, f64)>>,
+    },
 }
 
 /// How a command ended well.
@@ -127,7 +138,7 @@ impl AxisRuntime {
     }
 
     /// The axis leaves its operation.
-    fn release(&mut self) {
+    pub(super) fn release(&mut self) {
         self.op = None;
         self.deadline = None;
         self.settle_until = None;
@@ -170,6 +181,10 @@ pub struct MotionCore {
     moves_acknowledged: u64,
     /// Stops and clears waiting for the device's answer.
     answers: Vec<(RequestId, Ticket)>,
+    /// Triggered runs in progress (at most one per axis, as for any operation).
+    runs: HashMap<Ticket, run::Run>,
+    /// Pulses of the runs, in order, not yet taken.
+    pulses: VecDeque<Pulse>,
     completions: VecDeque<Completion>,
     last_poll: Instant,
     /// When the last move or homing was asked for: position reads wait for a pause in motion.
@@ -211,6 +226,8 @@ impl MotionCore {
             moves_sent: 0,
             moves_acknowledged: 0,
             answers: Vec::new(),
+            runs: HashMap::new(),
+            pulses: VecDeque::new(),
             completions: VecDeque::new(),
             last_poll: now,
             last_motion: now,
@@ -294,6 +311,9 @@ impl MotionCore {
                 at(self.last_probe.map_or(due, |p| due.max(p + PROBE_RECHECK)));
             }
         }
+        if let Some(t) = self.run_deadline() {
+            at(t);
+        }
         if self.position_reads_wanted() {
             at(self.last_poll.max(self.last_motion) + self.position_poll);
         }
@@ -335,6 +355,21 @@ impl MotionCore {
         self.completions.pop_front()
     }
 
+    /// A triggered run's next pulse, in order; like completions, nothing while a status
+    /// change is unread. Take every pulse before the completions: a run's last pulse comes
+    /// out before its end.
+    pub fn poll_pulse(&mut self) -> Option<Pulse> {
+        if self.dirty {
+            return None;
+        }
+        self.pulses.pop_front()
+    }
+
+    /// The configuration of axis `i`.
+    pub fn axis(&self, i: usize) -> Option<&AxisConfig> {
+        self.axes.get(i).map(|a| &a.config)
+    }
+
     /// The link's own counters (retransmissions, probes, replays, ...).
     pub fn link_stats(&self) -> firmware_protocol::host::HostStats {
         self.host.stats
@@ -355,13 +390,19 @@ impl MotionCore {
             Command::Home(ref v) if v.is_empty() => return self.done_at_once(ticket),
             Command::Move(targets) => self.start_move(ticket, targets, now).err(),
             Command::Home(axes) => self.start_home(ticket, axes, now).err(),
-            Command::Stop => self.ask(
-                ticket,
-                Request::Stop {
-                    axis: firmware_protocol::message::ALL_AXES,
-                },
-            ),
+            Command::Stop => {
+                // A run between two moves would see no Stopped event: it ends here.
+                self.stop_runs();
+                self.ask(
+                    ticket,
+                    Request::Stop {
+                        axis: firmware_protocol::message::ALL_AXES,
+                    },
+                )
+            }
             Command::ClearFaults => self.ask(ticket, Request::ClearFaults),
+            Command::Run { ref steps, .. } if steps.is_empty() => return self.done_at_once(ticket),
+            Command::Run { timing, steps } => self.start_run(ticket, timing, steps, now).err(),
         };
         if let Some(error) = refused {
             self.complete(ticket, Err(error));
@@ -404,25 +445,7 @@ impl MotionCore {
             return Err(StageError::LinkDown);
         }
         for &(i, value) in &targets {
-            let a = self.axes.get(i).ok_or(StageError::Shutdown)?;
-            let c = &a.config;
-            if !value.is_finite() {
-                return Err(StageError::NotFinite { axis: c.axis });
-            }
-            if value < c.soft_min || value > c.soft_max {
-                return Err(StageError::SoftLimit {
-                    axis: c.axis,
-                    value,
-                    min: c.soft_min,
-                    max: c.soft_max,
-                });
-            }
-            if a.status.needs_home {
-                return Err(StageError::NeedsHome { axis: c.axis });
-            }
-            if a.op.is_some() {
-                return Err(StageError::Busy { axis: c.axis });
-            }
+            self.check_target(i, value)?;
         }
         self.new_op(ticket, targets.iter().map(|t| t.0).collect(), false);
         for (i, value) in targets {
@@ -450,6 +473,31 @@ impl MotionCore {
                 target: a.config.to_steps(value),
             };
             self.send(request, Some(ticket), i, now);
+        }
+        Ok(())
+    }
+
+    /// Whether axis `i` may be sent to `value` now: finite, inside its soft limits, trusted
+    /// (not `needs_home`) and in no other operation.
+    pub(super) fn check_target(&self, i: usize, value: f64) -> Result<(), StageError> {
+        let a = self.axes.get(i).ok_or(StageError::Shutdown)?;
+        let c = &a.config;
+        if !value.is_finite() {
+            return Err(StageError::NotFinite { axis: c.axis });
+        }
+        if value < c.soft_min || value > c.soft_max {
+            return Err(StageError::SoftLimit {
+                axis: c.axis,
+                value,
+                min: c.soft_min,
+                max: c.soft_max,
+            });
+        }
+        if a.status.needs_home {
+            return Err(StageError::NeedsHome { axis: c.axis });
+        }
+        if a.op.is_some() {
+            return Err(StageError::Busy { axis: c.axis });
         }
         Ok(())
     }
@@ -495,18 +543,18 @@ impl MotionCore {
         Ok(())
     }
 
-    fn next_move_id(&mut self) -> u16 {
+    pub(super) fn next_move_id(&mut self) -> u16 {
         let id = self.next_move_id;
         self.next_move_id = self.next_move_id.wrapping_add(1).max(1);
         id
     }
 
-    fn new_op(&mut self, ticket: Ticket, remaining: Vec<usize>, homing: bool) {
+    pub(super) fn new_op(&mut self, ticket: Ticket, remaining: Vec<usize>, homing: bool) {
         self.ops.insert(ticket, Operation { remaining, homing });
         self.dirty = true;
     }
 
-    fn send(&mut self, request: Request, op: Option<Ticket>, axis: usize, now: Instant) {
+    pub(super) fn send(&mut self, request: Request, op: Option<Ticket>, axis: usize, now: Instant) {
         let is_move = matches!(request, Request::Move { .. });
         match self.host.send(request) {
             Ok(id) => {
@@ -538,12 +586,14 @@ impl MotionCore {
         }
     }
 
-    fn complete(&mut self, ticket: Ticket, result: Result<Outcome, StageError>) {
+    pub(super) fn complete(&mut self, ticket: Ticket, result: Result<Outcome, StageError>) {
         self.completions.push_back(Completion { ticket, result });
     }
 
-    /// Ends an operation with an error; its axes stop being part of it.
-    fn fail_op(&mut self, op: Ticket, error: StageError) {
+    /// Ends an operation with an error; its axes stop being part of it (and a run's steps
+    /// still queued in the device are stopped).
+    pub(super) fn fail_op(&mut self, op: Ticket, error: StageError) {
+        self.end_run(op);
         if self.ops.remove(&op).is_some() {
             for a in self.axes.iter_mut().filter(|a| a.op == Some(op)) {
                 a.release();
@@ -594,6 +644,7 @@ impl MotionCore {
         }
         self.requests.clear();
         self.move_requests.clear();
+        self.runs.clear();
     }
 
     fn check_deadlines(&mut self, now: Instant) {
@@ -618,6 +669,7 @@ impl MotionCore {
                 self.fail_op(op, StageError::Timeout { axis });
             }
         }
+        self.check_run_deadlines(now);
     }
 
     /// Position reads fill idle time only: they never queue ahead of a move, and wait for a

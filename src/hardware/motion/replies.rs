@@ -21,6 +21,7 @@ fn status_text(s: Status) -> &'static str {
         Status::BadMessage => "bad message",
         Status::NotSynced => "device not synchronised",
         Status::EventsLost => "events lost",
+        Status::NoTrigger => "no trigger output",
     }
 }
 
@@ -227,13 +228,22 @@ impl MotionCore {
                     if status == Status::NotHomed {
                         self.axes[i].status.needs_home = true;
                     }
-                    self.fail_op(
-                        op,
+                    // A device without a trigger output refuses its setup (NoTrigger) or, if
+                    // older than the triggered runs, does not know the message.
+                    let untriggered = status == Status::NoTrigger
+                        || (status == Status::BadMessage && self.runs.contains_key(&op));
+                    let error = if untriggered {
+                        StageError::NoTriggerOutput(format!(
+                            "the device answered {}",
+                            status_text(status)
+                        ))
+                    } else {
                         StageError::Rejected {
                             axis,
                             reason: status_text(status).into(),
-                        },
-                    );
+                        }
+                    };
+                    self.fail_op(op, error);
                 }
             }
             _ => {}
@@ -284,6 +294,10 @@ impl MotionCore {
     }
 
     fn device_event(&mut self, ev: Event, now: Instant) {
+        if ev.kind == EventKind::Triggered {
+            self.triggered(ev, now);
+            return;
+        }
         let Some(i) = self
             .axes
             .iter()
@@ -292,13 +306,16 @@ impl MotionCore {
             return;
         };
         let host_time_ms = self.unix_ms(now);
+        let (in_run, run_owns) = (self.in_run(i), self.run_owns(i, ev.move_id));
         let a = &mut self.axes[i];
-        let ours = a.op.is_some() && a.move_id == ev.move_id;
+        let ours = (a.op.is_some() && a.move_id == ev.move_id) || run_owns;
         a.status.measured = a.config.to_units(ev.position);
         a.known_since = Some(now);
         a.status.host_time_ms = host_time_ms;
         self.dirty = true;
         match ev.kind {
+            // A run's step: its position, nothing more (the run ends with its pulse).
+            EventKind::MotionDone if in_run => {}
             // A repeated MotionDone (settling already) does not push the settle time back.
             EventKind::MotionDone if ours && a.settle_until.is_none() => {
                 a.status.state = MoveState::Moving;

@@ -22,6 +22,8 @@ struct Bench {
     wire: bool,
     status: StageStatus,
     done: Vec<(Instant, Completion)>,
+    /// Triggered runs' pulses as the core reported them.
+    pulses: Vec<(Instant, Pulse)>,
     /// Times `handle_timeout` found something due (the wake-ups a real loop would make).
     wakeups: u64,
 }
@@ -32,10 +34,18 @@ impl Bench {
     }
 
     fn with_axes(axes: Vec<AxisConfig>) -> Bench {
+        Bench::with_link(axes, 0.0, 0.0)
+    }
+
+    /// The default axes over a link that loses `drop_rate` of its bytes and delays each by
+    /// `latency_ms`, both ways.
+    fn with_link(axes: Vec<AxisConfig>, drop_rate: f64, latency_ms: f64) -> Bench {
         let specs = default_axes();
         let start = off_centre_positions(&specs);
         let sim = StageSim::new(SimOptions {
             seed: 7,
+            drop_rate,
+            latency_ms,
             ..SimOptions::new(specs, start)
         });
         let now = Instant::now();
@@ -54,6 +64,7 @@ impl Bench {
             wire: true,
             status: StageStatus::default(),
             done: Vec::new(),
+            pulses: Vec::new(),
             wakeups: 0,
         };
         assert!(
@@ -99,6 +110,9 @@ impl Bench {
         loop {
             if let Some(s) = self.core.poll_status() {
                 self.status = s;
+            }
+            while let Some(p) = self.core.poll_pulse() {
+                self.pulses.push((self.now, p));
             }
             match self.core.poll_completion() {
                 Some(c) => self.done.push((self.now, c)),
@@ -425,4 +439,121 @@ fn busy_axes_and_a_down_link_are_refused_at_once() {
         Some(Err(StageError::SoftLimit { .. }))
     ));
     assert!(b.wait(t, Duration::from_secs(5)).1.is_ok());
+}
+
+/// A focal sweep's steps: the sensor distance from `from` mm by `by` mm, `n` steps.
+fn focal_steps(b: &Bench, from: f64, by: f64, n: usize) -> Vec<Vec<(usize, f64)>> {
+    let i = b.index(Axis::SensorDistance);
+    (0..n).map(|k| vec![(i, from + by * k as f64)]).collect()
+}
+
+const TIMING: TriggerTiming = TriggerTiming {
+    settle: Duration::from_millis(5),
+    dwell: Duration::from_millis(10),
+    pulse: Duration::from_micros(100),
+};
+
+/// Runs `steps` and checks what every run must show: a pulse per step, in order, each once,
+/// the axis measured at its target, each move started exactly once.
+fn run_and_check(b: &mut Bench, steps: Vec<Vec<(usize, f64)>>) {
+    let i = b.index(Axis::SensorDistance);
+    let started = b.sim.firmware.moves_started[4];
+    let n = steps.len();
+    b.pulses.clear();
+    let t = b.command(Command::Run {
+        timing: TIMING,
+        steps: steps.clone(),
+    });
+    let (_, r) = b.wait(t, Duration::from_secs(60));
+    assert!(matches!(r, Ok(Outcome::Motion(_))), "{r:?}");
+    assert_eq!(b.pulses.len(), n);
+    for (k, (_, p)) in b.pulses.iter().enumerate() {
+        assert_eq!((p.ticket, p.step), (t, k));
+        let target = steps[k][0].1;
+        assert_eq!(p.measured.len(), 1);
+        assert_eq!(p.measured[0].0, i);
+        assert!((p.measured[0].1 - target).abs() < 2e-3, "{p:?} vs {target}");
+        assert_eq!(p.pulse, (k + 1) as u8);
+    }
+    assert_eq!(
+        b.sim.firmware.moves_started[4] - started,
+        n as u64,
+        "each step moved exactly once"
+    );
+}
+
+#[test]
+fn a_triggered_run_fires_every_step_in_order_with_no_round_trip_between_them() {
+    for latency_ms in [0.0, 16.0] {
+        let mut b = Bench::with_link(sim_rig_axes(), 0.0, latency_ms);
+        b.home_all();
+        let i = b.index(Axis::SensorDistance);
+        let c = sim_rig_axes()[i].clone();
+        let first = c.move_time_s(160.0 - b.status.axes[i].measured);
+        let steps = focal_steps(&b, 160.0, 0.25, 20);
+        let started = b.now;
+        run_and_check(&mut b, steps);
+        let done = b.done.last().map(|(at, _)| *at).expect("done");
+        let times: Vec<u64> = b.pulses.iter().map(|(_, p)| p.device_time_us).collect();
+        // Between two pulses: the move, the settle and the dwell, never a round trip (32 ms
+        // at 16 ms a way).
+        let gap = c.move_time_s(0.25) + (TIMING.settle + TIMING.dwell).as_secs_f64();
+        for w in times.windows(2) {
+            let d = (w[1] - w[0]) as f64 * 1e-6;
+            assert!(
+                (d - gap).abs() < 5e-3,
+                "latency {latency_ms} ms: {d} s between pulses, the physics takes {gap}"
+            );
+        }
+        // The whole run: the first move, the settle, 19 gaps, and the link's latency once
+        // each way (and a few ticks).
+        let whole = (done - started).as_secs_f64();
+        let bound = first + TIMING.settle.as_secs_f64() + 19.0 * gap;
+        assert!(
+            whole < bound + 2.0 * latency_ms * 1e-3 + 0.02,
+            "latency {latency_ms} ms: {whole} s against {bound} s of physics"
+        );
+    }
+}
+
+#[test]
+fn a_triggered_run_is_exactly_once_through_a_lossy_link() {
+    let mut b = Bench::with_link(sim_rig_axes(), 0.01, 2.0);
+    b.home_all();
+    for round in 0..3 {
+        let steps = focal_steps(&b, 150.0 + round as f64, 0.1, 30);
+        run_and_check(&mut b, steps);
+    }
+    assert!(b.core.link_stats().retransmits > 0, "the link lost nothing");
+}
+
+#[test]
+fn a_stop_ends_a_triggered_run_and_the_device_goes_no_further() {
+    let mut b = Bench::new();
+    b.home_all();
+    let steps = focal_steps(&b, 150.0, 1.0, 20);
+    let t = b.command(Command::Run {
+        timing: TIMING,
+        steps,
+    });
+    assert!(b.run_until(Duration::from_secs(10), |b| b.pulses.len() >= 3));
+    let stop = b.command(Command::Stop);
+    let (_, r) = b.wait(t, Duration::from_secs(5));
+    assert!(matches!(r, Err(StageError::Faulted { .. })), "{r:?}");
+    let (_, r) = b.wait(stop, Duration::from_secs(5));
+    assert!(matches!(r, Ok(Outcome::Answered)), "{r:?}");
+    let fired = b.pulses.len();
+    let moved = b.sim.firmware.moves_started[4];
+    b.run_for(Duration::from_secs(3));
+    assert_eq!(b.pulses.len(), fired, "no pulse after the stop");
+    assert_eq!(
+        b.sim.firmware.moves_started[4], moved,
+        "no move after the stop"
+    );
+    assert!(!b.sim.firmware.trigger.busy());
+    // The axis is the operator's again.
+    let i = b.index(Axis::SensorDistance);
+    let t = b.command(Command::Move(vec![(i, 152.0)]));
+    let (_, r) = b.wait(t, Duration::from_secs(5));
+    assert!(matches!(r, Ok(Outcome::Motion(_))), "{r:?}");
 }
