@@ -104,6 +104,48 @@ fn gige_fake_camera_configure_free_run_and_software_trigger() {
     cam.stop().unwrap();
 }
 
+/// The hardware trigger as far as the fake camera goes: its features are set as SFNC says
+/// (a frame starts on Line0's rising edge), and with no edge (the fake camera has no line to
+/// raise) no frame comes; back in software trigger, frames come again.
+#[test]
+fn gige_fake_camera_takes_the_hardware_trigger_settings() {
+    let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+    let _fake = FakeGv::start();
+    let mut cam = open_with_retry("127.0.0.1");
+    let settings = CameraSettings {
+        trigger: TriggerMode::Hardware,
+        ..cam.settings()
+    };
+    cam.configure(&settings).expect("hardware trigger");
+    for (feature, value) in [
+        ("TriggerSelector", "FrameStart"),
+        ("TriggerMode", "On"),
+        ("TriggerSource", "Line0"),
+        ("TriggerActivation", "RisingEdge"),
+    ] {
+        assert_eq!(cam.feature(feature).expect(feature), value, "{feature}");
+    }
+    cam.start().unwrap();
+    assert!(
+        matches!(
+            cam.next_frame(Duration::from_millis(500)),
+            Err(CameraError::Timeout(_))
+        ),
+        "a frame with no edge on Line0"
+    );
+    cam.stop().unwrap();
+    cam.configure(&CameraSettings {
+        trigger: TriggerMode::Software,
+        ..settings
+    })
+    .unwrap();
+    assert_eq!(cam.feature("TriggerSource").unwrap(), "Software");
+    cam.start().unwrap();
+    cam.trigger().unwrap();
+    cam.next_frame(T).expect("a software-triggered frame");
+    cam.stop().unwrap();
+}
+
 #[test]
 fn camera_going_away_mid_stream_is_an_error_and_reconnect_recovers() {
     let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());

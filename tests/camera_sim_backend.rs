@@ -1,6 +1,8 @@
 //! The simulated camera through the `Camera` trait: settings, formats, ROI, triggering, and
 //! faults that must never produce a good-looking frame.
 
+mod common;
+
 use scheim_sim::camera::render::SensorSpec;
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
 use scheimd::hardware::camera::Roi;
@@ -324,5 +326,89 @@ fn a_rolling_shutter_shows_a_moving_stage_row_by_row_and_a_global_one_does_not()
         shear[1].abs() > 3.0,
         "a rolling shutter shears: {}",
         shear[1]
+    );
+}
+
+/// The hardware trigger: a frame exposes on an edge of its trigger input, at the poses the
+/// stage truly holds from the edge to the exposure's end. A stage that moves while it exposes
+/// smears the frame (and the simulator's truth says how far it moved), so a timing mistake in
+/// a triggered sweep shows in the pixels; a stage at rest gives the sharp frame.
+#[test]
+fn a_hardware_triggered_exposure_sees_the_stage_move_and_blurs() {
+    use scheim_sim::stage::trigger::{LineEdge, TriggerLine};
+    use scheimd::hardware::sim_camera::TriggerWiring;
+    use std::time::Instant;
+    let line = Arc::new(TriggerLine::default());
+    // The sensor's speed (mm/s) from an instant on, in focus (159.9 mm) there.
+    let motion = Arc::new(std::sync::Mutex::new((0.0f64, Instant::now())));
+    let m = motion.clone();
+    let wiring = TriggerWiring {
+        line: line.clone(),
+        pose_at: Arc::new(move |at: Instant| {
+            let (speed, from) = *m.lock().unwrap();
+            let moved = speed * at.saturating_duration_since(from).as_secs_f64();
+            Some(Pose::fronto_parallel(159.9 + moved))
+        }),
+    };
+    let still_pose = Arc::new(|| Pose::fronto_parallel(159.9));
+    let mut unwired = camera_seeing(
+        Texture::Checkerboard { square_mm: 2.0 },
+        400.0,
+        still_pose.clone(),
+    );
+    let mut s = unwired.settings();
+    s.trigger = TriggerMode::Hardware;
+    let e = unwired.configure(&s).unwrap_err();
+    assert!(
+        matches!(e, CameraError::InvalidSetting { ref field, .. } if field == "trigger"),
+        "{e:?}"
+    );
+
+    let mut cam = camera_seeing(Texture::Checkerboard { square_mm: 2.0 }, 400.0, still_pose)
+        .with_trigger(wiring);
+    assert!(cam.trigger_input().is_some_and(|i| i.global_shutter));
+    let mut s = cam.settings();
+    s.trigger = TriggerMode::Hardware;
+    s.exposure_us = 40_000.0;
+    s.pixel_format = PixelFormat::Mono16;
+    cam.configure(&s).unwrap();
+    // An edge before the camera is armed exposes nothing.
+    line.raise(LineEdge {
+        at: Instant::now(),
+        device_time_us: 1,
+        pulse: 1,
+    });
+    cam.start().unwrap();
+    assert!(matches!(
+        cam.next_frame(Duration::from_millis(100)),
+        Err(CameraError::Timeout(_))
+    ));
+    let mut expose = |mm_per_s: f64| {
+        let edge = Instant::now();
+        *motion.lock().unwrap() = (mm_per_s, edge);
+        line.raise(LineEdge {
+            at: edge,
+            device_time_us: 2,
+            pulse: 2,
+        });
+        let f = cam.next_frame(Duration::from_secs(5)).unwrap();
+        let truth = cam.exposures.truth(f.sequence).unwrap();
+        let FrameImage::Mono16(img) = f.image else {
+            panic!("mono16")
+        };
+        let sharpness = common::laplacian_variance(&img, 80.0, 64.0, 40);
+        (sharpness, truth.motion)
+    };
+    let (sharp_still, moved_still) = expose(0.0);
+    // The sensor at 20 mm/s through the 40 ms exposure: 0.8 mm out of focus by its end.
+    let (sharp_moving, moved) = expose(20.0);
+    assert_eq!(moved_still, 0.0);
+    assert!(
+        (moved - 0.8).abs() < 0.01,
+        "the truth says it moved {moved} mm"
+    );
+    assert!(
+        sharp_moving < 0.5 * sharp_still,
+        "a frame exposed while the stage moved is as sharp as a still one: {sharp_moving} vs {sharp_still}"
     );
 }

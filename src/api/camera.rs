@@ -29,6 +29,13 @@ pub async fn put_settings(
     body: JsonBody<CameraSettings>,
 ) -> Result<Json<CameraSettings>, ApiError> {
     let settings = body.value;
+    if settings.trigger == crate::hardware::camera::TriggerMode::Hardware {
+        return Err(ApiError::invalid_field(
+            "trigger",
+            "\"hardware\" is a triggered sweep's own mode (no edge comes outside one); ask for \
+             a sweep with \"trigger\": \"hardware\" instead",
+        ));
+    }
     let roi_pixels = settings.roi.width as u64 * settings.roi.height as u64;
     if roi_pixels > MAX_FRAME_PIXELS {
         return Err(ApiError::invalid_field(

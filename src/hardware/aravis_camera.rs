@@ -114,6 +114,15 @@ impl AravisCamera {
         self.camera.set_frame_rate(hz).map_err(backend)
     }
 
+    /// A GenICam feature's value as text (an enumeration's entry, a string), as the camera
+    /// reports it: what the trigger settings look like on the device.
+    pub fn feature(&self, name: &str) -> Result<String, CameraError> {
+        self.camera
+            .string(name)
+            .map(|v| v.to_string())
+            .map_err(backend)
+    }
+
     /// (completed buffers, failures, underruns, missing packets) of the current stream.
     pub fn stream_statistics(&self) -> Option<(u64, u64, u64, u64)> {
         self.stream.as_ref().map(|s| {
@@ -212,6 +221,19 @@ impl Camera for AravisCamera {
                     .map_err(setting("trigger"))?;
             }
             TriggerMode::Software => c.set_trigger("Software").map_err(setting("trigger"))?,
+            // SFNC: a frame starts on the rising edge of Line0, the stage controller's output.
+            TriggerMode::Hardware => {
+                c.set_acquisition_mode(AcquisitionMode::Continuous)
+                    .map_err(setting("trigger"))?;
+                c.set_string("TriggerSelector", "FrameStart")
+                    .map_err(setting("trigger"))?;
+                c.set_string("TriggerMode", "On")
+                    .map_err(setting("trigger"))?;
+                c.set_string("TriggerSource", "Line0")
+                    .map_err(setting("trigger"))?;
+                c.set_string("TriggerActivation", "RisingEdge")
+                    .map_err(setting("trigger"))?;
+            }
         }
         self.settings = *s;
         Ok(())

@@ -19,6 +19,20 @@ pub enum TriggerMode {
     FreeRun,
     /// One frame per [`Camera::trigger`].
     Software,
+    /// One frame per edge on the camera's trigger input (the stage controller's output):
+    /// what a triggered sweep sets for its run, and nothing else (`PUT /v1/camera/settings`
+    /// refuses it, as no edge would come).
+    Hardware,
+}
+
+/// What a camera's trigger input offers a triggered sweep ([`Camera::trigger_input`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TriggerInput {
+    /// Every row exposed over the same interval, so the readout may overlap the next move; a
+    /// rolling shutter holds the pose until its last row has exposed.
+    pub global_shutter: bool,
+    /// Time to read a full frame out at the current settings (us).
+    pub readout_us: f64,
 }
 
 /// Region of interest in sensor pixels.
@@ -176,6 +190,13 @@ pub trait Camera: Send {
     fn trigger(&mut self) -> Result<(), CameraError>;
     /// The next frame, or why there is none.
     fn next_frame(&mut self, timeout: Duration) -> Result<Frame, CameraError>;
+
+    /// The trigger input a triggered sweep can wire the stage to, and the sensor's shutter;
+    /// `None`: this camera has none (V4L2), or it is not wired (the sweep then triggers in
+    /// software).
+    fn trigger_input(&self) -> Option<TriggerInput> {
+        None
+    }
 
     /// One frame: start, trigger if need be, take it, stop.
     fn snap(&mut self, timeout: Duration) -> Result<Frame, CameraError> {

@@ -4,7 +4,7 @@
 
 use super::camera::{
     validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
-    PixelFormat, Roi, TriggerMode,
+    PixelFormat, Roi, TriggerInput, TriggerMode,
 };
 use crate::optics::{Lens, Pose};
 use scheim_sim::aberration::{Aberrations, PupilMotion, RadialDistortion};
@@ -12,6 +12,7 @@ use scheim_sim::camera::photometry::{to_digital, Photometry};
 use scheim_sim::camera::render::{Diffraction, FastOptions, FastRenderer, Occlusion, SensorSpec};
 use scheim_sim::camera::scene::Scene;
 use scheim_sim::raytrace::{FrontRim, OpticalRig, ThickLens};
+use scheim_sim::stage::trigger::TriggerLine;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -38,6 +39,26 @@ pub fn optical_rig(lens: &Lens, pose: &Pose) -> OpticalRig {
 /// Where the rig's axes truly are when a frame is exposed.
 pub type PoseSource = Arc<dyn Fn() -> Pose + Send + Sync>;
 
+/// Where the rig's axes truly were at an instant (the simulated stage's history); `None`
+/// before its first sample.
+pub type PoseAt = Arc<dyn Fn(Instant) -> Option<Pose> + Send + Sync>;
+
+/// The simulated camera's trigger input: the cable from the simulated stage controller, and
+/// the stage's history, so that a frame shows the poses the stage truly held while it exposed.
+#[derive(Clone)]
+pub struct TriggerWiring {
+    pub line: Arc<TriggerLine>,
+    pub pose_at: PoseAt,
+}
+
+/// Samples of the pose across a global-shutter exposure, to see whether the stage moved
+/// during it.
+pub const EXPOSURE_SAMPLES: usize = 5;
+
+/// Poses rendered across an exposure during which the stage moved, the radiance averaged: a
+/// smear rather than a few ghosts, so a timing mistake shows in the pixels.
+pub const MOTION_SAMPLES: usize = 24;
+
 /// Faults to inject.
 #[derive(Debug, Default)]
 pub struct CameraFaults {
@@ -47,6 +68,50 @@ pub struct CameraFaults {
     pub disconnected: AtomicBool,
 }
 
+/// What the simulator knows of one exposure: where the axes truly were at its start, its
+/// middle and its end, and whether any of them moved while it exposed. The daemon never
+/// reads it; tests compare a sweep's records with it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExposureTruth {
+    pub start: Pose,
+    pub middle: Pose,
+    pub end: Pose,
+    /// The largest change of any axis across the exposure's samples (degrees or mm).
+    pub motion: f64,
+}
+
+impl ExposureTruth {
+    fn of(samples: &[Pose]) -> ExposureTruth {
+        let first = samples
+            .first()
+            .copied()
+            .unwrap_or(Pose::fronto_parallel(0.0));
+        let motion = samples
+            .iter()
+            .map(|p| pose_distance(&first, p))
+            .fold(0.0, f64::max);
+        ExposureTruth {
+            start: first,
+            middle: samples[samples.len() / 2],
+            end: samples.last().copied().unwrap_or(first),
+            motion,
+        }
+    }
+}
+
+/// The largest difference of any axis between two poses, in degrees or mm.
+fn pose_distance(a: &Pose, b: &Pose) -> f64 {
+    [
+        (a.lens_tilt - b.lens_tilt).to_degrees(),
+        (a.lens_swing - b.lens_swing).to_degrees(),
+        (a.sensor_tilt - b.sensor_tilt).to_degrees(),
+        (a.sensor_swing - b.sensor_swing).to_degrees(),
+        a.sensor_distance_mm - b.sensor_distance_mm,
+    ]
+    .iter()
+    .fold(0.0, |m, d| m.max(d.abs()))
+}
+
 /// How many exposures the [`ExposureLog`] keeps (the soak checks each sweep as it ends).
 pub const EXPOSURES_KEPT: usize = 4096;
 
@@ -54,25 +119,31 @@ pub const EXPOSURES_KEPT: usize = 4096;
 /// sequence number: what a test compares a manifest's labels with. The daemon never reads it.
 #[derive(Debug, Default)]
 pub struct ExposureLog {
-    entries: std::sync::Mutex<std::collections::VecDeque<(u64, Pose)>>,
+    entries: std::sync::Mutex<std::collections::VecDeque<(u64, ExposureTruth)>>,
 }
 
 impl ExposureLog {
-    fn record(&self, sequence: u64, pose: Pose) {
+    fn record(&self, sequence: u64, truth: ExposureTruth) {
         let mut e = self.entries.lock().unwrap_or_else(|e| e.into_inner());
         if e.len() >= EXPOSURES_KEPT {
             e.pop_front();
         }
-        e.push_back((sequence, pose));
+        e.push_back((sequence, truth));
     }
 
-    /// The true pose of frame `sequence`, while it is among the newest [`EXPOSURES_KEPT`].
+    /// The true pose of frame `sequence` (at its exposure's middle), while it is among the
+    /// newest [`EXPOSURES_KEPT`].
     pub fn pose(&self, sequence: u64) -> Option<Pose> {
+        self.truth(sequence).map(|t| t.middle)
+    }
+
+    /// Everything the simulator knows of frame `sequence`'s exposure.
+    pub fn truth(&self, sequence: u64) -> Option<ExposureTruth> {
         let e = self.entries.lock().unwrap_or_else(|e| e.into_inner());
         e.iter()
             .rev()
             .find(|(s, _)| *s == sequence)
-            .map(|(_, p)| *p)
+            .map(|(_, t)| *t)
     }
 }
 
@@ -347,6 +418,8 @@ pub struct SimCamera {
     /// Keeps the render buffers from frame to frame.
     renderer: FastRenderer,
     options: SimCameraOptions,
+    /// The trigger input, when the simulated stage's output is wired to it.
+    wiring: Option<TriggerWiring>,
     pub faults: Arc<CameraFaults>,
     pub exposures: Arc<ExposureLog>,
 }
@@ -378,6 +451,7 @@ impl SimCamera {
             rng: 0x5EED,
             renderer: FastRenderer::default(),
             options: SimCameraOptions::default(),
+            wiring: None,
             faults: Arc::new(CameraFaults::default()),
             exposures: Arc::default(),
         }
@@ -405,6 +479,12 @@ impl SimCamera {
         self
     }
 
+    /// Wires the trigger input to the simulated stage's output.
+    pub fn with_trigger(mut self, wiring: TriggerWiring) -> SimCamera {
+        self.wiring = Some(wiring);
+        self
+    }
+
     fn chance(&mut self, p: f64) -> bool {
         self.rng ^= self.rng << 13;
         self.rng ^= self.rng >> 7;
@@ -412,8 +492,10 @@ impl SimCamera {
         ((self.rng >> 11) as f64 / (1u64 << 53) as f64) < p
     }
 
-    /// Renders at the poses of the frame's row bands (one pose: a global shutter).
-    fn render(&mut self, axes: &[Pose]) -> FrameImage {
+    /// Renders at the poses of the frame's row bands (one pose: a global shutter), or, with
+    /// `blurred`, at each pose in turn with the radiance averaged (a global shutter exposed
+    /// while the stage moved).
+    fn render(&mut self, axes: &[Pose], blurred: bool) -> FrameImage {
         let rim = self.options.front_rim;
         let rigs: Vec<OpticalRig> = axes
             .iter()
@@ -424,13 +506,32 @@ impl SimCamera {
             .collect();
         let scene = self.scene.get();
         let options = self.options.render_options();
-        let frame = match rigs.as_slice() {
-            [rig] => self
-                .renderer
-                .render_with(rig, &self.sensor, &scene, options),
-            bands => self
-                .renderer
-                .render_rolling(bands, &self.sensor, &scene, options),
+        let (radiance, w): (std::borrow::Cow<[f32]>, usize) = if blurred {
+            let mut averaged: Vec<f32> = Vec::new();
+            let mut width = 0;
+            for rig in &rigs {
+                let r = self
+                    .renderer
+                    .render_with(rig, &self.sensor, &scene, options);
+                width = r.width;
+                if averaged.is_empty() {
+                    averaged = vec![0.0; r.radiance.len()];
+                }
+                for (a, v) in averaged.iter_mut().zip(&r.radiance) {
+                    *a += v / rigs.len() as f32;
+                }
+            }
+            (std::borrow::Cow::Owned(averaged), width)
+        } else {
+            let frame = match rigs.as_slice() {
+                [rig] => self
+                    .renderer
+                    .render_with(rig, &self.sensor, &scene, options),
+                bands => self
+                    .renderer
+                    .render_rolling(bands, &self.sensor, &scene, options),
+            };
+            (std::borrow::Cow::Borrowed(&frame.radiance[..]), frame.width)
         };
         let bit_depth = match self.settings.pixel_format {
             PixelFormat::Mono8 => 8,
@@ -444,9 +545,8 @@ impl SimCamera {
             seed: self.sequence + 1,
             ..Photometry::default()
         };
-        let dn = to_digital(&frame.radiance, &photometry);
+        let dn = to_digital(&radiance, &photometry);
         let r = self.settings.roi;
-        let w = frame.width;
         let crop: Vec<u16> = (r.y..r.y + r.height)
             .flat_map(|y| (r.x..r.x + r.width).map(move |x| (y as usize, x as usize)))
             .map(|(y, x)| dn[y * w + x])
@@ -464,6 +564,106 @@ impl SimCamera {
                 image::ImageBuffer::from_raw(r.width, r.height, crop).expect("roi-sized buffer"),
             ),
         }
+    }
+
+    /// One frame exposed on the next edge of the trigger input: at the poses the stage truly
+    /// held from the edge to the exposure's end (looked up in its history, so a render that
+    /// lags does not move the exposure), blurred if the stage moved meanwhile, delivered no
+    /// sooner than a real sensor would have read it out, stamped with the edge's time on this
+    /// camera's clock.
+    fn next_triggered(&mut self, timeout: Duration) -> Result<Frame, CameraError> {
+        let Some(wiring) = self.wiring.clone() else {
+            return Err(CameraError::NotStarted);
+        };
+        let edge = wiring
+            .line
+            .wait(timeout)
+            .ok_or(CameraError::Timeout(timeout))?;
+        self.check_connected()?;
+        let exposure_us = self.settings.exposure_us;
+        let readout_us = self.settings.roi.height as f64 * LINE_TIME_US;
+        let after = |us: f64| edge.at + Duration::from_secs_f64(us.max(0.0) * 1e-6);
+        let instants: Vec<Instant> = match self.options.shutter {
+            Shutter::Global => (0..EXPOSURE_SAMPLES)
+                .map(|k| after(exposure_us * k as f64 / (EXPOSURE_SAMPLES - 1) as f64))
+                .collect(),
+            Shutter::Rolling => {
+                let h = self.sensor.height_px as f64;
+                (0..ROLLING_BANDS)
+                    .map(|b| {
+                        let row = (b as f64 + 0.5) * h / ROLLING_BANDS as f64;
+                        after(
+                            (row - self.settings.roi.y as f64).max(0.0) * LINE_TIME_US
+                                + 0.5 * exposure_us,
+                        )
+                    })
+                    .collect()
+            }
+        };
+        // The stage's loop publishes a sample about every millisecond: wait until one lies
+        // past the last instant looked up.
+        let last = instants.last().copied().unwrap_or(edge.at);
+        if let Some(wait) = (last + Duration::from_millis(3)).checked_duration_since(Instant::now())
+        {
+            std::thread::sleep(wait);
+        }
+        let poses: Vec<Pose> = instants
+            .iter()
+            .map(|t| (wiring.pose_at)(*t))
+            .collect::<Option<_>>()
+            .ok_or_else(|| CameraError::Backend("the simulated stage has no history".into()))?;
+        let truth = ExposureTruth::of(&poses);
+        let global = self.options.shutter == Shutter::Global;
+        let blurred = global && truth.motion > 1e-9;
+        let image = if global && !blurred {
+            self.render(&poses[..1], false)
+        } else if blurred {
+            let smear: Vec<Pose> = (0..MOTION_SAMPLES)
+                .map(|k| after(exposure_us * (k as f64 + 0.5) / MOTION_SAMPLES as f64))
+                .map(|t| (wiring.pose_at)(t))
+                .collect::<Option<_>>()
+                .ok_or_else(|| CameraError::Backend("the simulated stage has no history".into()))?;
+            self.render(&smear, true)
+        } else {
+            self.render(&poses, false)
+        };
+        let delivered = after(exposure_us + readout_us);
+        if let Some(wait) = delivered.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let stamp = edge.at.saturating_duration_since(self.started);
+        self.deliver(truth, image, stamp, readout_us)
+    }
+
+    /// A frame read out: numbered, its truth logged, then lost in transit at the injected
+    /// rate, or handed over stamped `stamp` on this camera's clock.
+    fn deliver(
+        &mut self,
+        truth: ExposureTruth,
+        image: FrameImage,
+        stamp: Duration,
+        readout_us: f64,
+    ) -> Result<Frame, CameraError> {
+        self.sequence += 1;
+        let sequence = self.sequence;
+        self.exposures.record(sequence, truth);
+        let drop_rate = *self
+            .faults
+            .drop_rate
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        if self.chance(drop_rate) {
+            return Err(CameraError::Dropped { sequence });
+        }
+        Ok(Frame {
+            sequence,
+            camera_timestamp_ns: stamp.as_nanos() as u64,
+            host_time_ms: super::host_time_ms(),
+            exposure_us: self.settings.exposure_us,
+            gain_db: self.settings.gain_db,
+            readout_us: Some(readout_us),
+            image,
+        })
     }
 
     fn check_connected(&self) -> Result<(), CameraError> {
@@ -496,6 +696,12 @@ impl Camera for SimCamera {
     fn configure(&mut self, settings: &CameraSettings) -> Result<(), CameraError> {
         self.check_connected()?;
         validate_settings(settings, self.sensor.width_px, self.sensor.height_px)?;
+        if settings.trigger == TriggerMode::Hardware && self.wiring.is_none() {
+            return Err(CameraError::InvalidSetting {
+                field: "trigger".into(),
+                reason: "no trigger input is wired to this simulated camera".into(),
+            });
+        }
         self.settings = *settings;
         Ok(())
     }
@@ -504,6 +710,10 @@ impl Camera for SimCamera {
         self.check_connected()?;
         self.running = true;
         self.triggered = 0;
+        if let (TriggerMode::Hardware, Some(w)) = (self.settings.trigger, &self.wiring) {
+            // Armed now: edges from before do not expose.
+            w.line.clear();
+        }
         Ok(())
     }
 
@@ -521,10 +731,20 @@ impl Camera for SimCamera {
         Ok(())
     }
 
+    fn trigger_input(&self) -> Option<TriggerInput> {
+        self.wiring.as_ref().map(|_| TriggerInput {
+            global_shutter: self.options.shutter == Shutter::Global,
+            readout_us: self.settings.roi.height as f64 * LINE_TIME_US,
+        })
+    }
+
     fn next_frame(&mut self, timeout: Duration) -> Result<Frame, CameraError> {
         self.check_connected()?;
         if !self.running {
             return Err(CameraError::NotStarted);
+        }
+        if self.settings.trigger == TriggerMode::Hardware {
+            return self.next_triggered(timeout);
         }
         if self.settings.trigger == TriggerMode::Software {
             if self.triggered == 0 {
@@ -560,31 +780,13 @@ impl Camera for SimCamera {
             }
         };
         // The truth a test reads: the pose of the frame's middle (all of it, globally).
-        let pose = poses[poses.len() / 2];
-        let image = self.render(&poses);
+        let truth = ExposureTruth::of(&poses);
+        let image = self.render(&poses, false);
         let physical = Duration::from_secs_f64((self.settings.exposure_us + readout_us) * 1e-6);
         if let Some(rest) = physical.checked_sub(exposing.elapsed()) {
             std::thread::sleep(rest);
         }
-        self.sequence += 1;
-        let sequence = self.sequence;
-        self.exposures.record(sequence, pose);
-        let drop_rate = *self
-            .faults
-            .drop_rate
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        if self.chance(drop_rate) {
-            return Err(CameraError::Dropped { sequence });
-        }
-        Ok(Frame {
-            sequence,
-            camera_timestamp_ns: self.started.elapsed().as_nanos() as u64,
-            host_time_ms: super::host_time_ms(),
-            exposure_us: self.settings.exposure_us,
-            gain_db: self.settings.gain_db,
-            readout_us: Some(readout_us),
-            image,
-        })
+        let stamp = self.started.elapsed();
+        self.deliver(truth, image, stamp, readout_us)
     }
 }

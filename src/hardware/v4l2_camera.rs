@@ -113,6 +113,13 @@ impl Camera for V4l2Camera {
 
     fn configure(&mut self, s: &CameraSettings) -> Result<(), CameraError> {
         validate_settings(s, self.info.width_px, self.info.height_px)?;
+        if s.trigger == TriggerMode::Hardware {
+            return Err(CameraError::InvalidSetting {
+                field: "trigger".into(),
+                reason: "V4L2 has no trigger input; a sweep on this camera triggers in software"
+                    .into(),
+            });
+        }
         if s.pixel_format != PixelFormat::Mono8 {
             return Err(CameraError::InvalidSetting {
                 field: "pixel_format".into(),

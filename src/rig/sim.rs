@@ -7,7 +7,7 @@ use crate::acquisition::Acquisition;
 use crate::api::{AppState, Security};
 use crate::hardware::serial_stage::SerialOptions;
 use crate::hardware::sim_camera::{
-    CameraFaults, ExposureLog, SimCamera, SimCameraOptions, SimTruth,
+    CameraFaults, ExposureLog, SimCamera, SimCameraOptions, SimTruth, TriggerWiring,
 };
 use crate::hardware::sim_rig::sim_rig_axes;
 use crate::hardware::SerialStage;
@@ -80,6 +80,9 @@ pub struct SimRigOptions {
     /// The calibration the daemon's optics run with (measured of this rig, or none): the
     /// daemon's side, apart from `truth`.
     pub calibration: Option<crate::calibration::profile::ActiveCalibration>,
+    /// The stage's trigger output is wired to the camera's trigger input (`[sim]
+    /// trigger_wired`, true by default); without the cable, sweeps trigger in software.
+    pub trigger_wired: bool,
 }
 
 impl SimRigOptions {
@@ -104,6 +107,7 @@ impl SimRigOptions {
             truth: SimTruth::default(),
             camera: SimCameraOptions::default(),
             calibration: None,
+            trigger_wired: true,
         }
     }
 
@@ -144,10 +148,10 @@ impl SimRig {
         let stage = SerialStage::open(SerialOptions::new(stage_sim.path.clone()), config.clone());
         let truth = stage_sim.truth_handle();
         // The camera sees the axes' true positions: physical steps through the config's units.
-        let pose = Arc::new(move || {
-            let steps = truth.lock().map(|g| g.clone()).unwrap_or_default();
+        let axes_config = config.clone();
+        let to_pose = move |steps: &[f64]| {
             let mut p = Pose::fronto_parallel(160.0);
-            for c in &config {
+            for c in &axes_config {
                 if let Some(s) = steps.get(c.firmware_axis as usize) {
                     p.set(
                         c.axis,
@@ -156,12 +160,26 @@ impl SimRig {
                 }
             }
             p
+        };
+        let now_pose = to_pose.clone();
+        let pose = Arc::new(move || {
+            let steps = truth.lock().map(|g| g.clone()).unwrap_or_default();
+            now_pose(&steps)
         });
+        // And its trigger input is wired to the stage's trigger output.
+        let history = stage_sim.history.clone();
+        let wiring = TriggerWiring {
+            line: stage_sim.trigger_line.clone(),
+            pose_at: Arc::new(move |at| history.at(at).map(|steps| to_pose(&steps))),
+        };
         let security = options.security();
         let sensor = options.sensor;
-        let camera = SimCamera::new(options.lens, sensor, options.scene, pose)
+        let mut camera = SimCamera::new(options.lens, sensor, options.scene, pose)
             .with_truth(options.truth)
             .with_options(options.camera);
+        if options.trigger_wired {
+            camera = camera.with_trigger(wiring);
+        }
         let scene = camera.scene_handle();
         let camera_faults = camera.faults.clone();
         let exposures = camera.exposures.clone();
