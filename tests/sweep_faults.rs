@@ -17,11 +17,16 @@ fn start(addr: std::net::SocketAddr, frames: usize) -> String {
     r.json()["id"].as_str().unwrap().to_string()
 }
 
+/// In software trigger, a frame is retried at once (tests/triggered_sweep.rs has a triggered
+/// run's dropped frames taken again after the run).
 #[test]
 fn dropped_frames_are_retried_and_the_sweep_completes() {
     let s = serve_rig(SimRigOptions::new(temp_storage("faults-drop")));
     *s.rig.camera_faults.drop_rate.lock().unwrap() = 0.3;
-    let id = start(s.addr, 12);
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 161.0, "step": 1.0 }, "format": "png", "trigger": "software" });
+    let r = http(s.addr, "POST", "/v1/sweeps", &body.to_string());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
     let m = wait_sweep(s.addr, &id, Duration::from_secs(60));
     assert_eq!(m["state"], "completed", "{m}");
     assert_eq!(m["frames"].as_array().unwrap().len(), 12);

@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod products;
 pub mod storage;
 pub mod sweep;
+mod triggered;
 
 use crate::calibration::profile::ActiveCalibration;
 use crate::hardware::camera::{Camera, CameraError, Frame};

@@ -125,10 +125,30 @@ pub struct Manifest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopped_by: Option<StoppedBy>,
     pub frames: Vec<FrameRecord>,
+    /// Who started the exposures: the stage's trigger output (a triggered run) or the host
+    /// (software); `None` until the sweep has decided, and in manifests older than the
+    /// triggered runs (all software).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub triggered_by: Option<TriggerSource>,
+    /// Frames a triggered run missed (a trigger the camera did not see, a frame it dropped:
+    /// no exposure fell on the frame's pulse), taken again in software after the run, in the
+    /// order they were taken.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub retaken_frames: Vec<usize>,
     /// The composite, index map and depth from focus made from the frames
     /// (`acquisition::products`), once made; every file it names is whole on disk.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub products: Option<super::products::SweepProducts>,
+}
+
+/// Who started a sweep's exposures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TriggerSource {
+    /// The stage controller's trigger output, wired to the camera's input.
+    Hardware,
+    /// The host, after each move had settled.
+    Software,
 }
 
 /// Where a sweep's frames came from: explicit poses, a scan of one axis, or a volume's planned
@@ -453,6 +473,8 @@ mod tests {
             error: None,
             stopped_by: None,
             products: None,
+            triggered_by: None,
+            retaken_frames: vec![],
             frames: vec![],
         }
     }

@@ -6,7 +6,7 @@
 use super::event_body::{CameraNews, EventBody, SweepNews};
 use super::metrics::Metrics;
 use super::storage::{write_atomic, FrameRecord, Manifest, SweepOrigin, SweepState};
-use super::{lock, measured_pose, Acquisition, StopReason};
+use super::{lock, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
 use crate::hardware::{host_time_ms, FrameImage};
 use crate::optics::blur::blur_diameter_mm;
@@ -36,6 +36,32 @@ pub struct SweepPlan {
     pub format: FrameFormat,
     /// Measure each frame's quality (focus, iris) as it is stored.
     pub measure_quality: bool,
+    /// Who starts each exposure: the stage's trigger output, or the host.
+    pub trigger: SweepTrigger,
+}
+
+/// How a sweep's exposures are triggered.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum SweepTrigger {
+    /// The stage's trigger output when both it and the camera's input are there (a triggered
+    /// run), else the host's software trigger.
+    #[default]
+    Auto,
+    /// Move, settle, trigger in software, wait for the frame, then the next move.
+    Software,
+    /// A triggered run, or a failed sweep saying why there can be none.
+    Hardware,
 }
 
 /// Encodes a frame for storage or download.
@@ -90,6 +116,128 @@ pub enum StartError {
     Storage(std::io::Error),
 }
 
+/// What every stored frame of one sweep shares: the rig that describes it (a calibration is
+/// not activated while a sweep runs), the camera (its settings are not changed while a sweep
+/// runs), the sweep's directory and what its plan asks of each record.
+pub(super) struct FrameSink {
+    rig: crate::optics::rig::RigOptics,
+    camera: std::sync::Arc<crate::hardware::camera::CameraInfo>,
+    dir: std::path::PathBuf,
+    format: FrameFormat,
+    measure_quality: bool,
+    targets_mm: std::sync::Arc<Vec<[f64; 3]>>,
+    coc_um: f64,
+}
+
+impl FrameSink {
+    fn new(acq: &Acquisition, plan: &SweepPlan, dir: std::path::PathBuf) -> FrameSink {
+        FrameSink {
+            rig: acq.rig_optics(),
+            camera: std::sync::Arc::new(acq.camera_view().0),
+            dir,
+            format: plan.format,
+            measure_quality: plan.measure_quality,
+            targets_mm: std::sync::Arc::new(plan.targets_mm.clone()),
+            coc_um: plan.coc_um,
+        }
+    }
+
+    /// Writes frame `index` with its record, on a blocking thread (measured there too, beside
+    /// the encoding, while the next move runs): the plane of sharp focus and the targets
+    /// covered at the measured pose, the quality if asked, the file atomically.
+    pub(super) fn write(
+        &self,
+        index: usize,
+        setpoints: BTreeMap<Axis, f64>,
+        measured: BTreeMap<Axis, f64>,
+        frame: std::sync::Arc<Frame>,
+        move_started_ms: u64,
+        settled_ms: u64,
+    ) -> tokio::task::JoinHandle<Result<FrameRecord, String>> {
+        let imaging = pose_of(&measured).and_then(|p| self.rig.imaging_at(&p));
+        let plane = imaging
+            .as_ref()
+            .and_then(|im| im.plane_of_sharp_focus())
+            .map(|p| p.api_spec());
+        let covers = imaging
+            .map(|im| {
+                self.targets_mm
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, t)| {
+                        blur_diameter_mm(&im, &Vector3::from(**t)) * 1e3 <= self.coc_um
+                    })
+                    .map(|(i, _)| i)
+                    .collect()
+            })
+            .unwrap_or_default();
+        let file = format!("frame-{index:05}.{}", self.format.extension());
+        let (format, measure_quality) = (self.format, self.measure_quality);
+        let camera = self.camera.clone();
+        let dir = self.dir.clone();
+        let pixel_pitch_um = self.rig.sensor.pixel_pitch_um;
+        tokio::task::spawn_blocking(move || {
+            let (focus, iris) = match measure_quality {
+                true => {
+                    let (f, i) = frame_quality(&frame.image);
+                    (Some(f), i)
+                }
+                false => (None, None),
+            };
+            let record = FrameRecord {
+                index,
+                file,
+                setpoints,
+                measured,
+                camera_sequence: frame.sequence,
+                camera_timestamp_ns: frame.camera_timestamp_ns,
+                host_time_ms: frame.host_time_ms,
+                move_started_ms,
+                settled_ms,
+                exposure_us: frame.exposure_us,
+                gain_db: frame.gain_db,
+                readout_us: frame.readout_us,
+                width_px: frame.image.width(),
+                height_px: frame.image.height(),
+                bit_depth: match frame.image {
+                    FrameImage::Mono8(_) => 8,
+                    FrameImage::Mono16(_) => 16,
+                },
+                plane_of_sharp_focus: plane,
+                covers_targets: covers,
+                focus,
+                iris,
+            };
+            // The file carries its record (and the camera, the time, the pitch): a frame
+            // copied out of the sweep still says what it is.
+            let json = serde_json::to_string(&record).map_err(|e| e.to_string())?;
+            let tags = FrameTags {
+                record_json: &json,
+                host_time_ms: record.host_time_ms,
+                camera: &camera,
+                pixel_pitch_um,
+            };
+            let bytes = encode_tagged(&frame.image, format, &tags)?;
+            write_atomic(&dir.join(&record.file), &bytes)
+                .map_err(|e| format!("{}: {e}", record.file))?;
+            Ok(record)
+        })
+    }
+}
+
+/// The pose of measured axis positions (degrees and mm), when the sensor distance is among
+/// them; axes absent keep their fronto-parallel value.
+pub(super) fn pose_of(measured: &BTreeMap<Axis, f64>) -> Option<crate::optics::Pose> {
+    let mut pose = crate::optics::Pose::fronto_parallel(f64::NAN);
+    for (&axis, &v) in measured {
+        if !v.is_finite() {
+            return None;
+        }
+        pose.set(axis, axis.to_internal(v));
+    }
+    pose.sensor_distance_mm.is_finite().then_some(pose)
+}
+
 /// Bytes a frame of `width x height` takes on disk at `bytes_per_pixel`, at most (an
 /// uncompressed TIFF or a PNG that did not compress, and their headers), in a sweep of
 /// `targets` targets: its file carries its record (`frame_file`), 16 KiB and a few bytes per
@@ -125,6 +273,8 @@ impl Acquisition {
             error: None,
             stopped_by: None,
             products: None,
+            triggered_by: None,
+            retaken_frames: Vec::new(),
             frames: Vec::new(),
         };
         // Room for every frame at its largest, and the manifest with its reserve.
@@ -188,12 +338,24 @@ impl Acquisition {
         let mut pending: Option<tokio::task::JoinHandle<Result<FrameRecord, String>>> = None;
         let mut outcome: Result<(), String> = Ok(());
         let mut stopped: Option<StopReason> = None;
-        // One rig describes every frame: a calibration is not activated while a sweep runs.
-        let rig = self.rig_optics();
-        let imaging_at = |p: &crate::optics::Pose| rig.imaging_at(p);
-        // And one camera: its settings are not changed while a sweep runs.
-        let camera = std::sync::Arc::new(self.camera_view().0);
-        let pixel_pitch_um = rig.sensor.pixel_pitch_um;
+        let Some(dir) = self.store.dir(&manifest.id) else {
+            tracing::error!(sweep = %manifest.id, "bad sweep id");
+            return;
+        };
+        let sink = FrameSink::new(&self, &plan, dir);
+        match self
+            .triggered_sweep(&mut manifest, &plan, &sink, &mut stop)
+            .await
+        {
+            super::triggered::Ran::Done {
+                outcome: o,
+                stopped: s,
+            } => {
+                self.finish_sweep(manifest, o, s);
+                return;
+            }
+            super::triggered::Ran::Software => {}
+        }
         for (index, setpoints) in plan.frames.iter().enumerate() {
             let asked = *stop.borrow();
             if asked.is_some() {
@@ -238,87 +400,32 @@ impl Acquisition {
                     break;
                 }
             };
-            let pose = measured_pose(&status);
-            let plane = pose
-                .as_ref()
-                .and_then(imaging_at)
-                .and_then(|im| im.plane_of_sharp_focus())
-                .map(|p| p.api_spec());
-            let covers = pose
-                .as_ref()
-                .and_then(imaging_at)
-                .map(|im| {
-                    plan.targets_mm
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, t)| {
-                            blur_diameter_mm(&im, &Vector3::from(**t)) * 1e3 <= plan.coc_um
-                        })
-                        .map(|(i, _)| i)
-                        .collect()
-                })
-                .unwrap_or_default();
-            let file = format!("frame-{index:05}.{}", plan.format.extension());
-            let Some(dir) = self.store.dir(&manifest.id) else {
-                outcome = Err("bad sweep id".into());
-                break;
-            };
-            let (format, measure_quality) = (plan.format, plan.measure_quality);
-            let camera = camera.clone();
             let setpoints: BTreeMap<Axis, f64> = setpoints.iter().copied().collect();
-            pending = Some(tokio::task::spawn_blocking(move || {
-                // Measured here, beside the encoding, while the next move runs.
-                let (focus, iris) = match measure_quality {
-                    true => {
-                        let (f, i) = frame_quality(&frame.image);
-                        (Some(f), i)
-                    }
-                    false => (None, None),
-                };
-                let record = FrameRecord {
-                    index,
-                    file,
-                    setpoints,
-                    measured,
-                    camera_sequence: frame.sequence,
-                    camera_timestamp_ns: frame.camera_timestamp_ns,
-                    host_time_ms: frame.host_time_ms,
-                    move_started_ms,
-                    settled_ms,
-                    exposure_us: frame.exposure_us,
-                    gain_db: frame.gain_db,
-                    readout_us: frame.readout_us,
-                    width_px: frame.image.width(),
-                    height_px: frame.image.height(),
-                    bit_depth: match frame.image {
-                        FrameImage::Mono8(_) => 8,
-                        FrameImage::Mono16(_) => 16,
-                    },
-                    plane_of_sharp_focus: plane,
-                    covers_targets: covers,
-                    focus,
-                    iris,
-                };
-                // The file carries its record (and the camera, the time, the pitch): a frame
-                // copied out of the sweep still says what it is.
-                let json = serde_json::to_string(&record).map_err(|e| e.to_string())?;
-                let tags = FrameTags {
-                    record_json: &json,
-                    host_time_ms: record.host_time_ms,
-                    camera: &camera,
-                    pixel_pitch_um,
-                };
-                let bytes = encode_tagged(&frame.image, format, &tags)?;
-                write_atomic(&dir.join(&record.file), &bytes)
-                    .map_err(|e| format!("{}: {e}", record.file))?;
-                Ok(record)
-            }));
+            pending = Some(sink.write(
+                index,
+                setpoints,
+                measured,
+                frame,
+                move_started_ms,
+                settled_ms,
+            ));
         }
         if let Some(h) = pending.take() {
             if let Err(e) = self.record(&mut manifest, h).await {
                 outcome = outcome.and(Err(e));
             }
         }
+        self.finish_sweep(manifest, outcome, stopped);
+    }
+
+    /// The sweep's end: its state from how it ended, the final manifest, the counters and the
+    /// event.
+    pub(super) fn finish_sweep(
+        &self,
+        mut manifest: Manifest,
+        outcome: Result<(), String>,
+        stopped: Option<StopReason>,
+    ) {
         manifest.state = match (stopped, &outcome) {
             (_, Err(_)) => SweepState::Failed,
             (Some(StopReason::Shutdown), _) => SweepState::Interrupted,
@@ -358,7 +465,7 @@ impl Acquisition {
     }
 
     /// Waits for a frame's write and lists it in the manifest (rewritten atomically).
-    async fn record(
+    pub(super) async fn record(
         &self,
         manifest: &mut Manifest,
         write: tokio::task::JoinHandle<Result<FrameRecord, String>>,

@@ -12,7 +12,7 @@ use super::state::{blocking, AppState};
 use super::targets::{AxisTargets, RigAxes, Validated};
 use crate::acquisition::event_body::{Deleted, EventBody, SweepNews};
 use crate::acquisition::storage::{Manifest, SweepOrigin, SweepState};
-use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, MAX_FRAMES};
+use crate::acquisition::sweep::{FrameFormat, StartError, SweepPlan, SweepTrigger, MAX_FRAMES};
 use crate::acquisition::Acquisition;
 use crate::hardware::stage::StageError;
 use crate::optics::volume::SweepKind;
@@ -59,6 +59,14 @@ pub struct SweepRequest {
     #[serde(default, deserialize_with = "present::value")]
     #[schemars(with = "bool")]
     pub quality: Option<bool>,
+    /// Who starts each exposure (default `auto`): `hardware`, the stage's trigger output
+    /// wired to the camera's input (the stage works through the frames by itself, no round
+    /// trip between two; refused by the sweep, which then fails saying why, when either end
+    /// has none); `software`, the host after each move has settled; `auto`, hardware when both
+    /// ends have it. The manifest's `triggered_by` says which ran.
+    #[serde(default, deserialize_with = "present::value")]
+    #[schemars(with = "SweepTrigger")]
+    pub trigger: Option<SweepTrigger>,
 }
 
 #[derive(Debug, Deserialize, schemars::JsonSchema)]
@@ -214,6 +222,7 @@ pub fn plan(acq: &Acquisition, req: SweepRequest) -> Result<SweepPlan, ApiError>
         coc_um,
         format,
         measure_quality: req.quality.unwrap_or(true),
+        trigger: req.trigger.unwrap_or_default(),
     })
 }
 

@@ -131,11 +131,15 @@ pub(super) fn check_frames(
     }
 }
 
-/// The sweeps the soak alternates: a focal scan and a lens-tilt scan.
+/// The sweeps the soak alternates: a focal scan and a lens-tilt scan, in software trigger.
+/// The soak runs the stage faster than life (`time_scale`) while the simulated camera exposes
+/// in real time, so a triggered run's pose hold (in the stage's time) would be shorter than
+/// the camera's exposure: the triggered runs are proved at real time, by
+/// tests/triggered_sweep.rs.
 pub(super) fn sweep_bodies() -> [Value; 2] {
     [
-        json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 165.0, "step": 1.5 }, "format": "tiff" }),
-        json!({ "scan": { "axis": "lens_tilt", "start": -2.0, "stop": 2.0, "step": 0.5 }, "format": "tiff" }),
+        json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 165.0, "step": 1.5 }, "format": "tiff", "trigger": "software" }),
+        json!({ "scan": { "axis": "lens_tilt", "start": -2.0, "stop": 2.0, "step": 0.5 }, "format": "tiff", "trigger": "software" }),
     ]
 }
 
