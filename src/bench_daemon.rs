@@ -55,13 +55,115 @@ fn sweep(c: &mut Conn, body: &Value) -> Result<(Value, f64), String> {
 /// Moves the sensor to where the sweep starts (155 mm), so the bound and the sweep make the
 /// same moves.
 fn to_start(c: &mut Conn) -> Result<(), String> {
+    move_to(c, &json!({"sensor_distance_mm": 155.0}))
+}
+
+fn move_to(c: &mut Conn, targets: &Value) -> Result<(), String> {
     let op = c
-        .json("POST", "/v1/stage/move", r#"{"sensor_distance_mm": 155.0}"#)
+        .json("POST", "/v1/stage/move", &targets.to_string())
         .map_err(io)?;
     wait(c, op["url"].as_str().ok_or("move refused")?, "state", |s| {
         s != "running"
     })?;
     Ok(())
+}
+
+/// A sweep's physical bound from its manifest, moving one axis from `start`: every move's
+/// trapezoid and settle, every exposure, and every readout in software; in a triggered run on
+/// a global shutter the readout overlaps the next move, so only the last frame's counts.
+fn bound_s(
+    m: &Value,
+    axis: &crate::hardware::stage::AxisConfig,
+    start: f64,
+    exposure_s: f64,
+    triggered: bool,
+) -> f64 {
+    let name = axis.axis.to_string();
+    let frames = m["plan"].as_array().cloned().unwrap_or_default();
+    let mut previous = start;
+    let mut bound = 0.0;
+    let mut readout_s = 0.0;
+    for f in &frames {
+        let target = f[&name].as_f64().unwrap_or(previous);
+        if (target - previous).abs() > 1e-9 {
+            bound += axis.move_time_s(target - previous) + axis.settle_ms as f64 * 1e-3;
+        }
+        // The readout a frame's record gives (the simulated sensor's rows x line time).
+        readout_s = m["frames"][0]["readout_us"].as_f64().unwrap_or(0.0) * 1e-6;
+        bound += exposure_s + if triggered { 0.0 } else { readout_s };
+        previous = target;
+    }
+    bound + if triggered { readout_s } else { 0.0 }
+}
+
+/// Software- against hardware-triggered sweeps, a 41-frame focal sweep and a 20-frame tilt
+/// sweep, each at 0, 8 and 16 ms of one-way link latency, against their bounds; time from
+/// the daemon's own clock (the manifest's created to finished), beside the wall time a client
+/// polling every 50 ms sees.
+fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, String> {
+    let axes = sim_rig_axes();
+    let find = |a| {
+        axes.iter()
+            .find(|c| c.axis == a)
+            .cloned()
+            .ok_or("no such axis")
+    };
+    let focal_axis = find(crate::optics::Axis::SensorDistance)?;
+    let tilt_axis = find(crate::optics::Axis::LensTilt)?;
+    let sweeps = [
+        (
+            "focal_41",
+            json!({"sensor_distance_mm": 155.0, "lens_tilt_deg": 0.0}),
+            json!({ "scan": { "axis": "sensor_distance", "start": 155.0, "stop": 165.0, "step": 0.25 }, "format": "tiff" }),
+            focal_axis,
+            155.0,
+        ),
+        (
+            "tilt_20",
+            json!({"sensor_distance_mm": 160.0, "lens_tilt_deg": -1.9}),
+            json!({ "scan": { "axis": "lens_tilt", "start": -1.9, "stop": 1.9, "step": 0.2 }, "format": "tiff" }),
+            tilt_axis,
+            -1.9,
+        ),
+    ];
+    let mut out = serde_json::Map::new();
+    for latency_ms in [0, 8, 16] {
+        rig.stage_sim.control(&format!("latency-ms {latency_ms}"));
+        std::thread::sleep(Duration::from_millis(200));
+        for (name, start, body, axis, from) in &sweeps {
+            let mut row = serde_json::Map::new();
+            for trigger in ["software", "hardware"] {
+                move_to(c, start)?;
+                let mut b = body.clone();
+                b["trigger"] = json!(trigger);
+                let (m, wall) = sweep(c, &b)?;
+                if m["state"] != "completed" {
+                    return Err(format!("{name} {trigger} at {latency_ms} ms: {m}"));
+                }
+                let daemon_s = (m["finished_ms"].as_u64().unwrap_or(0)
+                    - m["created_ms"].as_u64().unwrap_or(0)) as f64
+                    / 1e3;
+                let bound = bound_s(&m, axis, *from, exposure_s, trigger == "hardware");
+                row.insert(
+                    trigger.into(),
+                    json!({
+                        "triggered_by": m["triggered_by"],
+                        "frames": m["frames"].as_array().map_or(0, |f| f.len()),
+                        "daemon_s": daemon_s,
+                        "wall_s": wall,
+                        "bound_s": bound,
+                        "over_bound": daemon_s / bound - 1.0,
+                    }),
+                );
+            }
+            let speedup = row["software"]["daemon_s"].as_f64().unwrap_or(0.0)
+                - row["hardware"]["daemon_s"].as_f64().unwrap_or(0.0);
+            row.insert("software_minus_hardware_s".into(), json!(speedup));
+            out.insert(format!("{name}_latency_{latency_ms}ms"), Value::Object(row));
+        }
+    }
+    rig.stage_sim.control("latency-ms 0");
+    Ok(Value::Object(out))
 }
 
 pub fn run() -> Result<Value, String> {
@@ -90,7 +192,7 @@ pub fn run() -> Result<Value, String> {
     // 1. A focal sweep: 41 frames, 0.25 mm apart, exposure 10 ms.
     let settings = c.json("GET", "/v1/camera/settings", "").map_err(io)?;
     let exposure_s = settings["exposure_us"].as_f64().unwrap_or(0.0) * 1e-6;
-    let body = json!({ "scan": { "axis": "sensor_distance", "start": 155.0, "stop": 165.0, "step": 0.25 }, "format": "tiff" });
+    let body = json!({ "scan": { "axis": "sensor_distance", "start": 155.0, "stop": 165.0, "step": 0.25 }, "format": "tiff", "trigger": "software" });
     // Start where the sweep starts, so the bound and the sweep make the same moves.
     to_start(&mut c)?;
     let (m, wall) = sweep(&mut c, &body)?;
@@ -176,6 +278,9 @@ pub fn run() -> Result<Value, String> {
     }
     let mb_s = bytes as f64 / 1e6 / t0.elapsed().as_secs_f64();
 
+    // 3b. Software against hardware trigger, at three link latencies.
+    let trigger = trigger_bench(&mut c, &rig, exposure_s)?;
+
     // 4. Memory while 20 clients watch the live view during a sweep.
     let rss_before = rss_kib();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -237,6 +342,7 @@ pub fn run() -> Result<Value, String> {
         },
         "status_requests_per_s": { "one_client": rps_1, "four_clients": rps_4 },
         "frame_download_mb_per_s": mb_s,
+        "trigger": trigger,
         "live_view": {
             "viewers": 20,
             "rss_before_kib": rss_before,
