@@ -183,3 +183,24 @@ fn without_a_trigger_cable_a_sweep_triggers_in_software_or_says_why_it_cannot() 
     assert_eq!(r.status, 422, "{}", r.text());
     assert_eq!(r.json()["field"], "trigger");
 }
+
+/// A rolling shutter reads its rows out one line time apart, each exposing after the one
+/// before: the controller holds the pose through the readout too, so every row band of every
+/// frame sees the stage at rest (the truth samples each band at its mid-exposure).
+#[test]
+fn a_rolling_shutter_holds_the_pose_through_its_readout() {
+    use scheimd::hardware::sim_camera::{Shutter, SimCameraOptions};
+    let s = serve_rig(SimRigOptions {
+        camera: SimCameraOptions {
+            shutter: Shutter::Rolling,
+            ..SimCameraOptions::default()
+        },
+        ..SimRigOptions::new(temp_storage("triggered-rolling"))
+    });
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert_eq!(
+        check_frames_against_truth(&s, &m),
+        (0..21).collect::<Vec<_>>()
+    );
+}
