@@ -134,7 +134,7 @@ pub struct ConfigFile {
 }
 
 /// `[sim]`: what only the simulator reads.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimConfig {
     /// `[sim.truth]`: how the simulated rig truly differs from this config (axis zero offsets,
@@ -145,6 +145,24 @@ pub struct SimConfig {
     /// `[sim.camera]`: how the simulated camera renders (shutter, occlusion, diffraction).
     #[serde(default)]
     pub camera: crate::hardware::sim_camera::SimCameraOptions,
+    /// The simulated stage's trigger output wired to the simulated camera's trigger input
+    /// (default true): sweeps run triggered. False: no cable, sweeps trigger in software.
+    #[serde(default = "wired")]
+    pub trigger_wired: bool,
+}
+
+fn wired() -> bool {
+    true
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            truth: Default::default(),
+            camera: Default::default(),
+            trigger_wired: true,
+        }
+    }
 }
 
 /// A validated configuration, the lens resolved.
@@ -167,6 +185,8 @@ pub struct Config {
     pub sim_truth: crate::hardware::sim_camera::SimTruth,
     /// `[sim.camera]`, for the simulated camera only.
     pub sim_camera: crate::hardware::sim_camera::SimCameraOptions,
+    /// `[sim] trigger_wired`, for the built-in simulated rig only.
+    pub sim_trigger_wired: bool,
 }
 
 /// Shortest bearer token accepted.
@@ -419,6 +439,7 @@ impl Config {
             },
             sim_truth: file.sim.truth,
             sim_camera: file.sim.camera,
+            sim_trigger_wired: file.sim.trigger_wired,
         })
     }
 
@@ -519,6 +540,12 @@ impl Config {
                 " (loopback, no token)"
             }
         ));
+        if !self.sim_trigger_wired {
+            out.push_str(
+                "sim.trigger_wired = false: no cable from the stage's trigger output to the \
+                 camera; sweeps trigger in software\n",
+            );
+        }
         if self.sim_truth != crate::hardware::sim_camera::SimTruth::default() {
             out.push_str(&format!(
                 "sim.truth: the simulated camera renders a rig that differs from this config \
@@ -613,6 +640,13 @@ mod tests {
             .sim_truth;
         assert_eq!(truth.axis_zero.sensor_distance_mm, 0.4);
         assert_eq!(truth.sensor_roll_error_deg, 0.3);
+        // The trigger cable: wired unless the config says not.
+        assert!(Config::parse(&good, &base()).unwrap().sim_trigger_wired);
+        let unwired = format!("{good}\n[sim]\ntrigger_wired = false\n");
+        assert!(!Config::parse(&unwired, &base()).unwrap().sim_trigger_wired);
+        let bad = format!("{good}\n[sim]\ntrigger_wired = \"yes\"\n");
+        let e = Config::parse(&bad, &base()).unwrap_err();
+        assert!(format!("{e:?}").contains("trigger_wired"), "{e:?}");
         let cases = [
             (
                 good.replace("soft_max = 15.0", "soft_max = \"x\""),

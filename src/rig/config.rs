@@ -47,6 +47,7 @@ pub fn from_config(
         options.sensor = sensor_spec(&config.sensor);
         options.truth = config.sim_truth;
         options.camera = config.sim_camera;
+        options.trigger_wired = config.sim_trigger_wired;
         options.lens = config.lens;
         options.calibration = config.calibration.clone();
         let rig = SimRig::start(options).map_err(|e| e.to_string())?;
