@@ -339,7 +339,8 @@ impl Acquisition {
         let mut outcome: Result<(), String> = Ok(());
         let mut stopped: Option<StopReason> = None;
         let Some(dir) = self.store.dir(&manifest.id) else {
-            tracing::error!(sweep = %manifest.id, "bad sweep id");
+            // Never for an id start_sweep made; ended as failed all the same, not left running.
+            self.finish_sweep(manifest, Err("bad sweep id".into()), None);
             return;
         };
         let sink = FrameSink::new(&self, &plan, dir);

@@ -136,6 +136,13 @@ impl CameraRun {
     }
 }
 
+impl Drop for CameraRun {
+    /// A sweep task dropped mid-run (a shutdown past its budget) lets the camera go too.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
 /// The stage's pulses and the camera's frames, paired by time.
 struct Matcher {
     /// Camera clock minus device clock (us), from the last match.
