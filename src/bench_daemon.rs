@@ -82,14 +82,13 @@ fn bound_s(
     let frames = m["plan"].as_array().cloned().unwrap_or_default();
     let mut previous = start;
     let mut bound = 0.0;
-    let mut readout_s = 0.0;
+    // The readout a frame's record gives (the simulated sensor's rows x line time).
+    let readout_s = m["frames"][0]["readout_us"].as_f64().unwrap_or(0.0) * 1e-6;
     for f in &frames {
         let target = f[&name].as_f64().unwrap_or(previous);
         if (target - previous).abs() > 1e-9 {
             bound += axis.move_time_s(target - previous) + axis.settle_ms as f64 * 1e-3;
         }
-        // The readout a frame's record gives (the simulated sensor's rows x line time).
-        readout_s = m["frames"][0]["readout_us"].as_f64().unwrap_or(0.0) * 1e-6;
         bound += exposure_s + if triggered { 0.0 } else { readout_s };
         previous = target;
     }

@@ -70,6 +70,18 @@ pub struct SimFirmware {
     pub trigger: TriggerOutput,
     /// Pulses fired and not yet taken by whoever listens on the line (the simulated camera).
     pub edges: Vec<Edge>,
+    /// The axes' physical positions (device time in us, steps) at each sub-step in which an
+    /// axis began or ended moving, and at the sub-step after: taken by whoever keeps the
+    /// stage's history. A history sampled once a loop turn (about 1 ms, much more when the
+    /// machine is loaded) would otherwise date a stop, a settle and a pulse that all fall
+    /// inside one turn at the turn's ends, and see an exposure that began at rest start on
+    /// the moving position before it.
+    pub breakpoints: Vec<(u64, Vec<f64>)>,
+    /// Whether each axis was moving at the end of the last sub-step.
+    moving: Vec<bool>,
+    /// The last sub-step began or ended a motion: the next one is noted too, so a start is
+    /// seen one sub-step (0.2 ms) after it at the latest.
+    after_change: bool,
 }
 
 impl SimFirmware {
@@ -85,6 +97,9 @@ impl SimFirmware {
             moves_started: vec![0; specs.len()],
             trigger: TriggerOutput::default(),
             edges: Vec::new(),
+            breakpoints: Vec::new(),
+            moving: vec![false; specs.len()],
+            after_change: false,
         }
     }
 
@@ -140,9 +155,25 @@ impl SimFirmware {
         }
         if faulted || self.faults != 0 {
             self.trigger.abort();
-            return;
+        } else {
+            self.run_trigger(now_us, out);
         }
-        self.run_trigger(now_us, out);
+        self.note_breakpoint(t);
+    }
+
+    /// Notes the positions at device time `t` if an axis began or ended moving in this
+    /// sub-step or the one before (see [`SimFirmware::breakpoints`]).
+    fn note_breakpoint(&mut self, t: u64) {
+        let mut changed = false;
+        for (a, was) in self.axes.iter().zip(self.moving.iter_mut()) {
+            changed |= a.is_moving() != *was;
+            *was = a.is_moving();
+        }
+        if changed || self.after_change {
+            self.breakpoints
+                .push((t, self.axes.iter().map(|a| a.physical()).collect()));
+        }
+        self.after_change = changed;
     }
 
     /// One turn of the trigger queue at `now_us`: start the next step, or pulse the line.
@@ -492,6 +523,47 @@ mod tests {
         assert!(second_start <= first.5 + 10_600);
         assert_eq!(fw.edges.len(), 2);
         assert_eq!(fw.moves_started[4], 2);
+    }
+
+    /// A loaded machine runs the loop seldom: a move's end, its settle, the pulse, the dwell
+    /// and the next move's start can all fall inside one tick. The breakpoints date them
+    /// there, so a history built from them and the tick's ends sees the pulse and the dwell
+    /// at the target and the next move as soon as it starts (not at the tick's ends).
+    #[test]
+    fn a_tick_holding_a_stop_a_pulse_and_a_start_dates_each_inside_it() {
+        let mut fw = homed();
+        let setup = Request::TriggerSetup {
+            line: 0,
+            polarity: 0,
+            pulse_us: 100,
+            settle_us: 1000,
+            dwell_us: 5000,
+        };
+        assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
+        assert_eq!(ok(run(&mut fw, 2, step(1, 4, 20))), Status::Ok);
+        assert_eq!(ok(run(&mut fw, 3, step(2, 4, 40))), Status::Ok);
+        // One tick of 60 ms: 20 steps take about 28 ms, then 1 ms of settle and 5 of dwell.
+        let events = fw.tick(0.06, 60_000);
+        let edge = fw.edges.first().copied().expect("the first step fired");
+        assert!(edge.time_us > 20_000 && edge.time_us < 40_000, "{edge:?}");
+        let at = |t: u64| {
+            fw.breakpoints
+                .iter()
+                .take_while(|(bt, _)| *bt <= t)
+                .last()
+                .map(|(_, p)| p[4])
+        };
+        let done = events
+            .iter()
+            .find(|e| e.0 == EventKind::MotionDone)
+            .expect("the first move ended");
+        assert_eq!(at(done.5), Some(20.0), "{:?}", fw.breakpoints);
+        for t in (edge.time_us..=edge.time_us + 5000).step_by(250) {
+            assert_eq!(at(t), Some(20.0), "at {t} us: {:?}", fw.breakpoints);
+        }
+        // The next move has begun 0.2 ms after the dwell, and the history says so.
+        let moved = at(edge.time_us + 5500).expect("a sample after the dwell");
+        assert!(moved > 20.0, "{moved} at {:?}", fw.breakpoints);
     }
 
     #[test]

@@ -312,6 +312,10 @@ pub struct StageSim {
     moves_before: Vec<u64>,
     /// Trigger pulses fired and not yet put on the line, at this machine's clock.
     pub edges: Vec<LineEdge>,
+    /// The axes' physical positions (steps) at this machine's clock, oldest first, not yet
+    /// taken into a history: the firmware's breakpoints inside each step, then the positions
+    /// at the step's end.
+    pub poses: Vec<(Instant, Vec<f64>)>,
     /// `miss-trigger K`: the K-th pulse from now does not reach the camera (a loose trigger
     /// cable); the device still reports it.
     pub miss_pulse: Option<u32>,
@@ -336,6 +340,7 @@ impl StageSim {
             boot_us: 0,
             moves_before: vec![0; options.axes.len()],
             edges: Vec::new(),
+            poses: Vec::new(),
             miss_pulse: None,
             options,
         }
@@ -407,6 +412,14 @@ impl StageSim {
         .to_string()
     }
 
+    /// Device time `device_us` on this machine's clock, given that `now` is device time
+    /// `now_us` (both since this boot).
+    fn local_time(&self, now: Instant, now_us: u64, device_us: u64) -> Instant {
+        let back = now_us.saturating_sub(device_us) as f64 / self.options.time_scale.max(1e-9);
+        now.checked_sub(Duration::from_secs_f64(back * 1e-6))
+            .unwrap_or(now)
+    }
+
     /// One step: bytes in, physics, watchdog, bytes out.
     pub fn step(&mut self, now: Instant, from_host: &[u8], dt_s: f64) -> Vec<u8> {
         let t = self.sim_us(now) - self.boot_us;
@@ -414,26 +427,34 @@ impl StageSim {
         let due = self.to_device.take_due(now);
         self.device.handle_bytes(t, &due, &mut self.firmware);
         let mut raised = self.firmware.tick(dt_s, t);
-        for e in self.firmware.edges.drain(..) {
+        for e in std::mem::take(&mut self.firmware.edges) {
             if let Some(k) = self.miss_pulse {
                 self.miss_pulse = k.checked_sub(1).filter(|k| *k > 0);
                 if k <= 1 {
                     continue;
                 }
             }
-            // The edge on this machine's clock: `now` is device time `t`.
-            let back = (t.saturating_sub(e.time_us)) as f64 / self.options.time_scale.max(1e-9);
             self.edges.push(LineEdge {
-                at: now
-                    .checked_sub(Duration::from_secs_f64(back * 1e-6))
-                    .unwrap_or(now),
+                at: self.local_time(now, t, e.time_us),
                 device_time_us: e.time_us,
                 pulse: e.pulse,
             });
         }
+        for (time_us, physical) in std::mem::take(&mut self.firmware.breakpoints) {
+            let at = self.local_time(now, t, time_us);
+            self.poses.push((at, physical));
+        }
+        self.poses.push((
+            now,
+            self.firmware.axes.iter().map(|a| a.physical()).collect(),
+        ));
         if self.edges.len() > 1024 {
             let extra = self.edges.len() - 1024;
             self.edges.drain(..extra);
+        }
+        if self.poses.len() > 4096 {
+            let extra = self.poses.len() - 4096;
+            self.poses.drain(..extra);
         }
         // The watchdog counts real time: a time-scaled simulation must not time the host out
         // faster than a real link would.
@@ -570,8 +591,9 @@ pub fn serve(options: SimOptions) -> io::Result<()> {
             }
         }
         let to_host = sim.step(now, &from_host, dt);
-        // No camera on this process's line: the pulses go nowhere.
+        // No camera on this process's line: the pulses go nowhere, and no one looks back.
         sim.edges.clear();
+        sim.poses.clear();
         if let Some(p) = &pty {
             p.write(&to_host);
         }
@@ -699,11 +721,11 @@ impl InProcessStage {
                     if let Some(p) = &pty {
                         p.write(&out);
                     }
-                    let physical: Vec<f64> =
-                        sim.firmware.axes.iter().map(|a| a.physical()).collect();
-                    hist.record(now, physical.clone());
-                    if let Ok(mut guard) = t.lock() {
-                        *guard = physical;
+                    if let (Some((_, physical)), Ok(mut guard)) = (sim.poses.last(), t.lock()) {
+                        *guard = physical.clone();
+                    }
+                    for (at, physical) in sim.poses.drain(..) {
+                        hist.record(at, physical);
                     }
                     for e in sim.edges.drain(..) {
                         line.raise(e);

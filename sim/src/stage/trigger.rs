@@ -202,11 +202,15 @@ pub struct PoseHistory {
 
 impl PoseHistory {
     /// Adds a sample, unless the positions are those of the last one (which then holds on).
+    /// A sample dated before the last one (by the rounding of a device time) is dated at it,
+    /// so the history stays in order.
     pub fn record(&self, at: std::time::Instant, steps: Vec<f64>) {
         let mut s = self.samples.lock().unwrap_or_else(|e| e.into_inner());
-        if s.back().is_some_and(|(_, last)| *last == steps) {
-            return;
-        }
+        let at = match s.back() {
+            Some((_, last)) if *last == steps => return,
+            Some((t, _)) => at.max(*t),
+            None => at,
+        };
         if s.len() >= HISTORY {
             s.pop_front();
         }
