@@ -224,7 +224,9 @@ impl Acquisition {
             Err(e) => return software(manifest, format!("the camera cannot be armed: {e}")),
         };
         // The clocks' offset, from one pulse where the stage stands.
+        let asked = Instant::now();
         let offset = self.clock_offset(timing, &settings, &mut frames).await;
+        tracing::debug!(sweep = %manifest.id, took = ?asked.elapsed(), "triggered run: the clocks' offset");
         let offset_us = match offset {
             Ok(o) => o,
             Err(why) => {
@@ -333,7 +335,7 @@ impl Acquisition {
                 Duration::from_secs_f64(settings.exposure_us * 1e-6) + Duration::from_secs(2);
             match tokio::time::timeout(wait, frames.recv()).await {
                 Ok(Some(Ok(f))) => {
-                    return Ok(f.camera_timestamp_ns as f64 / 1e3 - pulse.device_time_us as f64)
+                    return Ok(f.camera_timestamp_ns as f64 / 1e3 - pulse.device_time_us as f64);
                 }
                 Ok(Some(Err(e))) => last = format!("the camera lost the clock's frame: {e}"),
                 _ => {

@@ -85,13 +85,51 @@ fn poisson(mean: f64, uniform: &mut impl FnMut() -> f64, gauss: &mut impl FnMut(
     k as f64
 }
 
+/// Pixels per block of noise: the frame's noise is drawn block by block, each from its own
+/// seeded streams, so it is the same however many threads draw it.
+const NOISE_BLOCK: usize = 1 << 15;
+
 /// Radiance to digital numbers (EMVA 1288's linear camera model): signal and dark electrons,
 /// each Poisson; saturation at the full well; read noise; the conversion gain; the black level;
-/// quantisation and clipping to the bit depth.
+/// quantisation and clipping to the bit depth. Frames of a camera's size are drawn on
+/// every core, in blocks of [`NOISE_BLOCK`].
 pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
-    let mut rng = crate::stage::serve::Rng::new(ph.seed);
+    let mut out = vec![0u16; radiance.len()];
+    let threads = super::render::pass_threads(radiance.len());
+    let per_thread = (radiance.len().div_ceil(NOISE_BLOCK).div_ceil(threads) * NOISE_BLOCK).max(1);
+    std::thread::scope(|scope| {
+        for (t, (src, dst)) in radiance
+            .chunks(per_thread)
+            .zip(out.chunks_mut(per_thread))
+            .enumerate()
+        {
+            let first = t * per_thread / NOISE_BLOCK;
+            let mut work = move || {
+                for (k, (s, d)) in src
+                    .chunks(NOISE_BLOCK)
+                    .zip(dst.chunks_mut(NOISE_BLOCK))
+                    .enumerate()
+                {
+                    digitise_block(s, ph, first + k, d);
+                }
+            };
+            if threads == 1 {
+                work();
+            } else {
+                scope.spawn(work);
+            }
+        }
+    });
+    out
+}
+
+/// [`to_digital`] for one block of pixels, the `block`-th of its frame.
+fn digitise_block(radiance: &[f32], ph: &Photometry, block: usize, out: &mut [u16]) {
+    // Each block its own streams, from the frame's seed and the block's place.
+    let seed = ph.seed ^ (block as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03);
+    let mut rng = crate::stage::serve::Rng::new(seed);
     let mut spare: Option<f64> = None;
-    let mut gauss_rng = crate::stage::serve::Rng::new(ph.seed ^ 0x9E37_79B9_7F4A_7C15);
+    let mut gauss_rng = crate::stage::serve::Rng::new(seed ^ 0x9E37_79B9_7F4A_7C15);
     let mut gauss = move || {
         // Marsaglia's polar method: exact normals in pairs, one log and no trigonometry.
         if let Some(z) = spare.take() {
@@ -117,9 +155,8 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
     let exposure_s = ph.exposure_us * 1e-6;
     let e_per_radiance = ph.electrons_per_second * exposure_s;
     let dark_e = ph.dark_current_e_per_s.max(0.0) * exposure_s;
-    radiance
-        .iter()
-        .map(|&r| {
+    for (&r, out) in radiance.iter().zip(out.iter_mut()) {
+        *out = {
             let mean = (r as f64).max(0.0) * e_per_radiance + dark_e;
             let e = if ph.noise {
                 // Photon and dark electrons are one Poisson count; the well then saturates,
@@ -131,8 +168,8 @@ pub fn to_digital(radiance: &[f32], ph: &Photometry) -> Vec<u16> {
             };
             let dn = e * dn_per_e + black;
             (dn + 0.5).clamp(0.0, max_dn) as u16
-        })
-        .collect()
+        };
+    }
 }
 
 #[cfg(test)]

@@ -78,56 +78,75 @@ impl SummedArea {
             let cy = (y1.clamp(0, h as isize) - y0.clamp(0, h as isize)) as f32;
             (s as f32, cx * cy)
         };
-        for j in 0..h {
-            for i in 0..w {
-                let r = diameter_px[j * w + i] * half_side;
-                // A box inside the pixel averages the pixel itself (and NaN is no blur).
-                if r.is_nan() || r <= 0.5 {
-                    out[j * w + i] = img[j * w + i];
-                    continue;
-                }
-                let t = r.min(max_r) + 0.5;
-                let n = t.floor();
-                let phi = t - n;
-                let q = 1.0 - phi;
-                let n = n as usize;
-                // Inner: pixels i-n+1 ..= i+n-1, i.e. table columns i-n+1 .. i+n; outer: one more.
-                if i >= n && j >= n && i + n < w && j + n < h {
-                    // Inside the image: the 4 x 4 table entries directly, the area known.
-                    // Each table row's four entries are read together; with x0 = i - n the
-                    // columns are x0, x0 + 1, x0 + 2n, x0 + 2n + 1.
-                    let x0 = i - n;
-                    let row = |y: usize| {
-                        let r = &sat[y * stride + x0..y * stride + x0 + 2 * n + 2];
-                        [r[0], r[1], r[2 * n], r[2 * n + 1]]
-                    };
-                    let (r0, r1, r2, r3) = (row(j - n), row(j + 1 - n), row(j + n), row(j + n + 1));
-                    let rect = |top: &[u32; 4], bottom: &[u32; 4], c0: usize, c1: usize| {
-                        bottom[c1]
-                            .wrapping_add(top[c0])
-                            .wrapping_sub(top[c1])
-                            .wrapping_sub(bottom[c0]) as f32
-                    };
-                    let sa = rect(&r1, &r2, 1, 2);
-                    let sb = rect(&r0, &r3, 0, 3);
-                    let sc = rect(&r1, &r2, 0, 3);
-                    let sd = rect(&r0, &r3, 1, 2);
-                    let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
-                    let side = 2.0 * t - 1.0;
-                    out[j * w + i] = sum / (SAT_SCALE * side * side);
-                    continue;
-                }
-                let (ii, jj, n) = (i as isize, j as isize, n as isize);
-                let (xi0, xi1, xo0, xo1) = (ii - n + 1, ii + n, ii - n, ii + n + 1);
-                let (yi0, yi1, yo0, yo1) = (jj - n + 1, jj + n, jj - n, jj + n + 1);
-                let (sa, aa) = rect(xi0, xi1, yi0, yi1);
-                let (sb, ab) = rect(xo0, xo1, yo0, yo1);
-                let (sc, ac) = rect(xo0, xo1, yi0, yi1);
-                let (sd, ad) = rect(xi0, xi1, yo0, yo1);
-                let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
-                let area = q * q * aa + phi * phi * ab + phi * q * (ac + ad);
-                out[j * w + i] = sum / (SAT_SCALE * area);
+        // Bands of rows, one per thread: each output pixel reads the table alone.
+        let rows_per_band = h.div_ceil(super::pass_threads(w * h)).max(1);
+        let blur_pixel = |i: usize, j: usize, out: &mut f32| {
+            let r = diameter_px[j * w + i] * half_side;
+            // A box inside the pixel averages the pixel itself (and NaN is no blur).
+            if r.is_nan() || r <= 0.5 {
+                *out = img[j * w + i];
+                return;
             }
+            let t = r.min(max_r) + 0.5;
+            let n = t.floor();
+            let phi = t - n;
+            let q = 1.0 - phi;
+            let n = n as usize;
+            // Inner: pixels i-n+1 ..= i+n-1, i.e. table columns i-n+1 .. i+n; outer: one more.
+            if i >= n && j >= n && i + n < w && j + n < h {
+                // Inside the image: the 4 x 4 table entries directly, the area known.
+                // Each table row's four entries are read together; with x0 = i - n the
+                // columns are x0, x0 + 1, x0 + 2n, x0 + 2n + 1.
+                let x0 = i - n;
+                let row = |y: usize| {
+                    let r = &sat[y * stride + x0..y * stride + x0 + 2 * n + 2];
+                    [r[0], r[1], r[2 * n], r[2 * n + 1]]
+                };
+                let (r0, r1, r2, r3) = (row(j - n), row(j + 1 - n), row(j + n), row(j + n + 1));
+                let rect = |top: &[u32; 4], bottom: &[u32; 4], c0: usize, c1: usize| {
+                    bottom[c1]
+                        .wrapping_add(top[c0])
+                        .wrapping_sub(top[c1])
+                        .wrapping_sub(bottom[c0]) as f32
+                };
+                let sa = rect(&r1, &r2, 1, 2);
+                let sb = rect(&r0, &r3, 0, 3);
+                let sc = rect(&r1, &r2, 0, 3);
+                let sd = rect(&r0, &r3, 1, 2);
+                let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
+                let side = 2.0 * t - 1.0;
+                *out = sum / (SAT_SCALE * side * side);
+                return;
+            }
+            let (ii, jj, n) = (i as isize, j as isize, n as isize);
+            let (xi0, xi1, xo0, xo1) = (ii - n + 1, ii + n, ii - n, ii + n + 1);
+            let (yi0, yi1, yo0, yo1) = (jj - n + 1, jj + n, jj - n, jj + n + 1);
+            let (sa, aa) = rect(xi0, xi1, yi0, yi1);
+            let (sb, ab) = rect(xo0, xo1, yo0, yo1);
+            let (sc, ac) = rect(xo0, xo1, yi0, yi1);
+            let (sd, ad) = rect(xi0, xi1, yo0, yo1);
+            let sum = q * q * sa + phi * phi * sb + phi * q * (sc + sd);
+            let area = q * q * aa + phi * phi * ab + phi * q * (ac + ad);
+            *out = sum / (SAT_SCALE * area);
+        };
+        let band = |j0: usize, out: &mut [f32]| {
+            for local in 0..out.len() / w.max(1) {
+                let j = j0 + local;
+                for i in 0..w {
+                    blur_pixel(i, j, &mut out[local * w + i]);
+                }
+            }
+        };
+        let cut = (rows_per_band * w).max(1);
+        if cut >= out.len() {
+            band(0, out);
+            return;
         }
+        std::thread::scope(|threads| {
+            for (b, chunk) in out.chunks_mut(cut).enumerate() {
+                let band = &band;
+                threads.spawn(move || band(b * rows_per_band, chunk));
+            }
+        });
     }
 }

@@ -297,6 +297,25 @@ pub enum Occlusion {
     Gather,
 }
 
+/// How many threads a pass over a frame of `pixels` pixels is cut into: the machine's cores
+/// for a frame of a camera's size, one for the small frames the tests render by the hundred
+/// (starting a thread costs more than their whole pass).
+pub(crate) fn pass_threads(pixels: usize) -> usize {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    #[cfg(test)]
+    if let Some(n) = tests::BANDS.with(|b| b.get()) {
+        return n;
+    }
+    if pixels < 1 << 17 {
+        return 1;
+    }
+    *CORES.get_or_init(|| {
+        std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(8)
+    })
+}
+
 /// `v` as `n` copies of `x`, reusing its allocation.
 pub(crate) fn refill<T: Copy>(v: &mut Vec<T>, n: usize, x: T) {
     v.clear();
@@ -506,7 +525,7 @@ fn render_fast_rows(
     sensor: &SensorSpec,
     s: &Setup,
     out: &mut Rendered,
-    mut sat: Option<&mut SummedArea>,
+    sat: Option<&mut SummedArea>,
     (offset_x, offset_y): (f64, f64),
     table: Option<&ScaleTable>,
 ) {
@@ -570,23 +589,11 @@ fn render_fast_rows(
             }
         })
         .collect();
-    let (sharp, depth, blur) = (&mut out.sharp, &mut out.depth_mm, &mut out.blur_px);
     let blur_scale = 2.0 * s.exit_radius / pitch;
-    let mut caches = vec![TextureCache::default(); s.planes.len()];
     // A row at a time, in passes that the compiler can vectorise: every plane's hit for the
     // whole row (branch-free selection of the nearest), then the texture lookups, which are
     // scalar, then depth and blur for the pixels that hit something.
     let index: Vec<f64> = (0..w).map(|i| i as f64).collect();
-    let mut row_t = vec![f64::INFINITY; w];
-    let mut row_a = vec![0f64; w];
-    let mut row_b = vec![0f64; w];
-    let mut row_inv_m = vec![0f64; w];
-    let mut row_plane = vec![u32::MAX; w];
-    // A layer's plane hit ignoring its rectangle (ray parameter; infinite where behind).
-    let mut row_free = vec![f64::INFINITY; w];
-    debug_assert!(!s.unbounded_blur || s.planes.len() == 1);
-    // The aberrated path's per-pixel s'_x, s'_y, alpha, beta.
-    let mut row_s = [vec![0f64; w], vec![0f64; w], vec![0f64; w], vec![0f64; w]];
     // On an aberrated lens, the planes in {L}: normal, offset, centre, in-plane axes.
     let lens_planes: Vec<LensPlane> = aberrated
         .iter()
@@ -604,149 +611,282 @@ fn render_fast_rows(
             }
         })
         .collect();
-    for j in 0..h {
-        let row = j * w;
-        row_t.fill(f64::INFINITY);
-        row_free.fill(f64::INFINITY);
-        row_plane.fill(u32::MAX);
-        depth[row..row + w].fill(f32::NAN);
-        blur[row..row + w].fill(0.0);
-        if let Some(table) = table {
-            // The aberrated lens, in passes like the ideal one's: each pixel's image slope s'
-            // and the tabulated object-ray scales (alpha, beta): the ray leaves H at
-            // (alpha s', z_H) with direction -(beta s', 1), so its point at parameter t is
-            // ((alpha - t beta) s', z_H - t). Then per plane, branch-free, its hit; then depth
-            // and blur of the nearest.
-            let (dx0, dy0, dz0) = (dx.at_row(j), dy.at_row(j), dz.at_row(j));
-            for i in 0..w {
-                let x = index[i];
-                let ddz = dz0 + dz.ci * x;
-                let (sx, sy) = ((dx0 + dx.ci * x) / ddz, (dy0 + dy.ci * x) / ddz);
-                let (alpha, beta) = table.at(sx * sx + sy * sy);
-                row_s[0][i] = sx;
-                row_s[1][i] = sy;
-                row_s[2][i] = alpha;
-                row_s[3][i] = beta;
-            }
-            for (k, p) in lens_planes.iter().enumerate() {
-                let (cu, cv) = (p.u.dot(&p.center), p.v.dot(&p.center));
-                let (hw, hh) = (p.half_w, p.half_h);
+    // The rows in bands, one per thread; each band keeps its own scratch rows and texture
+    // caches. Every pixel's value depends on its row and column alone, so the frame is the
+    // same however it is cut.
+    let band = |j0: usize, sharp: &mut [f32], depth: &mut [f32], blur: &mut [f32]| {
+        let mut caches = vec![TextureCache::default(); s.planes.len()];
+        let mut row_t = vec![f64::INFINITY; w];
+        let mut row_a = vec![0f64; w];
+        let mut row_b = vec![0f64; w];
+        let mut row_inv_m = vec![0f64; w];
+        let mut row_plane = vec![u32::MAX; w];
+        // A layer's plane hit ignoring its rectangle (ray parameter; infinite where behind).
+        let mut row_free = vec![f64::INFINITY; w];
+        debug_assert!(!s.unbounded_blur || s.planes.len() == 1);
+        // The aberrated path's per-pixel s'_x, s'_y, alpha, beta.
+        let mut row_s = [vec![0f64; w], vec![0f64; w], vec![0f64; w], vec![0f64; w]];
+        for local in 0..sharp.len() / w {
+            let (j, row) = (j0 + local, local * w);
+            row_t.fill(f64::INFINITY);
+            row_free.fill(f64::INFINITY);
+            row_plane.fill(u32::MAX);
+            depth[row..row + w].fill(f32::NAN);
+            blur[row..row + w].fill(0.0);
+            if let Some(table) = table {
+                // The aberrated lens, in passes like the ideal one's: each pixel's image slope s'
+                // and the tabulated object-ray scales (alpha, beta): the ray leaves H at
+                // (alpha s', z_H) with direction -(beta s', 1), so its point at parameter t is
+                // ((alpha - t beta) s', z_H - t). Then per plane, branch-free, its hit; then depth
+                // and blur of the nearest.
+                let (dx0, dy0, dz0) = (dx.at_row(j), dy.at_row(j), dz.at_row(j));
+                for i in 0..w {
+                    let x = index[i];
+                    let ddz = dz0 + dz.ci * x;
+                    let (sx, sy) = ((dx0 + dx.ci * x) / ddz, (dy0 + dy.ci * x) / ddz);
+                    let (alpha, beta) = table.at(sx * sx + sy * sy);
+                    row_s[0][i] = sx;
+                    row_s[1][i] = sy;
+                    row_s[2][i] = alpha;
+                    row_s[3][i] = beta;
+                }
+                for (k, p) in lens_planes.iter().enumerate() {
+                    let (cu, cv) = (p.u.dot(&p.center), p.v.dot(&p.center));
+                    let (hw, hh) = (p.half_w, p.half_h);
+                    for i in 0..w {
+                        let (sx, sy, alpha, beta) =
+                            (row_s[0][i], row_s[1][i], row_s[2][i], row_s[3][i]);
+                        let q = p.n.x * sx + p.n.y * sy;
+                        let t = (p.p0 - alpha * q - p.n.z * zh) / (-beta * q - p.n.z);
+                        let lateral = alpha - t * beta;
+                        let z = zh - t;
+                        let a = lateral * (p.u.x * sx + p.u.y * sy) + p.u.z * z - cu;
+                        let b = lateral * (p.v.x * sx + p.v.y * sy) + p.v.z * z - cv;
+                        // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
+                        let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
+                        row_t[i] = if hit { t } else { row_t[i] };
+                        row_free[i] = if t > 0.0 { t } else { row_free[i] };
+                        row_a[i] = if hit { a } else { row_a[i] };
+                        row_b[i] = if hit { b } else { row_b[i] };
+                        row_plane[i] = if hit { k as u32 } else { row_plane[i] };
+                    }
+                }
+                let depth_row = &mut depth[row..row + w];
+                let blur_row = &mut blur[row..row + w];
                 for i in 0..w {
                     let (sx, sy, alpha, beta) =
                         (row_s[0][i], row_s[1][i], row_s[2][i], row_s[3][i]);
-                    let q = p.n.x * sx + p.n.y * sy;
-                    let t = (p.p0 - alpha * q - p.n.z * zh) / (-beta * q - p.n.z);
+                    let t = row_t[i];
                     let lateral = alpha - t * beta;
                     let z = zh - t;
-                    let a = lateral * (p.u.x * sx + p.u.y * sy) + p.u.z * z - cu;
-                    let b = lateral * (p.v.x * sx + p.v.y * sy) + p.v.z * z - cv;
+                    let depth_mm = lateral * (z_row.x * sx + z_row.y * sy) + z_row.z * z;
+                    let mine = row_plane[i] != u32::MAX;
+                    // A layer's blur where its unbounded plane is met, else the nearest hit's.
+                    let spread = s.unbounded_blur && row_free[i].is_finite();
+                    let t = if spread { row_free[i] } else { t };
+                    // The exit-pupil cone through the hit's Newton conjugate (x_N = z - (z_H - f)
+                    // = f - t), cut at the pixel's place along the axis (Dz from E').
+                    let zc = zh2 + f - f * f / (f - t);
+                    let ddz = dz0 + dz.ci * index[i];
+                    let blur_px = blur_scale * (ddz / (zc - ez) - 1.0).abs();
+                    depth_row[i] = if mine { depth_mm as f32 } else { f32::NAN };
+                    blur_row[i] = if (mine || spread) && blur_px.is_finite() {
+                        blur_px as f32
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            for (k, p) in forms.iter().enumerate() {
+                let (a0, b0, n0, m0) = (p.a.at_row(j), p.b.at_row(j), p.n.at_row(j), p.m.at_row(j));
+                let (ai, bi, ni, mi) = (p.a.ci, p.b.ci, p.n.ci, p.m.ci);
+                let (hw, hh) = (p.half_w, p.half_h);
+                for i in 0..w {
+                    let x = index[i];
+                    let inv_m = 1.0 / (m0 + mi * x);
+                    let t = (n0 + ni * x) * inv_m;
+                    let a = (a0 + ai * x) * inv_m;
+                    let b = (b0 + bi * x) * inv_m;
                     // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
                     let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
                     row_t[i] = if hit { t } else { row_t[i] };
-                    row_free[i] = if t > 0.0 { t } else { row_free[i] };
                     row_a[i] = if hit { a } else { row_a[i] };
                     row_b[i] = if hit { b } else { row_b[i] };
+                    row_inv_m[i] = if hit { inv_m } else { row_inv_m[i] };
                     row_plane[i] = if hit { k as u32 } else { row_plane[i] };
                 }
             }
+            let sharp_row = &mut sharp[row..row + w];
+            sharp_row.fill(s.background as f32);
+            for (k, plane) in s.planes.iter().enumerate() {
+                let cache = &mut caches[k];
+                let mine = |i: &usize| row_plane[*i] == k as u32;
+                match plane.texture {
+                    // The common case gets its own loop: no dispatch per pixel.
+                    Texture::Random { feature_mm, seed } => {
+                        let scale = FRAC_SCALE / feature_mm;
+                        for i in (0..w).filter(mine) {
+                            let (x, y) = ((row_a[i] * scale) as i64, (row_b[i] * scale) as i64);
+                            sharp_row[i] = random_texture(x, y, seed, &mut cache.cells) as f32;
+                        }
+                    }
+                    ref texture => {
+                        for i in (0..w).filter(mine) {
+                            sharp_row[i] =
+                                texture.radiance_cached(row_a[i], row_b[i], cache) as f32;
+                        }
+                    }
+                }
+            }
+            let dz0 = dz.at_row(j);
             let depth_row = &mut depth[row..row + w];
             let blur_row = &mut blur[row..row + w];
-            for i in 0..w {
-                let (sx, sy, alpha, beta) = (row_s[0][i], row_s[1][i], row_s[2][i], row_s[3][i]);
-                let t = row_t[i];
-                let lateral = alpha - t * beta;
-                let z = zh - t;
-                let depth_mm = lateral * (z_row.x * sx + z_row.y * sy) + z_row.z * z;
-                let mine = row_plane[i] != u32::MAX;
-                // A layer's blur where its unbounded plane is met, else the nearest hit's.
-                let spread = s.unbounded_blur && row_free[i].is_finite();
-                let t = if spread { row_free[i] } else { t };
-                // The exit-pupil cone through the hit's Newton conjugate (x_N = z - (z_H - f)
-                // = f - t), cut at the pixel's place along the axis (Dz from E').
-                let zc = zh2 + f - f * f / (f - t);
-                let ddz = dz0 + dz.ci * index[i];
-                let blur_px = blur_scale * (ddz / (zc - ez) - 1.0).abs();
-                depth_row[i] = if mine { depth_mm as f32 } else { f32::NAN };
-                blur_row[i] = if (mine || spread) && blur_px.is_finite() {
-                    blur_px as f32
-                } else {
-                    0.0
-                };
-            }
-        }
-        for (k, p) in forms.iter().enumerate() {
-            let (a0, b0, n0, m0) = (p.a.at_row(j), p.b.at_row(j), p.n.at_row(j), p.m.at_row(j));
-            let (ai, bi, ni, mi) = (p.a.ci, p.b.ci, p.n.ci, p.m.ci);
-            let (hw, hh) = (p.half_w, p.half_h);
-            for i in 0..w {
-                let x = index[i];
-                let inv_m = 1.0 / (m0 + mi * x);
-                let t = (n0 + ni * x) * inv_m;
-                let a = (a0 + ai * x) * inv_m;
-                let b = (b0 + bi * x) * inv_m;
-                // NaN and infinite t fail `t < row_t` or `t > 0` (row_t starts at +inf).
-                let hit = t > 0.0 && t < row_t[i] && a.abs() <= hw && b.abs() <= hh;
-                row_t[i] = if hit { t } else { row_t[i] };
-                row_a[i] = if hit { a } else { row_a[i] };
-                row_b[i] = if hit { b } else { row_b[i] };
-                row_inv_m[i] = if hit { inv_m } else { row_inv_m[i] };
-                row_plane[i] = if hit { k as u32 } else { row_plane[i] };
-            }
-        }
-        let sharp_row = &mut sharp[row..row + w];
-        sharp_row.fill(s.background as f32);
-        for (k, plane) in s.planes.iter().enumerate() {
-            let cache = &mut caches[k];
-            let mine = |i: &usize| row_plane[*i] == k as u32;
-            match plane.texture {
-                // The common case gets its own loop: no dispatch per pixel.
-                Texture::Random { feature_mm, seed } => {
-                    let scale = FRAC_SCALE / feature_mm;
-                    for i in (0..w).filter(mine) {
-                        let (x, y) = ((row_a[i] * scale) as i64, (row_b[i] * scale) as i64);
-                        sharp_row[i] = random_texture(x, y, seed, &mut cache.cells) as f32;
-                    }
-                }
-                ref texture => {
-                    for i in (0..w).filter(mine) {
-                        sharp_row[i] = texture.radiance_cached(row_a[i], row_b[i], cache) as f32;
-                    }
+            for (k, p) in forms.iter().enumerate() {
+                let (d0, di) = (p.depth.at_row(j), p.depth.ci);
+                let (m0, mi) = (p.m.at_row(j), p.m.ci);
+                let (z0, zi) = (p.z_lens.at_row(j), p.z_lens.ci);
+                let (n0, ni) = (p.n.at_row(j), p.n.ci);
+                for i in 0..w {
+                    let x = index[i];
+                    let mine = row_plane[i] == k as u32;
+                    // A layer's blur wherever its unbounded plane lies ahead (t = N/M > 0).
+                    let depth_mm = (d0 + di * x) * row_inv_m[i];
+                    // Newton's conjugate of the hit lies on the chief ray, xi = E' + s D, and the
+                    // pupil cone through it, cut by the sensor at the pixel, has diameter
+                    // 2 r_E' |1/s - 1|. With x_N = L/M (L = z M - (z_H - f) M, affine) the
+                    // conjugate's z - z_E' is G/L, G = (z_H' + f - z_E') L - f^2 M, so
+                    // 1/s = Dz L / G: one division.
+                    let m = m0 + mi * x;
+                    let l = z0 + zi * x - (zh - f) * m;
+                    let g = (zh2 + f - ez) * l - f * f * m;
+                    let blur_px = blur_scale * ((dz0 + dz.ci * x) * l / g - 1.0).abs();
+                    let spread = s.unbounded_blur && (n0 + ni * x) / m > 0.0;
+                    depth_row[i] = if mine { depth_mm as f32 } else { depth_row[i] };
+                    // A conjugate at infinity (g = 0) has no finite blur; it stays 0 as before.
+                    blur_row[i] = if (mine || spread) && blur_px.is_finite() {
+                        blur_px as f32
+                    } else {
+                        blur_row[i]
+                    };
                 }
             }
         }
-        if let Some(sat) = sat.as_deref_mut() {
-            sat.push_row(sharp_row);
+    };
+    let rows_per_band = h.div_ceil(pass_threads(w * h)).max(1);
+    let cut = rows_per_band * w;
+    let mut bands: Vec<_> = out
+        .sharp
+        .chunks_mut(cut)
+        .zip(out.depth_mm.chunks_mut(cut))
+        .zip(out.blur_px.chunks_mut(cut))
+        .collect();
+    match bands.as_mut_slice() {
+        [((sharp, depth), blur)] => band(0, sharp, depth, blur),
+        all => std::thread::scope(|threads| {
+            for (b, ((sharp, depth), blur)) in all.iter_mut().enumerate() {
+                let band = &band;
+                threads.spawn(move || band(b * rows_per_band, sharp, depth, blur));
+            }
+        }),
+    }
+    if let Some(sat) = sat {
+        for row in out.sharp.chunks_exact(w).take(h) {
+            sat.push_row(row);
         }
-        let dz0 = dz.at_row(j);
-        let depth_row = &mut depth[row..row + w];
-        let blur_row = &mut blur[row..row + w];
-        for (k, p) in forms.iter().enumerate() {
-            let (d0, di) = (p.depth.at_row(j), p.depth.ci);
-            let (m0, mi) = (p.m.at_row(j), p.m.ci);
-            let (z0, zi) = (p.z_lens.at_row(j), p.z_lens.ci);
-            let (n0, ni) = (p.n.at_row(j), p.n.ci);
-            for i in 0..w {
-                let x = index[i];
-                let mine = row_plane[i] == k as u32;
-                // A layer's blur wherever its unbounded plane lies ahead (t = N/M > 0).
-                let depth_mm = (d0 + di * x) * row_inv_m[i];
-                // Newton's conjugate of the hit lies on the chief ray, xi = E' + s D, and the
-                // pupil cone through it, cut by the sensor at the pixel, has diameter
-                // 2 r_E' |1/s - 1|. With x_N = L/M (L = z M - (z_H - f) M, affine) the
-                // conjugate's z - z_E' is G/L, G = (z_H' + f - z_E') L - f^2 M, so
-                // 1/s = Dz L / G: one division.
-                let m = m0 + mi * x;
-                let l = z0 + zi * x - (zh - f) * m;
-                let g = (zh2 + f - ez) * l - f * f * m;
-                let blur_px = blur_scale * ((dz0 + dz.ci * x) * l / g - 1.0).abs();
-                let spread = s.unbounded_blur && (n0 + ni * x) / m > 0.0;
-                depth_row[i] = if mine { depth_mm as f32 } else { depth_row[i] };
-                // A conjugate at infinity (g = 0) has no finite blur; it stays 0 as before.
-                blur_row[i] = if (mine || spread) && blur_px.is_finite() {
-                    blur_px as f32
-                } else {
-                    blur_row[i]
-                };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::cli::{rig_from, LensFile, PoseFile};
+    use crate::camera::photometry::{to_digital, Photometry};
+    use crate::camera::scene::{Texture, TexturedPlane};
+
+    thread_local! {
+        /// Bands a pass on this thread is cut into, overriding the machine's cores.
+        pub(super) static BANDS: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+    }
+
+    /// The passes cut the frame into bands of rows, one per core: every pixel of the frame
+    /// (image, truth maps and the noisy digital numbers) is the same bit for bit whether one
+    /// band renders it or several of uneven height, layered and supersampled.
+    #[test]
+    fn a_frame_is_the_same_however_many_bands_render_it() {
+        let lens = LensFile::pupil_form(150.0, 0.85, -5.0, 20.0, 4.0);
+        let pose = PoseFile {
+            lens_tilt_deg: 3.0,
+            lens_swing_deg: 1.0,
+            sensor_tilt_deg: 0.0,
+            sensor_swing_deg: 0.0,
+            sensor_distance_mm: 161.0,
+        };
+        let rig = rig_from(&lens, &pose).expect("rig");
+        let plane = |z: f64, x: f64, size: f64, texture| TexturedPlane {
+            rotation_deg: 10.0,
+            center_mm: [x, 0.0, z],
+            normal: [0.0, -0.3, 1.0],
+            width_mm: size,
+            height_mm: size,
+            texture,
+        };
+        let scene = Scene {
+            background: 0.1,
+            planes: vec![
+                plane(
+                    -2000.0,
+                    0.0,
+                    400.0,
+                    Texture::Checkerboard { square_mm: 7.0 },
+                ),
+                plane(
+                    -1700.0,
+                    -60.0,
+                    120.0,
+                    Texture::Random {
+                        feature_mm: 0.8,
+                        seed: 3,
+                    },
+                ),
+            ],
+        };
+        let sensor = SensorSpec {
+            pixel_pitch_um: 6.9,
+            width_px: 640,
+            height_px: 509,
+            pivot_px: None,
+        };
+        let frame = |bands: usize, supersample: u32| {
+            BANDS.with(|b| b.set(Some(bands)));
+            let options = FastOptions {
+                occlusion: Occlusion::Layered,
+                supersample,
+                ..FastOptions::default()
+            };
+            let f = FastRenderer::default()
+                .render_with(&rig, &sensor, &scene, options)
+                .clone();
+            let dn = to_digital(&f.radiance, &Photometry::default());
+            BANDS.with(|b| b.set(None));
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            (
+                bits(&f.radiance),
+                bits(&f.sharp),
+                bits(&f.depth_mm),
+                bits(&f.blur_px),
+                dn,
+            )
+        };
+        for supersample in [1, 2] {
+            let one = frame(1, supersample);
+            assert!(one.2.iter().any(|d| f32::from_bits(*d).is_finite()));
+            for bands in [2, 3, 7] {
+                let cut = frame(bands, supersample);
+                assert!(cut.0 == one.0, "radiance, {bands} bands, k = {supersample}");
+                assert!(cut.1 == one.1, "sharp, {bands} bands");
+                assert!(cut.2 == one.2, "depth, {bands} bands");
+                assert!(cut.3 == one.3, "blur, {bands} bands");
+                assert!(cut.4 == one.4, "digital numbers, {bands} bands");
             }
         }
     }
