@@ -53,6 +53,81 @@ pub struct CameraConfig {
     pub gain_db: f64,
     #[serde(default = "default_format")]
     pub pixel_format: crate::hardware::PixelFormat,
+    /// Aravis: the camera's input that the stage controller's trigger output is wired to, as
+    /// its GenICam name (SFNC `TriggerSource`, e.g. "Line0"). With it sweeps run triggered
+    /// by the stage (README "Triggered sweeps"); absent, the camera is triggered in software.
+    #[serde(default)]
+    pub trigger_line: Option<String>,
+    /// The sensor's shutter, for a wired trigger: `"global"` (the default; the next move
+    /// starts once the exposure ends) or `"rolling"` (the pose is held through the readout).
+    #[serde(default)]
+    pub shutter: crate::hardware::camera::Shutter,
+    /// A full frame's readout (us): what a rolling shutter holds the pose for after the
+    /// exposure (required with it); for a global shutter only reported.
+    #[serde(default)]
+    pub readout_us: Option<f64>,
+}
+
+impl CameraConfig {
+    /// The trigger input the config says is wired, if any.
+    pub fn trigger_input(&self) -> Option<(String, crate::hardware::camera::TriggerInput)> {
+        let line = self.trigger_line.clone()?;
+        Some((
+            line,
+            crate::hardware::camera::TriggerInput {
+                global_shutter: self.shutter == crate::hardware::camera::Shutter::Global,
+                readout_us: self.readout_us.unwrap_or(0.0),
+            },
+        ))
+    }
+}
+
+/// `[camera] trigger_line`, `shutter` and `readout_us`: a GenICam line name on an Aravis
+/// camera (the simulated rig says `[sim] trigger_wired`; V4L2 has no trigger input), and a
+/// rolling shutter's readout.
+fn check_trigger_wiring(c: &CameraConfig) -> Result<(), InvalidInput> {
+    if let Some(line) = &c.trigger_line {
+        let named = !line.is_empty()
+            && line.len() <= 64
+            && line.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
+        if !named {
+            return Err(InvalidInput::new(
+                "camera.trigger_line",
+                format!("{line:?} is not a GenICam line name (such as \"Line0\")"),
+            ));
+        }
+        match c.backend {
+            CameraBackend::Aravis => {}
+            CameraBackend::Sim => {
+                return Err(InvalidInput::new(
+                    "camera.trigger_line",
+                    "the simulated camera's input is wired by [sim] trigger_wired",
+                ))
+            }
+            CameraBackend::V4l2 => {
+                return Err(InvalidInput::new(
+                    "camera.trigger_line",
+                    "a V4L2 camera has no trigger input",
+                ))
+            }
+        }
+    }
+    if let Some(r) = c.readout_us {
+        if !(r.is_finite() && r > 0.0 && r <= 1e6) {
+            return Err(InvalidInput::new(
+                "camera.readout_us",
+                "must be > 0 and at most 1 s (1000000 us)",
+            ));
+        }
+    }
+    let rolling = c.shutter == crate::hardware::camera::Shutter::Rolling;
+    if rolling && c.trigger_line.is_some() && c.readout_us.is_none() {
+        return Err(InvalidInput::new(
+            "camera.readout_us",
+            "a rolling shutter on a wired trigger needs its readout: the pose is held through it",
+        ));
+    }
+    Ok(())
 }
 
 fn default_exposure() -> f64 {
@@ -354,6 +429,7 @@ impl Config {
                 "the aravis and v4l2 backends need a device",
             ));
         }
+        check_trigger_wiring(c)?;
         if file.storage.dir.as_os_str().is_empty() {
             return Err(InvalidInput::new("storage.dir", "must not be empty"));
         }
@@ -530,6 +606,24 @@ impl Config {
         if !compiled {
             out.push_str("warning: this scheimd was built without that camera backend's feature\n");
         }
+        match self.camera.trigger_input() {
+            Some((line, input)) => out.push_str(&format!(
+                "camera trigger: {line} wired to the stage's trigger output ({} shutter{}): \
+                 sweeps run triggered by the stage\n",
+                if input.global_shutter {
+                    "global"
+                } else {
+                    "rolling"
+                },
+                self.camera
+                    .readout_us
+                    .map_or(String::new(), |r| format!(", readout {r} us")),
+            )),
+            None if self.camera.backend != CameraBackend::Sim => out.push_str(
+                "camera trigger: no trigger_line, so sweeps trigger the camera in software\n",
+            ),
+            None => {}
+        }
         out.push_str(&format!("storage: {}\n", self.storage.dir.display()));
         out.push_str(&format!(
             "http: {}{}\n",
@@ -615,6 +709,70 @@ mod tests {
             let path = base().join(name);
             let c = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!c.explain().is_empty());
+        }
+    }
+
+    /// `[camera] trigger_line`: an Aravis camera's wired input, with its shutter; refused
+    /// on the other backends and without a rolling shutter's readout, naming the key.
+    #[test]
+    fn the_camera_trigger_wiring_is_checked_and_explained() {
+        let rig = std::fs::read_to_string(base().join("rig-example.toml")).expect("example");
+        let c = Config::parse(&rig, &base()).expect("the example parses");
+        let (line, input) = c.camera.trigger_input().expect("the example is wired");
+        assert_eq!(line, "Line0");
+        assert!(input.global_shutter);
+        assert!(c.explain().contains("Line0 wired"), "{}", c.explain());
+        let unwired = rig.replace("trigger_line = \"Line0\"\n", "");
+        assert_ne!(unwired, rig);
+        let c = Config::parse(&unwired, &base()).expect("unwired parses");
+        assert!(c.camera.trigger_input().is_none());
+        assert!(c.explain().contains("in software"), "{}", c.explain());
+        let rolling = rig.replace(
+            "shutter = \"global\"",
+            "shutter = \"rolling\"\nreadout_us = 9000.0",
+        );
+        let input = Config::parse(&rolling, &base())
+            .expect("rolling")
+            .camera
+            .trigger_input();
+        assert_eq!(
+            input.map(|i| (i.1.global_shutter, i.1.readout_us)),
+            Some((false, 9000.0))
+        );
+        let sim = sim_toml().replace(
+            "backend = \"sim\"",
+            "backend = \"sim\"\ntrigger_line = \"Line0\"",
+        );
+        let cases = [
+            (
+                rig.replace("\"Line0\"", "\"Line 0\""),
+                "camera.trigger_line",
+            ),
+            (rig.replace("\"Line0\"", "\"\""), "camera.trigger_line"),
+            (
+                rig.replace("shutter = \"global\"", "shutter = \"rolling\""),
+                "camera.readout_us",
+            ),
+            (
+                rig.replace(
+                    "trigger_line = \"Line0\"",
+                    "trigger_line = \"Line0\"\nreadout_us = -3.0",
+                ),
+                "camera.readout_us",
+            ),
+            (
+                rig.replace("shutter = \"global\"", "shutter = \"sideways\""),
+                "camera.shutter",
+            ),
+            (
+                rig.replace("backend = \"aravis\"", "backend = \"v4l2\""),
+                "camera.trigger_line",
+            ),
+            (sim, "camera.trigger_line"),
+        ];
+        for (text, key) in cases {
+            let e = err(&text);
+            assert!(format!("{e:?}").contains(key), "{key}: {e:?}");
         }
     }
 

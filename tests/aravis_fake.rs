@@ -8,7 +8,7 @@ mod common;
 use scheimd::hardware::aravis_camera::AravisCamera;
 use scheimd::hardware::camera::Roi;
 use scheimd::hardware::{
-    Camera, CameraError, CameraSettings, FrameImage, PixelFormat, TriggerMode,
+    Camera, CameraError, CameraSettings, FrameImage, PixelFormat, TriggerInput, TriggerMode,
 };
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -102,6 +102,52 @@ fn gige_fake_camera_configure_free_run_and_software_trigger() {
         cam.next_frame(T).expect("triggered frame");
     }
     cam.stop().unwrap();
+}
+
+/// `[camera] trigger_line`: a camera whose line is said to be wired offers a trigger input
+/// (its shutter and readout as configured) and a hardware trigger listens on that line; a
+/// line its TriggerSource does not offer is refused naming the ones it does, and leaves the
+/// camera unwired; unwired, it offers none (sweeps trigger it in software).
+#[test]
+fn gige_fake_camera_wires_its_trigger_line_as_configured() {
+    let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+    let fake = FakeGv::start();
+    let mut cam = open_with_retry("127.0.0.1");
+    assert_eq!(
+        cam.trigger_input(),
+        None,
+        "not wired until the config says so"
+    );
+    let input = TriggerInput {
+        global_shutter: false,
+        readout_us: 9000.0,
+    };
+    let e = cam.wire_trigger("Line3", input).unwrap_err();
+    assert!(
+        matches!(&e, CameraError::InvalidSetting { field, reason }
+            if field == "trigger_line" && reason.contains("Line0") && reason.contains("Line3")),
+        "{e}"
+    );
+    assert_eq!(cam.trigger_input(), None);
+    cam.wire_trigger("Line0", input)
+        .expect("the fake camera has Line0");
+    assert_eq!(cam.trigger_input(), Some(input));
+    cam.configure(&CameraSettings {
+        trigger: TriggerMode::Hardware,
+        ..cam.settings()
+    })
+    .expect("hardware trigger");
+    assert_eq!(cam.feature("TriggerSource").unwrap(), "Line0");
+    // A camera that goes away and comes back keeps its wiring.
+    drop(fake);
+    let _back = FakeGv::start();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while let Err(e) = cam.reconnect() {
+        assert!(Instant::now() < deadline, "no reconnect: {e}");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    assert_eq!(cam.trigger_input(), Some(input));
+    assert_eq!(cam.feature("TriggerSource").unwrap(), "Line0");
 }
 
 /// The hardware trigger as far as the fake camera goes: its features are set as SFNC says
@@ -333,7 +379,10 @@ fn the_daemon_sweeps_with_the_fake_gige_camera_on_a_serial_stage() {
     let dir = common::temp_storage("aravis-serve");
     std::fs::create_dir_all(&dir).unwrap();
     let (mut sim, link) = common::spawn_sim_stage(&dir, &[]);
-    let camera = "[camera]\nbackend = \"aravis\"\ndevice = \"127.0.0.1\"\nexposure_us = 2000.0\n";
+    // Wired as a rig would say it; the fake camera has no line for the simulated stage's
+    // output to raise, so it stands for a rig whose trigger cable is loose.
+    let camera = "[camera]\nbackend = \"aravis\"\ndevice = \"127.0.0.1\"\nexposure_us = 2000.0\n\
+                  trigger_line = \"Line0\"\n";
     let cfg = common::rig_config(&dir, &link, &dir.join("sweeps"), Some(camera));
     let args: Vec<&std::ffi::OsStr> = vec![
         "serve".as_ref(),
@@ -370,6 +419,19 @@ fn the_daemon_sweeps_with_the_fake_gige_camera_on_a_serial_stage() {
     let id = r.json()["id"].as_str().unwrap().to_string();
     let m = common::wait_sweep(addr, &id, Duration::from_secs(60));
     assert_eq!(m["state"], "completed", "{m}");
+    // The camera was armed on Line0 for a triggered run, saw no edge, and the sweep fell back
+    // to the software trigger with the camera back in software mode.
+    assert_eq!(m["triggered_by"], "software", "{m}");
+    assert_eq!(m["frames"].as_array().map(|f| f.len()), Some(2));
+    // Asked for the hardware trigger, it fails saying why, having stored nothing.
+    let hard = body.replace("\"format\"", "\"trigger\": \"hardware\", \"format\"");
+    let r = common::http(addr, "POST", "/v1/sweeps", &hard);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let failed = r.json()["id"].as_str().unwrap().to_string();
+    let f = common::wait_sweep(addr, &failed, Duration::from_secs(60));
+    assert_eq!(f["state"], "failed", "{f}");
+    assert!(f["error"].as_str().is_some_and(|e| e.contains("trigger cable")), "{f}");
+    assert_eq!(f["frames"].as_array().map(|f| f.len()), Some(0), "{f}");
     // Frames are the camera's ROI.
     let info_w = status["camera_settings"]["roi"]["width"].as_u64().unwrap();
     for f in m["frames"].as_array().unwrap() {

@@ -6,7 +6,7 @@
 
 use super::camera::{
     validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
-    PixelFormat, Roi, TriggerMode,
+    PixelFormat, Roi, TriggerInput, TriggerMode,
 };
 use aravis::prelude::*;
 use aravis::{AcquisitionMode, Buffer, BufferStatus, Stream};
@@ -21,6 +21,11 @@ pub struct AravisCamera {
     stream: Option<Stream>,
     settings: CameraSettings,
     info: CameraInfo,
+    /// The input a hardware trigger listens on (SFNC `TriggerSource`): Line0 unless the
+    /// config wires another ([`AravisCamera::wire_trigger`]).
+    trigger_line: String,
+    /// Set when the config says the line is wired to the stage's trigger output.
+    wired: Option<TriggerInput>,
 }
 
 fn backend(e: impl std::fmt::Display) -> CameraError {
@@ -91,13 +96,46 @@ impl AravisCamera {
             stream: None,
             settings,
             info,
+            trigger_line: "Line0".into(),
+            wired: None,
         })
+    }
+
+    /// Says the camera's `line` is wired to the stage controller's trigger output, with the
+    /// sensor's shutter and readout: triggered sweeps then use it. A line the camera's
+    /// `TriggerSource` does not offer is refused, naming the ones it does.
+    pub fn wire_trigger(&mut self, line: &str, input: TriggerInput) -> Result<(), CameraError> {
+        let offered: Vec<String> = self
+            .camera
+            .dup_available_enumerations_as_strings("TriggerSource")
+            .map_err(|e| CameraError::InvalidSetting {
+                field: "trigger_line".into(),
+                reason: format!("the camera has no TriggerSource feature: {e}"),
+            })?
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        if !offered.iter().any(|o| o == line) {
+            return Err(CameraError::InvalidSetting {
+                field: "trigger_line".into(),
+                reason: format!(
+                    "{line:?} is not one of the camera's trigger sources ({})",
+                    offered.join(", ")
+                ),
+            });
+        }
+        self.trigger_line = line.to_string();
+        self.wired = Some(input);
+        Ok(())
     }
 
     /// Opens the same camera again (after it went away) and restores the settings.
     pub fn reconnect(&mut self) -> Result<(), CameraError> {
         let settings = self.settings;
         let mut fresh = AravisCamera::open(self.id.as_deref())?;
+        if let Some(input) = self.wired {
+            fresh.wire_trigger(&self.trigger_line, input)?;
+        }
         fresh.configure(&settings)?;
         *self = fresh;
         Ok(())
@@ -221,7 +259,8 @@ impl Camera for AravisCamera {
                     .map_err(setting("trigger"))?;
             }
             TriggerMode::Software => c.set_trigger("Software").map_err(setting("trigger"))?,
-            // SFNC: a frame starts on the rising edge of Line0, the stage controller's output.
+            // SFNC: a frame starts on the rising edge of the wired line, the stage
+            // controller's output.
             TriggerMode::Hardware => {
                 c.set_acquisition_mode(AcquisitionMode::Continuous)
                     .map_err(setting("trigger"))?;
@@ -229,7 +268,7 @@ impl Camera for AravisCamera {
                     .map_err(setting("trigger"))?;
                 c.set_string("TriggerMode", "On")
                     .map_err(setting("trigger"))?;
-                c.set_string("TriggerSource", "Line0")
+                c.set_string("TriggerSource", &self.trigger_line)
                     .map_err(setting("trigger"))?;
                 c.set_string("TriggerActivation", "RisingEdge")
                     .map_err(setting("trigger"))?;
@@ -265,6 +304,10 @@ impl Camera for AravisCamera {
             drop(stream);
         }
         Ok(())
+    }
+
+    fn trigger_input(&self) -> Option<TriggerInput> {
+        self.wired
     }
 
     fn trigger(&mut self) -> Result<(), CameraError> {

@@ -25,6 +25,19 @@ pub enum TriggerMode {
     Hardware,
 }
 
+/// How a sensor exposes its rows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Shutter {
+    /// Every row exposed over the same interval: the stage may move on once the exposure
+    /// ends, while the frame is read out.
+    #[default]
+    Global,
+    /// The rows start exposing one after another, over the readout: the stage must hold
+    /// until the last row has exposed.
+    Rolling,
+}
+
 /// What a camera's trigger input offers a triggered sweep ([`Camera::trigger_input`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TriggerInput {

@@ -13,7 +13,8 @@ pub mod stage;
 pub mod v4l2_camera;
 
 pub use camera::{
-    Camera, CameraError, CameraSettings, Frame, FrameImage, PixelFormat, TriggerMode,
+    Camera, CameraError, CameraSettings, Frame, FrameImage, PixelFormat, Shutter, TriggerInput,
+    TriggerMode,
 };
 pub use serial_stage::SerialStage;
 pub use sim_camera::SimCamera;

@@ -155,25 +155,18 @@ pub const LINE_TIME_US: f64 = 16.0;
 /// Row bands of a rolling-shutter frame, each rendered at the pose of its mid-exposure.
 pub const ROLLING_BANDS: usize = 16;
 
-/// How the simulated sensor exposes its rows.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Shutter {
-    /// Every row exposed over the same interval: a moving stage blurs nothing but is seen at
-    /// one pose (the one at the exposure's start).
-    #[default]
-    Global,
-    /// Row `r` starts exposing `r` line times after the first ([`LINE_TIME_US`]), so a stage
-    /// that moves during the readout shears the frame: [`ROLLING_BANDS`] bands of rows, each
-    /// seen at the pose the stage truly holds at its mid-exposure.
-    Rolling,
-}
+pub use super::camera::Shutter;
 
 /// `[sim.camera]`: how the simulated camera renders. Physics the renderer can leave out for
 /// speed, or the sensor's kind; not truth (the daemon may know it), so not in `[sim.truth]`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SimCameraOptions {
+    /// Global: every row exposed over the same interval (a stage that moves during a
+    /// triggered exposure smears the whole frame). Rolling: row `r` starts
+    /// exposing `r` line times after the first ([`LINE_TIME_US`]), so a stage that moves
+    /// during the readout shears the frame: [`ROLLING_BANDS`] bands of rows, each seen at the
+    /// pose the stage truly holds at its mid-exposure.
     pub shutter: Shutter,
     /// `"layered"` (the default: a defocused near plane's blur spreads over what lies behind
     /// it) or `"gather"` (cheaper, one image of nearest hits).

@@ -82,13 +82,17 @@ pub fn from_config(
             (Box::new(camera), Some(handle))
         }
         #[cfg(feature = "aravis")]
-        CameraBackend::Aravis => (
-            Box::new(
+        CameraBackend::Aravis => {
+            let mut camera =
                 crate::hardware::aravis_camera::AravisCamera::open(config.camera.device.as_deref())
-                    .map_err(|e| format!("camera: {e}"))?,
-            ),
-            None,
-        ),
+                    .map_err(|e| format!("camera: {e}"))?;
+            if let Some((line, input)) = config.camera.trigger_input() {
+                camera
+                    .wire_trigger(&line, input)
+                    .map_err(|e| format!("camera.{e}"))?;
+            }
+            (Box::new(camera), None)
+        }
         #[cfg(feature = "v4l2")]
         CameraBackend::V4l2 => (
             Box::new(
