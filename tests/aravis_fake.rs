@@ -263,8 +263,9 @@ const REQUESTED_HZ: f64 = 1000.0;
 const EXPOSURE_US: f64 = 500.0;
 const SECONDS: f64 = 4.0;
 
-fn ours_fps(size: u32) -> (f64, u64, u64) {
+fn ours_fps(size: u32) -> (f64, u64, u64, Option<u32>) {
     let mut cam = AravisCamera::open(Some("127.0.0.1")).expect("fake camera");
+    let packet = cam.packet_size();
     cam.configure(&CameraSettings {
         exposure_us: EXPOSURE_US,
         gain_db: 0.0,
@@ -296,12 +297,15 @@ fn ours_fps(size: u32) -> (f64, u64, u64) {
     let fps = frames as f64 / t0.elapsed().as_secs_f64();
     let missing = cam.stream_statistics().map_or(0, |s| s.3);
     cam.stop().unwrap();
-    (fps, errors, missing)
+    (fps, errors, missing, packet)
 }
 
-fn arv_camera_test(size: u32) -> Option<f64> {
+/// arv-camera-test's median frame rate, with the camera's packet size or `packet` bytes.
+fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<f64> {
+    let packet = packet.map(|p| vec!["-i".to_string(), p.to_string()]);
     let mut child = Command::new("stdbuf")
         .args(["-oL", "arv-camera-test-0.8", "-n", "127.0.0.1"])
+        .args(packet.unwrap_or_default())
         .args(["-w", &size.to_string(), "-h", &size.to_string()])
         .args([
             "-f",
@@ -348,16 +352,22 @@ fn frame_rate_figures_next_to_arv_camera_test() {
     for size in [512u32, 1024] {
         // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
         std::thread::sleep(Duration::from_millis(3500));
-        let (fps, errors, missing) = ours_fps(size);
+        let (fps, errors, missing, packet) = ours_fps(size);
         std::thread::sleep(Duration::from_millis(3500));
-        let reference = arv_camera_test(size);
+        let reference = arv_camera_test(size, None);
+        std::thread::sleep(Duration::from_millis(3500));
+        // The same packet size as ours: what is left is the frame loop's own cost.
+        let same_packets = arv_camera_test(size, packet);
         rows.push(serde_json::json!({
             "size": format!("{size}x{size} Mono8"),
             "scheimd_fps": fps,
+            "scheimd_packet_size": packet,
             "scheimd_frame_errors": errors,
             "scheimd_missing_packets": missing,
             "arv_camera_test_fps": reference,
             "scheimd_over_arv_camera_test": reference.map(|r| fps / r),
+            "arv_camera_test_same_packet_size_fps": same_packets,
+            "scheimd_over_arv_camera_test_same_packet_size": same_packets.map(|r| fps / r),
         }));
     }
     println!(
@@ -430,7 +440,12 @@ fn the_daemon_sweeps_with_the_fake_gige_camera_on_a_serial_stage() {
     let failed = r.json()["id"].as_str().unwrap().to_string();
     let f = common::wait_sweep(addr, &failed, Duration::from_secs(60));
     assert_eq!(f["state"], "failed", "{f}");
-    assert!(f["error"].as_str().is_some_and(|e| e.contains("trigger cable")), "{f}");
+    assert!(
+        f["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("trigger cable")),
+        "{f}"
+    );
     assert_eq!(f["frames"].as_array().map(|f| f.len()), Some(0), "{f}");
     // Frames are the camera's ROI.
     let info_w = status["camera_settings"]["roi"]["width"].as_u64().unwrap();

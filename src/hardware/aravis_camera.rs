@@ -45,6 +45,15 @@ impl AravisCamera {
     pub fn open(id: Option<&str>) -> Result<AravisCamera, CameraError> {
         let camera = aravis::Camera::new(id)
             .map_err(|e| CameraError::Disconnected(format!("cannot open {id:?}: {e}")))?;
+        // GigE Vision: the largest stream packet the path carries (jumbo frames where the
+        // NIC and the switch have them), found by Aravis's probe as its viewer does: fewer
+        // packets a frame is less work on both ends at a high frame rate. A camera that
+        // refuses the probe keeps its own size.
+        if camera.is_gv_device() {
+            if let Err(e) = camera.gv_auto_packet_size() {
+                tracing::warn!(camera = ?id, "packet size probe failed, keeping the camera's: {e}");
+            }
+        }
         let (w, h) = camera.sensor_size().map_err(backend)?;
         let formats = camera
             .dup_available_pixel_formats()
@@ -159,6 +168,14 @@ impl AravisCamera {
             .string(name)
             .map(|v| v.to_string())
             .map_err(backend)
+    }
+
+    /// The GigE Vision stream packet size (bytes); `None` for other transports.
+    pub fn packet_size(&self) -> Option<u32> {
+        if !self.camera.is_gv_device() {
+            return None;
+        }
+        self.camera.gv_get_packet_size().ok()
     }
 
     /// (completed buffers, failures, underruns, missing packets) of the current stream.
