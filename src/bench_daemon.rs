@@ -143,6 +143,14 @@ fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, S
                     - m["created_ms"].as_u64().unwrap_or(0)) as f64
                     / 1e3;
                 let bound = bound_s(&m, axis, *from, exposure_s, trigger == "hardware");
+                // The daemon's own bound (acquisition::bound), from the same plan: the two
+                // computations must agree.
+                let daemon_bound = m["bound"]["bound_s"].as_f64().unwrap_or(f64::NAN);
+                if !((daemon_bound - bound).abs() <= 0.01 * bound) {
+                    return Err(format!(
+                        "{name} {trigger}: the manifest's bound {daemon_bound} s against {bound} s"
+                    ));
+                }
                 row.insert(
                     trigger.into(),
                     json!({

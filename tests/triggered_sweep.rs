@@ -83,10 +83,48 @@ fn a_triggered_sweep_exposes_every_frame_at_rest_at_its_recorded_pose() {
         (m["state"].as_str(), m["triggered_by"].as_str()),
         (Some("completed"), Some("hardware"))
     );
+    let triggered = bound_parts(&m);
     // And in software, for the record: at rest too, one round trip a frame.
     let m = run_sweep(&s, &scan("software"));
     assert_eq!(m["triggered_by"], "software");
     assert_eq!(check_frames_against_truth(&s, &m).len(), 21);
+    // The manifests' bounds: the same moves and exposures either way (each sweep began where
+    // the one before ended, at 160 mm, so its first move is the 10 mm back to 150); every
+    // readout shows in software, only the last one when triggered on this global shutter.
+    let software = bound_parts(&m);
+    let readout_s = m["frames"][0]["readout_us"].as_f64().expect("readout") * 1e-6;
+    for (t, s) in triggered.iter().zip(&software).take(3) {
+        assert!((t - s).abs() < 1e-9, "{triggered:?} against {software:?}");
+    }
+    assert!((triggered[3] - readout_s).abs() < 1e-9, "{triggered:?}");
+    assert!(
+        (software[3] - 21.0 * readout_s).abs() < 1e-9,
+        "{software:?}"
+    );
+}
+
+/// A completed sweep's bound from its manifest: moves, settles, exposures, readouts (s),
+/// checked to add up and to lie under what the sweep took, for a sweep that began where the
+/// one before it ended (160 mm).
+fn bound_parts(m: &Value) -> [f64; 4] {
+    let b = &m["bound"];
+    let part = |k: &str| b[k].as_f64().unwrap_or_else(|| panic!("bound.{k}: {m}"));
+    let parts = [
+        part("moves_s"),
+        part("settles_s"),
+        part("exposures_s"),
+        part("readouts_s"),
+    ];
+    assert!(
+        (parts.iter().sum::<f64>() - part("bound_s")).abs() < 1e-9,
+        "{b}"
+    );
+    assert!(parts.iter().all(|p| *p > 0.0), "{b}");
+    // No sweep beats physics.
+    assert!(part("took_s") >= part("bound_s"), "{b}");
+    let began = m["start_pose"]["sensor_distance"].as_f64().expect("start");
+    assert!((began - 160.0).abs() < 1e-3, "{m}");
+    parts
 }
 
 #[test]

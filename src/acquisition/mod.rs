@@ -6,6 +6,7 @@
 //! mutex (each capture holds it for one frame), and each sweep is a task of its own that stops
 //! on a watch channel.
 
+pub mod bound;
 pub mod event_body;
 pub mod events;
 pub mod frame_file;

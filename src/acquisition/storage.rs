@@ -139,6 +139,13 @@ pub struct Manifest {
     /// (`acquisition::products`), once made; every file it names is whole on disk.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub products: Option<super::products::SweepProducts>,
+    /// Where every axis stood (measured) when the sweep began: its first move starts there.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub start_pose: BTreeMap<Axis, f64>,
+    /// A completed sweep's physical bound, its parts and how far over it the sweep ran
+    /// (`acquisition::bound`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bound: Option<super::bound::SweepBound>,
 }
 
 /// Who started a sweep's exposures.
@@ -476,6 +483,8 @@ mod tests {
             triggered_by: None,
             retaken_frames: vec![],
             frames: vec![],
+            start_pose: BTreeMap::new(),
+            bound: None,
         }
     }
 

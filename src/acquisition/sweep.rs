@@ -5,7 +5,7 @@
 
 use super::event_body::{CameraNews, EventBody, SweepNews};
 use super::metrics::Metrics;
-use super::storage::{write_atomic, FrameRecord, Manifest, SweepOrigin, SweepState};
+use super::storage::{write_atomic, FrameRecord, Manifest, SweepOrigin, SweepState, TriggerSource};
 use super::{lock, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, Frame};
 use crate::hardware::{host_time_ms, FrameImage};
@@ -276,6 +276,8 @@ impl Acquisition {
             triggered_by: None,
             retaken_frames: Vec::new(),
             frames: Vec::new(),
+            start_pose: BTreeMap::new(),
+            bound: None,
         };
         // Room for every frame at its largest, and the manifest with its reserve.
         let per_frame = {
@@ -344,6 +346,7 @@ impl Acquisition {
             return;
         };
         let sink = FrameSink::new(&self, &plan, dir);
+        manifest.start_pose = self.measured_now();
         match self
             .triggered_sweep(&mut manifest, &plan, &sink, &mut stop)
             .await
@@ -439,6 +442,9 @@ impl Acquisition {
             manifest.error = Some("the daemon was stopped (SIGTERM) while the sweep ran".into());
         }
         manifest.finished_ms = Some(host_time_ms());
+        if manifest.state == SweepState::Completed {
+            manifest.bound = self.bound_of(&manifest);
+        }
         let counter = match manifest.state {
             SweepState::Completed => &self.metrics.sweeps_completed,
             SweepState::Cancelled => &self.metrics.sweeps_cancelled,
@@ -463,6 +469,36 @@ impl Acquisition {
             error: manifest.error.clone(),
             stopped_by: manifest.stopped_by,
         }));
+    }
+
+    /// A finished sweep's physical bound over its plan, from where it began, with the
+    /// exposures and readouts its frames recorded (see [`super::bound`]).
+    fn bound_of(&self, manifest: &Manifest) -> Option<super::bound::SweepBound> {
+        let readout_hidden = manifest.triggered_by == Some(TriggerSource::Hardware)
+            && lock(&self.camera)
+                .trigger_input()
+                .is_some_and(|i| i.global_shutter);
+        let frames: Option<Vec<super::bound::BoundFrame>> = manifest
+            .plan
+            .iter()
+            .enumerate()
+            .map(|(k, setpoints)| {
+                let f = manifest.frames.iter().find(|f| f.index == k)?;
+                Some(super::bound::BoundFrame {
+                    setpoints,
+                    exposure_us: f.exposure_us,
+                    readout_us: f.readout_us.unwrap_or(0.0),
+                })
+            })
+            .collect();
+        let took_s = manifest.finished_ms?.saturating_sub(manifest.created_ms) as f64 / 1e3;
+        super::bound::physical_bound(
+            &manifest.start_pose,
+            &frames?,
+            self.stage.axes(),
+            readout_hidden,
+            took_s,
+        )
     }
 
     /// Waits for a frame's write and lists it in the manifest (rewritten atomically).

@@ -538,7 +538,7 @@ impl Acquisition {
     }
 
     /// Every axis's measured position now (degrees or mm).
-    fn measured_now(&self) -> BTreeMap<Axis, f64> {
+    pub(super) fn measured_now(&self) -> BTreeMap<Axis, f64> {
         self.stage
             .status()
             .axes
