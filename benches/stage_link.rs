@@ -135,7 +135,8 @@ fn protocol_round_trips(path: &std::path::Path, samples: usize) -> (Vec<f64>, f6
 /// lost in each direction; the link with or without fast retransmission.
 fn moves_under_loss(drop: f64, fast_retransmit: bool, n: usize) -> serde_json::Value {
     use scheim_sim::stage::firmware::default_axes;
-    use scheim_sim::stage::serve::{InProcessStage, SimOptions};
+    use scheim_sim::stage::in_process::InProcessStage;
+    use scheim_sim::stage::serve::SimOptions;
     let axes = default_axes();
     let start_positions = axes.iter().map(|_| 0.0).collect();
     let sim = InProcessStage::start(SimOptions {

@@ -11,7 +11,7 @@ use crate::hardware::sim_camera::SimCamera;
 use crate::hardware::SerialStage;
 use crate::optics::{Pose, SensorGrid};
 use scheim_sim::camera::render::SensorSpec;
-use scheim_sim::stage::serve::InProcessStage;
+use scheim_sim::stage::in_process::InProcessStage;
 use std::sync::Arc;
 
 /// The simulator's sensor for a config's sensor grid (the pivot is the optics' concern).

@@ -15,7 +15,8 @@ use crate::optics::{Lens, Pose, SensorGrid};
 use scheim_sim::camera::render::SensorSpec;
 use scheim_sim::camera::scene::{Scene, Texture, TexturedPlane};
 use scheim_sim::stage::firmware::default_axes;
-use scheim_sim::stage::serve::{off_centre_positions, InProcessStage, SimOptions};
+use scheim_sim::stage::in_process::InProcessStage;
+use scheim_sim::stage::serve::{off_centre_positions, SimOptions};
 use std::path::PathBuf;
 use std::sync::Arc;
 

@@ -60,7 +60,7 @@ impl Default for SoakOptions {
 
 /// The rig's handles the soak drives the faults with and reads the truth from.
 struct Handles {
-    stage: Arc<scheim_sim::stage::serve::InProcessStage>,
+    stage: Arc<scheim_sim::stage::in_process::InProcessStage>,
     camera: Arc<crate::hardware::sim_camera::CameraFaults>,
     exposures: Arc<crate::hardware::sim_camera::ExposureLog>,
 }
