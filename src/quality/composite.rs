@@ -13,10 +13,16 @@
 //! Two passes over the frames. The registered frames are kept between them while they fit in
 //! [`KEEP_BYTES`] (256 MiB: 41 frames of 1280 x 1024 take 215 MB); past that each is loaded again for
 //! the second pass, and memory is a few images and one pyramid per thread whatever the number
-//! of frames. Each pass works on up to [`MAX_THREADS`] frames at once.
+//! of frames. Threads (up to [`MAX_THREADS`]): pass 1 cuts the image into one band of rows
+//! per thread, and the peaks' fits and the despeckle run on the same bands; pass 2 builds that
+//! many frames' pyramids at once and adds them with each thread taking a share of every
+//! level's samples (so each sample's sums stay in sweep order, and the result is the same on
+//! any number of threads).
 
 use super::pyramid::{depth_for, Blend, Level};
-use super::stack::{focus_map, warp, warp_rows, Peak, PeakTracker, FOCUS_SUPPORT_ROWS, NO_FRAME};
+use super::stack::{
+    focus_map_into, warp, warp_rows, FocusScratch, Peak, PeakTracker, FOCUS_SUPPORT_ROWS, NO_FRAME,
+};
 use nalgebra::Matrix3;
 
 /// Most pyramid levels (a 1280 x 1024 frame gets 7: its coarsest band 20 x 16).
@@ -96,10 +102,35 @@ pub enum FuseError<E> {
     Load(E),
 }
 
-/// Replaces each index that none of its 8 neighbours shares with the most common among them.
-fn despeckle(index: &mut [u16], w: usize, h: usize) {
+/// Replaces each index that none of its 8 neighbours shares with the most common among them,
+/// the rows cut into `bands` (each band judged on the indices as they were: the result does
+/// not depend on the cut).
+fn despeckle(index: &mut [u16], w: usize, h: usize, bands: &[std::ops::Range<usize>]) {
     let source = index.to_vec();
-    for y in 1..h.saturating_sub(1) {
+    let source = &source;
+    let mut rest = index;
+    let mut parts = vec![];
+    for band in bands {
+        let (mine, others) = rest.split_at_mut(band.len() * w);
+        parts.push((band.clone(), mine));
+        rest = others;
+    }
+    let starts: Vec<usize> = bands.iter().map(|b| b.start).collect();
+    on_threads(parts, &starts, |(rows, out), _| {
+        despeckle_rows(source, out, w, h, rows)
+    });
+}
+
+/// [`despeckle`]'s rows `rows` of `source` into `out` (those rows only).
+fn despeckle_rows(
+    source: &[u16],
+    out: &mut [u16],
+    w: usize,
+    h: usize,
+    rows: std::ops::Range<usize>,
+) {
+    let first = rows.start;
+    for y in rows.start.max(1)..rows.end.min(h.saturating_sub(1)) {
         for x in 1..w.saturating_sub(1) {
             let k = source[y * w + x];
             let mut neighbours = [0u16; 8];
@@ -130,7 +161,7 @@ fn despeckle(index: &mut [u16], w: usize, h: usize) {
                 }
             }
             if best_run > 0 {
-                index[y * w + x] = best;
+                out[(y - first) * w + x] = best;
             }
         }
     }
@@ -186,6 +217,7 @@ fn fuse_on<E>(
         .map(|b| PeakTracker::new(width, b.len()))
         .collect();
     let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); bands.len()];
+    let mut scratches: Vec<FocusScratch> = bands.iter().map(|_| FocusScratch::default()).collect();
     let mut next = Some(frame(0)?);
     for k in 0..n {
         let pixels = next.take().expect("loaded ahead");
@@ -205,9 +237,10 @@ fn fuse_on<E>(
                 bands.iter().map(|_| None).collect()
             };
             let pixels = &pixels;
-            for ((band, tracker), (range, rows)) in bands
+            for (((band, tracker), scratch), (range, rows)) in bands
                 .iter()
                 .zip(trackers.iter_mut())
+                .zip(scratches.iter_mut())
                 .zip(ranges.iter_mut().zip(rows_of.drain(..)))
             {
                 s.spawn(move || {
@@ -215,11 +248,12 @@ fn fuse_on<E>(
                         ..(band.end + FOCUS_SUPPORT_ROWS).min(height);
                     let (image, inside) =
                         warp_rows(pixels, width, height, homography, reach.clone());
-                    let focus = focus_map(&image, width, reach.len());
+                    let focus = focus_map_into(&image, width, reach.len(), scratch);
                     let own = (band.start - reach.start) * width..(band.end - reach.start) * width;
-                    for v in &image[own.clone()] {
-                        range.0 = range.0.min(*v);
-                        range.1 = range.1.max(*v);
+                    // Plain comparisons (no NaN rule to keep, unlike f32::min), which vectorise.
+                    for &v in &image[own.clone()] {
+                        range.0 = if v < range.0 { v } else { range.0 };
+                        range.1 = if v > range.1 { v } else { range.1 };
                     }
                     tracker.add(&focus[own.clone()], &inside[own.clone()]);
                     if let Some(rows) = rows {
@@ -239,10 +273,19 @@ fn fuse_on<E>(
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| {
             (l.min(r.0), h.max(r.1))
         });
-    let tracker = PeakTracker::stack(trackers);
-    let peaks: Vec<Option<Peak>> = (0..width * height).map(|i| tracker.peak(i)).collect();
-    let mut index = tracker.index().to_vec();
-    despeckle(&mut index, width, height);
+    // Each band's peaks on a thread of its own, then the choices despeckled alike.
+    let starts: Vec<usize> = bands.iter().map(|b| b.start).collect();
+    let peaks: Vec<Option<Peak>> = on_threads(trackers.iter().collect(), &starts, |t, _| {
+        (0..t.len()).map(|i| t.peak(i)).collect::<Vec<_>>()
+    })
+    .into_iter()
+    .flatten()
+    .collect();
+    let mut index: Vec<u16> = trackers
+        .iter()
+        .flat_map(|t| t.index().iter().copied())
+        .collect();
+    despeckle(&mut index, width, height, &bands);
     // Pass 2: every frame that won a pixel, blended by its mask (the pyramids a batch at a
     // time, one per thread; the sums in sweep order).
     let mut won = vec![false; n];
@@ -273,9 +316,7 @@ fn fuse_on<E>(
                 Level::new(width, height, mask),
             )
         });
-        for p in pyramids {
-            blend.accumulate(p);
-        }
+        blend.accumulate_batch(&pyramids, threads);
     }
     let mut composite = blend.finish().data;
     for v in &mut composite {

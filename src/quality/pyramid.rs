@@ -42,32 +42,101 @@ pub fn depth_for(width: usize, height: usize, max: usize) -> usize {
     n
 }
 
+/// The binomial kernel's five taps, `(a + 4 b + 6 c + 4 d + e) / 16`, in one order everywhere
+/// (so a fast interior and a clamped border give the same bits).
+#[inline(always)]
+fn taps5(a: f32, b: f32, c: f32, d: f32, e: f32) -> f32 {
+    (a + 4.0 * b + 6.0 * c + 4.0 * d + e) / 16.0
+}
+
+/// [`expand`]'s sample on an even position, `(a + 6 b + c) / 8`.
+#[inline(always)]
+fn taps3(a: f32, b: f32, c: f32) -> f32 {
+    (a + 6.0 * b + c) / 8.0
+}
+
+/// [`expand`]'s sample between two, `(a + b) / 2`.
+#[inline(always)]
+fn taps2(a: f32, b: f32) -> f32 {
+    (a + b) / 2.0
+}
+
+/// One row of [`reduce`]: `src` blurred and every other sample kept, into `dst`
+/// (`src.len().div_ceil(2)` long). The border clamps; the interior indexes directly.
+fn reduce_row(src: &[f32], dst: &mut [f32]) {
+    let w = src.len();
+    let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize];
+    let clamped = |x: usize| {
+        let c = 2 * x as isize;
+        taps5(at(c - 2), at(c - 1), at(c), at(c + 1), at(c + 2))
+    };
+    // Interior outputs: 2x - 2 >= 0 and 2x + 2 <= w - 1.
+    let (first, last) = (1, (w.saturating_sub(3)) / 2);
+    if w < 5 || first > last {
+        for (x, d) in dst.iter_mut().enumerate() {
+            *d = clamped(x);
+        }
+        return;
+    }
+    dst[0] = clamped(0);
+    for (x, d) in dst[first..=last].iter_mut().enumerate() {
+        let s = &src[2 * x..2 * x + 5];
+        *d = taps5(s[0], s[1], s[2], s[3], s[4]);
+    }
+    for (x, d) in dst.iter_mut().enumerate().skip(last + 1) {
+        *d = clamped(x);
+    }
+}
+
+/// One row of [`expand`]'s first pass: `src` brought to `dst.len()` samples.
+fn expand_row(src: &[f32], dst: &mut [f32]) {
+    let w = src.len();
+    let s = |k: usize| src[k.min(w - 1)];
+    let clamped = |x: usize| {
+        let k = x / 2;
+        if x % 2 == 0 {
+            taps3(s(k.saturating_sub(1)), s(k), s(k + 1))
+        } else {
+            taps2(s(k), s(k + 1))
+        }
+    };
+    // Interior pairs (2k, 2k + 1) for 1 <= k and k + 1 <= w - 1, while both fit in `dst`.
+    let pairs = (w.saturating_sub(1)).min(dst.len() / 2);
+    if pairs <= 1 {
+        for (x, d) in dst.iter_mut().enumerate() {
+            *d = clamped(x);
+        }
+        return;
+    }
+    dst[0] = clamped(0);
+    dst[1] = clamped(1);
+    for (k, pair) in dst[2..2 * pairs].chunks_exact_mut(2).enumerate() {
+        let t = &src[k..k + 3];
+        pair[0] = taps3(t[0], t[1], t[2]);
+        pair[1] = taps2(t[1], t[2]);
+    }
+    for (x, d) in dst.iter_mut().enumerate().skip(2 * pairs) {
+        *d = clamped(x);
+    }
+}
+
 /// Blur by the binomial kernel and keep every other sample each way.
 pub fn reduce(l: &Level) -> Level {
     let (w, h) = (l.width, l.height);
     let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
-    let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
     // Rows first (every other column), then columns (every other row).
     let mut rows = vec![0.0f32; nw * h];
-    for y in 0..h {
-        let src = &l.data[y * w..(y + 1) * w];
-        for x in 0..nw {
-            let c = 2 * x as isize;
-            rows[y * nw + x] = (src[at(c - 2, w)]
-                + 4.0 * src[at(c - 1, w)]
-                + 6.0 * src[at(c, w)]
-                + 4.0 * src[at(c + 1, w)]
-                + src[at(c + 2, w)])
-                / 16.0;
-        }
+    for (src, dst) in l.data.chunks_exact(w).zip(rows.chunks_exact_mut(nw)) {
+        reduce_row(src, dst);
     }
+    let at = |i: isize| i.clamp(0, h as isize - 1) as usize;
+    let row = |i: isize| &rows[at(i) * nw..at(i) * nw + nw];
     let mut out = vec![0.0f32; nw * nh];
-    for y in 0..nh {
+    for (y, dst) in out.chunks_exact_mut(nw).enumerate() {
         let c = 2 * y as isize;
-        let r = |d: isize| &rows[at(c + d, h) * nw..at(c + d, h) * nw + nw];
-        let (a, b, m, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
-        for x in 0..nw {
-            out[y * nw + x] = (a[x] + 4.0 * b[x] + 6.0 * m[x] + 4.0 * d[x] + e[x]) / 16.0;
+        let (a, b, m, d, e) = (row(c - 2), row(c - 1), row(c), row(c + 1), row(c + 2));
+        for (x, o) in dst.iter_mut().enumerate() {
+            *o = taps5(a[x], b[x], m[x], d[x], e[x]);
         }
     }
     Level::new(nw, nh, out)
@@ -77,33 +146,24 @@ pub fn reduce(l: &Level) -> Level {
 /// even samples 1 6 1 / 8, between them 1 1 / 2).
 pub fn expand(l: &Level, width: usize, height: usize) -> Level {
     let (w, h) = (l.width, l.height);
-    let at = |i: usize, n: usize| i.min(n - 1);
-    let up = |src: &dyn Fn(usize) -> f32, x: usize, n: usize| -> f32 {
-        let k = x / 2;
-        if x % 2 == 0 {
-            (src(k.saturating_sub(1)) + 6.0 * src(k) + src(at(k + 1, n))) / 8.0
-        } else {
-            (src(k) + src(at(k + 1, n))) / 2.0
-        }
-    };
     let mut rows = vec![0.0f32; width * h];
-    for y in 0..h {
-        let src = &l.data[y * w..(y + 1) * w];
-        for x in 0..width {
-            rows[y * width + x] = up(&|k| src[k.min(w - 1)], x, w);
-        }
+    for (src, dst) in l.data.chunks_exact(w).zip(rows.chunks_exact_mut(width)) {
+        expand_row(src, dst);
     }
+    let row = |r: usize| &rows[r.min(h - 1) * width..][..width];
     let mut out = vec![0.0f32; width * height];
-    for y in 0..height {
+    for (y, dst) in out.chunks_exact_mut(width).enumerate() {
         let k = y / 2;
-        let (lo, mid, hi) = (k.saturating_sub(1), k.min(h - 1), at(k + 1, h));
-        for x in 0..width {
-            let v = |r: usize| rows[r * width + x];
-            out[y * width + x] = if y % 2 == 0 {
-                (v(lo) + 6.0 * v(mid) + v(hi)) / 8.0
-            } else {
-                (v(mid) + v(hi)) / 2.0
-            };
+        let (mid, hi) = (row(k), row(k + 1));
+        if y % 2 == 0 {
+            let lo = row(k.saturating_sub(1));
+            for (((o, a), b), c) in dst.iter_mut().zip(lo).zip(mid).zip(hi) {
+                *o = taps3(*a, *b, *c);
+            }
+        } else {
+            for ((o, b), c) in dst.iter_mut().zip(mid).zip(hi) {
+                *o = taps2(*b, *c);
+            }
         }
     }
     Level::new(width, height, out)
@@ -145,6 +205,10 @@ pub fn collapse(mut levels: Vec<Level>) -> Level {
     }
     image
 }
+
+/// A thread's share of one level in [`Blend::accumulate_batch`]: its samples of the sums and
+/// of the weights, the level, and where the share starts in it.
+type Share<'a> = (&'a mut [f32], &'a mut [f32], usize, usize);
 
 /// A running sum of weighted Laplacian bands and of their weights, level by level: the blend
 /// `sum_k G(w_k) L(f_k) / sum_k G(w_k)` built one frame at a time, so memory stays one
@@ -202,6 +266,50 @@ impl Blend {
         }
     }
 
+    /// Adds a batch of pyramids from [`Blend::pyramids`], in order, on up to `threads`
+    /// threads: each takes a share of every level's samples and adds the whole batch there,
+    /// so each sample's sums are in the batch's order whatever the number of threads (the
+    /// result the same as [`Blend::accumulate`] one by one).
+    pub fn accumulate_batch(&mut self, batch: &[(Vec<Level>, Vec<Level>)], threads: usize) {
+        let threads = threads.max(1);
+        // Per thread, its slice of every level: (sum, weight, level).
+        let mut shares: Vec<Vec<Share>> = (0..threads).map(|_| vec![]).collect();
+        for (level, (s, w)) in self.sum.iter_mut().zip(self.weight.iter_mut()).enumerate() {
+            let per = s.data.len().div_ceil(threads).max(1);
+            for (t, (sc, wc)) in s
+                .data
+                .chunks_mut(per)
+                .zip(w.data.chunks_mut(per))
+                .enumerate()
+            {
+                shares[t].push((sc, wc, level, t * per));
+            }
+        }
+        let add = |share: Vec<Share>| {
+            for (sc, wc, level, start) in share {
+                for (bands, weights) in batch {
+                    let b = &bands[level].data[start..start + sc.len()];
+                    let w = &weights[level].data[start..start + sc.len()];
+                    for (((sv, wv), bv), ww) in sc.iter_mut().zip(wc.iter_mut()).zip(b).zip(w) {
+                        *sv += ww * bv;
+                        *wv += ww;
+                    }
+                }
+            }
+        };
+        let mut shares = shares.into_iter();
+        let first = shares.next();
+        let add = &add;
+        std::thread::scope(|scope| {
+            for share in shares {
+                scope.spawn(move || add(share));
+            }
+            if let Some(share) = first {
+                add(share);
+            }
+        });
+    }
+
     /// The blended image (where no weight reached a band, that band adds nothing).
     pub fn finish(self) -> Level {
         let bands = self
@@ -231,6 +339,99 @@ mod tests {
                 .map(|i| ((i % w) as f32 * 0.37 + (i / w) as f32 * 1.3).sin() * 100.0)
                 .collect(),
         )
+    }
+
+    // The straightforward kernels, every sample clamped, that the fast ones must match bit
+    // for bit.
+    /// Blur by the binomial kernel and keep every other sample each way.
+    fn reduce_reference(l: &Level) -> Level {
+        let (w, h) = (l.width, l.height);
+        let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
+        let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+        // Rows first (every other column), then columns (every other row).
+        let mut rows = vec![0.0f32; nw * h];
+        for y in 0..h {
+            let src = &l.data[y * w..(y + 1) * w];
+            for x in 0..nw {
+                let c = 2 * x as isize;
+                rows[y * nw + x] = (src[at(c - 2, w)]
+                    + 4.0 * src[at(c - 1, w)]
+                    + 6.0 * src[at(c, w)]
+                    + 4.0 * src[at(c + 1, w)]
+                    + src[at(c + 2, w)])
+                    / 16.0;
+            }
+        }
+        let mut out = vec![0.0f32; nw * nh];
+        for y in 0..nh {
+            let c = 2 * y as isize;
+            let r = |d: isize| &rows[at(c + d, h) * nw..at(c + d, h) * nw + nw];
+            let (a, b, m, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
+            for x in 0..nw {
+                out[y * nw + x] = (a[x] + 4.0 * b[x] + 6.0 * m[x] + 4.0 * d[x] + e[x]) / 16.0;
+            }
+        }
+        Level::new(nw, nh, out)
+    }
+
+    /// The inverse of [`reduce`]'s subsampling: back to `width x height` by the same kernel (on the
+    /// even samples 1 6 1 / 8, between them 1 1 / 2).
+    fn expand_reference(l: &Level, width: usize, height: usize) -> Level {
+        let (w, h) = (l.width, l.height);
+        let at = |i: usize, n: usize| i.min(n - 1);
+        let up = |src: &dyn Fn(usize) -> f32, x: usize, n: usize| -> f32 {
+            let k = x / 2;
+            if x % 2 == 0 {
+                (src(k.saturating_sub(1)) + 6.0 * src(k) + src(at(k + 1, n))) / 8.0
+            } else {
+                (src(k) + src(at(k + 1, n))) / 2.0
+            }
+        };
+        let mut rows = vec![0.0f32; width * h];
+        for y in 0..h {
+            let src = &l.data[y * w..(y + 1) * w];
+            for x in 0..width {
+                rows[y * width + x] = up(&|k| src[k.min(w - 1)], x, w);
+            }
+        }
+        let mut out = vec![0.0f32; width * height];
+        for y in 0..height {
+            let k = y / 2;
+            let (lo, mid, hi) = (k.saturating_sub(1), k.min(h - 1), at(k + 1, h));
+            for x in 0..width {
+                let v = |r: usize| rows[r * width + x];
+                out[y * width + x] = if y % 2 == 0 {
+                    (v(lo) + 6.0 * v(mid) + v(hi)) / 8.0
+                } else {
+                    (v(mid) + v(hi)) / 2.0
+                };
+            }
+        }
+        Level::new(width, height, out)
+    }
+
+    #[test]
+    fn the_fast_kernels_are_the_clamped_ones_bit_for_bit() {
+        for (w, h) in [
+            (1, 1),
+            (2, 3),
+            (4, 4),
+            (5, 2),
+            (6, 7),
+            (7, 5),
+            (37, 23),
+            (64, 33),
+        ] {
+            let img = ramp(w, h);
+            assert_eq!(reduce(&img), reduce_reference(&img), "reduce {w} x {h}");
+            for (ow, oh) in [(2 * w, 2 * h), (2 * w - 1, 2 * h - 1), (2 * w - 1, 2 * h)] {
+                assert_eq!(
+                    expand(&img, ow, oh),
+                    expand_reference(&img, ow, oh),
+                    "expand {w} x {h} to {ow} x {oh}"
+                );
+            }
+        }
     }
 
     #[test]

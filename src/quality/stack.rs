@@ -212,42 +212,102 @@ fn warp_separable(
     (out, inside)
 }
 
-/// A running box of half-width `r` along rows then columns (the border clamped). The running
-/// sums are f64: energies span many decades across an image, and an f32 sum carried along a
-/// row would leave the large values' rounding in the small ones.
-fn box_filter(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
-    let mut tmp = vec![0.0f32; w * h];
-    let n = (2 * r + 1) as f64;
-    let r = r as isize;
-    for y in 0..h {
-        let row = &src[y * w..(y + 1) * w];
-        let at = |i: isize| row[i.clamp(0, w as isize - 1) as usize] as f64;
-        let mut sum: f64 = (-r..=r).map(at).sum();
-        for x in 0..w as isize {
-            tmp[y * w + x as usize] = (sum / n) as f32;
-            sum += at(x + r + 1) - at(x - r);
-        }
+/// Independent running sums [`box_row`] carries along a row's interior at once (one sum is a
+/// chain of dependent f64 additions; four in step keep the adder busy).
+const ROW_CHAINS: usize = 4;
+
+/// One row of a running box of half-width `r` (the border clamped), `src` into `dst`. The
+/// running sums are f64: energies span many decades across an image, and an f32 sum carried
+/// along a row would leave the large values' rounding in the small ones. The interior is cut
+/// into [`ROW_CHAINS`] pieces, each starting from its own window's sum.
+fn box_row(src: &[f32], dst: &mut [f32], r: usize) {
+    let w = src.len();
+    let inv = 1.0 / (2 * r + 1) as f64;
+    let ri = r as isize;
+    let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize] as f64;
+    let window = |x: usize| -> f64 { (-ri..=ri).map(|d| at(x as isize + d)).sum() };
+    // The interior, x - r >= 0 and x + r + 1 <= w - 1, needs no clamping.
+    let (lo, hi) = (r.min(w), w.saturating_sub(r + 1).max(r.min(w)));
+    let mut sum = window(0);
+    for (x, d) in dst.iter_mut().enumerate().take(lo) {
+        *d = (sum * inv) as f32;
+        sum += at(x as isize + ri + 1) - at(x as isize - ri);
     }
-    // Columns by running sums kept for a whole row at once (a walk down each column would
-    // stride the image and miss the cache at every step).
-    let mut out = vec![0.0f32; w * h];
+    let piece = (hi - lo) / ROW_CHAINS;
+    let mut x = lo;
+    if piece > 0 {
+        let starts: [usize; ROW_CHAINS] = std::array::from_fn(|k| lo + k * piece);
+        let mut sums = starts.map(window);
+        for j in 0..piece {
+            for k in 0..ROW_CHAINS {
+                let x = starts[k] + j;
+                dst[x] = (sums[k] * inv) as f32;
+                sums[k] += src[x + r + 1] as f64 - src[x - r] as f64;
+            }
+        }
+        // The last piece's sum has reached the window after it.
+        x = lo + ROW_CHAINS * piece;
+        sum = sums[ROW_CHAINS - 1];
+    } else if lo < hi {
+        sum = window(lo);
+    }
+    for x in x..hi {
+        dst[x] = (sum * inv) as f32;
+        sum += src[x + r + 1] as f64 - src[x - r] as f64;
+    }
+    if hi < w {
+        sum = window(hi);
+    }
+    for (x, d) in dst.iter_mut().enumerate().skip(hi) {
+        *d = (sum * inv) as f32;
+        sum += at(x as isize + ri + 1) - at(x as isize - ri);
+    }
+}
+
+/// A running box of half-width `r` along rows then columns (the border clamped), `src`
+/// (`w x h`) into `dst`, through `tmp`; `sums` is the columns' running f64 sums, kept for a
+/// whole row at once (a walk down each column would stride the image and miss the cache at
+/// every step).
+fn box_filter_into(
+    src: &[f32],
+    dst: &mut [f32],
+    tmp: &mut [f32],
+    sums: &mut Vec<f64>,
+    (w, h): (usize, usize),
+    r: usize,
+) {
+    for (s, d) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        box_row(s, d, r);
+    }
+    let inv = 1.0 / (2 * r + 1) as f64;
+    let r = r as isize;
     let row = |i: isize| &tmp[i.clamp(0, h as isize - 1) as usize * w..][..w];
-    let mut sum = vec![0.0f64; w];
+    sums.clear();
+    sums.resize(w, 0.0);
     for d in -r..=r {
-        for (s, v) in sum.iter_mut().zip(row(d)) {
+        for (s, v) in sums.iter_mut().zip(row(d)) {
             *s += *v as f64;
         }
     }
-    for y in 0..h {
-        for (o, s) in out[y * w..(y + 1) * w].iter_mut().zip(&sum) {
-            *o = (s / n) as f32;
+    for (y, out) in dst.chunks_exact_mut(w).enumerate() {
+        for (o, s) in out.iter_mut().zip(sums.iter()) {
+            *o = (s * inv) as f32;
         }
         let (add, sub) = (row(y as isize + r + 1), row(y as isize - r));
-        for ((s, a), b) in sum.iter_mut().zip(add).zip(sub) {
+        for ((s, a), b) in sums.iter_mut().zip(add).zip(sub) {
             *s += *a as f64 - *b as f64;
         }
     }
-    out
+}
+
+/// The buffers a [`focus_map_into`] reuses from frame to frame (a band's, kept by the thread
+/// that measures it: three images of the band and a row).
+#[derive(Debug, Default)]
+pub struct FocusScratch {
+    out: Vec<f32>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    sums: Vec<f64>,
 }
 
 /// Rows above and below a pixel that its [`focus_map`] value depends on (the 3 x 3 box, the
@@ -258,22 +318,54 @@ pub const FOCUS_SUPPORT_ROWS: usize = 2 + 2 * WINDOW_RADIUS;
 /// The per-pixel focus measure of a `w x h` image: the squared 4-neighbour Laplacian of its
 /// 3 x 3 box, averaged over the window (module doc).
 pub fn focus_map(image: &[f32], w: usize, h: usize) -> Vec<f32> {
-    if w < 3 || h < 3 {
-        return vec![0.0; w * h];
+    let mut scratch = FocusScratch::default();
+    focus_map_into(image, w, h, &mut scratch);
+    scratch.out
+}
+
+/// [`focus_map`] into `scratch`'s buffers, which are reused; the map is the slice returned.
+pub fn focus_map_into<'s>(
+    image: &[f32],
+    w: usize,
+    h: usize,
+    scratch: &'s mut FocusScratch,
+) -> &'s [f32] {
+    let n = w * h;
+    let FocusScratch { out, a, b, sums } = scratch;
+    // Every sample of the three is written below: resized, not cleared, from frame to frame.
+    for v in [&mut *out, &mut *a, &mut *b] {
+        v.resize(n, 0.0);
+        v.truncate(n);
     }
-    let b = box_filter(image, w, h, 1);
-    let mut energy = vec![0.0f32; w * h];
+    if w < 3 || h < 3 {
+        out.fill(0.0);
+        return out;
+    }
+    // a: the 3 x 3 box (through out).
+    box_filter_into(image, a, out, sums, (w, h), 1);
+    // b: the squared Laplacian of a.
     for y in 0..h {
-        let (up, down) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let (left, right) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let l = b[up * w + x] + b[down * w + x] + b[y * w + left] + b[y * w + right]
-                - 4.0 * b[y * w + x];
-            energy[y * w + x] = l * l;
+        let (up, mid, down) = (
+            &a[y.saturating_sub(1) * w..][..w],
+            &a[y * w..][..w],
+            &a[(y + 1).min(h - 1) * w..][..w],
+        );
+        let dst = &mut b[y * w..][..w];
+        let lap = |x: usize, left: usize, right: usize| {
+            up[x] + down[x] + mid[left] + mid[right] - 4.0 * mid[x]
+        };
+        dst[0] = lap(0, 0, 1).powi(2);
+        dst[w - 1] = lap(w - 1, w - 2, w - 1).powi(2);
+        for (x, d) in dst.iter_mut().enumerate().take(w - 1).skip(1) {
+            let l = up[x] + down[x] + mid[x - 1] + mid[x + 1] - 4.0 * mid[x];
+            *d = l * l;
         }
     }
-    let once = box_filter(&energy, w, h, WINDOW_RADIUS);
-    box_filter(&once, w, h, WINDOW_RADIUS)
+    // The window: two boxes, b -> out (through a), out -> b (through a); the map in out.
+    box_filter_into(b, out, a, sums, (w, h), WINDOW_RADIUS);
+    std::mem::swap(out, b);
+    box_filter_into(b, out, a, sums, (w, h), WINDOW_RADIUS);
+    out
 }
 
 /// Each pixel's focus curve over the frames seen so far, reduced to its peak: the sharpest
@@ -329,24 +421,13 @@ impl PeakTracker {
         }
     }
 
-    /// Trackers of horizontal bands of an image (top to bottom, each fed every frame) as the
-    /// one tracker of the whole.
-    pub fn stack(parts: Vec<PeakTracker>) -> PeakTracker {
-        let mut parts = parts.into_iter();
-        let Some(mut whole) = parts.next() else {
-            return PeakTracker::new(0, 0);
-        };
-        for p in parts {
-            debug_assert_eq!((p.width, p.frames), (whole.width, whole.frames));
-            whole.height += p.height;
-            whole.best.extend(p.best);
-            whole.before.extend(p.before);
-            whole.after.extend(p.after);
-            whole.index.extend(p.index);
-            whole.previous.extend(p.previous);
-            whole.lowest.extend(p.lowest);
-        }
-        whole
+    /// Pixels tracked.
+    pub fn len(&self) -> usize {
+        self.width * self.height
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 
     /// Frames added so far.
@@ -440,6 +521,31 @@ mod tests {
             flat.add(&[1.0], &[true]);
         }
         assert_eq!(flat.peak(0).unwrap().confidence, 0.0);
+    }
+
+    #[test]
+    fn the_running_box_is_the_clamped_window_mean() {
+        // Every length about the pieces' cuts, for the radii the focus map uses.
+        for r in [1usize, 6] {
+            for w in [1usize, 2, 5, 13, 14, 15, 16, 17, 30, 31, 57, 64, 101] {
+                let src: Vec<f32> = (0..w)
+                    .map(|i| ((i * 7919) % 101) as f32 * 10f32.powi((i % 5) as i32))
+                    .collect();
+                let mut dst = vec![f32::NAN; w];
+                box_row(&src, &mut dst, r);
+                for (x, got) in dst.iter().enumerate() {
+                    let want: f64 = (x as isize - r as isize..=x as isize + r as isize)
+                        .map(|i| src[i.clamp(0, w as isize - 1) as usize] as f64)
+                        .sum::<f64>()
+                        / (2 * r + 1) as f64;
+                    let got = *got as f64;
+                    assert!(
+                        (got - want).abs() <= 1e-6 * want.abs().max(1.0),
+                        "r {r} w {w} x {x}: {got} vs {want}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
