@@ -246,24 +246,8 @@ impl Blend {
     }
 
     /// Adds pyramids from [`Blend::pyramids`].
-    pub fn accumulate(&mut self, (bands, weights): (Vec<Level>, Vec<Level>)) {
-        for ((s, wsum), (b, w)) in self
-            .sum
-            .iter_mut()
-            .zip(self.weight.iter_mut())
-            .zip(bands.iter().zip(&weights))
-        {
-            for (((sv, wv), bv), ww) in s
-                .data
-                .iter_mut()
-                .zip(wsum.data.iter_mut())
-                .zip(&b.data)
-                .zip(&w.data)
-            {
-                *sv += ww * bv;
-                *wv += ww;
-            }
-        }
+    pub fn accumulate(&mut self, pyramids: (Vec<Level>, Vec<Level>)) {
+        self.accumulate_batch(std::slice::from_ref(&pyramids), 1);
     }
 
     /// Adds a batch of pyramids from [`Blend::pyramids`], in order, on up to `threads`

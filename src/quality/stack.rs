@@ -335,7 +335,6 @@ pub fn focus_map_into<'s>(
     // Every sample of the three is written below: resized, not cleared, from frame to frame.
     for v in [&mut *out, &mut *a, &mut *b] {
         v.resize(n, 0.0);
-        v.truncate(n);
     }
     if w < 3 || h < 3 {
         out.fill(0.0);
@@ -357,8 +356,7 @@ pub fn focus_map_into<'s>(
         dst[0] = lap(0, 0, 1).powi(2);
         dst[w - 1] = lap(w - 1, w - 2, w - 1).powi(2);
         for (x, d) in dst.iter_mut().enumerate().take(w - 1).skip(1) {
-            let l = up[x] + down[x] + mid[x - 1] + mid[x + 1] - 4.0 * mid[x];
-            *d = l * l;
+            *d = lap(x, x - 1, x + 1).powi(2);
         }
     }
     // The window: two boxes, b -> out (through a), out -> b (through a); the map in out.
