@@ -247,18 +247,26 @@ fn moving_edge_camera(
     deg_per_s: f64,
 ) -> SimCamera {
     // The swing starts from zero at the camera's first look at the stage (the exposure's
-    // start), so a still frame sees the edge upright.
-    let start = std::sync::OnceLock::new();
+    // start), so a still frame sees the edge upright. The camera reads the swing as the stage's
+    // history, so a loaded machine that renders late still sees each band at its instant.
+    let start = Arc::new(std::sync::OnceLock::<std::time::Instant>::new());
+    let swing = move |start: std::time::Instant, at: std::time::Instant| {
+        let mut p = Pose::fronto_parallel(161.0);
+        p.lens_swing = (deg_per_s * at.saturating_duration_since(start).as_secs_f64()).to_radians();
+        p
+    };
+    let now_start = start.clone();
     let mut cam = camera_seeing(
         Texture::SlantedEdge { angle_deg: 90.0 },
         800.0,
         Arc::new(move || {
-            let start = start.get_or_init(std::time::Instant::now);
-            let mut p = Pose::fronto_parallel(161.0);
-            p.lens_swing = (deg_per_s * start.elapsed().as_secs_f64()).to_radians();
-            p
+            let now = std::time::Instant::now();
+            swing(*now_start.get_or_init(|| now), now)
         }),
     )
+    .with_history(Arc::new(move |at| {
+        Some(swing(*start.get_or_init(|| at), at))
+    }))
     .with_options(scheimd::hardware::sim_camera::SimCameraOptions {
         shutter,
         ..Default::default()

@@ -181,6 +181,11 @@ pub struct SimCamera {
     options: SimCameraOptions,
     /// The trigger input, when the simulated stage's output is wired to it.
     wiring: Option<TriggerWiring>,
+    /// The stage's history, when the camera can read it: a rolling-shutter frame's bands are
+    /// then seen at the poses the stage held at their instants, however late the render runs
+    /// (without it, each band waits for its instant in real time and reads the pose then,
+    /// which a loaded machine makes late).
+    history: Option<PoseAt>,
     pub faults: Arc<CameraFaults>,
     pub exposures: Arc<ExposureLog>,
 }
@@ -213,6 +218,7 @@ impl SimCamera {
             renderer: FastRenderer::default(),
             options: SimCameraOptions::default(),
             wiring: None,
+            history: None,
             faults: Arc::new(CameraFaults::default()),
             exposures: Arc::default(),
         }
@@ -240,10 +246,61 @@ impl SimCamera {
         self
     }
 
-    /// Wires the trigger input to the simulated stage's output.
+    /// Wires the trigger input to the simulated stage's output (and, unless given apart, reads
+    /// the stage's history through it).
     pub fn with_trigger(mut self, wiring: TriggerWiring) -> SimCamera {
+        self.history.get_or_insert_with(|| wiring.pose_at.clone());
         self.wiring = Some(wiring);
         self
+    }
+
+    /// Reads the stage's history: where the axes were at an instant.
+    pub fn with_history(mut self, pose_at: PoseAt) -> SimCamera {
+        self.history = Some(pose_at);
+        self
+    }
+
+    /// The instants at which a rolling-shutter frame whose first row starts exposing at
+    /// `start` sees each of its [`ROLLING_BANDS`] bands: the band's middle row starts
+    /// `(row - roi.y)` line times after the first row read and exposes for the exposure time,
+    /// so its mid-exposure is half that later.
+    fn band_instants(&self, start: Instant) -> Vec<Instant> {
+        let h = self.sensor.height_px as f64;
+        (0..ROLLING_BANDS)
+            .map(|b| {
+                let row = (b as f64 + 0.5) * h / ROLLING_BANDS as f64;
+                let us = (row - self.settings.roi.y as f64).max(0.0) * LINE_TIME_US
+                    + 0.5 * self.settings.exposure_us;
+                start + Duration::from_secs_f64(us.max(0.0) * 1e-6)
+            })
+            .collect()
+    }
+
+    /// The stage's poses at `instants`, from its history once the stage's loop has published
+    /// past the last of them (it does about every millisecond); without a history, or before
+    /// its first sample, read in real time as each instant comes.
+    fn poses_at(&self, instants: &[Instant]) -> Vec<Pose> {
+        if let Some(history) = &self.history {
+            if let Some(last) = instants.last() {
+                if let Some(wait) =
+                    (*last + Duration::from_millis(3)).checked_duration_since(Instant::now())
+                {
+                    std::thread::sleep(wait);
+                }
+            }
+            if let Some(poses) = instants.iter().map(|t| history(*t)).collect() {
+                return poses;
+            }
+        }
+        instants
+            .iter()
+            .map(|at| {
+                if let Some(wait) = at.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                (self.pose)()
+            })
+            .collect()
     }
 
     fn chance(&mut self, p: f64) -> bool {
@@ -348,18 +405,7 @@ impl SimCamera {
             Shutter::Global => (0..EXPOSURE_SAMPLES)
                 .map(|k| after(exposure_us * k as f64 / (EXPOSURE_SAMPLES - 1) as f64))
                 .collect(),
-            Shutter::Rolling => {
-                let h = self.sensor.height_px as f64;
-                (0..ROLLING_BANDS)
-                    .map(|b| {
-                        let row = (b as f64 + 0.5) * h / ROLLING_BANDS as f64;
-                        after(
-                            (row - self.settings.roi.y as f64).max(0.0) * LINE_TIME_US
-                                + 0.5 * exposure_us,
-                        )
-                    })
-                    .collect()
-            }
+            Shutter::Rolling => self.band_instants(edge.at),
         };
         // The stage's loop publishes a sample about every millisecond: wait until one lies
         // past the last instant looked up.
@@ -521,24 +567,8 @@ impl Camera for SimCamera {
         let readout_us = self.settings.roi.height as f64 * LINE_TIME_US;
         let poses = match self.options.shutter {
             Shutter::Global => vec![(self.pose)()],
-            Shutter::Rolling => {
-                // Each band's pose where the stage is at its mid-exposure: the band's middle
-                // row starts (row - roi.y) line times after the first row read, and exposes for
-                // the exposure time. The stage moves in real time, so this waits for it.
-                let h = self.sensor.height_px as f64;
-                (0..ROLLING_BANDS)
-                    .map(|b| {
-                        let row = (b as f64 + 0.5) * h / ROLLING_BANDS as f64;
-                        let delay = (row - self.settings.roi.y as f64).max(0.0) * LINE_TIME_US
-                            + 0.5 * self.settings.exposure_us;
-                        let at = exposing + Duration::from_secs_f64(delay * 1e-6);
-                        if let Some(wait) = at.checked_duration_since(Instant::now()) {
-                            std::thread::sleep(wait);
-                        }
-                        (self.pose)()
-                    })
-                    .collect()
-            }
+            // Each band at the pose the stage holds at its mid-exposure.
+            Shutter::Rolling => self.poses_at(&self.band_instants(exposing)),
         };
         // The truth a test reads: the pose of the frame's middle (all of it, globally).
         let truth = ExposureTruth::of(&poses);

@@ -177,7 +177,8 @@ impl SimRig {
         let sensor = options.sensor;
         let mut camera = SimCamera::new(options.lens, sensor, options.scene, pose)
             .with_truth(options.truth)
-            .with_options(options.camera);
+            .with_options(options.camera)
+            .with_history(wiring.pose_at.clone());
         if options.trigger_wired {
             camera = camera.with_trigger(wiring);
         }
