@@ -48,6 +48,53 @@ fn dropped_frames_are_retried_and_the_sweep_completes() {
     );
 }
 
+/// A frame that never comes (a missed trigger, a frame lost whole) is taken again once; a
+/// camera that stays silent fails the sweep naming the timeout, and the next sweep runs.
+#[test]
+fn a_frame_that_never_comes_is_taken_again_and_a_silent_camera_fails_the_sweep() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("faults-vanish")));
+    let vanish = |n: u32| s.rig.camera_faults.vanish.store(n, Ordering::SeqCst);
+    // Software-triggered: a triggered run's frames are judged by its own rules
+    // (tests/triggered_sweep.rs).
+    let start = |addr, frames: usize| {
+        let body = json!({ "scan": { "axis": "sensor_distance", "start": 150.0, "stop": 150.0 + frames as f64 - 1.0, "step": 1.0 }, "format": "png", "trigger": "software" });
+        let r = http(addr, "POST", "/v1/sweeps", &body.to_string());
+        assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+        r.json()["id"].as_str().unwrap().to_string()
+    };
+    vanish(1);
+    let id = start(s.addr, 3);
+    let m = wait_sweep(s.addr, &id, Duration::from_secs(30));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert_eq!(m["frames"].as_array().unwrap().len(), 3);
+    frames_are_whole(s.addr, &id, &m);
+    assert_eq!(s.rig.camera_faults.vanish.load(Ordering::SeqCst), 0);
+
+    vanish(u32::MAX);
+    let started = Instant::now();
+    let id = start(s.addr, 3);
+    let m = wait_sweep(s.addr, &id, Duration::from_secs(30));
+    assert_eq!(m["state"], "failed", "{m}");
+    assert!(
+        m["error"].as_str().unwrap().contains("no frame within"),
+        "{m}"
+    );
+    assert_eq!(m["frames"].as_array().unwrap().len(), 0);
+    // Two tries of some two seconds each, not five.
+    assert!(
+        started.elapsed() < Duration::from_secs(8),
+        "{:?}",
+        started.elapsed()
+    );
+
+    vanish(0);
+    let again = start(s.addr, 3);
+    assert_eq!(
+        wait_sweep(s.addr, &again, Duration::from_secs(30))["state"],
+        "completed"
+    );
+}
+
 #[test]
 fn an_unplugged_camera_fails_the_sweep_keeps_its_frames_and_recovers() {
     let s = serve_rig(SimRigOptions::new(temp_storage("faults-camera")));

@@ -22,6 +22,11 @@ pub const MAX_FRAMES: usize = 2000;
 /// Captures tried per frame before the sweep fails (a dropped or incomplete frame is retried).
 const CAPTURE_TRIES: usize = 5;
 
+/// Of those, how many may time out: a frame that never came (a trigger the camera missed, a
+/// frame lost whole on the way) is taken again once; a camera that stays silent fails the
+/// frame after two timeouts rather than five.
+const TIMEOUT_TRIES: usize = 2;
+
 use super::frame_file::{encode_tagged, FrameTags};
 pub use super::storage::FrameFormat;
 
@@ -522,9 +527,13 @@ impl Acquisition {
         Ok(())
     }
 
-    /// One frame, retried when the camera drops it or delivers it incomplete.
+    /// One frame, retried when the camera drops it or delivers it incomplete, or when none
+    /// comes (at most [`TIMEOUT_TRIES`] times). A retry is a new snap: a fresh exposure at the
+    /// same pose (the stage stands still meanwhile), so a late frame of the first can only be
+    /// the same picture, and a snap's stream ends with it, so none is left for the next pose.
     pub async fn capture(&self) -> Result<std::sync::Arc<Frame>, CameraError> {
         let mut last = CameraError::NotStarted;
+        let mut timeouts = 0;
         for _ in 0..CAPTURE_TRIES {
             let cam = self.camera.clone();
             let r = tokio::task::spawn_blocking(move || {
@@ -551,7 +560,16 @@ impl Acquisition {
                     self.show(&f);
                     return Ok(f);
                 }
-                Err(e @ (CameraError::Dropped { .. } | CameraError::Incomplete { .. })) => {
+                Err(e)
+                    if match e {
+                        CameraError::Dropped { .. } | CameraError::Incomplete { .. } => true,
+                        CameraError::Timeout(_) => timeouts + 1 < TIMEOUT_TRIES,
+                        _ => false,
+                    } =>
+                {
+                    if matches!(e, CameraError::Timeout(_)) {
+                        timeouts += 1;
+                    }
                     Metrics::inc(&self.metrics.frames_retried);
                     tracing::warn!("capture retried: {e}");
                     self.events

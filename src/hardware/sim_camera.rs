@@ -68,6 +68,9 @@ pub struct CameraFaults {
     pub drop_rate: std::sync::Mutex<f64>,
     /// The camera is unplugged.
     pub disconnected: AtomicBool,
+    /// The next this many software-triggered or free-run frames never arrive: the camera
+    /// missed the trigger or the frame was lost whole (the receiver times out).
+    pub vanish: std::sync::atomic::AtomicU32,
 }
 
 /// Readout time per sensor row (us): a 60 frames/s class 1280 x 1024 sensor reads a full
@@ -559,6 +562,15 @@ impl Camera for SimCamera {
                 return Err(CameraError::Timeout(timeout));
             }
             self.triggered -= 1;
+        }
+        if self
+            .faults
+            .vanish
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1))
+            .is_ok()
+        {
+            std::thread::sleep(timeout);
+            return Err(CameraError::Timeout(timeout));
         }
         // The render stands in for the exposure and the readout; the frame is not delivered
         // before a real sensor would have exposed and read it out, so sweeps take their
