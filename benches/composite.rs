@@ -24,6 +24,7 @@ use scheimd::config::Config;
 use scheimd::hardware::sim_camera::SimTruth;
 use scheimd::quality::composite::fuse;
 use scheimd::quality::depth::depth_map;
+use scheimd::quality::refine::refine_depth;
 use scheimd::quality::register::{model_registration, Registration};
 use scheimd::quality::stack::warp;
 use std::time::Instant;
@@ -190,6 +191,19 @@ fn main() {
     let (depth, depth_s) = best_of(3, || {
         depth_map(&optics, &s.poses[r], &s.poses, &stack).expect("a depth map")
     });
+    let (refined, refined_s) = best_of(1, || {
+        refine_depth(
+            &optics,
+            &s.poses[r],
+            &s.poses,
+            &homographies,
+            &stack,
+            &depth,
+            |k| Ok::<_, ()>(s.frames[k].clone()),
+        )
+        .expect("frames of the stack's size")
+        .expect("a refined depth map")
+    });
     let true_depth: Vec<f64> = s.truth[r].depth_mm.iter().map(|z| -*z as f64).collect();
     let edge = |i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
@@ -204,10 +218,11 @@ fn main() {
             })
         })
     };
-    let (mut se, mut n) = (0.0, 0usize);
+    let (mut se, mut se_refined, mut n) = (0.0, 0.0, 0usize);
     for i in (0..w * h).filter(|&i| inner(i) && (true_depth[i] + blank[2]).abs() > 0.5 && !edge(i))
     {
         se += (depth.depth_mm[i] as f64 - true_depth[i]).powi(2);
+        se_refined += (refined.depth_mm[i] as f64 - true_depth[i]).powi(2);
         n += 1;
     }
     let report = serde_json::json!({
@@ -230,6 +245,10 @@ fn main() {
             "pixels": n,
             "frame_spacing_mm": 300.0 / (FRAMES - 1) as f64,
             "seconds_per_megapixel": depth_s / mp,
+        },
+        "depth_refined_generatively": {
+            "rmse_mm": (se_refined / n as f64).sqrt(),
+            "seconds_per_megapixel": refined_s / mp,
         },
     });
     println!("{}", serde_json::to_string_pretty(&report).expect("JSON"));

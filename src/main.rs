@@ -92,7 +92,18 @@ enum SweepCommand {
         /// simulated rig when absent.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// How depth is found: `focus-peak` (each pixel's focus peak) or `generative` (the
+        /// peak refined by synthesising the frames' blur from the composite; slower, finer).
+        #[arg(long, value_enum, default_value_t = DepthArg::FocusPeak)]
+        depth: DepthArg,
     },
+}
+
+/// `--depth`: [`scheimd::acquisition::products::DepthMethod`].
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum DepthArg {
+    FocusPeak,
+    Generative,
 }
 
 #[derive(Subcommand)]
@@ -128,8 +139,15 @@ struct InputArgs {
 fn sweep_composite(
     dir: &std::path::Path,
     config: Option<&std::path::Path>,
+    depth: DepthArg,
 ) -> Result<(), ApiError> {
-    use scheimd::acquisition::products::{make_products, record_products, ProductError};
+    use scheimd::acquisition::products::{
+        make_products, record_products, DepthMethod, ProductError,
+    };
+    let method = match depth {
+        DepthArg::FocusPeak => DepthMethod::FocusPeak,
+        DepthArg::Generative => DepthMethod::Generative,
+    };
     use scheimd::acquisition::storage::SweepStore;
     let config = match config {
         Some(path) => scheimd::config::Config::load(path),
@@ -164,7 +182,7 @@ fn sweep_composite(
     let manifest = store.load(id).map_err(io)?.ok_or_else(|| {
         ApiError::invalid_field("dir", format!("{}: no sweep manifest there", dir.display()))
     })?;
-    let products = make_products(dir, &manifest, &optics).map_err(|e| match e {
+    let products = make_products(dir, &manifest, &optics, method).map_err(|e| match e {
         ProductError::Unusable(m) => {
             ApiError::problem(422, "sweep-unusable", "The sweep cannot be fused", m)
         }
@@ -397,8 +415,8 @@ fn main() -> ExitCode {
         },
         Command::Calibrate { input, out, table } => calibrate(&input, out.as_deref(), table),
         Command::Sweep {
-            command: SweepCommand::Composite { dir, config },
-        } => sweep_composite(&dir, config.as_deref()),
+            command: SweepCommand::Composite { dir, config, depth },
+        } => sweep_composite(&dir, config.as_deref(), depth),
         Command::Optics { command } => match command {
             OpticsCommand::Project(a) => run_json(&a, api_optics::project),
             OpticsCommand::Focus(a) => run_json(&a, focus_cli),

@@ -14,6 +14,7 @@ use scheimd::config::Config;
 use scheimd::hardware::sim_camera::SimTruth;
 use scheimd::quality::composite::fuse;
 use scheimd::quality::depth::depth_map;
+use scheimd::quality::refine::refine_depth;
 use scheimd::quality::register::{model_registration, Registration};
 use scheimd::quality::stack::NO_FRAME;
 
@@ -24,7 +25,8 @@ const H: u32 = 256;
 /// report, judged by where the truth's own chief rays image points of every plate; the
 /// composite beats the best single frame against the true all-in-focus image by 8 dB, on the
 /// pixels away from the frame's border; its index map is right on each plate; depth from
-/// focus is within its bound of the truth, and its confidence low on the blank plate.
+/// focus is within its bound of the truth, and its confidence low on the blank plate; the
+/// generative refinement is nearer the truth than the focus peak it starts from.
 #[test]
 fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
     let config = Config::builtin().expect("the built-in rig");
@@ -171,6 +173,17 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
     // Depth from focus against the truth's depth map, on textured pixels away from depth
     // edges (no truth depth within 6 px differing by more than 5 mm).
     let depth = depth_map(&optics, &s.poses[r], &s.poses, &stack).expect("a depth map");
+    let refined = refine_depth(
+        &optics,
+        &s.poses[r],
+        &s.poses,
+        &homographies,
+        &stack,
+        &depth,
+        |k| Ok::<_, ()>(s.frames[k].clone()),
+    )
+    .unwrap()
+    .expect("a refined depth map");
     let true_depth: Vec<f64> = s.truth[r].depth_mm.iter().map(|z| -*z as f64).collect();
     let edge = |i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
@@ -190,6 +203,7 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
     // The truth's frame position per pixel: where its depth is in focus, between the frames.
     let focus_at: Vec<f64> = s.poses.iter().map(|p| p.sensor_distance_mm).collect();
     let (mut se_mm, mut se_frames, mut n) = (0.0, 0.0, 0usize);
+    let (mut se_refined_mm, mut se_refined_frames) = (0.0, 0.0);
     let (mut conf_textured, mut n_textured, mut conf_blank, mut n_blank) = (0.0, 0, 0.0, 0);
     for i in (0..w * h).filter(|&i| inner(i) && !edge(i)) {
         if on_blank(i) {
@@ -206,10 +220,14 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
         let sharp_at = in_focus_mm(&truth, &config, &x);
         let position = (sharp_at - focus_at[0]) / (focus_at[1] - focus_at[0]);
         se_frames += (depth.position[i] as f64 - position).powi(2);
+        se_refined_mm += (refined.depth_mm[i] as f64 - true_depth[i]).powi(2);
+        se_refined_frames += (refined.position[i] as f64 - position).powi(2);
         n += 1;
     }
     let rmse_mm = (se_mm / n as f64).sqrt();
     let rmse_frames = (se_frames / n as f64).sqrt();
+    let refined_mm = (se_refined_mm / n as f64).sqrt();
+    let refined_frames = (se_refined_frames / n as f64).sqrt();
     let spacing = 300.0 / (s.poses.len() - 1) as f64;
     let (conf_textured, conf_blank) = (
         conf_textured / n_textured as f64,
@@ -219,7 +237,14 @@ fn a_focal_sweep_fuses_and_gives_depth_against_the_truth() {
         "depth: RMSE {rmse_mm:.2} mm ({rmse_frames:.3} frames; frames {spacing:.1} mm apart) \
          over {n} px; confidence {conf_textured:.3} textured, {conf_blank:.3} blank ({n_blank} px)"
     );
+    eprintln!("depth refined generatively: RMSE {refined_mm:.2} mm ({refined_frames:.3} frames)");
     assert!(rmse_frames < 0.25, "{rmse_frames} frames");
+    // Seed 001's generative refinement, synthesising each frame's blur from the composite
+    // through the model, halves the focus peak's error here (0.46 against 0.95 mm).
+    assert!(
+        refined_mm < 0.65 * rmse_mm,
+        "refined {refined_mm} mm against the focus peak's {rmse_mm} mm"
+    );
     assert!(rmse_mm < 0.25 * spacing, "{rmse_mm} mm");
     assert!(n_blank > 200 && conf_blank < 0.5 * conf_textured);
 

@@ -214,6 +214,22 @@ fn a_focal_sweep_gives_a_composite_sharp_on_every_plate_and_their_depths() {
         .body,
     );
 
+    // A depth map's median over plate t's central 15 x 15 px where the confidence is at least
+    // 0.5, and how many those are.
+    let plate_depth = |map: &[f32], t: usize| {
+        let px = &p["image_px"][t];
+        let (u, v) = (
+            px[0].as_f64().unwrap() as usize,
+            px[1].as_f64().unwrap() as usize,
+        );
+        let mut ds: Vec<f64> = (v - 7..=v + 7)
+            .flat_map(|y| (u - 7..=u + 7).map(move |x| y * w as usize + x))
+            .filter(|&i| confidence[i] >= 0.5)
+            .map(|i| map[i] as f64)
+            .collect();
+        ds.sort_by(f64::total_cmp);
+        (ds.get(ds.len() / 2).copied().unwrap_or(f64::NAN), ds.len())
+    };
     let mut single_frame_fails = vec![false; frames];
     for (t, plate) in PLATES.iter().enumerate() {
         let px = &p["image_px"][t];
@@ -249,22 +265,11 @@ fn a_focal_sweep_gives_a_composite_sharp_on_every_plate_and_their_depths() {
             "plate {t}: index {chosen}, sharpest {best}"
         );
         // Depth over the plate's central 15 x 15 px, against its true depth.
-        let mut ds = vec![];
-        for y in (v as usize - 7)..=(v as usize + 7) {
-            for x in (u as usize - 7)..=(u as usize + 7) {
-                let i = y * w as usize + x;
-                if confidence[i] >= 0.5 {
-                    ds.push(depth[i] as f64);
-                }
-            }
-        }
+        let (median, confident) = plate_depth(&depth, t);
         assert!(
-            ds.len() > 150,
-            "plate {t}: {} confident pixels of 225",
-            ds.len()
+            confident > 150,
+            "plate {t}: {confident} confident pixels of 225"
         );
-        ds.sort_by(f64::total_cmp);
-        let median = ds[ds.len() / 2];
         let spacing = 175.0 / (frames - 1) as f64;
         eprintln!(
             "plate {t}: depth {median:.1} mm (truth {:.1}; frames {spacing:.1} mm apart)",
@@ -281,6 +286,46 @@ fn a_focal_sweep_gives_a_composite_sharp_on_every_plate_and_their_depths() {
         "the plates' depths are far enough apart that no single frame holds them all sharp"
     );
 
+    // Depth refined generatively: asked for by name (an unknown method named), recorded in the
+    // manifest, each plate's depth within the same bound.
+    let r = http(
+        addr,
+        "POST",
+        &format!("/v1/sweeps/{id}/depth"),
+        r#"{"method": "magic"}"#,
+    );
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (400, Some("method"))
+    );
+    let r = http(
+        addr,
+        "POST",
+        &format!("/v1/sweeps/{id}/depth"),
+        r#"{"method": "generative"}"#,
+    );
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let op = wait_op(addr, r.json()["url"].as_str().unwrap());
+    assert_eq!(op["state"], "succeeded", "{op}");
+    let m = http(addr, "GET", &format!("/v1/sweeps/{id}"), "").json();
+    assert_eq!(m["products"]["depth_method"], "generative");
+    assert_eq!(products["depth_method"], "focus_peak");
+    let generative_tiff = http(addr, "GET", &format!("/v1/sweeps/{id}/depth"), "").body;
+    let (_, _, refined) = tiff_f32(&generative_tiff);
+    for (t, plate) in PLATES.iter().enumerate() {
+        let (median, _) = plate_depth(&refined, t);
+        let spacing = 175.0 / (frames - 1) as f64;
+        eprintln!(
+            "plate {t}: depth refined generatively {median:.1} mm (truth {:.1})",
+            -plate[2]
+        );
+        assert!(
+            (median + plate[2]).abs() < 0.1 * spacing,
+            "plate {t}: refined depth {median} mm, truly {}",
+            -plate[2]
+        );
+    }
+
     // The same offline, from the CLI on the stored directory, with a config of the test rig:
     // config/sim-ideal.toml's lens with the test rig's 640 x 512 sensor.
     let dir = storage.join(&id);
@@ -293,24 +338,37 @@ fn a_focal_sweep_gives_a_composite_sharp_on_every_plate_and_their_depths() {
     let config_path = storage.join("test-rig.toml");
     std::fs::write(&config_path, config).unwrap();
     std::fs::remove_file(dir.join("composite.tiff")).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
-        .args(["sweep", "composite"])
-        .arg(&dir)
-        .arg("--config")
-        .arg(&config_path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let made: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // `scheimd sweep composite DIR --config ... ARGS`: what it printed.
+    let offline = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
+            .args(["sweep", "composite"])
+            .args(args)
+            .arg(&dir)
+            .arg("--config")
+            .arg(&config_path)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let made = offline(&[]);
     assert_eq!(made["reference_frame"], products["reference_frame"]);
+    assert_eq!(made["depth_method"], "focus_peak");
     let again = image::open(dir.join("composite.tiff")).unwrap().to_luma16();
     assert_eq!(
         again, composite,
         "offline and online make the same composite"
+    );
+    let made = offline(&["--depth", "generative"]);
+    assert_eq!(made["depth_method"], "generative");
+    assert_eq!(
+        std::fs::read(dir.join("depth.tiff")).unwrap(),
+        generative_tiff,
+        "offline and online refine depth alike"
     );
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_scheimd"))
         .args(["sweep", "composite", "/nonexistent"])

@@ -15,12 +15,15 @@
 //! products are in, is the middle one. Memory: the registered frames while they fit in
 //! `quality::composite::KEEP_BYTES` (256 MiB; beyond it each frame is read twice instead),
 //! and about a dozen frame-sized buffers and a pyramid per thread (some 100 MB at
-//! 1280 x 1024).
+//! 1280 x 1024); the generative refinement, at most some 35 frame-sized buffers while it runs
+//! (`quality::refine`: the ladder's 17 rungs, then 17 candidates' errors and their window sums
+//! per pixel; about 200 MB at 1280 x 1024), whatever the number of frames.
 
 use super::storage::{write_atomic, FrameRecord, Manifest};
 use crate::optics::{Pose, RigOptics};
 use crate::quality::composite::{fuse, FocusStack, FuseError};
 use crate::quality::depth::{depth_map, DepthMap};
+use crate::quality::refine::refine_depth;
 use crate::quality::register::{model_registration, Registration};
 use crate::quality::stack::NO_FRAME;
 use serde::{Deserialize, Serialize};
@@ -36,6 +39,22 @@ pub const CONFIDENCE_TIFF: &str = "confidence.tiff";
 /// Depth from focus counts as confident at or above this confidence
 /// (`quality::stack::Peak::confidence`).
 pub const CONFIDENT: f32 = 0.5;
+
+/// How depth is found from the stack.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthMethod {
+    /// Each pixel's focus peak, a parabola on its three best frames (`quality::depth`).
+    #[default]
+    FocusPeak,
+    /// The focus peak refined generatively (seed 001, section 5; `quality::refine`): the
+    /// composite blurred as the model says each frame saw each candidate depth, the one that
+    /// best gives the frames back. Some seconds more per megapixel; on the simulator's focal
+    /// sweep half the focus peak's error (benches/composite.rs).
+    Generative,
+}
 
 /// What the products are and how they came out: stored in the manifest (`products`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -60,6 +79,9 @@ pub struct SweepProducts {
     pub depth_range_mm: Option<[f64; 2]>,
     /// Share of the pixels whose depth is confident (at least 0.5).
     pub confident_fraction: f64,
+    /// How depth was found (absent in manifests from before the choice: the focus peak).
+    #[serde(default)]
+    pub depth_method: DepthMethod,
     pub width_px: u32,
     pub height_px: u32,
     pub bit_depth: u8,
@@ -130,11 +152,12 @@ fn registration_distances(optics: &RigOptics, reference: &Pose) -> Option<[f64; 
 
 /// Makes the products of the sweep stored in `dir` as `manifest` says, through `optics` (the
 /// rig the daemon runs now: its calibration, if one is applied), writes them there and returns
-/// what to record in the manifest (the caller saves it).
+/// what to record in the manifest (the caller saves it). Depth is found by `method`.
 pub fn make_products(
     dir: &Path,
     manifest: &Manifest,
     optics: &RigOptics,
+    method: DepthMethod,
 ) -> Result<SweepProducts, ProductError> {
     let started = Instant::now();
     let mut frames: Vec<&FrameRecord> = manifest.frames.iter().collect();
@@ -214,13 +237,26 @@ pub fn make_products(
     }
     drop(reference);
     let homographies: Vec<_> = registration.iter().map(Registration::matrix).collect();
-    let stack = fuse(w as usize, h as usize, &homographies, load).map_err(|e| match e {
+    let unfused = |e: FuseError<ProductError>| match e {
         FuseError::Load(e) => e,
         other => ProductError::Unusable(other.to_string()),
-    })?;
-    let depth = depth_map(optics, &poses[r], &poses, &stack).ok_or_else(|| {
-        ProductError::Unusable("the model refuses the reference frame's pose".into())
-    })?;
+    };
+    let stack = fuse(w as usize, h as usize, &homographies, &load).map_err(unfused)?;
+    let refused = || ProductError::Unusable("the model refuses the reference frame's pose".into());
+    let mut depth = depth_map(optics, &poses[r], &poses, &stack).ok_or_else(refused)?;
+    if method == DepthMethod::Generative {
+        depth = refine_depth(
+            optics,
+            &poses[r],
+            &poses,
+            &homographies,
+            &stack,
+            &depth,
+            &load,
+        )
+        .map_err(unfused)?
+        .ok_or_else(refused)?;
+    }
     let files = ProductFiles {
         composite_tiff: COMPOSITE_TIFF.into(),
         composite_png: COMPOSITE_PNG.into(),
@@ -268,6 +304,7 @@ pub fn make_products(
         frames_used: used.iter().filter(|u| **u).count(),
         depth_range_mm,
         confident_fraction: confident.len() as f64 / depth.depth_mm.len() as f64,
+        depth_method: method,
         width_px: w,
         height_px: h,
         bit_depth,

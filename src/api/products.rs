@@ -8,10 +8,12 @@
 //! one on a sweep still running.
 
 use super::error::ApiError;
-use super::json::QueryParams;
+use super::json::{OptionalJsonBody, QueryParams};
 use super::state::AppState;
 use super::sweeps::manifest;
-use crate::acquisition::products::{make_products, record_products, ProductError, SweepProducts};
+use crate::acquisition::products::{
+    make_products, record_products, DepthMethod, ProductError, SweepProducts,
+};
 use crate::acquisition::storage::FrameFormat;
 use crate::acquisition::OperationKind;
 use axum::extract::{Path, State};
@@ -39,7 +41,12 @@ pub struct ProductsAccepted {
     pub depth_url: String,
 }
 
-async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response, ApiError> {
+async fn start(
+    st: AppState,
+    id: String,
+    kind: OperationKind,
+    method: DepthMethod,
+) -> Result<Response, ApiError> {
     let m = manifest(&st, id.clone()).await?;
     if st.acq.running_sweeps().contains(&id) || !m.state.is_final() {
         return Err(ApiError::sweep_running(&id));
@@ -69,7 +76,7 @@ async fn start(st: AppState, id: String, kind: OperationKind) -> Result<Response
             }
         }
         let _release = Release(jobs);
-        let products = make_products(&dir, &m, &optics).map_err(|e| match e {
+        let products = make_products(&dir, &m, &optics, method).map_err(|e| match e {
             ProductError::Unusable(m) => (m, "sweep-unusable".to_string()),
             ProductError::Io(m) => (m, "io".to_string()),
         })?;
@@ -99,14 +106,25 @@ pub async fn start_composite(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    start(st, id, OperationKind::Composite).await
+    start(st, id, OperationKind::Composite, DepthMethod::default()).await
+}
+
+/// `POST /v1/sweeps/{id}/depth`'s body, which may be absent.
+#[derive(Debug, Default, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DepthRequest {
+    /// `focus_peak` (the default: each pixel's focus peak) or `generative` (the peak refined by
+    /// synthesising each frame's blur from the composite, seed 001 section 5; slower, finer).
+    pub method: Option<DepthMethod>,
 }
 
 pub async fn start_depth(
     State(st): State<AppState>,
     Path(id): Path<String>,
+    OptionalJsonBody(req): OptionalJsonBody<DepthRequest>,
 ) -> Result<Response, ApiError> {
-    start(st, id, OperationKind::Depth).await
+    let method = req.and_then(|r| r.method).unwrap_or_default();
+    start(st, id, OperationKind::Depth, method).await
 }
 
 #[derive(Deserialize, schemars::JsonSchema)]

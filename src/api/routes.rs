@@ -423,13 +423,15 @@ pub fn routes() -> Vec<Route> {
             ..base(Method::POST, "/v1/sweeps/{id}/composite", "make_sweep_composite", "Make the sweep's all-in-focus composite, index map and depth from focus (an operation, 202; 409 while the sweep runs or another is being made); the manifest's products names them", || post(super::products::start_composite))
         },
         Route {
+            body: Body::Optional("DepthRequest: method? (focus_peak | generative)"),
             ok: &[(202, JSON)],
             params: &[("id", Param::Id)],
             access: Access::Mutate,
             idempotent: true,
+            request: schema!(super::products::DepthRequest),
             response: schema!(super::products::ProductsAccepted),
             links: TO_OPERATION,
-            ..base(Method::POST, "/v1/sweeps/{id}/depth", "make_sweep_depth", "Make the sweep's depth from focus (with its composite and index map: one pass makes all; an operation, 202)", || post(super::products::start_depth))
+            ..base(Method::POST, "/v1/sweeps/{id}/depth", "make_sweep_depth", "Make the sweep's depth from focus (with its composite and index map: one pass makes all; an operation, 202); method generative refines each pixel's focus peak by synthesising the frames' blur from the composite (seed 001 section 5)", || post(super::products::start_depth))
         },
         Route {
             ok: &[(200, Some("image/tiff")), (200, Some("image/png"))],

@@ -37,7 +37,7 @@ pub const KEEP_BYTES: usize = 256 << 20;
 
 /// `job` on each of `items` (with its frame `ks[i]`), the first on this thread and the others
 /// on their own; the results in order.
-fn on_threads<T: Send, R: Send>(
+pub(crate) fn on_threads<T: Send, R: Send>(
     items: Vec<T>,
     ks: &[usize],
     job: impl Fn(T, usize) -> R + Sync,
@@ -63,7 +63,7 @@ fn on_threads<T: Send, R: Send>(
 
 /// `height` rows cut into `parts` bands of equal height (the last takes what is left), none
 /// empty.
-fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+pub(crate) fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
     let per = height.div_ceil(parts.max(1)).max(1);
     (0..height)
         .step_by(per)

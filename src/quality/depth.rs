@@ -48,6 +48,71 @@ fn depth_on(plane: &Plane, origin: &Vector3<f64>, direction: &Vector3<f64>) -> O
     ((x - origin).dot(direction) > 0.0).then_some(-x.z)
 }
 
+/// The planes of sharp focus along a sweep, on a grid of [`STEPS_PER_FRAME`] poses per frame
+/// interval (the measured poses interpolated): where a pixel's ray meets the focus surface at a
+/// stack position between frames.
+#[derive(Debug, Clone)]
+pub struct FocusPlanes {
+    planes: Vec<Option<Plane>>,
+}
+
+impl FocusPlanes {
+    /// The planes of the frames' measured `poses` (stack order) through `optics`; a pose the
+    /// model refuses, or one with no plane of sharp focus, leaves a gap.
+    pub fn new(optics: &RigOptics, poses: &[Pose]) -> FocusPlanes {
+        let steps = poses.len().saturating_sub(1) * STEPS_PER_FRAME + 1;
+        let planes = (0..steps)
+            .map(|s| {
+                let k = s / STEPS_PER_FRAME;
+                let t = (s % STEPS_PER_FRAME) as f64 / STEPS_PER_FRAME as f64;
+                let pose = if t == 0.0 {
+                    poses[k]
+                } else {
+                    lerp_pose(&poses[k], &poses[k + 1], t)
+                };
+                optics.imaging_at(&pose)?.plane_of_sharp_focus()
+            })
+            .collect();
+        FocusPlanes { planes }
+    }
+
+    /// The depth (`-z` in {C}, mm) at which the ray `origin + t direction` ({C}, t > 0) is in
+    /// focus at stack position `position` (frames, clamped to the stack): interpolated
+    /// between the two nearest planes of the grid. `None` where either misses the ray.
+    pub fn depth_at(
+        &self,
+        origin: &Vector3<f64>,
+        direction: &Vector3<f64>,
+        position: f64,
+    ) -> Option<f64> {
+        let last = self.planes.len().checked_sub(1)?;
+        let s = (position * STEPS_PER_FRAME as f64).clamp(0.0, last as f64);
+        let (s0, t) = (s.floor() as usize, s.fract());
+        let s1 = (s0 + 1).min(last);
+        let at = |j: usize| {
+            self.planes[j]
+                .as_ref()
+                .and_then(|p| depth_on(p, origin, direction))
+        };
+        Some(match (at(s0), at(s1)) {
+            (Some(a), Some(b)) => a + t * (b - a),
+            _ => return None,
+        })
+    }
+
+    /// The point ({C}, mm) of the ray at [`FocusPlanes::depth_at`]'s depth.
+    pub fn point_at(
+        &self,
+        origin: &Vector3<f64>,
+        direction: &Vector3<f64>,
+        position: f64,
+    ) -> Option<Vector3<f64>> {
+        let depth = self.depth_at(origin, direction, position)?;
+        // -z grows along the ray as -direction.z per unit length.
+        (direction.z < 0.0).then(|| origin + direction * ((-depth - origin.z) / direction.z))
+    }
+}
+
 /// The depth map of `stack`, whose frames stood at the measured `poses` (stack order), seen
 /// from the reference frame's pose `reference`, through `optics`. `None` when the model
 /// refuses the reference pose.
@@ -58,19 +123,7 @@ pub fn depth_map(
     stack: &FocusStack,
 ) -> Option<DepthMap> {
     let rays = optics.pixel_rays(reference)?;
-    let steps = poses.len().saturating_sub(1) * STEPS_PER_FRAME + 1;
-    let planes: Vec<Option<Plane>> = (0..steps)
-        .map(|s| {
-            let k = s / STEPS_PER_FRAME;
-            let t = (s % STEPS_PER_FRAME) as f64 / STEPS_PER_FRAME as f64;
-            let pose = if t == 0.0 {
-                poses[k]
-            } else {
-                lerp_pose(&poses[k], &poses[k + 1], t)
-            };
-            optics.imaging_at(&pose)?.plane_of_sharp_focus()
-        })
-        .collect();
+    let planes = FocusPlanes::new(optics, poses);
     let (w, h) = (stack.width, stack.height);
     let mut depth_mm = vec![f32::NAN; w * h];
     let mut confidence = vec![0.0f32; w * h];
@@ -83,17 +136,8 @@ pub fn depth_map(
             else {
                 continue;
             };
-            let s = (peak.position as f64 * STEPS_PER_FRAME as f64).clamp(0.0, (steps - 1) as f64);
-            let (s0, t) = (s.floor() as usize, s.fract());
-            let s1 = (s0 + 1).min(steps - 1);
-            let at = |j: usize| {
-                planes[j]
-                    .as_ref()
-                    .and_then(|p| depth_on(p, &origin, &direction))
-            };
-            let d = match (at(s0), at(s1)) {
-                (Some(a), Some(b)) => a + t * (b - a),
-                _ => continue,
+            let Some(d) = planes.depth_at(&origin, &direction, peak.position as f64) else {
+                continue;
             };
             depth_mm[i] = d as f32;
             confidence[i] = peak.confidence;

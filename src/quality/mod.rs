@@ -10,6 +10,7 @@
 //! - [`pyramid`]: Gaussian and Laplacian pyramids and their blend.
 //! - [`composite`]: the all-in-focus composite and the index map.
 //! - [`depth`]: depth from focus, the peaks through the model.
+//! - [`refine`]: depth refined generatively: the composite blurred as the model says each frame saw it.
 
 pub mod align;
 pub mod composite;
@@ -17,5 +18,6 @@ pub mod depth;
 pub mod focus;
 pub mod iris;
 pub mod pyramid;
+pub mod refine;
 pub mod register;
 pub mod stack;
