@@ -27,7 +27,7 @@
 
 use super::composite::{bands, on_threads, FocusStack, FuseError, MAX_THREADS};
 use super::depth::{DepthMap, FocusPlanes};
-use super::stack::warp;
+use super::stack::warp_rows;
 use crate::optics::blur::blur_diameter_mm;
 use crate::optics::{Imaging, Pose, RigOptics};
 use nalgebra::{Matrix3, Vector2};
@@ -208,9 +208,10 @@ fn first_candidate(position: f32, frames: usize) -> Option<(isize, usize)> {
     })
 }
 
-/// The candidate `m`'s nearest frame.
+/// The candidate `m`'s nearest frame, a half rounding up (as `f64::round` has it for the
+/// positions, none negative).
 fn nearest_frame(m: usize) -> isize {
-    (m as f64 / CANDIDATES_PER_FRAME as f64).round() as isize
+    ((m + CANDIDATES_PER_FRAME / 2) / CANDIDATES_PER_FRAME) as isize
 }
 
 /// Where the mean errors `sums` (sum, count per candidate) are least, in candidates past the
@@ -355,7 +356,6 @@ pub fn refine_depth<E>(
                 want: (w, h),
             });
         }
-        let (frame, inside) = warp(&pixels, w, h, homography);
         let mut parts = vec![];
         let (mut e_rest, mut t_rest) = (&mut error[..], &mut terms[..]);
         for band in &rows {
@@ -365,8 +365,10 @@ pub fn refine_depth<E>(
             (e_rest, t_rest) = (e_others, t_others);
         }
         let firsts: Vec<usize> = rows.iter().map(|b| b.start).collect();
-        let (frame, inside, starts, table, ladder) = (&frame, &inside, &starts, &table, &ladder);
+        let (pixels, starts, table, ladder) = (&pixels, &starts, &table, &ladder);
         on_threads(parts, &firsts, |(band, e, t), _| {
+            // The band's rows of the frame in the reference's pixels, as the whole warp has them.
+            let (frame, inside) = warp_rows(pixels, w, h, homography, band.clone());
             for y in band.clone() {
                 let (cy, fy) = (y / g, ((y as f32 + 0.5) / g as f32).fract());
                 for x in 0..w {
@@ -374,10 +376,10 @@ pub fn refine_depth<E>(
                     let Some((m_first, kc)) = starts[i] else {
                         continue;
                     };
-                    if kc.abs_diff(k) > FRAMES_ABOUT || !inside[i] {
+                    let local = i - band.start * w;
+                    if kc.abs_diff(k) > FRAMES_ABOUT || !inside[local] {
                         continue;
                     }
-                    let local = i - band.start * w;
                     t[local] += 1;
                     let (cx, fx) = (x / g, ((x as f32 + 0.5) / g as f32).fract());
                     let n00 = cy * nodes_x + cx;
@@ -398,7 +400,7 @@ pub fn refine_depth<E>(
                             .iter()
                             .map(|&(node, wt)| wt * table.blur_px[table.index(node, m, slot)])
                             .sum();
-                        let d = frame[i] - ladder.at(i, b);
+                        let d = frame[local] - ladder.at(i, b);
                         e[local * CANDIDATES + j] += d * d;
                     }
                 }
