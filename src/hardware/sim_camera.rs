@@ -279,31 +279,35 @@ impl SimCamera {
             .collect()
     }
 
-    /// The stage's poses at `instants`, from its history once the stage's loop has published
-    /// past the last of them (it does about every millisecond); without a history, or before
-    /// its first sample, read in real time as each instant comes.
-    fn poses_at(&self, instants: &[Instant]) -> Vec<Pose> {
-        if let Some(history) = &self.history {
-            if let Some(last) = instants.last() {
-                if let Some(wait) =
-                    (*last + Duration::from_millis(3)).checked_duration_since(Instant::now())
-                {
-                    std::thread::sleep(wait);
-                }
-            }
-            if let Some(poses) = instants.iter().map(|t| history(*t)).collect() {
-                return poses;
+    /// The stage's poses at `instants` from its history, once the stage's loop has published
+    /// past the last of them (it does about every millisecond); `None` without a history or
+    /// before its first sample.
+    fn history_at(&self, instants: &[Instant]) -> Option<Vec<Pose>> {
+        let history = self.history.as_ref()?;
+        if let Some(last) = instants.last() {
+            if let Some(wait) =
+                (*last + Duration::from_millis(3)).checked_duration_since(Instant::now())
+            {
+                std::thread::sleep(wait);
             }
         }
-        instants
-            .iter()
-            .map(|at| {
-                if let Some(wait) = at.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(wait);
-                }
-                (self.pose)()
-            })
-            .collect()
+        instants.iter().map(|t| history(*t)).collect()
+    }
+
+    /// The stage's poses at `instants`: from its history ([`SimCamera::history_at`]), else
+    /// read in real time as each instant comes.
+    fn poses_at(&self, instants: &[Instant]) -> Vec<Pose> {
+        self.history_at(instants).unwrap_or_else(|| {
+            instants
+                .iter()
+                .map(|at| {
+                    if let Some(wait) = at.checked_duration_since(Instant::now()) {
+                        std::thread::sleep(wait);
+                    }
+                    (self.pose)()
+                })
+                .collect()
+        })
     }
 
     fn chance(&mut self, p: f64) -> bool {
@@ -410,17 +414,9 @@ impl SimCamera {
                 .collect(),
             Shutter::Rolling => self.band_instants(edge.at),
         };
-        // The stage's loop publishes a sample about every millisecond: wait until one lies
-        // past the last instant looked up.
-        let last = instants.last().copied().unwrap_or(edge.at);
-        if let Some(wait) = (last + Duration::from_millis(3)).checked_duration_since(Instant::now())
-        {
-            std::thread::sleep(wait);
-        }
-        let poses: Vec<Pose> = instants
-            .iter()
-            .map(|t| (wiring.pose_at)(*t))
-            .collect::<Option<_>>()
+        // A wired camera reads the history (`with_trigger`).
+        let poses = self
+            .history_at(&instants)
             .ok_or_else(|| CameraError::Backend("the simulated stage has no history".into()))?;
         let truth = ExposureTruth::of(&poses);
         let global = self.options.shutter == Shutter::Global;

@@ -71,6 +71,40 @@ pub(crate) fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> 
         .collect()
 }
 
+/// `data`, `per_row` values per image row, cut into one slice per band of `bands` (in order,
+/// covering the rows), to hand each band's thread its own rows.
+pub(crate) fn band_slices<'a, T>(
+    mut data: &'a mut [T],
+    bands: &[std::ops::Range<usize>],
+    per_row: usize,
+) -> Vec<&'a mut [T]> {
+    let mut out = Vec::with_capacity(bands.len());
+    for band in bands {
+        let (mine, rest) = std::mem::take(&mut data).split_at_mut(band.len() * per_row);
+        out.push(mine);
+        data = rest;
+    }
+    out
+}
+
+/// Frame `k` from `load`, checked to be `width x height`.
+pub(crate) fn load_frame<E>(
+    load: &mut impl FnMut(usize) -> Result<Vec<f32>, E>,
+    k: usize,
+    width: usize,
+    height: usize,
+) -> Result<Vec<f32>, FuseError<E>> {
+    let pixels = load(k).map_err(FuseError::Load)?;
+    if pixels.len() != width * height {
+        return Err(FuseError::Size {
+            index: k,
+            got: (pixels.len(), 1),
+            want: (width, height),
+        });
+    }
+    Ok(pixels)
+}
+
 /// Most frames in a stack (frame indices are 16-bit, one value kept for "none").
 pub const MAX_FRAMES: usize = NO_FRAME as usize;
 
@@ -108,13 +142,11 @@ pub enum FuseError<E> {
 fn despeckle(index: &mut [u16], w: usize, h: usize, bands: &[std::ops::Range<usize>]) {
     let source = index.to_vec();
     let source = &source;
-    let mut rest = index;
-    let mut parts = vec![];
-    for band in bands {
-        let (mine, others) = rest.split_at_mut(band.len() * w);
-        parts.push((band.clone(), mine));
-        rest = others;
-    }
+    let parts: Vec<_> = bands
+        .iter()
+        .cloned()
+        .zip(band_slices(index, bands, w))
+        .collect();
     let starts: Vec<usize> = bands.iter().map(|b| b.start).collect();
     on_threads(parts, &starts, |(rows, out), _| {
         despeckle_rows(source, out, w, h, rows)
@@ -194,17 +226,7 @@ fn fuse_on<E>(
     if n == 0 || n > MAX_FRAMES {
         return Err(FuseError::Count(n));
     }
-    let mut frame = |k: usize| -> Result<Vec<f32>, FuseError<E>> {
-        let pixels = load(k).map_err(FuseError::Load)?;
-        if pixels.len() != width * height {
-            return Err(FuseError::Size {
-                index: k,
-                got: (pixels.len(), 1),
-                want: (width, height),
-            });
-        }
-        Ok(pixels)
-    };
+    let mut frame = |k: usize| load_frame(&mut load, k, width, height);
     let keep = n * width * height * std::mem::size_of::<f32>() <= KEEP_BYTES;
     let mut kept: Vec<Option<Vec<f32>>> = vec![None; n];
     // Pass 1: each pixel's focus curve, to its peak. The image is cut into one horizontal

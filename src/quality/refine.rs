@@ -25,7 +25,9 @@
 //! The winner's two neighbours fit a parabola for the position between candidates. A winner
 //! on the edge of the search keeps the peak's position: the error has no minimum inside it.
 
-use super::composite::{bands, on_threads, FocusStack, FuseError, MAX_THREADS};
+use super::composite::{
+    band_slices, bands, load_frame, on_threads, FocusStack, FuseError, MAX_THREADS,
+};
 use super::depth::{DepthMap, FocusPlanes};
 use super::stack::warp_rows;
 use crate::optics::blur::blur_diameter_mm;
@@ -214,6 +216,22 @@ fn nearest_frame(m: usize) -> isize {
     ((m + CANDIDATES_PER_FRAME / 2) / CANDIDATES_PER_FRAME) as isize
 }
 
+/// Each band of `rows` with its slices of `a` and `b` (`per_a`, `per_b` values per row).
+fn bands_of<'a, A, B>(
+    rows: &[std::ops::Range<usize>],
+    a: &'a mut [A],
+    per_a: usize,
+    b: &'a mut [B],
+    per_b: usize,
+) -> Vec<(std::ops::Range<usize>, &'a mut [A], &'a mut [B])> {
+    rows.iter()
+        .cloned()
+        .zip(band_slices(a, rows, per_a))
+        .zip(band_slices(b, rows, per_b))
+        .map(|((r, a), b)| (r, a, b))
+        .collect()
+}
+
 /// Where the mean errors `sums` (sum, count per candidate) are least, in candidates past the
 /// first: the least candidate's with a parabola through it and its neighbours. `None` when
 /// the least lies on the search's edge (or is unknown): the error has no minimum inside it.
@@ -293,13 +311,11 @@ pub fn refine_depth<E>(
     {
         let rows = bands(nodes_y, MAX_THREADS);
         let per_row = nodes_x * candidates * TABLE_FRAMES;
-        let mut parts = vec![];
-        let mut rest = &mut table.blur_px[..];
-        for band in &rows {
-            let (mine, others) = rest.split_at_mut(band.len() * per_row);
-            parts.push((band.clone(), mine));
-            rest = others;
-        }
+        let parts: Vec<_> = rows
+            .iter()
+            .cloned()
+            .zip(band_slices(&mut table.blur_px, &rows, per_row))
+            .collect();
         let firsts: Vec<usize> = rows.iter().map(|b| b.start).collect();
         let (asked, rays, planes, imaging) = (&asked, &rays, &planes, &imaging);
         on_threads(parts, &firsts, |(band, out), _| {
@@ -340,30 +356,17 @@ pub fn refine_depth<E>(
     let mut error = vec![0.0f32; w * h * CANDIDATES];
     let mut terms = vec![0u8; w * h];
     let rows = bands(h, MAX_THREADS);
+    // The frames some pixel sums over.
+    let mut needed = vec![false; n];
+    for &(_, kc) in starts.iter().flatten() {
+        needed[kc.saturating_sub(FRAMES_ABOUT)..(kc + FRAMES_ABOUT + 1).min(n)].fill(true);
+    }
     for (k, homography) in homographies.iter().enumerate() {
-        if !starts
-            .iter()
-            .flatten()
-            .any(|&(_, kc)| kc.abs_diff(k) <= FRAMES_ABOUT)
-        {
+        if !needed[k] {
             continue;
         }
-        let pixels = load(k).map_err(FuseError::Load)?;
-        if pixels.len() != w * h {
-            return Err(FuseError::Size {
-                index: k,
-                got: (pixels.len(), 1),
-                want: (w, h),
-            });
-        }
-        let mut parts = vec![];
-        let (mut e_rest, mut t_rest) = (&mut error[..], &mut terms[..]);
-        for band in &rows {
-            let (e, e_others) = e_rest.split_at_mut(band.len() * w * CANDIDATES);
-            let (t, t_others) = t_rest.split_at_mut(band.len() * w);
-            parts.push((band.clone(), e, t));
-            (e_rest, t_rest) = (e_others, t_others);
-        }
+        let pixels = load_frame(&mut load, k, w, h)?;
+        let parts = bands_of(&rows, &mut error, w * CANDIDATES, &mut terms, w);
         let firsts: Vec<usize> = rows.iter().map(|b| b.start).collect();
         let (pixels, starts, table, ladder) = (&pixels, &starts, &table, &ladder);
         on_threads(parts, &firsts, |(band, e, t), _| {
@@ -453,14 +456,13 @@ pub fn refine_depth<E>(
     let mut across = vec![0.0f32; w * h * CANDIDATES];
     let mut across_counts = vec![0u8; w * h * CANDIDATES];
     {
-        let mut parts = vec![];
-        let (mut s_rest, mut c_rest) = (&mut across[..], &mut across_counts[..]);
-        for band in &rows {
-            let (s, s_others) = s_rest.split_at_mut(band.len() * w * CANDIDATES);
-            let (c, c_others) = c_rest.split_at_mut(band.len() * w * CANDIDATES);
-            parts.push((band.clone(), s, c));
-            (s_rest, c_rest) = (s_others, c_others);
-        }
+        let parts = bands_of(
+            &rows,
+            &mut across,
+            w * CANDIDATES,
+            &mut across_counts,
+            w * CANDIDATES,
+        );
         let (error, along) = (&error, &along);
         let firsts: Vec<usize> = rows.iter().map(|b| b.start).collect();
         on_threads(parts, &firsts, |(band, out, counts), _| {
@@ -483,14 +485,7 @@ pub fn refine_depth<E>(
     drop(error);
     let mut refined = depth.clone();
     {
-        let mut parts = vec![];
-        let (mut d_rest, mut p_rest) = (&mut refined.depth_mm[..], &mut refined.position[..]);
-        for band in &rows {
-            let (d, d_others) = d_rest.split_at_mut(band.len() * w);
-            let (p, p_others) = p_rest.split_at_mut(band.len() * w);
-            parts.push((band.clone(), d, p));
-            (d_rest, p_rest) = (d_others, p_others);
-        }
+        let parts = bands_of(&rows, &mut refined.depth_mm, w, &mut refined.position, w);
         let (across, across_counts, along, rays, planes) =
             (&across, &across_counts, &along, &rays, &planes);
         let firsts: Vec<usize> = rows.iter().map(|b| b.start).collect();
