@@ -160,21 +160,33 @@ impl StepperAxis {
             }
             Motion::Moving { target, .. } => {
                 // The profile runs on the steps the driver issues; a stalled motor ignores them.
+                // The fastest speed at the step's end from which a full deceleration still
+                // stops on the target, the step's own path (at the mean of the two speeds)
+                // included: d = (v0 + v1) dt / 2 + v1^2 / 2a, solved for v1. The speed's law
+                // sqrt(2 a d) at the step's start, integrated at the step's end speed, ran
+                // each move some 3 ms short of the trapezoid the daemon's bounds assume.
                 let d = target + self.offset - self.commanded;
-                let v = d.signum() * self.spec.max_velocity.min((2.0 * a * d.abs()).sqrt());
+                let v0 = self.velocity * d.signum();
+                let b = 0.5 * dt;
+                let c = 0.5 * v0 * dt - d.abs();
+                let v1 = a * (-b + (b * b - 2.0 * c / a).max(0.0).sqrt());
+                let v = d.signum() * self.spec.max_velocity.min(v1.max(0.0));
                 (v, Some(target + self.offset))
             }
         };
         let dv = (desired - self.velocity).clamp(-a * dt, a * dt);
         let before = self.commanded;
         let motor_before = self.motor;
+        let v_before = self.velocity;
         self.velocity += dv;
-        let mut next = self.commanded + self.velocity * dt;
+        // The mean speed over the step: exact for the constant acceleration within it.
+        let mut next = self.commanded + 0.5 * (v_before + self.velocity) * dt;
         let mut arrived = false;
         if let Some(goal) = finishing {
-            // Arrived, or about to overshoot: land on the target.
+            // Arrived, or about to overshoot: land on the target. Within a hundredth of a
+            // step and slow is there (the last step's pulse is the arrival).
             let crossed = (goal - before).signum() != (goal - next).signum();
-            if crossed || ((goal - next).abs() < 0.5 && self.velocity.abs() < 2.0 * a * dt) {
+            if crossed || ((goal - next).abs() < 0.01 && self.velocity.abs() < 2.0 * a * dt) {
                 next = goal;
                 arrived = true;
             }
@@ -306,6 +318,38 @@ mod tests {
         );
         let ideal = move_time(3000.0, 2000.0, 10000.0);
         assert!((t - ideal).abs() < 0.01, "{t} vs {ideal}");
+    }
+
+    /// The moves a sweep makes take the trapezoid's time, neither less (a sweep would beat
+    /// the bound it is measured against) nor more, to within half a millisecond (two or three
+    /// of the firmware's 0.2 ms loop steps), at the default rig's profiles.
+    #[test]
+    fn short_moves_take_the_trapezoid_time() {
+        let rig = super::super::firmware::default_axes();
+        for spec in [rig[0], rig[4]] {
+            for distance in [1.0, 10.0, 80.0, 250.0, 3000.0, 7000.0] {
+                let mut axis = StepperAxis::new(spec, 0.0);
+                axis.start_move(1, distance);
+                let dt = 2e-4;
+                let mut t = 0.0;
+                let event = loop {
+                    t += dt;
+                    if let Some(e) = axis.tick(dt) {
+                        break e;
+                    }
+                    assert!(t < 5.0, "{distance} steps never arrived");
+                };
+                assert!(matches!(event, AxisEvent::Done { .. }), "{event:?}");
+                let ideal = move_time(distance, spec.max_velocity, spec.max_accel);
+                assert!(
+                    (t - ideal).abs() <= 0.5e-3,
+                    "{} {distance} steps: {:.2} ms against the trapezoid's {:.2}",
+                    spec.name,
+                    t * 1e3,
+                    ideal * 1e3
+                );
+            }
+        }
     }
 
     #[test]
