@@ -38,6 +38,13 @@ const DWELL_MARGIN: Duration = Duration::from_micros(500);
 /// The trigger pulse's width.
 const PULSE: Duration = Duration::from_micros(100);
 
+/// How long the camera's thread waits for a frame before looking whether it is to stop,
+/// while the stage still runs, and once the run is over: the sweep ends only when the thread
+/// has put the camera's settings back, so the last wait is on every sweep's time (a 100 ms
+/// poll throughout cost each sweep 100 ms, some 5 % of a 20-frame tilt sweep).
+const POLL_RUNNING: Duration = Duration::from_millis(100);
+const POLL_CLOSING: Duration = Duration::from_millis(5);
+
 /// How a sweep went.
 pub(super) enum Ran {
     /// It ran triggered (or failed trying, when a triggered run was required).
@@ -67,6 +74,8 @@ type FrameFeed = mpsc::UnboundedReceiver<Result<Frame, CameraError>>;
 /// mode, passing on every frame it exposes until told to stop, then restoring its settings.
 struct CameraRun {
     stop: Arc<AtomicBool>,
+    /// The stage's run has ended: few frames, if any, are still to come.
+    closing: Arc<AtomicBool>,
     thread: Option<tokio::task::JoinHandle<Result<(), CameraError>>>,
 }
 
@@ -75,9 +84,11 @@ impl CameraRun {
     async fn start(acq: &Acquisition) -> Result<(CameraRun, FrameFeed), CameraError> {
         let (tx, rx) = mpsc::unbounded_channel();
         let stop = Arc::new(AtomicBool::new(false));
+        let closing = Arc::new(AtomicBool::new(false));
         let (armed_tx, armed_rx) = tokio::sync::oneshot::channel();
         let cam = acq.camera.clone();
         let flag = stop.clone();
+        let last_frames = closing.clone();
         let thread = tokio::task::spawn_blocking(move || {
             let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
             let before: CameraSettings = c.settings();
@@ -91,7 +102,11 @@ impl CameraRun {
             let _ = armed_tx.send(armed);
             if !failed {
                 while !flag.load(Ordering::SeqCst) {
-                    match c.next_frame(Duration::from_millis(100)) {
+                    let poll = match last_frames.load(Ordering::SeqCst) {
+                        true => POLL_CLOSING,
+                        false => POLL_RUNNING,
+                    };
+                    match c.next_frame(poll) {
                         Err(CameraError::Timeout(_)) => continue,
                         Err(e @ CameraError::Disconnected(_)) => {
                             let _ = tx.send(Err(e));
@@ -112,6 +127,7 @@ impl CameraRun {
             Ok(Ok(())) => Ok((
                 CameraRun {
                     stop,
+                    closing,
                     thread: Some(thread),
                 },
                 rx,
@@ -122,6 +138,11 @@ impl CameraRun {
             }
             Err(_) => Err(CameraError::Backend("the camera thread ended".into())),
         }
+    }
+
+    /// The stage's run is over: the camera's thread looks for its stop more often.
+    fn closing(&self) {
+        self.closing.store(true, Ordering::SeqCst);
     }
 
     /// Stops passing frames on and puts the camera's settings back.
@@ -237,7 +258,15 @@ impl Acquisition {
         manifest.triggered_by = Some(TriggerSource::Hardware);
         let _ = self.store.save(manifest);
         let end = self
-            .run_frames(manifest, plan, sink, timing, offset_us, &mut frames, stop)
+            .run_frames(
+                manifest,
+                plan,
+                sink,
+                timing,
+                offset_us,
+                (&camera, &mut frames),
+                stop,
+            )
             .await;
         let mut problems = end.problems;
         if let Err(e) = camera.finish().await {
@@ -359,7 +388,7 @@ impl Acquisition {
         sink: &FrameSink,
         timing: TriggerTiming,
         offset_us: f64,
-        frames: &mut FrameFeed,
+        (camera, frames): (&CameraRun, &mut FrameFeed),
         stop: &mut watch::Receiver<Option<StopReason>>,
     ) -> RunEnd {
         let (tx, mut pulses) = mpsc::unbounded_channel();
@@ -412,6 +441,7 @@ impl Acquisition {
                 r = &mut run, if run_result.is_none() => {
                     run_result = Some(r.map(|_| ()));
                     ended_at = Some(Instant::now());
+                    camera.closing();
                     // Every pulse is sent before the run's end.
                     while let Ok(p) = pulses.try_recv() {
                         matcher.pulses.push_back((p, host_time_ms()));
