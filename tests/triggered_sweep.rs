@@ -145,8 +145,8 @@ fn a_triggered_sweep_through_a_lossy_link_loses_and_mislabels_nothing() {
 #[test]
 fn a_missed_trigger_fails_its_frame_and_no_other_frame_takes_its_pose() {
     let s = serve_rig(SimRigOptions::new(temp_storage("triggered-missed")));
-    // Pulse 1 is the clock's (a pulse where the stage stands), pulses 2.. frames 0..: the
-    // fifth from now is frame 3's.
+    // Pulse 1 is the run's clock step's (a pulse where the stage stands), pulses 2.. frames
+    // 0..: the fifth from now is frame 3's.
     s.rig.stage_sim.control("miss-trigger 5");
     let m = run_sweep(&s, &scan("hardware"));
     // Frame 3 had no exposure in the run: it was taken again, in software, after frame 20.
@@ -172,6 +172,33 @@ fn a_missed_trigger_fails_its_frame_and_no_other_frame_takes_its_pose() {
     let m = run_sweep(&s, &scan("hardware"));
     assert_eq!(m["state"], "completed", "{m}");
     assert!(m.get("retaken_frames").is_none(), "{m}");
+}
+
+/// The run's first pulse is its clock step's, where the stage stands: a camera that misses it
+/// makes the sweep's first frame the first to come, and taken for the clock's, every frame
+/// after would be labelled one pulse late (at the pose of the frame before). None is: the
+/// run's frames are not labelled, every frame is taken again in software, at its own pose.
+#[test]
+fn a_missed_clock_pulse_mislabels_no_frame() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("triggered-clock-missed")));
+    s.rig.stage_sim.control("miss-trigger 1");
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert_eq!(m["triggered_by"], "hardware");
+    assert_eq!(
+        m["retaken_frames"],
+        json!((0..21).collect::<Vec<_>>()),
+        "{m}"
+    );
+    assert_eq!(
+        check_frames_against_truth(&s, &m),
+        (0..21).collect::<Vec<_>>()
+    );
+    // The next sweep is whole at once.
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert!(m.get("retaken_frames").is_none(), "{m}");
+    assert_eq!(check_frames_against_truth(&s, &m).len(), 21);
 }
 
 #[test]

@@ -49,23 +49,16 @@ pub fn physical_bound(
     took_s: f64,
 ) -> Option<SweepBound> {
     let last = frames.len().checked_sub(1)?;
-    let mut at = start.clone();
+    let moves = frame_moves(
+        start,
+        frames
+            .iter()
+            .map(|f| f.setpoints.iter().map(|(a, v)| (*a, *v))),
+        axes,
+    );
     let (mut moves_s, mut settles_s, mut exposures_s, mut readouts_s) = (0.0, 0.0, 0.0, 0.0);
-    for (k, f) in frames.iter().enumerate() {
-        let mut slowest = 0.0f64;
-        let mut settle_ms = 0u64;
-        for (axis, &target) in f.setpoints {
-            let from = at.insert(*axis, target);
-            let Some(config) = axes.iter().find(|c| c.axis == *axis) else {
-                continue;
-            };
-            let distance = from.map_or(0.0, |from| target - from);
-            if distance.abs() > 1e-9 {
-                slowest = slowest.max(config.move_time_s(distance));
-                settle_ms = settle_ms.max(config.settle_ms);
-            }
-        }
-        moves_s += slowest;
+    for (k, (f, (move_s, settle_ms))) in frames.iter().zip(moves).enumerate() {
+        moves_s += move_s;
         settles_s += settle_ms as f64 * 1e-3;
         exposures_s += f.exposure_us * 1e-6;
         if !readout_hidden || k == last {
@@ -86,6 +79,39 @@ pub fn physical_bound(
             0.0
         },
     })
+}
+
+/// Each frame's move, taken in order from `start`: its axes together on their trapezoidal
+/// profiles from the previous frame's setpoints, the slowest setting the time (s), and the
+/// settle of the slowest-settling axis it moved (ms; 0 when nothing moved).
+pub fn frame_moves<F>(
+    start: &BTreeMap<Axis, f64>,
+    frames: impl IntoIterator<Item = F>,
+    axes: &[AxisConfig],
+) -> Vec<(f64, u64)>
+where
+    F: IntoIterator<Item = (Axis, f64)>,
+{
+    let mut at = start.clone();
+    frames
+        .into_iter()
+        .map(|setpoints| {
+            let mut slowest = 0.0f64;
+            let mut settle_ms = 0u64;
+            for (axis, target) in setpoints {
+                let from = at.insert(axis, target);
+                let Some(config) = axes.iter().find(|c| c.axis == axis) else {
+                    continue;
+                };
+                let distance = from.map_or(0.0, |from| target - from);
+                if distance.abs() > 1e-9 {
+                    slowest = slowest.max(config.move_time_s(distance));
+                    settle_ms = settle_ms.max(config.settle_ms);
+                }
+            }
+            (slowest, settle_ms)
+        })
+        .collect()
 }
 
 #[cfg(test)]

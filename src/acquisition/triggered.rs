@@ -1,16 +1,19 @@
-//! Triggered sweeps: the stage controller pulses the camera's trigger input when each step has
+//! Triggered runs: the stage controller pulses the camera's trigger input when each step has
 //! settled and starts the next move as soon as the exposure is over (PROTOCOL.md section 5a),
 //! so a frame costs its move, its settle and its exposure, and no round trip over the link.
 //!
-//! Matching frames to pulses. The camera stamps each frame with its own clock, the device each
-//! pulse with its own: before the sweep one pulse is fired where the stage stands (a step with
-//! no axis), and its frame gives the offset between the two clocks. From then on a frame
-//! belongs to the pulse its timestamp falls on, within [`MATCH_TOLERANCE`], the offset
-//! following each match (a slow drift between the clocks). A pulse no frame falls on (a trigger
-//! the camera missed, a frame it dropped) fails that frame, which is taken again in software
-//! after the run (the manifest's `retaken_frames`); a frame no pulse explains is refused and
-//! fails the sweep; neither ever lends its pose to another frame. Order alone would mislabel
-//! every frame after the first missed one.
+//! Frames are matched to pulses by time ([`matcher`]): the run begins with a clock step (one
+//! pulse where the stage stands) whose frame gives the offset between the camera's clock and
+//! the device's, told from the sweep's first frame by its gap. Where the plan's gaps would not
+//! tell them apart (or the plan has one frame), the clock pulse is a run of its own before the
+//! sweep's, paired with the first frame that comes, as before: one round trip and one frame's
+//! delivery more. A pulse no frame falls on (a trigger the camera missed, a frame it dropped)
+//! fails that frame, which is taken again in software after the run (the manifest's
+//! `retaken_frames`); a frame no pulse explains is refused and fails the sweep; neither ever
+//! lends its pose to another frame. Order alone would mislabel every frame after the first
+//! missed one.
+
+mod matcher;
 
 use super::event_body::{CameraNews, EventBody};
 use super::metrics::Metrics;
@@ -19,17 +22,14 @@ use super::sweep::{FrameSink, SweepPlan, SweepTrigger};
 use super::{Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, CameraSettings, Frame, TriggerInput, TriggerMode};
 use crate::hardware::host_time_ms;
-use crate::hardware::stage::{StageError, TriggerFired, TriggerTiming};
+use crate::hardware::stage::{StageError, TriggerTiming};
 use crate::optics::Axis;
+use matcher::{clock_gap_is_distinct, Matcher, Paired};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
-
-/// How far a frame's exposure start may lie from its pulse, once the clocks' offset is known:
-/// the stage's step loop and the camera's timestamping, with room for drift between matches.
-pub const MATCH_TOLERANCE: Duration = Duration::from_millis(3);
 
 /// Held after the exposure (or the readout) beyond what the camera needs, against the step
 /// loop's jitter: the next move must not start inside the exposure.
@@ -44,6 +44,15 @@ const PULSE: Duration = Duration::from_micros(100);
 /// poll throughout cost each sweep 100 ms, some 5 % of a 20-frame tilt sweep).
 const POLL_RUNNING: Duration = Duration::from_millis(100);
 const POLL_CLOSING: Duration = Duration::from_millis(5);
+
+/// Where the clocks' offset comes from.
+#[derive(Debug, Clone, Copy)]
+enum ClockStep {
+    /// The run's first step, a pulse where the stage stands ([`matcher`]).
+    InRun,
+    /// A run of its own before the sweep's gave it (us, camera clock minus device clock).
+    Before(f64),
+}
 
 /// How a sweep went.
 pub(super) enum Ran {
@@ -65,6 +74,9 @@ struct RunEnd {
     stopped: Option<StopReason>,
     /// The stage went through every step.
     run_ok: bool,
+    /// The camera exposed nothing for the run's clock step: why (the run was stopped, no frame
+    /// stored, the sweep may go on in software).
+    silent: Option<String>,
 }
 
 /// Frames from the camera's thread, with when they arrived.
@@ -164,46 +176,6 @@ impl Drop for CameraRun {
     }
 }
 
-/// The stage's pulses and the camera's frames, paired by time.
-struct Matcher {
-    /// Camera clock minus device clock (us), from the last match.
-    offset_us: f64,
-    pulses: VecDeque<(TriggerFired, u64)>,
-    frames: VecDeque<Arc<Frame>>,
-}
-
-/// What the matcher made of what it holds.
-enum Paired {
-    Frame(TriggerFired, u64, Arc<Frame>),
-    /// A pulse no frame fell on.
-    Missed(TriggerFired),
-    /// A frame no pulse explains.
-    Unexplained(Arc<Frame>),
-}
-
-impl Matcher {
-    /// Pairs what can be paired now.
-    fn pair(&mut self, out: &mut Vec<Paired>) {
-        let tol = MATCH_TOLERANCE.as_micros() as f64;
-        while let (Some((p, _)), Some(f)) = (self.pulses.front(), self.frames.front()) {
-            let camera_us = f.camera_timestamp_ns as f64 / 1e3;
-            let d = camera_us - (p.device_time_us as f64 + self.offset_us);
-            if d.abs() <= tol {
-                self.offset_us = camera_us - p.device_time_us as f64;
-                let (p, at) = self.pulses.pop_front().expect("a pulse");
-                let f = self.frames.pop_front().expect("a frame");
-                out.push(Paired::Frame(p, at, f));
-            } else if d > tol {
-                let (p, _) = self.pulses.pop_front().expect("a pulse");
-                out.push(Paired::Missed(p));
-            } else {
-                let f = self.frames.pop_front().expect("a frame");
-                out.push(Paired::Unexplained(f));
-            }
-        }
-    }
-}
-
 impl Acquisition {
     /// Runs `plan` as a triggered run when it asks for one (or leaves the choice to the daemon
     /// and both the stage's output and the camera's input are there); otherwise says so, and
@@ -244,15 +216,31 @@ impl Acquisition {
             Ok(c) => c,
             Err(e) => return software(manifest, format!("the camera cannot be armed: {e}")),
         };
-        // The clocks' offset, from one pulse where the stage stands.
-        let asked = Instant::now();
-        let offset = self.clock_offset(timing, &settings, &mut frames).await;
-        tracing::debug!(sweep = %manifest.id, took = ?asked.elapsed(), "triggered run: the clocks' offset");
-        let offset_us = match offset {
-            Ok(o) => o,
-            Err(why) => {
-                let _ = camera.finish().await;
-                return software(manifest, why);
+        // The clock step goes into the run when its gap tells its frame from the sweep's;
+        // otherwise the clocks' offset comes first, from a run of one pulse of its own.
+        let start = self.measured_now();
+        let moves = super::bound::frame_moves(
+            &start,
+            plan.frames.iter().map(|f| f.iter().copied()),
+            self.stage.axes(),
+        );
+        let settle_s = timing.settle.as_secs_f64();
+        let gaps_s: Vec<f64> = moves
+            .iter()
+            .map(|(move_s, _)| timing.dwell.as_secs_f64() + move_s + settle_s)
+            .collect();
+        let clock = if clock_gap_is_distinct(&gaps_s) {
+            ClockStep::InRun
+        } else {
+            let asked = Instant::now();
+            let offset = self.clock_offset(timing, &settings, &mut frames).await;
+            tracing::debug!(sweep = %manifest.id, took = ?asked.elapsed(), "triggered run: the clocks' offset");
+            match offset {
+                Ok(o) => ClockStep::Before(o),
+                Err(why) => {
+                    let _ = camera.finish().await;
+                    return software(manifest, why);
+                }
             }
         };
         manifest.triggered_by = Some(TriggerSource::Hardware);
@@ -262,12 +250,16 @@ impl Acquisition {
                 manifest,
                 plan,
                 sink,
-                timing,
-                offset_us,
+                (timing, clock, &settings),
                 (&camera, &mut frames),
                 stop,
             )
             .await;
+        if let Some(why) = end.silent {
+            // The camera exposed nothing for the clock's pulse: no frame was stored.
+            let _ = camera.finish().await;
+            return software(manifest, why);
+        }
         let mut problems = end.problems;
         if let Err(e) = camera.finish().await {
             problems.push(format!("the camera's settings could not be restored: {e}"));
@@ -378,39 +370,51 @@ impl Acquisition {
         Err(last)
     }
 
-    /// The sweep proper: the stage's run and the camera's frames, paired and stored as they
-    /// come. Missed pulses fail their frames and the sweep, after the rest are stored.
-    #[allow(clippy::too_many_arguments)]
+    /// The sweep proper: the stage's run (after its clock step, when it has one) and the
+    /// camera's frames, paired and stored as they come. Missed pulses fail their frames and
+    /// the sweep, after the rest are stored.
     async fn run_frames(
         &self,
         manifest: &mut Manifest,
         plan: &SweepPlan,
         sink: &FrameSink,
-        timing: TriggerTiming,
-        offset_us: f64,
+        (timing, clock, settings): (TriggerTiming, ClockStep, &CameraSettings),
         (camera, frames): (&CameraRun, &mut FrameFeed),
         stop: &mut watch::Receiver<Option<StopReason>>,
     ) -> RunEnd {
         let (tx, mut pulses) = mpsc::unbounded_channel();
-        let run = self.stage.run_triggered(timing, &plan.frames, tx);
-        tokio::pin!(run);
-        let mut matcher = Matcher {
-            offset_us,
-            pulses: VecDeque::new(),
-            frames: VecDeque::new(),
+        // Run steps: the clock step's pulse is step 0, frame k's step k + lead.
+        let (steps, lead, mut matcher) = match clock {
+            ClockStep::InRun => {
+                let mut steps = Vec::with_capacity(plan.frames.len() + 1);
+                steps.push(Vec::new());
+                steps.extend(plan.frames.iter().cloned());
+                (steps, 1, Matcher::with_clock_step())
+            }
+            ClockStep::Before(o) => (plan.frames.clone(), 0, Matcher::with_offset(o)),
         };
+        let run = self.stage.run_triggered(timing, &steps, tx);
+        tokio::pin!(run);
         // Where every axis stands, updated by each step's report.
         let mut measured = self.measured_now();
         let mut writes: VecDeque<tokio::task::JoinHandle<Result<FrameRecord, String>>> =
             VecDeque::new();
         let mut problems: Vec<String> = Vec::new();
         let mut missed: Vec<usize> = Vec::new();
+        let mut unlabelled: Vec<u64> = Vec::new();
         let mut stopped = None;
         let mut run_result: Option<Result<(), StageError>> = None;
         let mut last_pulse_ms = host_time_ms();
         // After the run's end, how long the camera may go quiet before the pulses still
         // without a frame count as missed (a camera may deliver behind the stage).
         let tail = timing.dwell + Duration::from_secs(2);
+        // How long the clock step's pulse may wait for the camera's first frame: one that
+        // never comes is a missing cable (the run is stopped, the sweep may go on in software).
+        let clock_wait =
+            Duration::from_secs_f64(settings.exposure_us * 1e-6) + Duration::from_secs(2);
+        let mut clock_fired: Option<Instant> = None;
+        let mut any_frame = false;
+        let mut silent: Option<String> = None;
         let mut ended_at: Option<Instant> = None;
         let mut last_frame = Instant::now();
         let mut paired = Vec::new();
@@ -420,11 +424,11 @@ impl Acquisition {
         loop {
             // Done when the run has ended and every pulse has its frame, or the last frames
             // are overdue.
-            if let Some(t) = ended_at {
+            let done = ended_at.is_some_and(|t| {
                 // Stopped: the frames already exposed are stored if they come at once; a
                 // shutdown waits for none (its budget is the whole daemon's).
                 let patience = match stopped {
-                    _ if camera_gone.is_some() => Duration::ZERO,
+                    _ if camera_gone.is_some() || silent.is_some() => Duration::ZERO,
                     Some(StopReason::Shutdown) => Duration::ZERO,
                     Some(_) => Duration::from_secs(1).min(tail),
                     None => tail,
@@ -433,74 +437,101 @@ impl Acquisition {
                     (None, None) => t.max(last_frame).elapsed(),
                     _ => t.elapsed(),
                 };
-                if matcher.pulses.is_empty() || quiet >= patience {
-                    break;
-                }
-            }
-            tokio::select! {
-                r = &mut run, if run_result.is_none() => {
-                    run_result = Some(r.map(|_| ()));
-                    ended_at = Some(Instant::now());
-                    camera.closing();
-                    // Every pulse is sent before the run's end.
-                    while let Ok(p) = pulses.try_recv() {
-                        matcher.pulses.push_back((p, host_time_ms()));
+                !matcher.pulses_pending() || quiet >= patience
+            });
+            if !done {
+                tokio::select! {
+                    r = &mut run, if run_result.is_none() => {
+                        run_result = Some(r.map(|_| ()));
+                        ended_at = Some(Instant::now());
+                        camera.closing();
+                        // Every pulse is sent before the run's end.
+                        while let Ok(p) = pulses.try_recv() {
+                            matcher.push_pulse(p, host_time_ms());
+                        }
                     }
-                }
-                Some(p) = pulses.recv() => {
-                    let at = host_time_ms();
-                    matcher.pulses.push_back((p, at));
-                }
-                Some(f) = frames.recv() => match f {
-                    Ok(f) => {
-                        last_frame = Instant::now();
-                        if self.camera_failing.swap(false, Ordering::SeqCst) {
-                            self.events.publish(EventBody::Camera(CameraNews::Delivering {
-                                delivering: true,
+                    Some(p) = pulses.recv() => {
+                        if lead == 1 && p.step == 0 {
+                            clock_fired = Some(Instant::now());
+                        }
+                        matcher.push_pulse(p, host_time_ms());
+                    }
+                    Some(f) = frames.recv() => match f {
+                        Ok(f) => {
+                            last_frame = Instant::now();
+                            any_frame = true;
+                            if self.camera_failing.swap(false, Ordering::SeqCst) {
+                                self.events.publish(EventBody::Camera(CameraNews::Delivering {
+                                    delivering: true,
+                                }));
+                            }
+                            let f = Arc::new(f);
+                            self.show(&f);
+                            matcher.push_frame(f);
+                        }
+                        Err(e @ CameraError::Disconnected(_)) => {
+                            if !self.camera_failing.swap(true, Ordering::SeqCst) {
+                                self.events.publish(EventBody::Camera(CameraNews::Failing {
+                                    delivering: false,
+                                    error: e.to_string(),
+                                }));
+                            }
+                            camera_gone = Some(e.to_string());
+                        }
+                        Err(e) => {
+                            // Taken again after the run (its pulse goes unmatched).
+                            Metrics::inc(&self.metrics.frames_retried);
+                            self.events.publish(EventBody::Camera(CameraNews::FrameLost {
+                                frame_lost: e.to_string(),
+                                retrying: true,
                             }));
                         }
-                        let f = Arc::new(f);
-                        self.show(&f);
-                        matcher.frames.push_back(f);
+                    },
+                    r = stop.wait_for(|s| s.is_some()), if stopped.is_none() => {
+                        stopped = r.ok().and_then(|s| *s).or(Some(StopReason::Shutdown));
                     }
-                    Err(e @ CameraError::Disconnected(_)) => {
-                        if !self.camera_failing.swap(true, Ordering::SeqCst) {
-                            self.events.publish(EventBody::Camera(CameraNews::Failing {
-                                delivering: false,
-                                error: e.to_string(),
-                            }));
-                        }
-                        camera_gone = Some(e.to_string());
-                    }
-                    Err(e) => {
-                        // Taken again after the run (its pulse goes unmatched).
-                        Metrics::inc(&self.metrics.frames_retried);
-                        self.events.publish(EventBody::Camera(CameraNews::FrameLost {
-                            frame_lost: e.to_string(),
-                            retrying: true,
-                        }));
-                    }
-                },
-                r = stop.wait_for(|s| s.is_some()), if stopped.is_none() => {
-                    stopped = r.ok().and_then(|s| *s).or(Some(StopReason::Shutdown));
+                    _ = tokio::time::sleep(Duration::from_millis(50)) => {}
                 }
-                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+                if silent.is_none()
+                    && !any_frame
+                    && matcher.awaiting_clock()
+                    && clock_fired.is_some_and(|t| t.elapsed() >= clock_wait)
+                {
+                    silent = Some(format!(
+                        "the camera exposed nothing within {clock_wait:?} of the stage's pulse \
+                         (is the trigger cable connected?)"
+                    ));
+                }
+                if (stopped.is_some() || camera_gone.is_some() || silent.is_some())
+                    && run_result.is_none()
+                    && !stop_sent
+                {
+                    // The run fails with the stop; the frames already exposed are still stored.
+                    stop_sent = true;
+                    let _ = self.stage.stop().await;
+                }
+                matcher.pair(run_result.is_some(), &mut paired);
+            } else {
+                matcher.finish(&mut paired);
             }
-            if (stopped.is_some() || camera_gone.is_some()) && run_result.is_none() && !stop_sent {
-                // The run fails with the stop; the frames already exposed are still stored.
-                stop_sent = true;
-                let _ = self.stage.stop().await;
-            }
-            matcher.pair(&mut paired);
             for p in paired.drain(..) {
                 match p {
+                    Paired::Clock(pulse, at) => {
+                        for &(axis, v) in &pulse.measured {
+                            measured.insert(axis, v);
+                        }
+                        last_pulse_ms = at;
+                    }
                     Paired::Frame(pulse, at, frame) => {
                         for &(axis, v) in &pulse.measured {
                             measured.insert(axis, v);
                         }
-                        let setpoints = plan.frames[pulse.step].iter().copied().collect();
+                        let Some(k) = pulse.step.checked_sub(lead) else {
+                            continue;
+                        };
+                        let setpoints = plan.frames[k].iter().copied().collect();
                         writes.push_back(sink.write(
-                            pulse.step,
+                            k,
                             setpoints,
                             measured.clone(),
                             frame,
@@ -513,12 +544,16 @@ impl Acquisition {
                         for &(axis, v) in &pulse.measured {
                             measured.insert(axis, v);
                         }
-                        missed.push(pulse.step);
+                        // After a stop, the frames not come by the end were not waited for.
+                        if !(done && stopped.is_some()) {
+                            missed.extend(pulse.step.checked_sub(lead));
+                        }
                     }
                     Paired::Unexplained(f) => problems.push(format!(
                         "camera frame {}: an exposure no trigger pulse explains",
                         f.sequence
                     )),
+                    Paired::Unlabelled(f) => unlabelled.push(f.sequence),
                 }
             }
             // Stored in order, a few writes behind the run at most.
@@ -528,24 +563,18 @@ impl Acquisition {
                     problems.push(e);
                 }
             }
-        }
-        // Pulses no frame came for, by the end (after a stop, frames not waited for).
-        for (p, _) in matcher.pulses.drain(..) {
-            if stopped.is_none() {
-                missed.push(p.step);
+            if done {
+                break;
             }
+        }
+        if !unlabelled.is_empty() {
+            tracing::warn!(sweep = %manifest.id, camera_frames = ?unlabelled, "triggered run: the clock step's frame could not be told; no frame of the run is labelled");
         }
         if let Some(e) = camera_gone {
             // No frame comes any more: the run's missing frames are the camera's loss.
             missed.clear();
             let k = manifest.frames.len();
             problems.insert(0, format!("frame {k}: {e}"));
-        }
-        for f in matcher.frames.drain(..) {
-            problems.push(format!(
-                "camera frame {}: an exposure no trigger pulse explains",
-                f.sequence
-            ));
         }
         for w in writes {
             if let Err(e) = self.record(manifest, w).await {
@@ -554,7 +583,7 @@ impl Acquisition {
         }
         let run_ok = matches!(run_result, Some(Ok(())));
         if let Some(Err(e)) = run_result {
-            if stopped.is_none() && problems.is_empty() {
+            if stopped.is_none() && silent.is_none() && problems.is_empty() {
                 let k = manifest.frames.len();
                 problems.insert(0, format!("the triggered run failed after {k} frames: {e}"));
             }
@@ -564,6 +593,7 @@ impl Acquisition {
             missed,
             stopped,
             run_ok,
+            silent,
         }
     }
 
