@@ -92,15 +92,26 @@ pub fn frame_quality(
     Option<crate::quality::iris::IrisMeasure>,
 ) {
     use crate::quality::{focus::measure, iris::detect};
+    // The two on their own threads: the last frame's quality is on every sweep's time (its
+    // record is stored before the sweep ends), and the two take about as long.
+    fn both<P: Copy + Into<f32> + Sync>(
+        raw: &[P],
+        width: u32,
+        height: u32,
+    ) -> (
+        crate::quality::focus::FocusMeasure,
+        Option<crate::quality::iris::IrisMeasure>,
+    ) {
+        std::thread::scope(|s| {
+            let iris = s.spawn(|| detect(raw, width, height));
+            let focus = measure(raw, width, height);
+            let iris = iris.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+            (focus, iris)
+        })
+    }
     match image {
-        FrameImage::Mono8(i) => (
-            measure(i.as_raw(), i.width(), i.height()),
-            detect(i.as_raw(), i.width(), i.height()),
-        ),
-        FrameImage::Mono16(i) => (
-            measure(i.as_raw(), i.width(), i.height()),
-            detect(i.as_raw(), i.width(), i.height()),
-        ),
+        FrameImage::Mono8(i) => both(i.as_raw(), i.width(), i.height()),
+        FrameImage::Mono16(i) => both(i.as_raw(), i.width(), i.height()),
     }
 }
 
