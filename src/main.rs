@@ -94,16 +94,9 @@ enum SweepCommand {
         config: Option<PathBuf>,
         /// How depth is found: `focus-peak` (each pixel's focus peak) or `generative` (the
         /// peak refined by synthesising the frames' blur from the composite; slower, finer).
-        #[arg(long, value_enum, default_value_t = DepthArg::FocusPeak)]
-        depth: DepthArg,
+        #[arg(long, default_value = "focus-peak")]
+        depth: scheimd::acquisition::products::DepthMethod,
     },
-}
-
-/// `--depth`: [`scheimd::acquisition::products::DepthMethod`].
-#[derive(Clone, Copy, clap::ValueEnum)]
-enum DepthArg {
-    FocusPeak,
-    Generative,
 }
 
 #[derive(Subcommand)]
@@ -139,15 +132,9 @@ struct InputArgs {
 fn sweep_composite(
     dir: &std::path::Path,
     config: Option<&std::path::Path>,
-    depth: DepthArg,
+    method: scheimd::acquisition::products::DepthMethod,
 ) -> Result<(), ApiError> {
-    use scheimd::acquisition::products::{
-        make_products, record_products, DepthMethod, ProductError,
-    };
-    let method = match depth {
-        DepthArg::FocusPeak => DepthMethod::FocusPeak,
-        DepthArg::Generative => DepthMethod::Generative,
-    };
+    use scheimd::acquisition::products::{make_products, record_products, ProductError};
     use scheimd::acquisition::storage::SweepStore;
     let config = match config {
         Some(path) => scheimd::config::Config::load(path),

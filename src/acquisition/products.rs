@@ -56,6 +56,21 @@ pub enum DepthMethod {
     Generative,
 }
 
+impl std::str::FromStr for DepthMethod {
+    type Err = String;
+
+    /// The CLI's spelling (`focus-peak`, `generative`) or the API's (`focus_peak`).
+    fn from_str(s: &str) -> Result<DepthMethod, String> {
+        match s {
+            "focus-peak" | "focus_peak" => Ok(DepthMethod::FocusPeak),
+            "generative" => Ok(DepthMethod::Generative),
+            other => Err(format!(
+                "{other:?} is no depth method: focus-peak or generative"
+            )),
+        }
+    }
+}
+
 /// What the products are and how they came out: stored in the manifest (`products`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SweepProducts {
@@ -415,4 +430,25 @@ fn write_products(
         write_atomic(&dir.join(name), &bytes).map_err(io(name))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::DepthMethod;
+
+    /// The CLI's `--depth` and the API's `method` name the same methods; a wrong name says
+    /// which there are.
+    #[test]
+    fn depth_methods_parse_in_either_spelling() {
+        assert_eq!("focus-peak".parse(), Ok(DepthMethod::FocusPeak));
+        assert_eq!("focus_peak".parse(), Ok(DepthMethod::FocusPeak));
+        assert_eq!("generative".parse(), Ok(DepthMethod::Generative));
+        let e = "magic".parse::<DepthMethod>().expect_err("no such method");
+        assert!(e.contains("focus-peak or generative"), "{e}");
+        // The API's spelling is serde's.
+        for m in [DepthMethod::FocusPeak, DepthMethod::Generative] {
+            let api = serde_json::to_value(m).expect("json");
+            assert_eq!(api.as_str().map(str::parse), Some(Ok(m)));
+        }
+    }
 }

@@ -424,10 +424,11 @@ impl SimCamera {
         let image = if global && !blurred {
             self.render(&poses[..1], false)
         } else if blurred {
-            let smear: Vec<Pose> = (0..MOTION_SAMPLES)
+            let instants: Vec<Instant> = (0..MOTION_SAMPLES)
                 .map(|k| after(exposure_us * (k as f64 + 0.5) / MOTION_SAMPLES as f64))
-                .map(|t| (wiring.pose_at)(t))
-                .collect::<Option<_>>()
+                .collect();
+            let smear = self
+                .history_at(&instants)
                 .ok_or_else(|| CameraError::Backend("the simulated stage has no history".into()))?;
             self.render(&smear, true)
         } else {
