@@ -137,6 +137,24 @@ impl AxisRuntime {
         }
     }
 
+    /// The axis joins operation `ticket` (a move, a homing, a run): nothing of an earlier
+    /// operation's timing is left, its position counts as known from `now` (see the module's
+    /// invariants), and the device has yet to accept.
+    pub(super) fn take(
+        &mut self,
+        ticket: Ticket,
+        now: Instant,
+        deadline: Option<Instant>,
+        motion_due: Option<Instant>,
+    ) {
+        self.op = Some(ticket);
+        self.deadline = deadline;
+        self.motion_due = motion_due;
+        self.settle_until = None;
+        self.known_since = Some(now);
+        self.status.state = MoveState::Accepted;
+    }
+
     /// The axis leaves its operation.
     pub(super) fn release(&mut self) {
         self.op = None;
@@ -459,13 +477,13 @@ impl MotionCore {
             };
             let profile = Duration::from_secs_f64(a.config.move_time_s(distance));
             let settle = Duration::from_millis(a.config.settle_ms);
-            a.deadline = Some(now + 2 * profile + MOVE_DEADLINE_SLACK + settle);
-            a.motion_due = Some(now + profile + STEP_LOOP);
-            a.op = Some(ticket);
+            a.take(
+                ticket,
+                now,
+                Some(now + 2 * profile + MOVE_DEADLINE_SLACK + settle),
+                Some(now + profile + STEP_LOOP),
+            );
             a.move_id = move_id;
-            a.settle_until = None;
-            a.known_since = Some(now);
-            a.status.state = MoveState::Accepted;
             a.status.setpoint = value;
             let request = Request::Move {
                 move_id,
@@ -526,14 +544,14 @@ impl MotionCore {
             let a = &mut self.axes[i];
             let travel = (a.config.soft_max - a.config.soft_min).abs() * 2.0;
             let search = Duration::from_secs_f64(a.config.move_time_s(travel));
-            a.deadline = Some(now + 4 * search + HOME_DEADLINE_SLACK);
-            a.op = Some(ticket);
-            a.move_id = move_id;
             // A homing's length is unknown: the heartbeat finds a lost HomingDone.
-            a.motion_due = None;
-            a.settle_until = None;
-            a.known_since = Some(now);
-            a.status.state = MoveState::Accepted;
+            a.take(
+                ticket,
+                now,
+                Some(now + 4 * search + HOME_DEADLINE_SLACK),
+                None,
+            );
+            a.move_id = move_id;
             let request = Request::Home {
                 move_id,
                 axis: a.config.firmware_axis,

@@ -77,13 +77,8 @@ impl MotionCore {
         let ids = (0..steps.len()).map(|_| self.next_move_id()).collect();
         self.new_op(ticket, axes.clone(), false);
         for &i in &axes {
-            let a = &mut self.axes[i];
-            a.op = Some(ticket);
-            a.deadline = None;
-            a.motion_due = None;
-            a.settle_until = None;
-            a.known_since = Some(now);
-            a.status.state = MoveState::Accepted;
+            // The run's own deadline (per pulse) stands for the axes'.
+            self.axes[i].take(ticket, now, None, None);
         }
         let mut run = Run {
             steps,
