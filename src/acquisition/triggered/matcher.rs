@@ -39,7 +39,7 @@ const DISTINCT_MARGIN_S: f64 = 2.0 * 0.003 + 0.001;
 /// Whether the clock step's gap tells its frame from the sweep's: `gaps_s[k]` is the planned
 /// time (s) from pulse k to pulse k + 1, pulse 0 the clock's. Every distance from the clock
 /// pulse to one of the next [`CLOCK_LOOKAHEAD`] pulses must differ by more than the margin
-/// from every distance spanning as many or fewer of the sweep's own gaps.
+/// from every distance between two of the sweep's own pulses.
 pub fn clock_gap_is_distinct(gaps_s: &[f64]) -> bool {
     let Some((_, rest)) = gaps_s.split_first() else {
         return false;
@@ -51,12 +51,16 @@ pub fn clock_gap_is_distinct(gaps_s: &[f64]) -> bool {
     let mut from_clock = 0.0;
     for gap in gaps_s.iter().take(CLOCK_LOOKAHEAD) {
         from_clock += gap;
+        // Any span: a camera that missed the clock pulse may have missed more after it.
         for a in 0..rest.len() {
             let mut span = 0.0;
-            for g in rest.iter().skip(a).take(CLOCK_LOOKAHEAD) {
+            for g in &rest[a..] {
                 span += g;
                 if (span - from_clock).abs() <= DISTINCT_MARGIN_S {
                     return false;
+                }
+                if span > from_clock + DISTINCT_MARGIN_S {
+                    break;
                 }
             }
         }
@@ -216,9 +220,12 @@ impl Matcher {
         // plan's check covers those still to come).
         let sweep: Vec<f64> = (1..self.pulses.len()).filter_map(time).collect();
         for (a, ta) in sweep.iter().enumerate() {
-            for tc in sweep.iter().skip(a + 1).take(CLOCK_LOOKAHEAD) {
+            for tc in &sweep[a + 1..] {
                 if (d - (tc - ta)).abs() <= tol {
                     return Sync::Lost;
+                }
+                if tc - ta > d + tol {
+                    break;
                 }
             }
         }
@@ -330,6 +337,13 @@ mod tests {
         assert!(!clock_gap_is_distinct(&[0.105, 0.105, 0.105, 0.105]));
         // Within the margin of two of the sweep's gaps (0.2105 against 0.21).
         assert!(!clock_gap_is_distinct(&[0.1055, 0.105, 0.105, 0.105]));
+        // A first move as long as five of the sweep's steps (a camera that missed the clock
+        // pulse and the four after it would see the clock's distance between its frames).
+        let mut five = vec![0.5255];
+        five.extend([0.105; 8]);
+        assert!(!clock_gap_is_distinct(&five));
+        five[0] = 0.5655;
+        assert!(clock_gap_is_distinct(&five));
         assert!(!clock_gap_is_distinct(&[0.0155]));
         assert!(clock_gap_is_distinct(&[0.0155, 0.105]));
         let mut m = Matcher::with_clock_step();
