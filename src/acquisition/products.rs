@@ -59,15 +59,11 @@ pub enum DepthMethod {
 impl std::str::FromStr for DepthMethod {
     type Err = String;
 
-    /// The CLI's spelling (`focus-peak`, `generative`) or the API's (`focus_peak`).
+    /// The CLI's spelling (`focus-peak`, `generative`) or the API's (`focus_peak`): serde's
+    /// names, so the two cannot drift apart.
     fn from_str(s: &str) -> Result<DepthMethod, String> {
-        match s {
-            "focus-peak" | "focus_peak" => Ok(DepthMethod::FocusPeak),
-            "generative" => Ok(DepthMethod::Generative),
-            other => Err(format!(
-                "{other:?} is no depth method: focus-peak or generative"
-            )),
-        }
+        serde_json::from_value(serde_json::Value::String(s.replace('-', "_")))
+            .map_err(|_| format!("{s:?} is no depth method: focus-peak or generative"))
     }
 }
 

@@ -45,6 +45,20 @@ const PULSE: Duration = Duration::from_micros(100);
 const POLL_RUNNING: Duration = Duration::from_millis(100);
 const POLL_CLOSING: Duration = Duration::from_millis(5);
 
+/// How long a clock pulse may wait for its frame: the exposure and 2 s. A frame that never
+/// comes is a missing cable, not worth waiting for twice.
+fn clock_wait(settings: &CameraSettings) -> Duration {
+    Duration::from_secs_f64(settings.exposure_us * 1e-6) + Duration::from_secs(2)
+}
+
+/// Why no triggered run can be had when the clock pulse's frame never came.
+fn no_clock_frame(wait: Duration) -> String {
+    format!(
+        "the camera exposed nothing within {wait:?} of the stage's pulse (is the trigger cable \
+         connected?)"
+    )
+}
+
 /// Where the clocks' offset comes from.
 #[derive(Debug, Clone, Copy)]
 enum ClockStep {
@@ -352,19 +366,13 @@ impl Acquisition {
                 .recv()
                 .await
                 .ok_or("the stage reported no pulse for its trigger")?;
-            let wait =
-                Duration::from_secs_f64(settings.exposure_us * 1e-6) + Duration::from_secs(2);
+            let wait = clock_wait(settings);
             match tokio::time::timeout(wait, frames.recv()).await {
                 Ok(Some(Ok(f))) => {
                     return Ok(f.camera_timestamp_ns as f64 / 1e3 - pulse.device_time_us as f64);
                 }
                 Ok(Some(Err(e))) => last = format!("the camera lost the clock's frame: {e}"),
-                _ => {
-                    return Err(format!(
-                        "the camera exposed nothing within {wait:?} of the stage's pulse (is \
-                         the trigger cable connected?)"
-                    ))
-                }
+                _ => return Err(no_clock_frame(wait)),
             }
         }
         Err(last)
@@ -410,10 +418,8 @@ impl Acquisition {
         let tail = timing.dwell + Duration::from_secs(2);
         // How long the clock step's pulse may wait for the camera's first frame: one that
         // never comes is a missing cable (the run is stopped, the sweep may go on in software).
-        let clock_wait =
-            Duration::from_secs_f64(settings.exposure_us * 1e-6) + Duration::from_secs(2);
+        let clock_wait = clock_wait(settings);
         let mut clock_fired: Option<Instant> = None;
-        let mut any_frame = false;
         let mut silent: Option<String> = None;
         let mut ended_at: Option<Instant> = None;
         let mut last_frame = Instant::now();
@@ -459,7 +465,6 @@ impl Acquisition {
                     Some(f) = frames.recv() => match f {
                         Ok(f) => {
                             last_frame = Instant::now();
-                            any_frame = true;
                             if self.camera_failing.swap(false, Ordering::SeqCst) {
                                 self.events.publish(EventBody::Camera(CameraNews::Delivering {
                                     delivering: true,
@@ -493,14 +498,10 @@ impl Acquisition {
                     _ = tokio::time::sleep(Duration::from_millis(50)) => {}
                 }
                 if silent.is_none()
-                    && !any_frame
-                    && matcher.awaiting_clock()
+                    && matcher.no_frame_yet()
                     && clock_fired.is_some_and(|t| t.elapsed() >= clock_wait)
                 {
-                    silent = Some(format!(
-                        "the camera exposed nothing within {clock_wait:?} of the stage's pulse \
-                         (is the trigger cable connected?)"
-                    ));
+                    silent = Some(no_clock_frame(clock_wait));
                 }
                 if (stopped.is_some() || camera_gone.is_some() || silent.is_some())
                     && run_result.is_none()

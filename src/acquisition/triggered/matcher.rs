@@ -126,9 +126,9 @@ impl Matcher {
         self.frames.push_back(frame);
     }
 
-    /// Whether a clock step's pulse is still waiting for its frame.
-    pub fn awaiting_clock(&self) -> bool {
-        self.sync == Sync::Waiting
+    /// A clock step's pulse is waiting for its frame and no frame has come at all.
+    pub fn no_frame_yet(&self) -> bool {
+        self.sync == Sync::Waiting && self.frames.is_empty()
     }
 
     /// Pulses not yet paired.
@@ -372,7 +372,7 @@ mod tests {
         m.push_pulse(ps[0].clone(), 0);
         m.push_frame(frame(0, ps[0].device_time_us + 40));
         m.pair(false, &mut out);
-        assert!(out.is_empty() && m.awaiting_clock());
+        assert!(out.is_empty() && !m.no_frame_yet());
         m.push_pulse(ps[1].clone(), 0);
         m.push_frame(frame(1, ps[1].device_time_us + 40));
         m.pair(false, &mut out);

@@ -19,6 +19,7 @@
 //!   device event on that axis) is dropped: on a lossy line it may answer a retransmission and
 //!   arrive after the move it predates.
 
+mod moves;
 mod replies;
 mod run;
 #[cfg(test)]
@@ -41,10 +42,10 @@ pub(super) const MOVE_DEADLINE_SLACK: Duration = Duration::from_secs(2);
 
 /// Slack on a homing's deadline beyond four times the profile time over twice the travel (the
 /// search may cross the whole travel, back off and approach slowly).
-const HOME_DEADLINE_SLACK: Duration = Duration::from_secs(5);
+pub(super) const HOME_DEADLINE_SLACK: Duration = Duration::from_secs(5);
 
 /// The device's step loop: a move's `MotionDone` is due this long after its profile ends.
-const STEP_LOOP: Duration = Duration::from_millis(1);
+pub(super) const STEP_LOOP: Duration = Duration::from_millis(1);
 
 /// While a `MotionDone` is overdue, the host is asked to probe for it this often; the host
 /// itself resends a probe at most once a round trip (`Host::probe_events`), so this only sets
@@ -450,115 +451,6 @@ impl MotionCore {
             }
             Err(_) => Some(StageError::LinkDown),
         }
-    }
-
-    fn start_move(
-        &mut self,
-        ticket: Ticket,
-        targets: Vec<(usize, f64)>,
-        now: Instant,
-    ) -> Result<(), StageError> {
-        self.last_motion = now;
-        if !self.status.link_up {
-            return Err(StageError::LinkDown);
-        }
-        for &(i, value) in &targets {
-            self.check_target(i, value)?;
-        }
-        self.new_op(ticket, targets.iter().map(|t| t.0).collect(), false);
-        for (i, value) in targets {
-            let move_id = self.next_move_id();
-            let a = &mut self.axes[i];
-            let distance = (value - a.status.measured).abs();
-            let distance = if distance.is_finite() {
-                distance
-            } else {
-                a.config.soft_max - a.config.soft_min
-            };
-            let profile = Duration::from_secs_f64(a.config.move_time_s(distance));
-            let settle = Duration::from_millis(a.config.settle_ms);
-            a.take(
-                ticket,
-                now,
-                Some(now + 2 * profile + MOVE_DEADLINE_SLACK + settle),
-                Some(now + profile + STEP_LOOP),
-            );
-            a.move_id = move_id;
-            a.status.setpoint = value;
-            let request = Request::Move {
-                move_id,
-                axis: a.config.firmware_axis,
-                target: a.config.to_steps(value),
-            };
-            self.send(request, Some(ticket), i, now);
-        }
-        Ok(())
-    }
-
-    /// Whether axis `i` may be sent to `value` now: finite, inside its soft limits, trusted
-    /// (not `needs_home`) and in no other operation.
-    pub(super) fn check_target(&self, i: usize, value: f64) -> Result<(), StageError> {
-        let a = self.axes.get(i).ok_or(StageError::Shutdown)?;
-        let c = &a.config;
-        if !value.is_finite() {
-            return Err(StageError::NotFinite { axis: c.axis });
-        }
-        if value < c.soft_min || value > c.soft_max {
-            return Err(StageError::SoftLimit {
-                axis: c.axis,
-                value,
-                min: c.soft_min,
-                max: c.soft_max,
-            });
-        }
-        if a.status.needs_home {
-            return Err(StageError::NeedsHome { axis: c.axis });
-        }
-        if a.op.is_some() {
-            return Err(StageError::Busy { axis: c.axis });
-        }
-        Ok(())
-    }
-
-    fn start_home(
-        &mut self,
-        ticket: Ticket,
-        axes: Vec<usize>,
-        now: Instant,
-    ) -> Result<(), StageError> {
-        self.last_motion = now;
-        if !self.status.link_up {
-            return Err(StageError::LinkDown);
-        }
-        for &i in &axes {
-            let a = self.axes.get(i).ok_or(StageError::Shutdown)?;
-            if a.op.is_some() {
-                return Err(StageError::Busy {
-                    axis: a.config.axis,
-                });
-            }
-        }
-        self.new_op(ticket, axes.clone(), true);
-        for i in axes {
-            let move_id = self.next_move_id();
-            let a = &mut self.axes[i];
-            let travel = (a.config.soft_max - a.config.soft_min).abs() * 2.0;
-            let search = Duration::from_secs_f64(a.config.move_time_s(travel));
-            // A homing's length is unknown: the heartbeat finds a lost HomingDone.
-            a.take(
-                ticket,
-                now,
-                Some(now + 4 * search + HOME_DEADLINE_SLACK),
-                None,
-            );
-            a.move_id = move_id;
-            let request = Request::Home {
-                move_id,
-                axis: a.config.firmware_axis,
-            };
-            self.send(request, Some(ticket), i, now);
-        }
-        Ok(())
     }
 
     pub(super) fn next_move_id(&mut self) -> u16 {
