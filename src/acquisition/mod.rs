@@ -568,8 +568,10 @@ impl Acquisition {
     /// Stops every axis dead (sent at once, outside the link's queue), latches the device's
     /// ESTOP fault, and ends a running sweep (`stopped_by: emergency_stop`). Anyone may.
     pub fn emergency_stop(&self) {
-        self.stage.emergency_stop();
+        // The sweep is told first: the moves the stop cuts short fail, and a sweep that sees
+        // its move fail looks for a stop before it calls that a failure (it must find this).
         self.end_sweeps(StopReason::EmergencyStop);
+        self.stage.emergency_stop();
         self.events
             .publish(EventBody::Fault(StageNews::EmergencyStop {
                 emergency_stop: true,

@@ -390,6 +390,12 @@ impl Acquisition {
                 r = stop.wait_for(|s| s.is_some()) => Ok(r.ok().and_then(|s| *s)),
             };
             let moved = match asked {
+                // A move the stop cut short fails; the stop (sent before the device was
+                // told) says why, whichever of the two the select took first.
+                Err(Err(_)) if stop.borrow().is_some() => {
+                    stopped = *stop.borrow();
+                    break;
+                }
                 Err(moved) => moved,
                 Ok(reason) => {
                     stopped = reason.or(Some(StopReason::Shutdown));

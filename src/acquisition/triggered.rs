@@ -497,6 +497,11 @@ impl Acquisition {
                     }
                     _ = tokio::time::sleep(Duration::from_millis(50)) => {}
                 }
+                // A stop fails the run it cuts short, and the select may take the run's end
+                // first: the stop, sent before the device was told, is the reason.
+                if run_result.is_some() && stopped.is_none() {
+                    stopped = *stop.borrow();
+                }
                 if silent.is_none()
                     && matcher.no_frame_yet()
                     && clock_fired.is_some_and(|t| t.elapsed() >= clock_wait)
