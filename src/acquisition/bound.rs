@@ -83,7 +83,7 @@ pub fn physical_bound(
 
 /// Each frame's move, taken in order from `start`: its axes together on their trapezoidal
 /// profiles from the previous frame's setpoints, the slowest setting the time (s), and the
-/// settle of the slowest-settling axis it moved (ms; 0 when nothing moved).
+/// settle of the slowest-settling axis it moved (ms; 0 when nothing moved, to the step).
 pub fn frame_moves<F>(
     start: &BTreeMap<Axis, f64>,
     frames: impl IntoIterator<Item = F>,
@@ -104,7 +104,11 @@ where
                     continue;
                 };
                 let distance = from.map_or(0.0, |from| target - from);
-                if distance.abs() > 1e-9 {
+                // The device moves whole steps: a target on the step the axis stands on
+                // moves nothing, and needs no settle.
+                let moved =
+                    from.is_some_and(|from| config.to_steps(from) != config.to_steps(target));
+                if moved {
                     slowest = slowest.max(config.move_time_s(distance));
                     settle_ms = settle_ms.max(config.settle_ms);
                 }

@@ -171,6 +171,13 @@ impl CameraRun {
         self.closing.store(true, Ordering::SeqCst);
     }
 
+    /// No frame is waited for any more: the camera's thread stops the camera and puts its
+    /// settings back while the last frames are still being written ([`CameraRun::finish`]
+    /// waits for it).
+    fn done(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
     /// Stops passing frames on and puts the camera's settings back.
     async fn finish(mut self) -> Result<(), CameraError> {
         self.stop.store(true, Ordering::SeqCst);
@@ -225,24 +232,20 @@ impl Acquisition {
         let Some((input, settings)) = input else {
             return software(manifest, "the camera has no trigger input".into());
         };
-        let timing = self.trigger_timing(plan, &input, &settings);
         let (camera, mut frames) = match CameraRun::start(self).await {
             Ok(c) => c,
             Err(e) => return software(manifest, format!("the camera cannot be armed: {e}")),
         };
-        // The clock step goes into the run when its gap tells its frame from the sweep's;
-        // otherwise the clocks' offset comes first, from a run of one pulse of its own.
         let start = self.measured_now();
         let moves = super::bound::frame_moves(
             &start,
             plan.frames.iter().map(|f| f.iter().copied()),
             self.stage.axes(),
         );
-        let settle_s = timing.settle.as_secs_f64();
-        let gaps_s: Vec<f64> = moves
-            .iter()
-            .map(|(move_s, _)| timing.dwell.as_secs_f64() + move_s + settle_s)
-            .collect();
+        let (timing, gaps_s) =
+            trigger_timing(self.run_settle(plan), &input, settings.exposure_us, &moves);
+        // The clock step goes into the run when its gap tells its frame from the sweep's;
+        // otherwise the clocks' offset comes first, from a run of one pulse of its own.
         let clock = if clock_gap_is_distinct(&gaps_s) {
             ClockStep::InRun
         } else {
@@ -305,14 +308,9 @@ impl Acquisition {
         }
     }
 
-    /// The device holds each step's axes still for the slowest axis's settle time, then holds
-    /// the pose through the exposure, and through the readout too on a rolling shutter.
-    fn trigger_timing(
-        &self,
-        plan: &SweepPlan,
-        input: &TriggerInput,
-        settings: &CameraSettings,
-    ) -> TriggerTiming {
+    /// The settle of the run's steps: the slowest-settling axis the sweep moves (the device
+    /// has one settle for every step).
+    fn run_settle(&self, plan: &SweepPlan) -> Duration {
         let used: Vec<Axis> = plan
             .frames
             .iter()
@@ -326,17 +324,7 @@ impl Acquisition {
             .map(|c| c.settle_ms)
             .max()
             .unwrap_or(0);
-        let hold_us = settings.exposure_us
-            + if input.global_shutter {
-                0.0
-            } else {
-                input.readout_us
-            };
-        TriggerTiming {
-            settle: Duration::from_millis(settle_ms),
-            dwell: Duration::from_secs_f64(hold_us * 1e-6) + DWELL_MARGIN,
-            pulse: PULSE,
-        }
+        Duration::from_millis(settle_ms)
     }
 
     /// Fires one pulse where the stage stands and pairs it with its frame: the camera's clock
@@ -570,6 +558,7 @@ impl Acquisition {
                 }
             }
             if done {
+                camera.done();
                 break;
             }
         }
@@ -652,5 +641,94 @@ impl Acquisition {
         self.store
             .save(manifest)
             .map_err(|e| format!("manifest: {e}"))
+    }
+}
+
+/// A triggered run's timing and the time (s) from each pulse to the next step's, the first
+/// from the run's clock step (`moves` from [`super::bound::frame_moves`]). The device settles
+/// a step from its axes' last motion, so one that moves nothing fires once the dwell before it
+/// is over (PROTOCOL.md 5a); it holds the pose through the exposure after each edge (and
+/// through the readout on a rolling shutter).
+///
+/// The camera sets a floor under the time between two pulses too: a global shutter exposes
+/// the next frame while it reads the last one out, but not before that exposure has ended nor
+/// so early that it would end before the readout; a rolling shutter, neither until its last
+/// row is read. Where a step that moves little would come sooner, the dwell grows by the
+/// shortfall (every step's: the device has one dwell), so no pulse finds the camera busy.
+fn trigger_timing(
+    settle: Duration,
+    input: &TriggerInput,
+    exposure_us: f64,
+    moves: &[(f64, u64)],
+) -> (TriggerTiming, Vec<f64>) {
+    let exposure_s = exposure_us * 1e-6;
+    let readout_s = input.readout_us * 1e-6;
+    let (hold_s, period_s) = match input.global_shutter {
+        true => (exposure_s, exposure_s.max(readout_s)),
+        false => (exposure_s + readout_s, exposure_s + readout_s),
+    };
+    let margin_s = DWELL_MARGIN.as_secs_f64();
+    let gaps = |dwell_s: f64| -> Vec<f64> {
+        moves
+            .iter()
+            .map(|&(move_s, settle_ms)| {
+                let settle_s = match move_s > 0.0 || settle_ms > 0 {
+                    true => settle.as_secs_f64(),
+                    false => 0.0,
+                };
+                dwell_s + move_s + settle_s
+            })
+            .collect()
+    };
+    let mut dwell_s = hold_s + margin_s;
+    let shortest = gaps(dwell_s).into_iter().fold(f64::INFINITY, f64::min);
+    if shortest < period_s + margin_s {
+        dwell_s += period_s + margin_s - shortest;
+    }
+    let timing = TriggerTiming {
+        settle,
+        dwell: Duration::from_secs_f64(dwell_s),
+        pulse: PULSE,
+    };
+    (timing, gaps(dwell_s))
+}
+
+#[cfg(test)]
+mod timing_tests {
+    use super::*;
+
+    /// Steps that move hold the pose through the exposure only; a step that moves nothing
+    /// comes one dwell after the last pulse, so where the camera's readout is longer than
+    /// that the dwell grows until no pulse comes before the camera can take it.
+    #[test]
+    fn the_dwell_holds_the_exposure_and_no_pulse_comes_before_the_camera_is_ready() {
+        let global = TriggerInput {
+            global_shutter: true,
+            readout_us: 8_000.0,
+        };
+        let moving = [(0.1, 5), (0.1, 5)];
+        let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 10_000.0, &moving);
+        assert_eq!(t.dwell, Duration::from_micros(10_500));
+        assert!((gaps[0] - (0.0105 + 0.1 + 0.005)).abs() < 1e-9, "{gaps:?}");
+        // A first frame where the stage stands: 10.5 ms after the clock's pulse, after the
+        // camera's 10 ms exposure (its 8 ms readout overlaps the next).
+        let still_first = [(0.0, 0), (0.1, 5)];
+        let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 10_000.0, &still_first);
+        assert_eq!(t.dwell, Duration::from_micros(10_500));
+        assert!((gaps[0] - 0.0105).abs() < 1e-9, "{gaps:?}");
+        // A 2 ms exposure: the dwell would be 2.5 ms, under the 8 ms readout: it grows to 8.5.
+        let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 2_000.0, &still_first);
+        assert_eq!(t.dwell, Duration::from_micros(8_500));
+        assert!(gaps.iter().all(|g| *g >= 0.0085 - 1e-9), "{gaps:?}");
+        // ... but not while every step moves long enough.
+        let (t, _) = trigger_timing(Duration::from_millis(5), &global, 2_000.0, &moving);
+        assert_eq!(t.dwell, Duration::from_micros(2_500));
+        // A rolling shutter holds the pose through the readout as well.
+        let rolling = TriggerInput {
+            global_shutter: false,
+            readout_us: 8_000.0,
+        };
+        let (t, _) = trigger_timing(Duration::from_millis(5), &rolling, 2_000.0, &still_first);
+        assert_eq!(t.dwell, Duration::from_micros(10_500));
     }
 }

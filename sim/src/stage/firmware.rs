@@ -79,6 +79,9 @@ pub struct SimFirmware {
     pub breakpoints: Vec<(u64, Vec<f64>)>,
     /// Whether each axis was moving at the end of the last sub-step.
     moving: Vec<bool>,
+    /// Per axis, the device time (us) of the last sub-step in which it physically moved
+    /// (`NEG_INFINITY`: not since boot): a trigger step settles from it.
+    last_motion_us: Vec<f64>,
     /// The last sub-step began or ended a motion: the next one is noted too, so a start is
     /// seen one sub-step (0.2 ms) after it at the latest.
     after_change: bool,
@@ -99,6 +102,7 @@ impl SimFirmware {
             edges: Vec::new(),
             breakpoints: Vec::new(),
             moving: vec![false; specs.len()],
+            last_motion_us: vec![f64::NEG_INFINITY; specs.len()],
             after_change: false,
         }
     }
@@ -123,7 +127,12 @@ impl SimFirmware {
         let mut faulted = false;
         for (i, a) in self.axes.iter_mut().enumerate() {
             let axis = i as u8;
-            match a.tick(dt) {
+            let before = a.physical();
+            let event = a.tick(dt);
+            if a.physical() != before {
+                self.last_motion_us[i] = now_us;
+            }
+            match event {
                 Some(AxisEvent::Done { move_id, position }) => {
                     out.push((EventKind::MotionDone, axis, move_id, position, 0, t))
                 }
@@ -180,13 +189,17 @@ impl SimFirmware {
     fn run_trigger(&mut self, now_us: f64, out: &mut Vec<Raised>) {
         // Two turns: a step that fires may let the next one start in the same tick.
         for _ in 0..2 {
-            let axes = &self.axes;
-            let still = |s: &Step| {
+            let (axes, last_motion) = (&self.axes, &self.last_motion_us);
+            // Since when every axis of the step has stood still (None while one moves).
+            let still_since = |s: &Step| {
                 s.targets
                     .iter()
-                    .all(|&(a, _)| axes.get(a as usize).is_some_and(|x| !x.is_moving()))
+                    .try_fold(f64::NEG_INFINITY, |since, &(a, _)| {
+                        let x = axes.get(a as usize)?;
+                        (!x.is_moving()).then(|| since.max(last_motion[a as usize]))
+                    })
             };
-            match self.trigger.poll(now_us, still) {
+            match self.trigger.poll(now_us, still_since) {
                 Some(RunnerAction::Start(step)) => {
                     for &(axis, target) in &step.targets {
                         if let Some(a) = self.axes.get_mut(axis as usize) {
@@ -529,6 +542,82 @@ mod tests {
     /// and the next move's start can all fall inside one tick. The breakpoints date them
     /// there, so a history built from them and the tick's ends sees the pulse and the dwell
     /// at the target and the next move as soon as it starts (not at the tick's ends).
+    /// The settle is for a motion's ringing: it counts from each axis's last motion. A step
+    /// that moves nothing (its axis on its target already, or no axis) fires as soon as it
+    /// runs, where its axes have stood still longer than the settle; one whose axis has just
+    /// ended a `Move` of its own waits out the settle from that move's end.
+    #[test]
+    fn a_step_that_moves_nothing_settles_only_from_its_axes_last_motion() {
+        let mut fw = homed();
+        let setup = Request::TriggerSetup {
+            line: 0,
+            polarity: 0,
+            pulse_us: 100,
+            settle_us: 3000,
+            dwell_us: 10_000,
+        };
+        assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
+        // Still since boot: 50 ms of nothing, then a step onto axis 4's own position and one
+        // with no axis.
+        let mut t = 0u64;
+        let tick = |fw: &mut SimFirmware, t: &mut u64, until: u64, events: &mut Vec<Raised>| {
+            while *t < until {
+                *t += 200;
+                events.extend(fw.tick(2e-4, *t));
+            }
+        };
+        let mut events = Vec::new();
+        tick(&mut fw, &mut t, 50_000, &mut events);
+        assert_eq!(ok(run(&mut fw, 2, step(1, 4, 0))), Status::Ok);
+        let no_axis = Request::QueueStep {
+            step: 2,
+            axes: 0,
+            targets: [0; STEP_AXES],
+        };
+        assert_eq!(ok(run(&mut fw, 3, no_axis)), Status::Ok);
+        tick(&mut fw, &mut t, 100_000, &mut events);
+        let fired: Vec<u64> = events
+            .iter()
+            .filter(|e| e.0 == EventKind::Triggered)
+            .map(|e| e.5)
+            .collect();
+        assert_eq!(fired.len(), 2, "{events:?}");
+        assert!(
+            fired[0] <= 50_000 + 600,
+            "{fired:?}: the still axis settled again"
+        );
+        assert!(
+            fired[1] >= fired[0] + 10_000 && fired[1] <= fired[0] + 10_600,
+            "{fired:?}: the step with no axis waits out the dwell, and no settle"
+        );
+        // A Move of axis 4's own, then at once a step holding it where the move left it.
+        let mv = Request::Move {
+            move_id: 9,
+            axis: 4,
+            target: 500,
+        };
+        assert_eq!(ok(run(&mut fw, 4, mv)), Status::Ok);
+        let mut events = Vec::new();
+        while !events.iter().any(|e: &Raised| e.0 == EventKind::MotionDone) {
+            let until = t + 200;
+            tick(&mut fw, &mut t, until, &mut events);
+        }
+        let stopped = t;
+        assert_eq!(ok(run(&mut fw, 5, step(3, 4, 500))), Status::Ok);
+        let until = t + 20_000;
+        tick(&mut fw, &mut t, until, &mut events);
+        let edge = events
+            .iter()
+            .find(|e| e.0 == EventKind::Triggered)
+            .map(|e| e.5)
+            .expect("the step fired");
+        assert!(
+            edge >= stopped + 2_800 && edge <= stopped + 3_600,
+            "edge {edge} us, the move ended at {stopped} us: the settle counts from there"
+        );
+        assert_eq!(fw.moves_started[4], 3);
+    }
+
     #[test]
     fn a_tick_holding_a_stop_a_pulse_and_a_start_dates_each_inside_it() {
         let mut fw = homed();

@@ -11,7 +11,8 @@ pub struct TriggerConfig {
     /// 0: a high pulse, 1: a low one.
     pub polarity: u8,
     pub pulse_us: u16,
-    /// Every axis of a step stands still this long before the pulse.
+    /// Every axis of a step has stood still this long before the pulse (counted from its last
+    /// motion: an axis the step did not move has stood still since its last move).
     pub settle_us: u32,
     /// The pose is held this long after the edge before the next step moves.
     pub dwell_us: u32,
@@ -77,6 +78,21 @@ impl TriggerOutput {
         }
     }
 
+    /// The step's axes stand still: it fires once `until_us` has come, and the dwell begins.
+    fn settle(&mut self, step: Step, until_us: f64, now_us: f64) -> Option<RunnerAction> {
+        let config = self.config?;
+        if now_us >= until_us {
+            self.pulses = self.pulses.wrapping_add(1);
+            self.phase = Some(Phase::Dwelling {
+                until_us: now_us + config.dwell_us as f64,
+            });
+            Some(RunnerAction::Fire(step))
+        } else {
+            self.phase = Some(Phase::Settling { step, until_us });
+            None
+        }
+    }
+
     pub fn setup(&mut self, config: TriggerConfig) {
         self.config = Some(config);
         self.pulses = 0;
@@ -89,9 +105,18 @@ impl TriggerOutput {
         self.phase = None;
     }
 
-    /// Advances the runner to device time `now_us`; `still` says whether every axis of the
-    /// current step stands still. Returns what the firmware must do now.
-    pub fn poll(&mut self, now_us: f64, still: impl Fn(&Step) -> bool) -> Option<RunnerAction> {
+    /// Advances the runner to device time `now_us`; `still_since` says since when (device us)
+    /// every axis of the current step has stood still, `None` while one moves (and
+    /// `f64::NEG_INFINITY` for a step with no axis). Returns what the firmware must do now.
+    ///
+    /// The settle is for the ringing of a motion: it counts from each axis's last motion, so a
+    /// step whose axes stand on their targets already (or a step with no axis) fires as soon as
+    /// they are still, with no settle of its own.
+    pub fn poll(
+        &mut self,
+        now_us: f64,
+        still_since: impl Fn(&Step) -> Option<f64>,
+    ) -> Option<RunnerAction> {
         let config = self.config?;
         match self.phase.take().unwrap_or(Phase::Idle) {
             Phase::Idle => match self.queue.pop_front() {
@@ -101,29 +126,14 @@ impl TriggerOutput {
                 }
                 None => None,
             },
-            Phase::Moving(step) => {
-                if still(&step) {
-                    self.phase = Some(Phase::Settling {
-                        until_us: now_us + config.settle_us as f64,
-                        step,
-                    });
-                } else {
+            Phase::Moving(step) => match still_since(&step) {
+                Some(since) => self.settle(step, since + config.settle_us as f64, now_us),
+                None => {
                     self.phase = Some(Phase::Moving(step));
-                }
-                None
-            }
-            Phase::Settling { step, until_us } => {
-                if now_us >= until_us {
-                    self.pulses = self.pulses.wrapping_add(1);
-                    self.phase = Some(Phase::Dwelling {
-                        until_us: now_us + config.dwell_us as f64,
-                    });
-                    Some(RunnerAction::Fire(step))
-                } else {
-                    self.phase = Some(Phase::Settling { step, until_us });
                     None
                 }
-            }
+            },
+            Phase::Settling { step, until_us } => self.settle(step, until_us, now_us),
             Phase::Dwelling { until_us } => {
                 if now_us < until_us {
                     self.phase = Some(Phase::Dwelling { until_us });
