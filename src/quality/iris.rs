@@ -153,10 +153,13 @@ fn eye_about<P: Copy + Into<f32>>(
         (ic[0] + outer + 1.0).max(0.0) as usize,
         (ic[1] + outer + 1.0).max(0.0) as usize,
     ];
+    // Squared distances: the same ring, without a hypot per pixel of the window.
+    let (inner2, outer2) = (inner * inner, outer * outer);
     let focus =
         super::focus::measure_region(pixels, full.w as u32, full.h as u32, window, |x, y| {
-            let d = (x as f64 + 0.5 - ic[0]).hypot(y as f64 + 0.5 - ic[1]);
-            d >= inner && d <= outer
+            let (du, dv) = (x as f64 + 0.5 - ic[0], y as f64 + 0.5 - ic[1]);
+            let d2 = du * du + dv * dv;
+            d2 >= inner2 && d2 <= outer2
         })?;
     Some(IrisMeasure {
         iris: limbus.circle(),
@@ -475,10 +478,18 @@ impl Gray {
         leash: Option<f64>,
     ) -> Option<([f64; 2], f64, f64)> {
         let dirs = sectors.directions(48);
+        // Each centre's best circle, once: a climb's next neighbours are mostly the last
+        // one's, and the finer steps revisit the coarser steps' centres.
+        let mut seen: std::collections::HashMap<(i64, i64), Option<(f64, f64)>> =
+            std::collections::HashMap::new();
+        let mut best_at = |p: [f64; 2]| {
+            let key = ((p[0] * 4.0).round() as i64, (p[1] * 4.0).round() as i64);
+            *seen
+                .entry(key)
+                .or_insert_with(|| self.best_radius(p, radii, edge, &dirs))
+        };
         let mut c = start;
-        let (mut r, mut score) = self
-            .best_radius(c, radii, edge, &dirs)
-            .unwrap_or((0.0, 0.0));
+        let (mut r, mut score) = best_at(c).unwrap_or((0.0, 0.0));
         for step in [4.0, 2.0, 1.0] {
             for _ in 0..64 {
                 let mut moved = false;
@@ -496,7 +507,7 @@ impl Gray {
                     if leash.is_some_and(|l| (p[0] - start[0]).hypot(p[1] - start[1]) > l) {
                         continue;
                     }
-                    if let Some((pr, ps)) = self.best_radius(p, radii, edge, &dirs) {
+                    if let Some((pr, ps)) = best_at(p) {
                         if ps > score {
                             (c, r, score, moved) = (p, pr, ps, true);
                         }
