@@ -173,7 +173,9 @@ fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, S
     Ok(Value::Object(out))
 }
 
-pub fn run() -> Result<Value, String> {
+/// The whole benchmark, or with `triggered_only` its software- against hardware-triggered
+/// sweeps alone.
+pub fn run(triggered_only: bool) -> Result<Value, String> {
     let storage = std::env::temp_dir().join(format!("scheimd-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&storage);
     let rt = tokio::runtime::Runtime::new().map_err(io)?;
@@ -186,6 +188,14 @@ pub fn run() -> Result<Value, String> {
     let home = c.json("POST", "/v1/stage/home", "").map_err(io)?;
     let op = home["url"].as_str().ok_or("home refused")?.to_string();
     wait(&mut c, &op, "state", |s| s != "running")?;
+
+    if triggered_only {
+        let settings = c.json("GET", "/v1/camera/settings", "").map_err(io)?;
+        let exposure_s = settings["exposure_us"].as_f64().unwrap_or(0.0) * 1e-6;
+        let trigger = trigger_bench(&mut c, &rig, exposure_s)?;
+        let _ = std::fs::remove_dir_all(&storage);
+        return Ok(json!({ "trigger": trigger }));
+    }
 
     // 0. The stage driver idle: linked and homed, nothing asked of it, no client.
     std::thread::sleep(Duration::from_secs(1));

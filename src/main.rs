@@ -35,7 +35,12 @@ enum Command {
         storage: Option<PathBuf>,
     },
     /// Speed and memory figures of the daemon on the built-in simulated rig, as JSON.
-    BenchDaemon,
+    BenchDaemon {
+        /// Only the software- against hardware-triggered sweeps at 0, 8 and 16 ms of link
+        /// latency (about a minute instead of four).
+        #[arg(long)]
+        triggered: bool,
+    },
     /// The built-in rig under random faults, sweeps back to back; checks exactly-once moves,
     /// frame labels against the simulator's truth, fault events, terminal sweeps and memory.
     /// Prints a JSON report; fails when a check fails.
@@ -384,7 +389,7 @@ fn main() -> ExitCode {
             bind,
             storage,
         } => serve(config, bind, storage),
-        Command::BenchDaemon => scheimd::bench_daemon::run()
+        Command::BenchDaemon { triggered } => scheimd::bench_daemon::run(triggered)
             .map_err(|e| ApiError::problem(500, "bench", "The benchmark failed", e))
             .and_then(|v| print_json(&v, true)),
         Command::Soak {
