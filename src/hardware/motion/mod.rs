@@ -202,6 +202,11 @@ pub struct MotionCore {
     answers: Vec<(RequestId, Ticket)>,
     /// Triggered runs in progress (at most one per axis, as for any operation).
     runs: HashMap<Ticket, run::Run>,
+    /// The `TriggerSetup` the device holds, as far as the core knows for sure: that of the
+    /// last run that fired all its pulses, until the link goes down. A run with the same
+    /// timing does not send it again, so its first steps have the link's window to
+    /// themselves (at 16 ms a way, four requests per 32 ms round trip).
+    trigger_setup: Option<Request>,
     /// Pulses of the runs, in order, not yet taken.
     pulses: VecDeque<Pulse>,
     completions: VecDeque<Completion>,
@@ -246,6 +251,7 @@ impl MotionCore {
             moves_acknowledged: 0,
             answers: Vec::new(),
             runs: HashMap::new(),
+            trigger_setup: None,
             pulses: VecDeque::new(),
             completions: VecDeque::new(),
             last_poll: now,
@@ -555,6 +561,8 @@ impl MotionCore {
         self.requests.clear();
         self.move_requests.clear();
         self.runs.clear();
+        // A reset device has no trigger configuration, and one behind a lost link may have.
+        self.trigger_setup = None;
     }
 
     fn check_deadlines(&mut self, now: Instant) {

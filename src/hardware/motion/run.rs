@@ -40,6 +40,8 @@ pub(super) struct Run {
     /// Steps whose pulse was reported.
     fired: usize,
     timing: TriggerTiming,
+    /// The `TriggerSetup` it runs under.
+    setup: Request,
     /// When the next pulse must have come.
     deadline: Instant,
 }
@@ -80,16 +82,6 @@ impl MotionCore {
             // The run's own deadline (per pulse) stands for the axes'.
             self.axes[i].take(ticket, now, None, None);
         }
-        let mut run = Run {
-            steps,
-            ids,
-            sent: 0,
-            fired: 0,
-            timing,
-            deadline: now,
-        };
-        run.deadline = now + self.step_bound(&run, 0);
-        self.runs.insert(ticket, run);
         let setup = Request::TriggerSetup {
             line: 0,
             polarity: 0,
@@ -97,7 +89,23 @@ impl MotionCore {
             settle_us: micros_u32(timing.settle),
             dwell_us: micros_u32(timing.dwell),
         };
-        self.send(setup, Some(ticket), axes.first().copied().unwrap_or(0), now);
+        let mut run = Run {
+            steps,
+            ids,
+            sent: 0,
+            fired: 0,
+            timing,
+            setup,
+            deadline: now,
+        };
+        run.deadline = now + self.step_bound(&run, 0);
+        self.runs.insert(ticket, run);
+        // The device keeps its configuration until the next TriggerSetup or a reset
+        // (PROTOCOL.md 5a): the same one again would only take a place in the window.
+        if self.trigger_setup != Some(setup) {
+            self.trigger_setup = None;
+            self.send(setup, Some(ticket), axes.first().copied().unwrap_or(0), now);
+        }
         self.pump_run(ticket, now);
         Ok(())
     }
@@ -215,6 +223,8 @@ impl MotionCore {
         };
         run.fired += 1;
         if run.fired == run.steps.len() {
+            // Every pulse came: the device took the run's configuration.
+            self.trigger_setup = Some(run.setup);
             self.runs.remove(&ticket);
             self.ops.remove(&ticket);
             for a in self.axes.iter_mut().filter(|a| a.op == Some(ticket)) {

@@ -473,7 +473,8 @@ fn run_and_check(b: &mut Bench, steps: Vec<Vec<(usize, f64)>>) {
         assert_eq!(p.measured.len(), 1);
         assert_eq!(p.measured[0].0, i);
         assert!((p.measured[0].1 - target).abs() < 2e-3, "{p:?} vs {target}");
-        assert_eq!(p.pulse, (k + 1) as u8);
+        // The device counts pulses since its last TriggerSetup: one run's are consecutive.
+        assert_eq!(p.pulse, b.pulses[0].1.pulse.wrapping_add(k as u8));
     }
     assert_eq!(
         b.sim.firmware.moves_started[4] - started,
@@ -556,4 +557,52 @@ fn a_stop_ends_a_triggered_run_and_the_device_goes_no_further() {
     let t = b.command(Command::Move(vec![(i, 152.0)]));
     let (_, r) = b.wait(t, Duration::from_secs(5));
     assert!(matches!(r, Ok(Outcome::Motion(_))), "{r:?}");
+}
+
+/// The device keeps its trigger configuration (PROTOCOL.md 5a): a second run with the same
+/// timing queues its steps with no TriggerSetup before them (the device's pulse count goes on
+/// from the first run's, where a TriggerSetup would have reset it), a run with another timing
+/// sends one, and so does the first run after a device reset.
+#[test]
+fn a_run_with_the_timing_the_device_holds_sends_no_setup() {
+    let mut b = Bench::new();
+    b.home_all();
+    let codes = |b: &Bench| -> Vec<u8> { b.pulses.iter().map(|(_, p)| p.pulse).collect() };
+    let run = |b: &mut Bench, timing: TriggerTiming, from: f64| {
+        b.pulses.clear();
+        let steps = focal_steps(b, from, 0.5, 3);
+        let t = b.command(Command::Run { timing, steps });
+        let (_, r) = b.wait(t, Duration::from_secs(30));
+        assert!(matches!(r, Ok(Outcome::Motion(_))), "{r:?}");
+    };
+    run(&mut b, TIMING, 160.0);
+    assert_eq!(codes(&b), [1, 2, 3]);
+    run(&mut b, TIMING, 165.0);
+    assert_eq!(codes(&b), [4, 5, 6], "the same timing was set up again");
+    let longer = TriggerTiming {
+        dwell: Duration::from_millis(12),
+        ..TIMING
+    };
+    run(&mut b, longer, 160.0);
+    assert_eq!(codes(&b), [1, 2, 3], "a new timing went unsent");
+    assert_eq!(
+        b.sim.firmware.trigger.config.map(|c| c.dwell_us),
+        Some(12_000)
+    );
+    let now = b.now;
+    b.sim.reset(now);
+    let resets = b.status.resets;
+    assert!(
+        b.run_until(Duration::from_secs(2), |b| b.status.resets > resets
+            && b.status.link_up),
+        "{:?}",
+        b.status
+    );
+    b.home_all();
+    run(&mut b, longer, 165.0);
+    assert_eq!(
+        codes(&b),
+        [1, 2, 3],
+        "after a reset the device holds no setup"
+    );
 }
