@@ -461,6 +461,17 @@ mod tests {
         fw.execute(0, seq, &req, &mut EventSink::default())
     }
 
+    /// A `TriggerSetup` on line 0, high pulses of 100 us.
+    fn setup(settle_us: u32, dwell_us: u32) -> Request {
+        Request::TriggerSetup {
+            line: 0,
+            polarity: 0,
+            pulse_us: 100,
+            settle_us,
+            dwell_us,
+        }
+    }
+
     fn step(step: u16, axis: usize, target: i32) -> Request {
         let mut targets = [0; STEP_AXES];
         targets[axis] = target;
@@ -482,13 +493,7 @@ mod tests {
     fn queued_steps_fire_after_settling_and_the_next_waits_out_the_dwell() {
         let mut fw = homed();
         assert_eq!(ok(run(&mut fw, 0, step(1, 4, 1000))), Status::NoTrigger);
-        let setup = Request::TriggerSetup {
-            line: 0,
-            polarity: 0,
-            pulse_us: 100,
-            settle_us: 3000,
-            dwell_us: 10_000,
-        };
+        let setup = setup(3000, 10_000);
         assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
         assert_eq!(ok(run(&mut fw, 2, step(1, 4, 1000))), Status::Ok);
         assert_eq!(ok(run(&mut fw, 3, step(2, 4, 2000))), Status::Ok);
@@ -549,13 +554,7 @@ mod tests {
     #[test]
     fn a_step_that_moves_nothing_settles_only_from_its_axes_last_motion() {
         let mut fw = homed();
-        let setup = Request::TriggerSetup {
-            line: 0,
-            polarity: 0,
-            pulse_us: 100,
-            settle_us: 3000,
-            dwell_us: 10_000,
-        };
+        let setup = setup(3000, 10_000);
         assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
         // Still since boot: 50 ms of nothing, then a step onto axis 4's own position and one
         // with no axis.
@@ -621,13 +620,7 @@ mod tests {
     #[test]
     fn a_tick_holding_a_stop_a_pulse_and_a_start_dates_each_inside_it() {
         let mut fw = homed();
-        let setup = Request::TriggerSetup {
-            line: 0,
-            polarity: 0,
-            pulse_us: 100,
-            settle_us: 1000,
-            dwell_us: 5000,
-        };
+        let setup = setup(1000, 5000);
         assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
         assert_eq!(ok(run(&mut fw, 2, step(1, 4, 20))), Status::Ok);
         assert_eq!(ok(run(&mut fw, 3, step(2, 4, 40))), Status::Ok);
