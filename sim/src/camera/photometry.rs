@@ -155,10 +155,15 @@ fn digitise_block(radiance: &[f32], ph: &Photometry, block: usize, out: &mut [u1
     let exposure_s = ph.exposure_us * 1e-6;
     let e_per_radiance = ph.electrons_per_second * exposure_s;
     let dark_e = ph.dark_current_e_per_s.max(0.0) * exposure_s;
+    let read_var = ph.read_noise_e * ph.read_noise_e;
     for (&r, out) in radiance.iter().zip(out.iter_mut()) {
         *out = {
             let mean = (r as f64).max(0.0) * e_per_radiance + dark_e;
-            let e = if ph.noise {
+            let e = if ph.noise && mean >= 30.0 && mean + 8.0 * mean.sqrt() < ph.full_well_e {
+                // Far from the well, where it cannot saturate: the Poisson count's normal and
+                // the read noise's sum to one normal of their summed variance, one draw.
+                mean + (mean + read_var).sqrt() * gauss()
+            } else if ph.noise {
                 // Photon and dark electrons are one Poisson count; the well then saturates,
                 // and the read noise is added at the readout.
                 poisson(mean, &mut uniform, &mut gauss).min(ph.full_well_e)
@@ -273,6 +278,29 @@ mod photometry_tests {
             .fold((0.0, 0.0), |(a, b), p| (a + p.0 * p.0, b + p.0 * p.1));
         let slope = (np * sxy - sx * sy) / (np * sxx - sx * sx);
         assert!((slope / k - 1.0).abs() < 0.02, "K {slope} vs {k} DN/e-");
+    }
+
+    /// Where the signal is bright and far from the well (one draw for shot and read noise),
+    /// the read noise still adds its variance: with 60 e- of it against 4000 e- of shot noise,
+    /// each of the two is near half of what a frame scatters by.
+    #[test]
+    fn the_read_noise_adds_to_the_shot_noise_of_a_bright_pixel() {
+        use super::to_digital;
+        let ph = Photometry {
+            bit_depth: 16,
+            read_noise_e: 60.0,
+            dark_current_e_per_s: 0.0,
+            ..Photometry::default()
+        };
+        let k = ph.dn_per_e();
+        let flat = vec![0.5f32; 200_000];
+        let (mean, var) = mean_var(&to_digital(&flat, &ph));
+        let want = (4000.0 + 3600.0) * k * k + 1.0 / 12.0;
+        assert!(
+            (mean - ph.black_dn() - 4000.0 * k).abs() < 0.1 * k * 60.0,
+            "{mean}"
+        );
+        assert!((var / want - 1.0).abs() < 0.03, "{var} vs {want}");
     }
 
     #[test]

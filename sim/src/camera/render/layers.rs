@@ -106,19 +106,15 @@ pub(super) fn render(
         }
         // The layer's premultiplied radiance (its background is 0), blurred: into `radiance`.
         sat.box_blur_into(&l.sharp, &l.blur_px, &mut r.blurred);
-        let f = &mut r.frame;
-        for q in 0..n {
-            let t = 1.0 - r.acc_alpha[q];
-            f.radiance[q] += t * r.blurred[q];
-            let tt = 1.0 - r.truth_alpha[q];
-            // (On the last layer `l.sharp` is over the background already.)
-            f.sharp[q] += tt * l.sharp[q];
-            if cov[q] > 0.0 && f.depth_mm[q].is_nan() {
-                f.depth_mm[q] = l.depth_mm[q];
-                f.blur_px[q] = l.blur_px[q];
-            }
-            r.truth_alpha[q] += tt * cov[q];
-        }
+        composite_under(
+            &mut r.frame,
+            &mut r.truth_alpha,
+            &r.acc_alpha,
+            &r.blurred,
+            &r.layer,
+            &r.coverage,
+        );
+        let (l, cov) = (&r.layer, &r.coverage);
         // Its coverage, blurred alike (a layer that covers every pixel stays 1).
         if last {
             background_left = false;
@@ -153,4 +149,53 @@ pub(super) fn render(
         f.sharp[q] += (1.0 - r.truth_alpha[q]) * bg;
     }
     sat
+}
+
+/// Composites a layer under what lies in front of it (Porter and Duff's "under"): its blurred
+/// premultiplied radiance `blurred` under the blurred coverage so far `acc_alpha`, its sharp
+/// radiance under the sharp coverage `truth_alpha` (which its coverage then adds to), and its
+/// depth and blur where no nearer layer met the pixel. A pass over six buffers, in bands of
+/// pixels on every core (a layer that fills the view makes this the frame's one composite).
+fn composite_under(
+    f: &mut super::Rendered,
+    truth_alpha: &mut [f32],
+    acc_alpha: &[f32],
+    blurred: &[f32],
+    layer: &super::Rendered,
+    cov: &[f32],
+) {
+    let n = truth_alpha.len();
+    let threads = super::pass_threads(n);
+    let cut = n.div_ceil(threads).max(1);
+    let bands = f
+        .radiance
+        .chunks_mut(cut)
+        .zip(f.sharp.chunks_mut(cut))
+        .zip(f.depth_mm.chunks_mut(cut))
+        .zip(f.blur_px.chunks_mut(cut))
+        .zip(truth_alpha.chunks_mut(cut));
+    std::thread::scope(|scope| {
+        for (b, ((((radiance, sharp), depth), blur), truth)) in bands.enumerate() {
+            let o = b * cut;
+            let mut work = move || {
+                for i in 0..radiance.len() {
+                    let q = o + i;
+                    radiance[i] += (1.0 - acc_alpha[q]) * blurred[q];
+                    let tt = 1.0 - truth[i];
+                    // (On the last layer `layer.sharp` is over the background already.)
+                    sharp[i] += tt * layer.sharp[q];
+                    if cov[q] > 0.0 && depth[i].is_nan() {
+                        depth[i] = layer.depth_mm[q];
+                        blur[i] = layer.blur_px[q];
+                    }
+                    truth[i] += tt * cov[q];
+                }
+            };
+            if threads == 1 {
+                work();
+            } else {
+                scope.spawn(work);
+            }
+        }
+    });
 }
