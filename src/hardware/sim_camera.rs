@@ -39,7 +39,8 @@ pub fn optical_rig(lens: &Lens, pose: &Pose) -> OpticalRig {
 pub type PoseSource = Arc<dyn Fn() -> Pose + Send + Sync>;
 
 /// Where the rig's axes truly were at an instant (the simulated stage's history); `None`
-/// before its first sample.
+/// while that is not known (yet: the stage has not published past it; or any more: before the
+/// history's first sample).
 pub type PoseAt = Arc<dyn Fn(Instant) -> Option<Pose> + Send + Sync>;
 
 /// The simulated camera's trigger input: the cable from the simulated stage controller, and
@@ -53,6 +54,10 @@ pub struct TriggerWiring {
 /// Samples of the pose across a global-shutter exposure, to see whether the stage moved
 /// during it.
 pub const EXPOSURE_SAMPLES: usize = 5;
+
+/// How long after an instant its pose may take to reach the stage's history: the stage's
+/// loop publishes about every millisecond, much later only when the machine is starved.
+const HISTORY_PATIENCE: Duration = Duration::from_millis(250);
 
 /// Poses rendered across an exposure during which the stage moved, the radiance averaged: a
 /// smear rather than a few ghosts, so a timing mistake shows in the pixels.
@@ -280,18 +285,26 @@ impl SimCamera {
     }
 
     /// The stage's poses at `instants` from its history, once the stage's loop has published
-    /// past the last of them (it does about every millisecond); `None` without a history or
-    /// before its first sample.
+    /// past the last of them (it does about every millisecond: asked again every 0.2 ms until
+    /// then); `None` without a history, or when the poses are still unknown
+    /// [`HISTORY_PATIENCE`] after the last instant (before the history's first sample).
     fn history_at(&self, instants: &[Instant]) -> Option<Vec<Pose>> {
         let history = self.history.as_ref()?;
-        if let Some(last) = instants.last() {
-            if let Some(wait) =
-                (*last + Duration::from_millis(3)).checked_duration_since(Instant::now())
-            {
-                std::thread::sleep(wait);
-            }
+        let Some(&last) = instants.last() else {
+            return Some(Vec::new());
+        };
+        if let Some(wait) = last.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
         }
-        instants.iter().map(|t| history(*t)).collect()
+        loop {
+            if let Some(poses) = instants.iter().map(|t| history(*t)).collect() {
+                return Some(poses);
+            }
+            if last.elapsed() >= HISTORY_PATIENCE {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
     }
 
     /// The stage's poses at `instants`: from its history ([`SimCamera::history_at`]), else
@@ -414,15 +427,30 @@ impl SimCamera {
                 .collect(),
             Shutter::Rolling => self.band_instants(edge.at),
         };
+        let global = self.options.shutter == Shutter::Global;
+        // A global shutter's frame is rendered at the edge's pose while the exposure goes on
+        // (a render takes longer than a readout; a real sensor's frame is done one readout
+        // after the exposure): kept if the stage held that pose throughout, which the whole
+        // exposure's history says once it is over; a stage that moved is rendered again,
+        // blurred. The image is the same either way, only sooner.
+        let early = match global {
+            true => self
+                .history_at(&instants[..1])
+                .map(|edge_pose| self.render(&edge_pose, false)),
+            false => None,
+        };
         // A wired camera reads the history (`with_trigger`).
         let poses = self
             .history_at(&instants)
             .ok_or_else(|| CameraError::Backend("the simulated stage has no history".into()))?;
         let truth = ExposureTruth::of(&poses);
-        let global = self.options.shutter == Shutter::Global;
         let blurred = global && truth.motion > 1e-9;
         let image = if global && !blurred {
-            self.render(&poses[..1], false)
+            // At rest: every sample is the edge's pose, the one rendered.
+            match early {
+                Some(image) => image,
+                None => self.render(&poses[..1], false),
+            }
         } else if blurred {
             let instants: Vec<Instant> = (0..MOTION_SAMPLES)
                 .map(|k| after(exposure_us * (k as f64 + 0.5) / MOTION_SAMPLES as f64))

@@ -94,6 +94,7 @@ impl InProcessStage {
                     for (at, physical) in sim.poses.drain(..) {
                         hist.record(at, physical);
                     }
+                    hist.published(now);
                     for e in sim.edges.drain(..) {
                         line.raise(e);
                     }

@@ -208,6 +208,8 @@ const HISTORY: usize = 1 << 16;
 #[derive(Debug, Default)]
 pub struct PoseHistory {
     samples: std::sync::Mutex<VecDeque<(std::time::Instant, Vec<f64>)>>,
+    /// How far the stage's loop has published: every motion up to here is in `samples`.
+    published: std::sync::Mutex<Option<std::time::Instant>>,
 }
 
 impl PoseHistory {
@@ -227,6 +229,21 @@ impl PoseHistory {
         s.push_back((at, steps));
     }
 
+    /// The stage's loop has recorded every motion up to `until`.
+    pub fn published(&self, until: std::time::Instant) {
+        let mut p = self.published.lock().unwrap_or_else(|e| e.into_inner());
+        *p = Some(p.map_or(until, |t| t.max(until)));
+    }
+
+    /// Whether the positions at `at` are final: the loop has published past it (before, a
+    /// motion that began meanwhile may still be on its way).
+    pub fn known(&self, at: std::time::Instant) -> bool {
+        self.published
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_some_and(|t| t >= at)
+    }
+
     /// The positions at `at`: the last sample taken at or before it (the stage's loop holds
     /// them until its next step); `None` when `at` is older than every sample kept (never a
     /// wrong pose).
@@ -236,5 +253,37 @@ impl PoseHistory {
         i.checked_sub(1)
             .and_then(|i| s.get(i))
             .map(|(_, p)| p.clone())
+    }
+}
+
+#[cfg(test)]
+mod history_tests {
+    use super::PoseHistory;
+    use std::time::{Duration, Instant};
+
+    /// A pose is final only once the loop has published past it: a camera that asked sooner
+    /// could take a held pose for one a motion already changed. Samples hold until the next.
+    #[test]
+    fn a_pose_is_known_once_the_loop_has_published_past_it() {
+        let h = PoseHistory::default();
+        let t0 = Instant::now();
+        let ms = |n: u64| t0 + Duration::from_millis(n);
+        assert!(!h.known(t0), "nothing published yet");
+        h.record(t0, vec![0.0]);
+        h.published(ms(1));
+        assert!(h.known(ms(1)) && !h.known(ms(2)));
+        // At rest the loop records nothing new, and still publishes.
+        h.record(ms(2), vec![0.0]);
+        h.published(ms(2));
+        assert!(h.known(ms(2)));
+        assert_eq!(h.at(ms(2)), Some(vec![0.0]));
+        h.record(ms(3), vec![5.0]);
+        h.published(ms(3));
+        assert_eq!(h.at(ms(2)), Some(vec![0.0]));
+        assert_eq!(h.at(ms(3)), Some(vec![5.0]));
+        // Published times never go back.
+        h.published(ms(1));
+        assert!(h.known(ms(3)));
+        assert_eq!(h.at(t0 - Duration::from_millis(1)), None);
     }
 }
