@@ -102,11 +102,25 @@ pub fn detect<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Opt
         lo: 2.0,
         hi: (short / 6.0).max(3.0),
     };
-    let mut starts: Vec<([f64; 2], f64, f64)> = coarse
-        .dark_spots(9)
-        .into_iter()
-        .filter_map(|start| coarse.climb(start, &radii, Edge::Pupil, &Sectors::Whole, None))
-        .collect();
+    // The climbs are half the detector's time and independent: two threads share them (the
+    // order of the candidates is kept, so the result is the one a single thread finds).
+    let spots = coarse.dark_spots(9);
+    let climbs = |spots: &[[f64; 2]]| -> Vec<([f64; 2], f64, f64)> {
+        spots
+            .iter()
+            .filter_map(|&start| coarse.climb(start, &radii, Edge::Pupil, &Sectors::Whole, None))
+            .collect()
+    };
+    let (first, second) = spots.split_at(spots.len() / 2);
+    let mut starts = std::thread::scope(|s| {
+        let other = s.spawn(|| climbs(first));
+        let mut later = climbs(second);
+        let mut starts = other
+            .join()
+            .unwrap_or_else(|e| std::panic::resume_unwind(e));
+        starts.append(&mut later);
+        starts
+    });
     starts.sort_by(|a, b| b.2.total_cmp(&a.2));
     starts
         .into_iter()
@@ -537,10 +551,8 @@ impl Gray {
             let (lo, hi) = (0.7 * r, 1.3 * r + 3.0);
             let step = 0.5;
             let n = ((hi - lo) / step) as usize + 1;
-            let mut points = Vec::with_capacity(rays.len());
-            let mut strengths = Vec::with_capacity(rays.len());
-            let mut widths = Vec::with_capacity(rays.len());
-            for d in &rays {
+            // Each ray's edge: its point, its strength (the steepest rise) and its width.
+            let edge_on = |d: &[f64; 2]| -> Option<([f64; 2], f64, f64)> {
                 // Each ray's profile is the mean over a wedge as wide as the rays' spacing:
                 // the iris's fibres run radially, and the wedge averages them out of the
                 // limbus's edge.
@@ -573,9 +585,7 @@ impl Gray {
                         }
                     }
                 }
-                let Some((k, g)) = best.filter(|b| b.1 > 0.0) else {
-                    continue;
-                };
+                let (k, g) = best.filter(|b| b.1 > 0.0)?;
                 // Located at the centroid of the rise over its half-maximum width: to a
                 // fraction of a pixel when sharp, and not at the mercy of one noisy sample
                 // when blurred.
@@ -590,10 +600,31 @@ impl Gray {
                     }
                 }
                 let t = lo + (st / sw) * step;
-                points.push([c[0] + t * d[0], c[1] + t * d[1]]);
-                strengths.push(g);
                 // The edge's width: where the rise falls to half its steepest either side.
-                widths.push((right - left) as f64 * step);
+                Some((
+                    [c[0] + t * d[0], c[1] + t * d[1]],
+                    g,
+                    (right - left) as f64 * step,
+                ))
+            };
+            // The rays on two threads, their order kept (the fit is the one thread's).
+            let (first, second) = rays.split_at(rays.len() / 2);
+            let edges = std::thread::scope(|s| {
+                let other = s.spawn(|| first.iter().map(edge_on).collect::<Vec<_>>());
+                let mut later: Vec<_> = second.iter().map(edge_on).collect();
+                let mut edges = other
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e));
+                edges.append(&mut later);
+                edges
+            });
+            let mut points = Vec::with_capacity(rays.len());
+            let mut strengths = Vec::with_capacity(rays.len());
+            let mut widths = Vec::with_capacity(rays.len());
+            for (p, g, w) in edges.into_iter().flatten() {
+                points.push(p);
+                strengths.push(g);
+                widths.push(w);
             }
             // Weak edges (under a third of the median's) are lashes, glints or nothing.
             let mut sorted = strengths.clone();
