@@ -96,7 +96,8 @@ fn bound_s(
 }
 
 /// Software- against hardware-triggered sweeps, a 41-frame focal sweep and a 20-frame tilt
-/// sweep, each at 0, 8 and 16 ms of one-way link latency, against their bounds; time from
+/// sweep, each at 0, 8 and 16 ms of one-way link latency, against their bounds (the
+/// hardware-triggered one a second time without per-frame quality); time from
 /// the daemon's own clock (the manifest's created to finished), beside the wall time a client
 /// polling every 50 ms sees.
 fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, String> {
@@ -131,13 +132,20 @@ fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, S
         std::thread::sleep(Duration::from_millis(200));
         for (name, start, body, axis, from) in &sweeps {
             let mut row = serde_json::Map::new();
-            for trigger in ["software", "hardware"] {
+            // The hardware-triggered sweep also without its frames' quality: the last frame's
+            // is on the sweep's time (its record is stored before the sweep ends).
+            for (row_name, trigger, quality) in [
+                ("software", "software", true),
+                ("hardware", "hardware", true),
+                ("hardware_unmeasured", "hardware", false),
+            ] {
                 move_to(c, start)?;
                 let mut b = body.clone();
                 b["trigger"] = json!(trigger);
+                b["quality"] = json!(quality);
                 let (m, wall) = sweep(c, &b)?;
                 if m["state"] != "completed" {
-                    return Err(format!("{name} {trigger} at {latency_ms} ms: {m}"));
+                    return Err(format!("{name} {row_name} at {latency_ms} ms: {m}"));
                 }
                 let daemon_s = (m["finished_ms"].as_u64().unwrap_or(0)
                     - m["created_ms"].as_u64().unwrap_or(0)) as f64
@@ -152,7 +160,7 @@ fn trigger_bench(c: &mut Conn, rig: &SimRig, exposure_s: f64) -> Result<Value, S
                     ));
                 }
                 row.insert(
-                    trigger.into(),
+                    row_name.into(),
                     json!({
                         "triggered_by": m["triggered_by"],
                         "frames": m["frames"].as_array().map_or(0, |f| f.len()),

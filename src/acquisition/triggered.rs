@@ -255,8 +255,8 @@ impl Acquisition {
                 }
             }
         };
+        // Stored with the first frame's record: a save of its own would delay the run's start.
         manifest.triggered_by = Some(TriggerSource::Hardware);
-        let _ = self.store.save(manifest);
         let end = self
             .run_frames(
                 manifest,

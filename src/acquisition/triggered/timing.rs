@@ -5,9 +5,13 @@ use crate::hardware::camera::TriggerInput;
 use crate::hardware::stage::TriggerTiming;
 use std::time::Duration;
 
-/// Held after the exposure (or the readout) beyond what the camera needs, against the step
-/// loop's jitter: the next move must not start inside the exposure.
-const DWELL_MARGIN: Duration = Duration::from_micros(500);
+/// Held after the exposure (or the readout) beyond what the camera needs: the next move must
+/// not start inside the exposure. The device times the dwell from its own edge, and its step
+/// loop can only start the move later, never sooner; what the margin covers is the camera's
+/// side, the delay from the edge to the exposure's start (a few to some tens of us on
+/// industrial global-shutter sensors, a trigger delay if one is set). Each frame of a sweep
+/// pays it once: 0.5 ms, the first choice, was 0.5 % of a 20-frame tilt sweep.
+const DWELL_MARGIN: Duration = Duration::from_micros(200);
 
 /// The trigger pulse's width.
 const PULSE: Duration = Duration::from_micros(100);
@@ -75,27 +79,27 @@ mod timing_tests {
         };
         let moving = [(0.1, 5), (0.1, 5)];
         let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 10_000.0, &moving);
-        assert_eq!(t.dwell, Duration::from_micros(10_500));
-        assert!((gaps[0] - (0.0105 + 0.1 + 0.005)).abs() < 1e-9, "{gaps:?}");
-        // A first frame where the stage stands: 10.5 ms after the clock's pulse, after the
+        assert_eq!(t.dwell, Duration::from_micros(10_200));
+        assert!((gaps[0] - (0.0102 + 0.1 + 0.005)).abs() < 1e-9, "{gaps:?}");
+        // A first frame where the stage stands: 10.2 ms after the clock's pulse, after the
         // camera's 10 ms exposure (its 8 ms readout overlaps the next).
         let still_first = [(0.0, 0), (0.1, 5)];
         let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 10_000.0, &still_first);
-        assert_eq!(t.dwell, Duration::from_micros(10_500));
-        assert!((gaps[0] - 0.0105).abs() < 1e-9, "{gaps:?}");
-        // A 2 ms exposure: the dwell would be 2.5 ms, under the 8 ms readout: it grows to 8.5.
+        assert_eq!(t.dwell, Duration::from_micros(10_200));
+        assert!((gaps[0] - 0.0102).abs() < 1e-9, "{gaps:?}");
+        // A 2 ms exposure: the dwell would be 2.2 ms, under the 8 ms readout: it grows to 8.2.
         let (t, gaps) = trigger_timing(Duration::from_millis(5), &global, 2_000.0, &still_first);
-        assert_eq!(t.dwell, Duration::from_micros(8_500));
-        assert!(gaps.iter().all(|g| *g >= 0.0085 - 1e-9), "{gaps:?}");
+        assert_eq!(t.dwell, Duration::from_micros(8_200));
+        assert!(gaps.iter().all(|g| *g >= 0.0082 - 1e-9), "{gaps:?}");
         // ... but not while every step moves long enough.
         let (t, _) = trigger_timing(Duration::from_millis(5), &global, 2_000.0, &moving);
-        assert_eq!(t.dwell, Duration::from_micros(2_500));
+        assert_eq!(t.dwell, Duration::from_micros(2_200));
         // A rolling shutter holds the pose through the readout as well.
         let rolling = TriggerInput {
             global_shutter: false,
             readout_us: 8_000.0,
         };
         let (t, _) = trigger_timing(Duration::from_millis(5), &rolling, 2_000.0, &still_first);
-        assert_eq!(t.dwell, Duration::from_micros(10_500));
+        assert_eq!(t.dwell, Duration::from_micros(10_200));
     }
 }
