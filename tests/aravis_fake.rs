@@ -207,7 +207,8 @@ fn camera_going_away_mid_stream_is_an_error_and_reconnect_recovers() {
             "frames kept coming after the camera went away"
         );
         match cam.next_frame(Duration::from_millis(500)) {
-            Ok(_) => continue, // frames already in flight
+            // Frames already in flight, and the one the camera's going cut off.
+            Ok(_) | Err(CameraError::Dropped { .. } | CameraError::Incomplete { .. }) => continue,
             Err(e) => break e,
         }
     };
