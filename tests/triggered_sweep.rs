@@ -174,6 +174,20 @@ fn a_missed_trigger_fails_its_frame_and_no_other_frame_takes_its_pose() {
     assert!(m.get("retaken_frames").is_none(), "{m}");
 }
 
+/// A run none of whose frames was labelled: every one taken again in software, each at its
+/// own pose.
+fn every_frame_taken_again(s: &Served, m: &Value) {
+    assert_eq!(
+        m["retaken_frames"],
+        json!((0..21).collect::<Vec<_>>()),
+        "{m}"
+    );
+    assert_eq!(
+        check_frames_against_truth(s, m),
+        (0..21).collect::<Vec<_>>()
+    );
+}
+
 /// The run's first pulse is its clock step's, where the stage stands: a camera that misses it
 /// makes the sweep's first frame the first to come, and taken for the clock's, every frame
 /// after would be labelled one pulse late (at the pose of the frame before). None is: the
@@ -185,20 +199,52 @@ fn a_missed_clock_pulse_mislabels_no_frame() {
     let m = run_sweep(&s, &scan("hardware"));
     assert_eq!(m["state"], "completed", "{m}");
     assert_eq!(m["triggered_by"], "hardware");
-    assert_eq!(
-        m["retaken_frames"],
-        json!((0..21).collect::<Vec<_>>()),
-        "{m}"
-    );
-    assert_eq!(
-        check_frames_against_truth(&s, &m),
-        (0..21).collect::<Vec<_>>()
-    );
+    every_frame_taken_again(&s, &m);
     // The next sweep is whole at once.
     let m = run_sweep(&s, &scan("hardware"));
     assert_eq!(m["state"], "completed", "{m}");
     assert!(m.get("retaken_frames").is_none(), "{m}");
     assert_eq!(check_frames_against_truth(&s, &m).len(), 21);
+}
+
+/// A run soon after a whole one takes the clocks' offset that one ended with, and has no clock
+/// step: a camera that misses the run's first pulse misses frame 0's, and frame 0 alone is
+/// taken again. A run with a missed pulse keeps no clock; a camera that failed since the last
+/// whole run may have a new clock: the next run has its clock step again (whose missed pulse
+/// leaves no frame labelled: all taken again).
+#[test]
+fn a_run_soon_after_another_keeps_its_clock_until_the_camera_fails() {
+    use std::sync::atomic::Ordering;
+    let s = serve_rig(SimRigOptions::new(temp_storage("triggered-clock-kept")));
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    s.rig.stage_sim.control("miss-trigger 1");
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert_eq!(m["retaken_frames"], json!([0]), "{m}");
+    assert_eq!(
+        check_frames_against_truth(&s, &m),
+        (0..21).collect::<Vec<_>>()
+    );
+    // A whole run keeps its clock again (the one with a missed pulse did not) ...
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    assert!(m.get("retaken_frames").is_none(), "{m}");
+    // ... but unplugged, the camera fails a frame; plugged back in, its clock is not trusted.
+    s.rig
+        .camera_faults
+        .disconnected
+        .store(true, Ordering::SeqCst);
+    let r = http(s.addr, "GET", "/v1/camera/frame", "");
+    assert_ne!(r.status, 200, "a frame from an unplugged camera");
+    s.rig
+        .camera_faults
+        .disconnected
+        .store(false, Ordering::SeqCst);
+    s.rig.stage_sim.control("miss-trigger 1");
+    let m = run_sweep(&s, &scan("hardware"));
+    assert_eq!(m["state"], "completed", "{m}");
+    every_frame_taken_again(&s, &m);
 }
 
 #[test]

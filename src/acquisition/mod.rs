@@ -173,6 +173,8 @@ pub struct Acquisition {
     /// its lock is held for a whole frame, and `GET /v1/status` must not wait a readout for
     /// them (nor block a runtime worker doing so). Written only by `configure_camera`.
     camera_view: Arc<Mutex<CameraView>>,
+    /// The clocks' offset the last triggered run ended with (`triggered::KnownClock`).
+    known_clock: Arc<Mutex<Option<triggered::KnownClock>>>,
 }
 
 /// The rig the optics run with, and the calibration it came from (none: the config's).
@@ -252,6 +254,7 @@ impl Acquisition {
             viewer_gate: Arc::default(),
             camera_busy: Arc::default(),
             camera_failing: Arc::default(),
+            known_clock: Arc::default(),
             camera_view: Arc::new(Mutex::new(view)),
         };
         for id in interrupted {

@@ -597,6 +597,8 @@ impl Acquisition {
                     last = e;
                 }
                 Err(e) => {
+                    // The camera may come back with a clock of its own.
+                    *super::lock(&self.known_clock) = None;
                     if !self
                         .camera_failing
                         .swap(true, std::sync::atomic::Ordering::SeqCst)

@@ -4,7 +4,8 @@
 //!
 //! Frames are matched to pulses by time ([`matcher`]): the run begins with a clock step (one
 //! pulse where the stage stands) whose frame gives the offset between the camera's clock and
-//! the device's, told from the sweep's first frame by its gap. Where the plan's gaps would not
+//! the device's, told from the sweep's first frame by its gap; a run within seconds of the last
+//! one takes the offset that one ended with instead ([`KnownClock`]). Where the plan's gaps would not
 //! tell them apart (or the plan has one frame), the clock pulse is a run of its own before the
 //! sweep's, paired with the first frame that comes, as before: one round trip and one frame's
 //! delivery more. A pulse no frame falls on (a trigger the camera missed, a frame it dropped)
@@ -20,7 +21,7 @@ use super::event_body::{CameraNews, EventBody};
 use super::metrics::Metrics;
 use super::storage::{FrameRecord, Manifest, TriggerSource};
 use super::sweep::{FrameSink, SweepPlan, SweepTrigger};
-use super::{Acquisition, StopReason};
+use super::{lock, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, CameraSettings, Frame, TriggerMode};
 use crate::hardware::host_time_ms;
 use crate::hardware::stage::{StageError, TriggerTiming};
@@ -59,8 +60,38 @@ fn no_clock_frame(wait: Duration) -> String {
 enum ClockStep {
     /// The run's first step, a pulse where the stage stands ([`matcher`]).
     InRun,
-    /// A run of its own before the sweep's gave it (us, camera clock minus device clock).
+    /// Known before the run (us, camera clock minus device clock): from a run of one pulse of
+    /// its own, or from the last run's last match ([`KnownClock`]).
     Before(f64),
+}
+
+/// How long the offset a run ended with serves the next run without a clock step: a camera's
+/// and a controller's crystals (some +-50 ppm each) drift apart by up to 100 ppm, 1 ms in
+/// 10 s, a third of [`matcher::MATCH_TOLERANCE`]; each match of the next run follows the drift
+/// again.
+const CLOCK_KEPT: Duration = Duration::from_secs(10);
+
+/// The clocks' offset the last triggered run ended with, kept for the next one: a run whose
+/// offset is known needs no clock step (10 ms where the first frame does not move), and a
+/// camera that misses its first pulse then fails frame 0 alone. Kept only from a run that went
+/// through every step with every pulse paired; forgotten when the device resets (its clock
+/// restarts, with a new boot nonce), when the camera fails (it may come back with a clock of
+/// its own) and after [`CLOCK_KEPT`]. An offset that is wrong all the same pairs no frame
+/// (each is missed or unexplained, taken again or failed), never another pulse's: the
+/// pulses of a sweep lie further apart than any drift in [`CLOCK_KEPT`].
+#[derive(Debug, Clone, Copy)]
+pub(super) struct KnownClock {
+    offset_us: f64,
+    at: Instant,
+    boot_nonce: u32,
+}
+
+impl KnownClock {
+    /// The offset, if it still serves a run on the device that has `boot_nonce`.
+    fn fresh(&self, boot_nonce: Option<u32>) -> Option<f64> {
+        (self.at.elapsed() < CLOCK_KEPT && boot_nonce == Some(self.boot_nonce))
+            .then_some(self.offset_us)
+    }
 }
 
 /// How a sweep went.
@@ -86,6 +117,8 @@ struct RunEnd {
     /// The camera exposed nothing for the run's clock step: why (the run was stopped, no frame
     /// stored, the sweep may go on in software).
     silent: Option<String>,
+    /// The clocks' offset at the run's last match.
+    offset_us: Option<f64>,
 }
 
 /// Frames from the camera's thread, with when they arrived.
@@ -239,9 +272,13 @@ impl Acquisition {
         );
         let (timing, gaps_s) =
             trigger_timing(self.run_settle(plan), &input, settings.exposure_us, &moves);
-        // The clock step goes into the run when its gap tells its frame from the sweep's;
-        // otherwise the clocks' offset comes first, from a run of one pulse of its own.
-        let clock = if clock_gap_is_distinct(&gaps_s) {
+        // The last run's offset, while it holds; else the clock step goes into the run when
+        // its gap tells its frame from the sweep's; otherwise the clocks' offset comes first,
+        // from a run of one pulse of its own.
+        let kept = lock(&self.known_clock).and_then(|k| k.fresh(self.stage.status().boot_nonce));
+        let clock = if let Some(offset_us) = kept {
+            ClockStep::Before(offset_us)
+        } else if clock_gap_is_distinct(&gaps_s) {
             ClockStep::InRun
         } else {
             let asked = Instant::now();
@@ -272,6 +309,15 @@ impl Acquisition {
             let _ = camera.finish().await;
             return software(manifest, why);
         }
+        let whole = end.run_ok && end.stopped.is_none() && end.missed.is_empty();
+        *lock(&self.known_clock) = match (whole && end.problems.is_empty(), end.offset_us) {
+            (true, Some(offset_us)) => self.stage.status().boot_nonce.map(|n| KnownClock {
+                offset_us,
+                at: Instant::now(),
+                boot_nonce: n,
+            }),
+            _ => None,
+        };
         let mut problems = end.problems;
         if let Err(e) = camera.finish().await {
             problems.push(format!("the camera's settings could not be restored: {e}"));
@@ -458,6 +504,7 @@ impl Acquisition {
                             matcher.push_frame(f);
                         }
                         Err(e @ CameraError::Disconnected(_)) => {
+                            *lock(&self.known_clock) = None;
                             if !self.camera_failing.swap(true, Ordering::SeqCst) {
                                 self.events.publish(EventBody::Camera(CameraNews::Failing {
                                     delivering: false,
@@ -584,6 +631,7 @@ impl Acquisition {
             stopped,
             run_ok,
             silent,
+            offset_us: matcher.offset_us(),
         }
     }
 

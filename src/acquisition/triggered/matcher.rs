@@ -126,6 +126,15 @@ impl Matcher {
         self.frames.push_back(frame);
     }
 
+    /// The clocks' offset as the last match left it (us, camera clock minus device clock),
+    /// once known.
+    pub fn offset_us(&self) -> Option<f64> {
+        match self.sync {
+            Sync::Known(o) => Some(o),
+            Sync::Waiting | Sync::Lost => None,
+        }
+    }
+
     /// A clock step's pulse is waiting for its frame and no frame has come at all.
     pub fn no_frame_yet(&self) -> bool {
         self.sync == Sync::Waiting && self.frames.is_empty()
