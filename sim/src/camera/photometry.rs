@@ -155,15 +155,10 @@ fn digitise_block(radiance: &[f32], ph: &Photometry, block: usize, out: &mut [u1
     let exposure_s = ph.exposure_us * 1e-6;
     let e_per_radiance = ph.electrons_per_second * exposure_s;
     let dark_e = ph.dark_current_e_per_s.max(0.0) * exposure_s;
-    let read_var = ph.read_noise_e * ph.read_noise_e;
     for (&r, out) in radiance.iter().zip(out.iter_mut()) {
         *out = {
             let mean = (r as f64).max(0.0) * e_per_radiance + dark_e;
-            let e = if ph.noise && mean >= 30.0 && mean + 8.0 * mean.sqrt() < ph.full_well_e {
-                // Far from the well, where it cannot saturate: the Poisson count's normal and
-                // the read noise's sum to one normal of their summed variance, one draw.
-                mean + (mean + read_var).sqrt() * gauss()
-            } else if ph.noise {
+            let e = if ph.noise {
                 // Photon and dark electrons are one Poisson count; the well then saturates,
                 // and the read noise is added at the readout.
                 poisson(mean, &mut uniform, &mut gauss).min(ph.full_well_e)
@@ -280,9 +275,10 @@ mod photometry_tests {
         assert!((slope / k - 1.0).abs() < 0.02, "K {slope} vs {k} DN/e-");
     }
 
-    /// Where the signal is bright and far from the well (one draw for shot and read noise),
-    /// the read noise still adds its variance: with 60 e- of it against 4000 e- of shot noise,
-    /// each of the two is near half of what a frame scatters by.
+    /// Where the signal is bright, far from the well, the read noise still adds its variance
+    /// to the shot noise's: with 60 e- of it against 4000 e- of shot noise, each of the two is
+    /// near half of what a frame scatters by (the photon transfer curve's intercept cannot
+    /// tell, its read noise is a few e-).
     #[test]
     fn the_read_noise_adds_to_the_shot_noise_of_a_bright_pixel() {
         use super::to_digital;

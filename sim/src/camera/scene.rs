@@ -498,8 +498,7 @@ fn iris(
     seed: u64,
     cells: &mut [NoiseCell; 2],
 ) -> f64 {
-    // No overflow to guard against at these sizes: a square root, not a (slow) hypot.
-    let r = (u * u + v * v).sqrt();
+    let r = u.hypot(v);
     if r < 0.5 * pupil_diameter_mm {
         0.04
     } else if r < 0.5 * iris_diameter_mm {
