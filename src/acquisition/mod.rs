@@ -605,6 +605,19 @@ impl Acquisition {
         self.latest.subscribe()
     }
 
+    /// The camera stopped delivering (gone, stopped, silent): one "camera" event until a good
+    /// frame clears it, and the last triggered run's clock forgotten (the camera may come
+    /// back with a clock of its own).
+    pub(crate) fn camera_failed(&self, e: &CameraError) {
+        *lock(&self.known_clock) = None;
+        if !self.camera_failing.swap(true, Ordering::SeqCst) {
+            self.events.publish(EventBody::Camera(CameraNews::Failing {
+                delivering: false,
+                error: e.to_string(),
+            }));
+        }
+    }
+
     pub(crate) fn show(&self, shared: &Arc<Frame>) {
         let shared = shared.clone();
         *lock(&self.last_frame) = Some((std::time::Instant::now(), shared.clone()));

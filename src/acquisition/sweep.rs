@@ -597,17 +597,7 @@ impl Acquisition {
                     last = e;
                 }
                 Err(e) => {
-                    // The camera may come back with a clock of its own.
-                    *super::lock(&self.known_clock) = None;
-                    if !self
-                        .camera_failing
-                        .swap(true, std::sync::atomic::Ordering::SeqCst)
-                    {
-                        self.events.publish(EventBody::Camera(CameraNews::Failing {
-                            delivering: false,
-                            error: e.to_string(),
-                        }));
-                    }
+                    self.camera_failed(&e);
                     return Err(e);
                 }
             }

@@ -504,13 +504,7 @@ impl Acquisition {
                             matcher.push_frame(f);
                         }
                         Err(e @ CameraError::Disconnected(_)) => {
-                            *lock(&self.known_clock) = None;
-                            if !self.camera_failing.swap(true, Ordering::SeqCst) {
-                                self.events.publish(EventBody::Camera(CameraNews::Failing {
-                                    delivering: false,
-                                    error: e.to_string(),
-                                }));
-                            }
+                            self.camera_failed(&e);
                             camera_gone = Some(e.to_string());
                         }
                         Err(e) => {

@@ -111,20 +111,26 @@ pub fn detect<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Opt
             .filter_map(|&start| coarse.climb(start, &radii, Edge::Pupil, &Sectors::Whole, None))
             .collect()
     };
-    let (first, second) = spots.split_at(spots.len() / 2);
-    let mut starts = std::thread::scope(|s| {
-        let other = s.spawn(|| climbs(first));
-        let mut later = climbs(second);
-        let mut starts = other
-            .join()
-            .unwrap_or_else(|e| std::panic::resume_unwind(e));
-        starts.append(&mut later);
-        starts
-    });
+    let mut starts = on_two_threads(&spots, |half| climbs(half));
     starts.sort_by(|a, b| b.2.total_cmp(&a.2));
     starts
         .into_iter()
         .find_map(|(c, r, _)| eye_about(&full, &coarse, pixels, c, r))
+}
+
+/// `work` over each half of `items`, the first half on a thread of its own, the results in
+/// the items' order (so what comes out is what one thread would give).
+fn on_two_threads<T: Sync, R: Send>(items: &[T], work: impl Fn(&[T]) -> Vec<R> + Sync) -> Vec<R> {
+    let (first, second) = items.split_at(items.len() / 2);
+    std::thread::scope(|s| {
+        let other = s.spawn(|| work(first));
+        let mut later = work(second);
+        let mut all = other
+            .join()
+            .unwrap_or_else(|e| std::panic::resume_unwind(e));
+        all.append(&mut later);
+        all
+    })
 }
 
 /// The eye whose pupil the coarse search put at `c`, radius `r` (coarse px), if it is one.
@@ -608,16 +614,7 @@ impl Gray {
                 ))
             };
             // The rays on two threads, their order kept (the fit is the one thread's).
-            let (first, second) = rays.split_at(rays.len() / 2);
-            let edges = std::thread::scope(|s| {
-                let other = s.spawn(|| first.iter().map(edge_on).collect::<Vec<_>>());
-                let mut later: Vec<_> = second.iter().map(edge_on).collect();
-                let mut edges = other
-                    .join()
-                    .unwrap_or_else(|e| std::panic::resume_unwind(e));
-                edges.append(&mut later);
-                edges
-            });
+            let edges = on_two_threads(&rays, |half| half.iter().map(edge_on).collect());
             let mut points = Vec::with_capacity(rays.len());
             let mut strengths = Vec::with_capacity(rays.len());
             let mut widths = Vec::with_capacity(rays.len());

@@ -171,13 +171,7 @@ impl SimRig {
         let history = stage_sim.history.clone();
         let wiring = TriggerWiring {
             line: stage_sim.trigger_line.clone(),
-            pose_at: Arc::new(move |at| {
-                history
-                    .known(at)
-                    .then(|| history.at(at))
-                    .flatten()
-                    .map(|steps| to_pose(&steps))
-            }),
+            pose_at: Arc::new(move |at| history.at(at).map(|steps| to_pose(&steps))),
         };
         let security = options.security();
         let sensor = options.sensor;

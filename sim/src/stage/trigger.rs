@@ -245,9 +245,12 @@ impl PoseHistory {
     }
 
     /// The positions at `at`: the last sample taken at or before it (the stage's loop holds
-    /// them until its next step); `None` when `at` is older than every sample kept (never a
-    /// wrong pose).
+    /// them until its next step); `None` while the loop has not published past `at` ([`known`](Self::known)),
+    /// or when `at` is older than every sample kept (never a wrong pose).
     pub fn at(&self, at: std::time::Instant) -> Option<Vec<f64>> {
+        if !self.known(at) {
+            return None;
+        }
         let s = self.samples.lock().unwrap_or_else(|e| e.into_inner());
         let i = s.partition_point(|(t, _)| *t <= at);
         i.checked_sub(1)
