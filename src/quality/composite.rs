@@ -19,7 +19,7 @@
 //! level's samples (so each sample's sums stay in sweep order, and the result is the same on
 //! any number of threads).
 
-use super::pyramid::{depth_for, Blend, Level};
+use super::pyramid::{depth_for, Level, MaskedBlend};
 use super::stack::{
     focus_map_into, warp, warp_rows, FocusScratch, Peak, PeakTracker, FOCUS_SUPPORT_ROWS, NO_FRAME,
 };
@@ -297,27 +297,32 @@ fn fuse_on<E>(
         });
     // Each band's peaks on a thread of its own, then the choices despeckled alike.
     let starts: Vec<usize> = bands.iter().map(|b| b.start).collect();
-    let peaks: Vec<Option<Peak>> = on_threads(trackers.iter().collect(), &starts, |t, _| {
-        (0..t.len()).map(|i| t.peak(i)).collect::<Vec<_>>()
-    })
-    .into_iter()
-    .flatten()
-    .collect();
+    let mut peaks: Vec<Option<Peak>> = vec![None; width * height];
+    let parts: Vec<_> = trackers
+        .iter()
+        .zip(band_slices(&mut peaks, &bands, width))
+        .collect();
+    on_threads(parts, &starts, |(t, out), _| {
+        for (i, p) in out.iter_mut().enumerate() {
+            *p = t.peak(i);
+        }
+    });
     let mut index: Vec<u16> = trackers
         .iter()
         .flat_map(|t| t.index().iter().copied())
         .collect();
     despeckle(&mut index, width, height, &bands);
     // Pass 2: every frame that won a pixel, blended by its mask (the pyramids a batch at a
-    // time, one per thread; the sums in sweep order).
-    let mut won = vec![false; n];
-    for &k in &index {
+    // time, one per thread; the sums in sweep order). A mask is the list of pixels its frame
+    // won: the finest band is evaluated there alone (`MaskedBlend`).
+    let mut won: Vec<Vec<u32>> = vec![vec![]; n];
+    for (p, &k) in index.iter().enumerate() {
         if k != NO_FRAME {
-            won[k as usize] = true;
+            won[k as usize].push(p as u32);
         }
     }
-    let winners: Vec<usize> = (0..n).filter(|&k| won[k]).collect();
-    let mut blend = Blend::new(width, height, depth_for(width, height, MAX_LEVELS));
+    let winners: Vec<usize> = (0..n).filter(|&k| !won[k].is_empty()).collect();
+    let mut blend = MaskedBlend::new(width, height, depth_for(width, height, MAX_LEVELS));
     for batch in winners.chunks(threads) {
         let images = batch
             .iter()
@@ -326,19 +331,12 @@ fn fuse_on<E>(
                 None => frame(k).map(|p| warp(&p, width, height, &homographies[k]).0),
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let index = &index;
-        let blend_ref = &blend;
+        let (won, blend_ref) = (&won, &blend);
         let pyramids = on_threads(images, batch, |image, k| {
-            let mask = index
-                .iter()
-                .map(|&i| if i as usize == k { 1.0 } else { 0.0 })
-                .collect();
-            blend_ref.pyramids(
-                Level::new(width, height, image),
-                Level::new(width, height, mask),
-            )
+            blend_ref.pyramids(Level::new(width, height, image), &won[k])
         });
-        blend.accumulate_batch(&pyramids, threads);
+        let pixels: Vec<&[u32]> = batch.iter().map(|&k| won[k].as_slice()).collect();
+        blend.accumulate_batch(pyramids, &pixels, threads);
     }
     let mut composite = blend.finish().data;
     for v in &mut composite {

@@ -169,6 +169,32 @@ pub fn expand(l: &Level, width: usize, height: usize) -> Level {
     Level::new(width, height, out)
 }
 
+/// [`expand`]'s sample at `(x, y)` alone, bit for bit: the row pass's taps on the two or three
+/// source rows it reads, then the column pass's, in the same order.
+pub fn expand_at(l: &Level, x: usize, y: usize) -> f32 {
+    let (w, h) = (l.width, l.height);
+    let row_sample = |r: usize| {
+        let src = &l.data[r.min(h - 1) * w..][..w];
+        let s = |k: usize| src[k.min(w - 1)];
+        let k = x / 2;
+        if x % 2 == 0 {
+            taps3(s(k.saturating_sub(1)), s(k), s(k + 1))
+        } else {
+            taps2(s(k), s(k + 1))
+        }
+    };
+    let k = y / 2;
+    if y % 2 == 0 {
+        taps3(
+            row_sample(k.saturating_sub(1)),
+            row_sample(k),
+            row_sample(k + 1),
+        )
+    } else {
+        taps2(row_sample(k), row_sample(k + 1))
+    }
+}
+
 /// The Gaussian pyramid of `image`: `levels` levels, the first the image itself.
 pub fn gaussian(image: Level, levels: usize) -> Vec<Level> {
     let mut out = vec![image];
@@ -311,6 +337,102 @@ impl Blend {
     }
 }
 
+/// One frame's share of a [`MaskedBlend`], from [`MaskedBlend::pyramids`]: its finest band's
+/// values at the pixels it won, and its pyramids from the second level on.
+#[derive(Debug, Clone)]
+pub struct MaskedPyramids {
+    fine: Vec<f32>,
+    coarse: Option<(Vec<Level>, Vec<Level>)>,
+}
+
+/// [`Blend`] for hard masks that split the pixels between the frames (each pixel's detail from
+/// one frame, the composite's index map), with the same result bit for bit and a quarter of
+/// the work at full size.
+///
+/// At the finest level a hard mask's Gaussian level is the mask itself, so the blended band at
+/// a pixel is its own frame's band there, `f_k - expand(G_1 f_k)` (weight exactly 1, the other
+/// frames' exactly 0): it is evaluated at the pixels frame `k` won and nowhere else
+/// ([`expand_at`]). The levels below it are a [`Blend`] of half the size, fed each frame's
+/// pyramids from `G_1 f_k` and `G_1 m_k` on (a Gaussian pyramid of `G_1` is the original's
+/// from its second level). What is left at full size per frame is the two reduces.
+#[derive(Debug, Clone)]
+pub struct MaskedBlend {
+    width: usize,
+    height: usize,
+    /// The finest band, each pixel written by the frame that won it (0 where none did).
+    fine: Vec<f32>,
+    /// Levels 1 on (`None` for a one-level pyramid, which is the image itself).
+    coarse: Option<Blend>,
+}
+
+impl MaskedBlend {
+    pub fn new(width: usize, height: usize, levels: usize) -> MaskedBlend {
+        let coarse =
+            (levels > 1).then(|| Blend::new(width.div_ceil(2), height.div_ceil(2), levels - 1));
+        MaskedBlend {
+            width,
+            height,
+            fine: vec![0.0; width * height],
+            coarse,
+        }
+    }
+
+    /// Frame `image`'s share, for the pixels `won` (row-major indices, each pixel won by one
+    /// frame of the blend at most): the costly half, which needs nothing of the running sums.
+    pub fn pyramids(&self, image: Level, won: &[u32]) -> MaskedPyramids {
+        let w = self.width;
+        let Some(coarse) = &self.coarse else {
+            // One level: the band is the image.
+            let fine = won.iter().map(|&p| image.data[p as usize]).collect();
+            return MaskedPyramids { fine, coarse: None };
+        };
+        let g1 = reduce(&image);
+        let fine = won
+            .iter()
+            .map(|&p| {
+                let p = p as usize;
+                image.data[p] - expand_at(&g1, p % w, p / w)
+            })
+            .collect();
+        let mut mask = vec![0.0f32; image.data.len()];
+        for &p in won {
+            mask[p as usize] = 1.0;
+        }
+        let m1 = reduce(&Level::new(self.width, self.height, mask));
+        MaskedPyramids {
+            fine,
+            coarse: Some(coarse.pyramids(g1, m1)),
+        }
+    }
+
+    /// Adds a batch of shares from [`MaskedBlend::pyramids`], in order, `won[i]` the pixels
+    /// `batch[i]` was made for (the sums as [`Blend::accumulate_batch`] keeps them).
+    pub fn accumulate_batch(&mut self, batch: Vec<MaskedPyramids>, won: &[&[u32]], threads: usize) {
+        let mut pyramids = Vec::with_capacity(batch.len());
+        for (share, pixels) in batch.into_iter().zip(won) {
+            for (&p, &v) in pixels.iter().zip(&share.fine) {
+                self.fine[p as usize] = v;
+            }
+            pyramids.extend(share.coarse);
+        }
+        if let Some(coarse) = &mut self.coarse {
+            coarse.accumulate_batch(&pyramids, threads);
+        }
+    }
+
+    /// The blended image.
+    pub fn finish(self) -> Level {
+        let mut band = Level::new(self.width, self.height, self.fine);
+        if let Some(coarse) = self.coarse {
+            let up = expand(&coarse.finish(), band.width, band.height);
+            for (v, u) in band.data.iter_mut().zip(&up.data) {
+                *v += u;
+            }
+        }
+        band
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -426,6 +548,64 @@ mod tests {
         let back = collapse(laplacian(img.clone(), 4));
         for (a, b) in img.data.iter().zip(&back.data) {
             assert!((a - b).abs() < 1e-3, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn expand_at_is_expands_sample() {
+        for (w, h) in [(1, 1), (2, 3), (5, 2), (37, 23)] {
+            let img = ramp(w, h);
+            for (ow, oh) in [(2 * w, 2 * h), (2 * w - 1, 2 * h - 1)] {
+                let full = expand(&img, ow, oh);
+                for y in 0..oh {
+                    for x in 0..ow {
+                        assert_eq!(expand_at(&img, x, y), full.data[y * ow + x], "{x} {y}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_masked_blend_is_the_blend_of_its_hard_masks_bit_for_bit() {
+        // Three frames splitting an odd-sized image in blobs and speckles, a few pixels won by
+        // none; at every depth, down to one level.
+        let (w, h) = (45, 31);
+        let owner = |i: usize| -> Option<usize> {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            match i % 97 {
+                0 => None,
+                13 => Some(2),
+                _ if (x - 12.0).hypot(y - 10.0) < 9.0 => Some(0),
+                _ if x + 0.5 * y > 30.0 => Some(1),
+                _ => Some(2),
+            }
+        };
+        let frames: Vec<Level> = (0..3)
+            .map(|k| {
+                let mut l = ramp(w, h);
+                for (i, v) in l.data.iter_mut().enumerate() {
+                    *v = *v * (1.0 + 0.3 * k as f32) + ((i * (k + 3)) % 11) as f32;
+                }
+                l
+            })
+            .collect();
+        for levels in [1, 2, depth_for(w, h, 7)] {
+            let mut plain = Blend::new(w, h, levels);
+            let mut masked = MaskedBlend::new(w, h, levels);
+            for (k, f) in frames.iter().enumerate() {
+                let mask = (0..w * h)
+                    .map(|i| if owner(i) == Some(k) { 1.0 } else { 0.0 })
+                    .collect();
+                plain.add(f.clone(), Level::new(w, h, mask));
+                let won: Vec<u32> = (0..w * h)
+                    .filter(|&i| owner(i) == Some(k))
+                    .map(|i| i as u32)
+                    .collect();
+                let share = masked.pyramids(f.clone(), &won);
+                masked.accumulate_batch(vec![share], &[&won], 2);
+            }
+            assert_eq!(masked.finish(), plain.finish(), "{levels} levels");
         }
     }
 

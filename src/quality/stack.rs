@@ -481,9 +481,11 @@ impl PeakTracker {
         }
         let confidence =
             ((b / self.lowest[i].max(b * 1e-6)).log10() / CONFIDENT_DECADES).clamp(0.0, 1.0);
+        // The logarithms relative to the peak's, ln(l / b) and ln(r / b): two logarithms, and
+        // the parabola's second difference and slope are their sum and difference.
         let floor = b * 1e-6;
-        let (lb, ll, lr) = (b.ln(), l.max(floor).ln(), r.max(floor).ln());
-        let curvature = ll - 2.0 * lb + lr;
+        let (ll, lr) = ((l.max(floor) / b).ln(), (r.max(floor) / b).ln());
+        let curvature = ll + lr;
         let offset = if curvature < 0.0 {
             (0.5 * (ll - lr) / curvature).clamp(-0.5, 0.5)
         } else {
