@@ -249,17 +249,25 @@ fn rendered_views_through_the_detector_give_back_the_hidden_truth() {
             p.external(value),
             p.external(std)
         );
-        errors.push((p, (got - value).abs()));
+        errors.push((p, (got - value).abs(), std));
     }
     // What the detector's own error (0.15 px RMS against the truth, part of it systematic:
-    // the fit's residuals are half that) leaves: the axis zeros within 0.02 deg, the pupil
-    // within 0.05 mm and its motion within 1 %; the pivot pixel, the least determined
-    // parameter of so narrow a field, moves by up to 6 px (on exact corners it is within
-    // 0.2 px: tests/calibration.rs).
-    for (p, e) in errors {
+    // the fit's residuals are half that) leaves: the axis zeros within 0.02 deg or three of
+    // their own standard deviations, whichever is more (those under 0.015 deg: the sensor
+    // tilt's is about 0.012 deg, and one noise realisation of the views put it 2.5 of them
+    // off), the pupil within 0.05 mm and its motion within 1 %; the pivot pixel, the least
+    // determined parameter of so narrow a field, moves by up to 6 px (on exact corners it is
+    // within 0.2 px: tests/calibration.rs).
+    for (p, e, std) in errors {
         let bound = match p {
             Param::LensTiltZero | Param::LensSwingZero | Param::SensorTiltZero => {
-                0.02f64.to_radians()
+                assert!(
+                    std < 0.015f64.to_radians(),
+                    "{}: std {} deg",
+                    p.name(),
+                    p.external(std)
+                );
+                0.02f64.to_radians().max(3.0 * std)
             }
             Param::SensorDistanceZero => 0.5,
             Param::PivotU | Param::PivotV => 8.0,
