@@ -263,8 +263,14 @@ fn in_process_fake_interface() {
 const REQUESTED_HZ: f64 = 1000.0;
 const EXPOSURE_US: f64 = 500.0;
 const SECONDS: f64 = 4.0;
+/// Rounds of each frame-rate figure, taken in turn.
+const ROUNDS: usize = 3;
 
-fn ours_fps(size: u32) -> (f64, u64, u64, Option<u32>) {
+/// Our frame loop's frame rate, as arv-camera-test states its own: frames counted in each
+/// second from the start of acquisition, the first second dropped (start-up), the median of
+/// the rest. Also the frame errors in those seconds, the stream's underruns and missing packets
+/// (from the start), and the packet size.
+fn ours_fps(size: u32) -> (f64, u64, u64, u64, Option<u32>) {
     let mut cam = AravisCamera::open(Some("127.0.0.1")).expect("fake camera");
     let packet = cam.packet_size();
     cam.configure(&CameraSettings {
@@ -282,27 +288,37 @@ fn ours_fps(size: u32) -> (f64, u64, u64, Option<u32>) {
     .unwrap();
     cam.set_frame_rate(REQUESTED_HZ).expect("frame rate");
     cam.start().unwrap();
-    // Warm up, then count.
-    for _ in 0..10 {
-        let _ = cam.next_frame(Duration::from_secs(1));
-    }
     let t0 = Instant::now();
-    let mut frames = 0u64;
+    let mut per_second = vec![0u64; SECONDS as usize + 1];
     let mut errors = 0u64;
-    while t0.elapsed().as_secs_f64() < SECONDS {
-        match cam.next_frame(Duration::from_secs(1)) {
-            Ok(_) => frames += 1,
-            Err(_) => errors += 1,
+    loop {
+        let got = cam.next_frame(Duration::from_secs(1));
+        let second = t0.elapsed().as_secs() as usize;
+        if second >= per_second.len() {
+            break;
+        }
+        match got {
+            Ok(_) => per_second[second] += 1,
+            Err(_) if second > 0 => errors += 1,
+            Err(_) => {}
         }
     }
-    let fps = frames as f64 / t0.elapsed().as_secs_f64();
-    let missing = cam.stream_statistics().map_or(0, |s| s.3);
+    let (underruns, missing) = cam.stream_statistics().map_or((0, 0), |s| (s.2, s.3));
     cam.stop().unwrap();
-    (fps, errors, missing, packet)
+    let mut rates: Vec<u64> = per_second.into_iter().skip(1).collect();
+    rates.sort_unstable();
+    (
+        rates[rates.len() / 2] as f64,
+        errors,
+        underruns,
+        missing,
+        packet,
+    )
 }
 
-/// arv-camera-test's median frame rate, with the camera's packet size or `packet` bytes.
-fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<f64> {
+/// arv-camera-test's median frame rate, with the camera's packet size or `packet` bytes, and
+/// the frame errors it reported in the seconds the median is over.
+fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
     let packet = packet.map(|p| vec!["-i".to_string(), p.to_string()]);
     let mut child = Command::new("stdbuf")
         .args(["-oL", "arv-camera-test-0.8", "-n", "127.0.0.1"])
@@ -329,7 +345,13 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<f64> {
             .and_then(|w| w.parse::<f64>().ok())
         {
             if line.contains("frames/s") {
-                rates.push(v);
+                // "%3d frames/s - %7.3g MiB/s[ - %d error(s)]"
+                let errors = line
+                    .split(" - ")
+                    .find(|p| p.contains("error"))
+                    .and_then(|p| p.split_whitespace().next()?.parse::<u64>().ok())
+                    .unwrap_or(0);
+                rates.push((v, errors));
             }
         }
         if start.elapsed().as_secs_f64() > SECONDS + 1.0 {
@@ -339,9 +361,11 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<f64> {
     let _ = child.kill();
     let _ = child.wait();
     // Drop the first second (start-up), take the median.
-    let mut r: Vec<f64> = rates.into_iter().skip(1).collect();
+    let kept: Vec<(f64, u64)> = rates.into_iter().skip(1).collect();
+    let errors = kept.iter().map(|r| r.1).sum();
+    let mut r: Vec<f64> = kept.iter().map(|r| r.0).collect();
     r.sort_by(f64::total_cmp);
-    r.get(r.len() / 2).copied()
+    r.get(r.len() / 2).map(|&m| (m, errors))
 }
 
 #[test]
@@ -350,25 +374,54 @@ fn frame_rate_figures_next_to_arv_camera_test() {
     let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
     let _fake = FakeGv::start();
     let mut rows = Vec::new();
+    // Rounds taken in turn, ours then arv-camera-test's at the camera's packet size and at
+    // ours, so that what else the machine does falls on all three alike; the medians compared.
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
     for size in [512u32, 1024] {
-        // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
-        std::thread::sleep(Duration::from_millis(3500));
-        let (fps, errors, missing, packet) = ours_fps(size);
-        std::thread::sleep(Duration::from_millis(3500));
-        let reference = arv_camera_test(size, None);
-        std::thread::sleep(Duration::from_millis(3500));
-        // The same packet size as ours: what is left is the frame loop's own cost.
-        let same_packets = arv_camera_test(size, packet);
+        let (mut ours, mut reference, mut same_packets) = (vec![], vec![], vec![]);
+        let mut reference_errors = [0u64; 2];
+        let (mut errors, mut underruns, mut missing, mut packet) = (0, 0, 0, None);
+        for _ in 0..ROUNDS {
+            // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
+            std::thread::sleep(Duration::from_millis(3500));
+            let (fps, e, u, m, p) = ours_fps(size);
+            (errors, underruns, missing, packet) = (errors + e, underruns + u, missing + m, p);
+            ours.push(fps);
+            std::thread::sleep(Duration::from_millis(3500));
+            if let Some((fps, e)) = arv_camera_test(size, None) {
+                reference.push(fps);
+                reference_errors[0] += e;
+            }
+            std::thread::sleep(Duration::from_millis(3500));
+            // The same packet size as ours: what is left is the frame loop's own cost.
+            if let Some((fps, e)) = arv_camera_test(size, packet) {
+                same_packets.push(fps);
+                reference_errors[1] += e;
+            }
+        }
+        let (fps, reference, same_packets) = (
+            median(ours.clone()),
+            median(reference.clone()),
+            median(same_packets.clone()),
+        );
         rows.push(serde_json::json!({
             "size": format!("{size}x{size} Mono8"),
+            "rounds": ROUNDS,
             "scheimd_fps": fps,
             "scheimd_packet_size": packet,
             "scheimd_frame_errors": errors,
+            "scheimd_underruns": underruns,
             "scheimd_missing_packets": missing,
             "arv_camera_test_fps": reference,
-            "scheimd_over_arv_camera_test": reference.map(|r| fps / r),
+            "arv_camera_test_frame_errors": reference_errors[0],
+            "scheimd_over_arv_camera_test": fps.zip(reference).map(|(a, b)| a / b),
             "arv_camera_test_same_packet_size_fps": same_packets,
-            "scheimd_over_arv_camera_test_same_packet_size": same_packets.map(|r| fps / r),
+            "arv_camera_test_same_packet_size_frame_errors": reference_errors[1],
+            "scheimd_over_arv_camera_test_same_packet_size":
+                fps.zip(same_packets).map(|(a, b)| a / b),
         }));
     }
     println!(
