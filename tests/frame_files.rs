@@ -46,6 +46,46 @@ fn stored_frames_carry_their_record_and_downloads_are_named() {
             "{disposition}"
         );
         assert!(r.header("etag").is_some_and(|e| e.starts_with('"')));
+        // ?format= names the stored format or is refused, naming the field: never the other
+        // format's bytes under a request for this one.
+        let same = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/0?format={format}"),
+            "",
+        );
+        assert_eq!(same.status, 200);
+        assert_eq!(same.body, r.body);
+        let other = if format == "tiff" { "png" } else { "tiff" };
+        let refused = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/0?format={other}"),
+            "",
+        );
+        assert_eq!(
+            refused.status,
+            406,
+            "{}",
+            String::from_utf8_lossy(&refused.body)
+        );
+        let problem = refused.json();
+        assert_eq!(problem["field"], "format", "{problem}");
+        assert!(
+            problem["detail"]
+                .as_str()
+                .unwrap()
+                .contains(&format!("as {format}, not {other}")),
+            "{problem}"
+        );
+        let unknown = http(
+            addr,
+            "GET",
+            &format!("/v1/sweeps/{id}/frames/0?format=gif"),
+            "",
+        );
+        assert!((400..500).contains(&unknown.status), "{}", unknown.status);
+        assert_eq!(unknown.json()["field"], "format", "{}", unknown.json());
         assert!(r
             .header("last-modified")
             .is_some_and(|d| d.ends_with(" GMT")));

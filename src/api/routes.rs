@@ -405,7 +405,8 @@ pub fn routes() -> Vec<Route> {
         Route {
             ok: &[(200, Some("image/tiff")), (200, Some("image/png"))],
             params: &[("id", Param::Id), ("index", Param::Integer(crate::acquisition::sweep::MAX_FRAMES as u64 - 1))],
-            ..base(Method::GET, "/v1/sweeps/{id}/frames/{index}", "get_sweep_frame", "One stored frame (image/tiff or image/png as stored)", || get(sweeps::frame))
+            query: schema!(sweeps::FrameQuery),
+            ..base(Method::GET, "/v1/sweeps/{id}/frames/{index}", "get_sweep_frame", "One stored frame (image/tiff or image/png as stored; ?format= naming the other is 406)", || get(sweeps::frame))
         },
         Route {
             params: &[("id", Param::Id)],

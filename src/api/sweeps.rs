@@ -3,7 +3,7 @@
 //! cancels. Everything that can be refused is refused before the sweep exists.
 
 use super::error::{stage_problem, ApiError};
-use super::json::JsonBody;
+use super::json::{JsonBody, QueryParams};
 use super::optics::http::rig_context;
 use super::optics::rig::RigContext;
 use super::optics::{self as optics_api, ShorterSweep, VolumeRequest, VolumeSpec};
@@ -513,9 +513,20 @@ pub async fn delete(
     }
 }
 
+#[derive(Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameQuery {
+    /// `tiff` or `png`: the format the sweep stores its frames in (its `format`); another is
+    /// 406, not converted (a frame's file carries its record and its camera's tags, which a
+    /// conversion here could not copy whole), so a client asking for PNG of a TIFF sweep
+    /// learns it instead of receiving TIFF.
+    format: Option<FrameFormat>,
+}
+
 pub async fn frame(
     State(st): State<AppState>,
     Path((id, index)): Path<(String, usize)>,
+    QueryParams(q): QueryParams<FrameQuery>,
 ) -> Result<Response, ApiError> {
     let store = st.acq.store().clone();
     let key = id.clone();
@@ -534,11 +545,26 @@ pub async fn frame(
     .map_err(|e| storage_problem(&id, e))?;
     let (bytes, rec, modified) = found
         .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} has no stored frame {index}")))?;
-    let mime = if rec.file.ends_with(".png") {
-        "image/png"
+    let (stored, mime) = if rec.file.ends_with(".png") {
+        (FrameFormat::Png, "image/png")
     } else {
-        "image/tiff"
+        (FrameFormat::Tiff, "image/tiff")
     };
+    if let Some(asked) = q.format.filter(|&f| f != stored) {
+        return Err(ApiError::problem(
+            406,
+            "frame-format",
+            "The sweep stores its frames in another format",
+            format!(
+                "sweep {id:?} stores its frames as {}, not {}: ask for format={} (a sweep's \
+                 format is chosen when it starts: \"format\" in POST /v1/sweeps)",
+                stored.extension(),
+                asked.extension(),
+                stored.extension()
+            ),
+        )
+        .with_field("format"));
+    }
     // A stored frame never changes: its sweep, index, size and time name it.
     let etag = format!("\"{id}-{index}-{}-{modified}\"", bytes.len());
     let disposition = format!("inline; filename=\"{id}-{}\"", rec.file);
