@@ -111,16 +111,18 @@ fn an_unplugged_camera_fails_the_sweep_keeps_its_frames_and_recovers() {
     assert!((2..30).contains(&kept), "{kept}");
     let seqs = frames_are_whole(s.addr, &id, &m);
     assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
-    // Plugged back in, the next sweep runs.
+    // Plugged back in, the camera takes a frame in software (the run could not put its
+    // settings back while it was gone: it must not be left waiting for a trigger edge), and
+    // the next sweep runs.
     s.rig
         .camera_faults
         .disconnected
         .store(false, Ordering::SeqCst);
+    let r = http(s.addr, "GET", "/v1/camera/frame", "");
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
     let again = start(s.addr, 3);
-    assert_eq!(
-        wait_sweep(s.addr, &again, Duration::from_secs(30))["state"],
-        "completed"
-    );
+    let m = wait_sweep(s.addr, &again, Duration::from_secs(30));
+    assert_eq!(m["state"], "completed", "{m}");
 }
 
 #[test]

@@ -184,6 +184,20 @@ pub struct Rig {
     pub calibration: Option<Arc<ActiveCalibration>>,
 }
 
+/// Outside a triggered run the camera is never in hardware trigger. A run whose camera went
+/// away could not put its settings back and left it so (a camera's settings change only when
+/// it answers); the first use afterwards, under the camera's lock, puts back `intended`
+/// ([`Acquisition::settings_out_of_run`]) before anything else.
+pub(crate) fn out_of_run(
+    c: &mut dyn Camera,
+    intended: &crate::hardware::camera::CameraSettings,
+) -> Result<(), CameraError> {
+    if c.settings().trigger == crate::hardware::camera::TriggerMode::Hardware {
+        c.configure(intended)?;
+    }
+    Ok(())
+}
+
 /// What [`Acquisition::camera_view`] answers.
 pub type CameraView = (
     crate::hardware::camera::CameraInfo,
@@ -692,6 +706,12 @@ impl Acquisition {
             settings: applied,
         }));
         Ok(applied)
+    }
+
+    /// The settings the camera is to hold outside a triggered run: those last applied
+    /// ([`Acquisition::configure_camera`] never applies a hardware trigger).
+    pub(crate) fn settings_out_of_run(&self) -> crate::hardware::camera::CameraSettings {
+        lock(&self.camera_view).1
     }
 
     /// The camera's description and settings, without waiting for the camera.

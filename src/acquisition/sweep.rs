@@ -551,10 +551,12 @@ impl Acquisition {
     pub async fn capture(&self) -> Result<std::sync::Arc<Frame>, CameraError> {
         let mut last = CameraError::NotStarted;
         let mut timeouts = 0;
+        let intended = self.settings_out_of_run();
         for _ in 0..CAPTURE_TRIES {
             let cam = self.camera.clone();
             let r = tokio::task::spawn_blocking(move || {
                 let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
+                super::out_of_run(c.as_mut(), &intended)?;
                 let timeout = Duration::from_secs_f64(c.settings().exposure_us * 1e-6 + 2.0);
                 c.snap(timeout)
             })

@@ -141,11 +141,17 @@ impl CameraRun {
         let closing = Arc::new(AtomicBool::new(false));
         let (armed_tx, armed_rx) = tokio::sync::oneshot::channel();
         let cam = acq.camera.clone();
+        let intended = acq.settings_out_of_run();
         let flag = stop.clone();
         let last_frames = closing.clone();
         let thread = tokio::task::spawn_blocking(move || {
             let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
-            let before: CameraSettings = c.settings();
+            // What to put back: the camera's settings, unless a run before this one could not
+            // put back its own (`out_of_run`).
+            let before: CameraSettings = match c.settings() {
+                s if s.trigger == TriggerMode::Hardware => intended,
+                s => s,
+            };
             let armed = c
                 .configure(&CameraSettings {
                     trigger: TriggerMode::Hardware,
