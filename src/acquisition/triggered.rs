@@ -146,16 +146,16 @@ impl CameraRun {
         let last_frames = closing.clone();
         let thread = tokio::task::spawn_blocking(move || {
             let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
-            // What to put back: the camera's settings, unless a run before this one could not
-            // put back its own (`out_of_run`).
-            let before: CameraSettings = match c.settings() {
-                s if s.trigger == TriggerMode::Hardware => intended,
-                s => s,
-            };
-            let armed = c
-                .configure(&CameraSettings {
-                    trigger: TriggerMode::Hardware,
-                    ..before
+            // What to put back: the camera's settings, once a run before this one that could
+            // not put back its own has had them put back (`out_of_run`).
+            let armed = super::out_of_run(c.as_mut(), &intended);
+            let before: CameraSettings = c.settings();
+            let armed = armed
+                .and_then(|_| {
+                    c.configure(&CameraSettings {
+                        trigger: TriggerMode::Hardware,
+                        ..before
+                    })
                 })
                 .and_then(|_| c.start());
             let failed = armed.is_err();

@@ -335,8 +335,7 @@ fn fuse_on<E>(
         let pyramids = on_threads(images, batch, |image, k| {
             blend_ref.pyramids(Level::new(width, height, image), &won[k])
         });
-        let pixels: Vec<&[u32]> = batch.iter().map(|&k| won[k].as_slice()).collect();
-        blend.accumulate_batch(pyramids, &pixels, threads);
+        blend.accumulate_batch(pyramids, threads);
     }
     let mut composite = blend.finish().data;
     for v in &mut composite {

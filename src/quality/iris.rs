@@ -122,15 +122,10 @@ pub fn detect<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Opt
 /// the items' order (so what comes out is what one thread would give).
 fn on_two_threads<T: Sync, R: Send>(items: &[T], work: impl Fn(&[T]) -> Vec<R> + Sync) -> Vec<R> {
     let (first, second) = items.split_at(items.len() / 2);
-    std::thread::scope(|s| {
-        let other = s.spawn(|| work(first));
-        let mut later = work(second);
-        let mut all = other
-            .join()
-            .unwrap_or_else(|e| std::panic::resume_unwind(e));
-        all.append(&mut later);
-        all
-    })
+    super::composite::on_threads(vec![first, second], &[0, 1], |half, _| work(half))
+        .into_iter()
+        .flatten()
+        .collect()
 }
 
 /// The eye whose pupil the coarse search put at `c`, radius `r` (coarse px), if it is one.

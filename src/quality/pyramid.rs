@@ -338,9 +338,10 @@ impl Blend {
 }
 
 /// One frame's share of a [`MaskedBlend`], from [`MaskedBlend::pyramids`]: its finest band's
-/// values at the pixels it won, and its pyramids from the second level on.
+/// values at the pixels it won (`won`), and its pyramids from the second level on.
 #[derive(Debug, Clone)]
-pub struct MaskedPyramids {
+pub struct MaskedPyramids<'w> {
+    won: &'w [u32],
     fine: Vec<f32>,
     coarse: Option<(Vec<Level>, Vec<Level>)>,
 }
@@ -379,12 +380,16 @@ impl MaskedBlend {
 
     /// Frame `image`'s share, for the pixels `won` (row-major indices, each pixel won by one
     /// frame of the blend at most): the costly half, which needs nothing of the running sums.
-    pub fn pyramids(&self, image: Level, won: &[u32]) -> MaskedPyramids {
+    pub fn pyramids<'w>(&self, image: Level, won: &'w [u32]) -> MaskedPyramids<'w> {
         let w = self.width;
         let Some(coarse) = &self.coarse else {
             // One level: the band is the image.
             let fine = won.iter().map(|&p| image.data[p as usize]).collect();
-            return MaskedPyramids { fine, coarse: None };
+            return MaskedPyramids {
+                won,
+                fine,
+                coarse: None,
+            };
         };
         let g1 = reduce(&image);
         let fine = won
@@ -400,17 +405,18 @@ impl MaskedBlend {
         }
         let m1 = reduce(&Level::new(self.width, self.height, mask));
         MaskedPyramids {
+            won,
             fine,
             coarse: Some(coarse.pyramids(g1, m1)),
         }
     }
 
-    /// Adds a batch of shares from [`MaskedBlend::pyramids`], in order, `won[i]` the pixels
-    /// `batch[i]` was made for (the sums as [`Blend::accumulate_batch`] keeps them).
-    pub fn accumulate_batch(&mut self, batch: Vec<MaskedPyramids>, won: &[&[u32]], threads: usize) {
+    /// Adds a batch of shares from [`MaskedBlend::pyramids`], in order (the sums as
+    /// [`Blend::accumulate_batch`] keeps them).
+    pub fn accumulate_batch(&mut self, batch: Vec<MaskedPyramids>, threads: usize) {
         let mut pyramids = Vec::with_capacity(batch.len());
-        for (share, pixels) in batch.into_iter().zip(won) {
-            for (&p, &v) in pixels.iter().zip(&share.fine) {
+        for share in batch {
+            for (&p, &v) in share.won.iter().zip(&share.fine) {
                 self.fine[p as usize] = v;
             }
             pyramids.extend(share.coarse);
@@ -603,7 +609,7 @@ mod tests {
                     .map(|i| i as u32)
                     .collect();
                 let share = masked.pyramids(f.clone(), &won);
-                masked.accumulate_batch(vec![share], &[&won], 2);
+                masked.accumulate_batch(vec![share], 2);
             }
             assert_eq!(masked.finish(), plain.finish(), "{levels} levels");
         }
