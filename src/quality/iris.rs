@@ -30,6 +30,7 @@
 //! circles nest as an eye's do.
 
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// The reduced frame's larger side, at most (px): searches are made there.
 pub const COARSE_SIDE: usize = 320;
@@ -91,7 +92,11 @@ pub struct IrisMeasure {
 }
 
 /// The iris in a `width x height` frame of `pixels` (row-major, any bit depth), or `None`.
-pub fn detect<P: Copy + Into<f32>>(pixels: &[P], width: u32, height: u32) -> Option<IrisMeasure> {
+pub fn detect<P: Copy + Into<f32> + Sync>(
+    pixels: &[P],
+    width: u32,
+    height: u32,
+) -> Option<IrisMeasure> {
     let full = Gray::new(pixels, width as usize, height as usize)?;
     let coarse = full.reduced();
     let short = coarse.w.min(coarse.h) as f64;
@@ -129,8 +134,8 @@ fn on_two_threads<T: Sync, R: Send>(items: &[T], work: impl Fn(&[T]) -> Vec<R> +
 }
 
 /// The eye whose pupil the coarse search put at `c`, radius `r` (coarse px), if it is one.
-fn eye_about<P: Copy + Into<f32>>(
-    full: &Gray,
+fn eye_about<P: Copy + Into<f32> + Sync>(
+    full: &Gray<P>,
     coarse: &Gray,
     pixels: &[P],
     c: [f64; 2],
@@ -270,26 +275,33 @@ impl Fit {
     }
 }
 
-/// A grey image in f32, with bilinear samples at continuous pixel coordinates (pixel centres at
-/// integer + 0.5).
-struct Gray {
+/// A grey image, with bilinear samples at continuous pixel coordinates (pixel centres at
+/// integer + 0.5): the frame itself, read in place in its own bit depth (a copy of it in f32
+/// was a fifth of the detector's time), or an image the detector made, in f32.
+struct Gray<'a, P: Clone = f32> {
     w: usize,
     h: usize,
-    data: Vec<f32>,
+    data: Cow<'a, [P]>,
 }
 
-impl Gray {
-    fn new<P: Copy + Into<f32>>(pixels: &[P], w: usize, h: usize) -> Option<Gray> {
+impl<'a, P: Copy + Into<f32> + Sync> Gray<'a, P> {
+    fn new(pixels: &'a [P], w: usize, h: usize) -> Option<Gray<'a, P>> {
         (w >= 16 && h >= 16 && pixels.len() >= w * h).then(|| Gray {
             w,
             h,
-            data: pixels[..w * h].iter().map(|&p| p.into()).collect(),
+            data: Cow::Borrowed(&pixels[..w * h]),
         })
+    }
+
+    /// Sample `k` (row-major) as f32.
+    #[inline(always)]
+    fn value(&self, k: usize) -> f32 {
+        self.data[k].into()
     }
 
     /// Box-averaged by the least power of two that brings the larger side to at most
     /// [`COARSE_SIDE`] (pixel noise averaged away with it); at full size, a 3 x 3 box.
-    fn reduced(&self) -> Gray {
+    fn reduced(&self) -> Gray<'static> {
         let mut f = 1;
         while self.w.max(self.h) / f > COARSE_SIDE {
             f *= 2;
@@ -299,27 +311,43 @@ impl Gray {
         }
         let (w, h) = (self.w / f, self.h / f);
         let mut data = vec![0.0f32; w * h];
-        for y in 0..h * f {
-            let row = &self.data[y * self.w..y * self.w + w * f];
-            let out = &mut data[(y / f) * w..(y / f + 1) * w];
-            for (x, v) in row.iter().enumerate() {
-                out[x / f] += v;
+        // The f rows of each output row added column by column (a loop that vectorises),
+        // then each f columns of that: the same sums in another order, exact for 8- and
+        // 16-bit frames either way (at most 2^20, in a float of 24 bits).
+        let mut columns = vec![0.0f32; w * f];
+        for (y, out) in data.chunks_exact_mut(w).enumerate() {
+            columns.fill(0.0);
+            for j in 0..f {
+                let row = &self.data[(y * f + j) * self.w..][..w * f];
+                for (c, &p) in columns.iter_mut().zip(row) {
+                    *c += p.into();
+                }
+            }
+            for (o, block) in out.iter_mut().zip(columns.chunks_exact(f)) {
+                *o = block.iter().sum();
             }
         }
         let n = (f * f) as f32;
         data.iter_mut().for_each(|v| *v /= n);
-        Gray { w, h, data }
+        Gray {
+            w,
+            h,
+            data: Cow::Owned(data),
+        }
     }
 
     /// The mean over a (2 r + 1)^2 box about each pixel (the box clipped at the edges).
-    fn boxed(&self, r: usize) -> Gray {
+    fn boxed(&self, r: usize) -> Gray<'static> {
         let (w, h) = (self.w, self.h);
         let mut across = vec![0.0f32; w * h];
         for y in 0..h {
             for x in 0..w {
                 let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
-                across[y * w + x] =
-                    self.data[y * w + a..=y * w + b].iter().sum::<f32>() / (b - a + 1) as f32;
+                across[y * w + x] = self.data[y * w + a..=y * w + b]
+                    .iter()
+                    .map(|&p| p.into())
+                    .sum::<f32>()
+                    / (b - a + 1) as f32;
             }
         }
         let mut data = vec![0.0f32; w * h];
@@ -330,7 +358,11 @@ impl Gray {
                     (a..=b).map(|j| across[j * w + x]).sum::<f32>() / (b - a + 1) as f32;
             }
         }
-        Gray { w, h, data }
+        Gray {
+            w,
+            h,
+            data: Cow::Owned(data),
+        }
     }
 
     /// Bilinear sample at `(u, v)`, `None` off the image.
@@ -343,9 +375,9 @@ impl Gray {
         let (x0, y0) = ((x as usize).min(self.w - 2), (y as usize).min(self.h - 2));
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
         let k = y0 * self.w + x0;
-        let d = &self.data;
-        let top = f64::from(d[k]) * (1.0 - fx) + f64::from(d[k + 1]) * fx;
-        let bottom = f64::from(d[k + self.w]) * (1.0 - fx) + f64::from(d[k + self.w + 1]) * fx;
+        let d = |k: usize| f64::from(self.value(k));
+        let top = d(k) * (1.0 - fx) + d(k + 1) * fx;
+        let bottom = d(k + self.w) * (1.0 - fx) + d(k + self.w + 1) * fx;
         Some(top * (1.0 - fy) + bottom * fy)
     }
 
@@ -374,7 +406,7 @@ impl Gray {
     fn dark_spots(&self, n: usize) -> Vec<[f64; 2]> {
         let b = self.boxed(2);
         let (w, h) = (self.w, self.h);
-        let mut sorted = b.data.clone();
+        let mut sorted = b.data.to_vec();
         let mid = sorted.len() / 2;
         let median = *sorted.select_nth_unstable_by(mid, f32::total_cmp).1;
         let lowest = b.data.iter().copied().fold(f32::INFINITY, f32::min);
