@@ -7,81 +7,35 @@
 //! on a watch channel.
 
 pub mod bound;
+mod camera_state;
 pub mod event_body;
 pub mod events;
 pub mod frame_file;
 pub mod lease;
 pub mod metrics;
+mod operations;
 pub mod products;
 pub mod storage;
 pub mod sweep;
 mod triggered;
 
 use crate::calibration::profile::ActiveCalibration;
-use crate::hardware::camera::{Camera, CameraError, Frame};
+use crate::hardware::camera::{Camera, CameraError};
 use crate::hardware::stage::{Stage, StageError, StageStatus};
 use crate::optics::{Axis, Imaging, Lens, Pose, RigGeometry, RigOptics, SensorGrid};
-use event_body::{CameraNews, EventBody, LinkNews, StageNews, StageSummary, SweepNews};
+use event_body::{EventBody, LinkNews, StageNews, StageSummary, SweepNews};
 use events::EventBus;
 use lease::MotionLease;
 use metrics::Metrics;
-use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use storage::SweepStore;
 use tokio::sync::watch;
 
-/// What an operation does: a move or a homing, or a calibration session's solve (which moves
-/// nothing).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum OperationKind {
-    Move,
-    Home,
-    Calibrate,
-    /// A calibration view at best focus: a focal sweep over the board, then the view.
-    Focus,
-    /// Focus by the image (`POST /v1/autofocus`): a focus search along one axis, then a move
-    /// to its peak.
-    Autofocus,
-    /// A sweep's products (`acquisition::products`), asked for as its composite.
-    Composite,
-    /// A sweep's products, asked for as its depth.
-    Depth,
-}
-
-impl OperationKind {
-    /// A move, a homing or a focal search: a sweep waits for it.
-    pub fn moves(self) -> bool {
-        !matches!(
-            self,
-            OperationKind::Calibrate | OperationKind::Composite | OperationKind::Depth
-        )
-    }
-}
-
-/// Where an operation is: running, then succeeded or failed (with the error).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum OperationState {
-    Running,
-    Succeeded,
-    Failed,
-}
-
-/// A long operation (move or homing) and how it ended.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-pub struct Operation {
-    pub id: u64,
-    pub kind: OperationKind,
-    pub state: OperationState,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-    /// The stage error's kind when it failed ("needs_home", "link_down", ...).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error_kind: Option<String>,
-}
+use camera_state::Captured;
+pub use camera_state::{ConfigureError, FrameSource};
+pub use operations::{Operation, OperationKind, OperationState};
 
 /// Locks a mutex whether or not a panic poisoned it. Every critical section on the
 /// controller's locks is one insert, remove, swap or clone, so the data behind a poisoned lock
@@ -90,9 +44,6 @@ pub struct Operation {
 pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
-
-/// Operations kept for `GET /v1/operations/{id}`.
-const OPERATIONS_KEPT: usize = 1000;
 
 /// How often the link's retransmissions and damaged frames are reported ("link" events).
 const LINK_REPORT_PERIOD: std::time::Duration = std::time::Duration::from_secs(1);
@@ -203,25 +154,6 @@ pub type CameraView = (
     crate::hardware::camera::CameraInfo,
     crate::hardware::camera::CameraSettings,
 );
-
-/// A frame and when it was captured.
-type Captured = (std::time::Instant, Arc<Frame>);
-
-/// Where a viewer's frame came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum FrameSource {
-    /// Captured for this request (or for a viewer that asked at the same moment).
-    Fresh,
-    /// The running sweep's newest frame: viewers never take the camera from a sweep.
-    Sweep,
-}
-
-/// Why the camera settings were not changed.
-#[derive(Debug)]
-pub enum ConfigureError {
-    Busy(MotionBusy),
-    Camera(CameraError),
-}
 
 impl Acquisition {
     /// Starts the controller: recovers the store, and begins logging the stage's state changes
@@ -405,119 +337,6 @@ impl Acquisition {
         });
     }
 
-    fn begin_operation(&self, kind: OperationKind) -> u64 {
-        let id = self.next_op.fetch_add(1, Ordering::SeqCst);
-        let mut ops = lock(&self.ops);
-        while ops.len() >= OPERATIONS_KEPT {
-            let Some(oldest) = ops.keys().next().copied() else {
-                break;
-            };
-            ops.remove(&oldest);
-        }
-        ops.insert(
-            id,
-            Operation {
-                id,
-                kind,
-                state: OperationState::Running,
-                error: None,
-                error_kind: None,
-            },
-        );
-        drop(ops);
-        self.events.publish(EventBody::Operation(Operation {
-            id,
-            kind,
-            state: OperationState::Running,
-            error: None,
-            error_kind: None,
-        }));
-        id
-    }
-
-    fn finish_operation(&self, id: u64, result: Result<(), StageError>) {
-        self.end_operation(
-            id,
-            result.map_err(|e| (e.to_string(), stage_error_kind(&e).to_string())),
-        );
-    }
-
-    /// Starts an operation that moves nothing (a calibration's solve): `job` runs off the
-    /// async workers, and its error (a message and a kind) is the operation's.
-    pub fn start_job(
-        &self,
-        kind: OperationKind,
-        job: impl FnOnce() -> Result<(), (String, String)> + Send + 'static,
-    ) -> u64 {
-        let id = self.begin_operation(kind);
-        let acq = self.clone();
-        tokio::spawn(async move {
-            let r = tokio::task::spawn_blocking(job)
-                .await
-                .unwrap_or_else(|e| Err((format!("the job panicked: {e}"), "internal".into())));
-            acq.end_operation(id, r);
-        });
-        id
-    }
-
-    /// Starts an operation that moves the rig by steps of its own (a focal search): refused
-    /// while a sweep runs, as a move is, and while a move, homing or another such job runs;
-    /// `job` gets the controller and its error (a message
-    /// and a kind) is the operation's.
-    pub fn start_motion_job<F, Fut>(&self, kind: OperationKind, job: F) -> Result<u64, MotionBusy>
-    where
-        F: FnOnce(Acquisition) -> Fut + Send + 'static,
-        Fut: std::future::Future<Output = Result<(), (String, String)>> + Send + 'static,
-    {
-        // Under the sweeps lock, which every motion job also takes: two cannot both find the
-        // rig free.
-        let running = lock(&self.sweeps);
-        if let Some(id) = running.keys().next() {
-            return Err(MotionBusy::Sweep(id.clone()));
-        }
-        if let Some(op) = self.running_operation() {
-            return Err(MotionBusy::Operation(op));
-        }
-        let id = self.begin_operation(kind);
-        drop(running);
-        let acq = self.clone();
-        tokio::spawn(async move {
-            let r = job(acq.clone()).await;
-            acq.end_operation(id, r);
-        });
-        Ok(id)
-    }
-
-    fn end_operation(&self, id: u64, result: Result<(), (String, String)>) {
-        let mut ops = lock(&self.ops);
-        let Some(op) = ops.get_mut(&id) else {
-            return;
-        };
-        match result {
-            Ok(()) => op.state = OperationState::Succeeded,
-            Err((error, kind)) => {
-                op.state = OperationState::Failed;
-                op.error = Some(error);
-                op.error_kind = Some(kind);
-            }
-        }
-        let event = EventBody::Operation(op.clone());
-        drop(ops);
-        self.events.publish(event);
-    }
-
-    pub fn operation(&self, id: u64) -> Option<Operation> {
-        lock(&self.ops).get(&id).cloned()
-    }
-
-    pub fn running_operations(&self) -> usize {
-        let moves = lock(&self.ops)
-            .values()
-            .filter(|o| o.state == OperationState::Running)
-            .count();
-        moves + self.running_sweeps().len()
-    }
-
     pub fn running_sweeps(&self) -> Vec<String> {
         lock(&self.sweeps).keys().cloned().collect()
     }
@@ -612,116 +431,6 @@ impl Acquisition {
             }));
         tracing::info!("faults cleared");
         Ok(())
-    }
-
-    /// Follows the newest captured frame.
-    pub fn latest_frame(&self) -> watch::Receiver<Option<Arc<crate::hardware::camera::Frame>>> {
-        self.latest.subscribe()
-    }
-
-    /// The camera stopped delivering (gone, stopped, silent): one "camera" event until a good
-    /// frame clears it, and the last triggered run's clock forgotten (the camera may come
-    /// back with a clock of its own).
-    pub(crate) fn camera_failed(&self, e: &CameraError) {
-        *lock(&self.known_clock) = None;
-        if !self.camera_failing.swap(true, Ordering::SeqCst) {
-            self.events.publish(EventBody::Camera(CameraNews::Failing {
-                delivering: false,
-                error: e.to_string(),
-            }));
-        }
-    }
-
-    pub(crate) fn show(&self, shared: &Arc<Frame>) {
-        let shared = shared.clone();
-        *lock(&self.last_frame) = Some((std::time::Instant::now(), shared.clone()));
-        if self.latest.receiver_count() > 0 {
-            self.latest.send_replace(Some(shared));
-        }
-    }
-
-    /// A frame for a viewer (`GET /v1/camera/frame`, the live view). While a sweep runs it is
-    /// the sweep's newest frame: a viewer never takes the camera from a sweep. Otherwise one
-    /// capture serves every viewer that asked while it ran.
-    pub async fn frame_for_viewer(&self) -> Result<(Arc<Frame>, FrameSource), CameraError> {
-        let asked = std::time::Instant::now();
-        let newest = || {
-            lock(&self.last_frame)
-                .as_ref()
-                .map(|(at, f)| (*at, f.clone()))
-        };
-        if !self.running_sweeps().is_empty() {
-            return newest()
-                .map(|(_, f)| (f, FrameSource::Sweep))
-                .ok_or(CameraError::NotStarted);
-        }
-        let _one_at_a_time = self.viewer_gate.lock().await;
-        if let Some((at, f)) = newest() {
-            if at >= asked {
-                return Ok((f, FrameSource::Fresh));
-            }
-        }
-        if !self.running_sweeps().is_empty() {
-            return newest()
-                .map(|(_, f)| (f, FrameSource::Sweep))
-                .ok_or(CameraError::NotStarted);
-        }
-        Ok((self.capture().await?, FrameSource::Fresh))
-    }
-
-    /// Applies camera settings, refused while a sweep runs; a sweep cannot start while they are
-    /// being applied (the check and the mark are made under the lock that registers sweeps).
-    pub async fn configure_camera(
-        &self,
-        settings: crate::hardware::camera::CameraSettings,
-    ) -> Result<crate::hardware::camera::CameraSettings, ConfigureError> {
-        {
-            let running = lock(&self.sweeps);
-            if let Some(id) = running.keys().next() {
-                return Err(ConfigureError::Busy(MotionBusy::Sweep(id.clone())));
-            }
-            self.camera_busy.store(true, Ordering::SeqCst);
-        }
-        struct Done(Arc<std::sync::atomic::AtomicBool>);
-        impl Drop for Done {
-            fn drop(&mut self) {
-                self.0.store(false, Ordering::SeqCst);
-            }
-        }
-        let _done = Done(self.camera_busy.clone());
-        let cam = self.camera.clone();
-        let applied = tokio::task::spawn_blocking(move || {
-            let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
-            let info = c.info();
-            crate::hardware::camera::validate_settings(&settings, info.width_px, info.height_px)?;
-            c.configure(&settings)?;
-            Ok::<_, CameraError>((c.info(), c.settings()))
-        })
-        .await
-        .unwrap_or_else(|e| Err(CameraError::Backend(e.to_string())))
-        .map_err(ConfigureError::Camera)?;
-        let (info, applied) = applied;
-        *lock(&self.camera_view) = (info, applied);
-        self.events.publish(EventBody::Camera(CameraNews::Settings {
-            settings: applied,
-        }));
-        Ok(applied)
-    }
-
-    /// The settings the camera is to hold outside a triggered run: those last applied
-    /// ([`Acquisition::configure_camera`] never applies a hardware trigger).
-    pub(crate) fn settings_out_of_run(&self) -> crate::hardware::camera::CameraSettings {
-        lock(&self.camera_view).1
-    }
-
-    /// The camera's description and settings, without waiting for the camera.
-    pub fn camera_view(&self) -> CameraView {
-        lock(&self.camera_view).clone()
-    }
-
-    /// Whether the camera is being reconfigured (a sweep waits).
-    pub(crate) fn camera_busy(&self) -> bool {
-        self.camera_busy.load(Ordering::SeqCst)
     }
 
     /// The axes this rig has.
