@@ -4,13 +4,24 @@
 
 use super::event_body::{CameraNews, EventBody};
 use super::{lock, Acquisition, CameraView, MotionBusy};
-use crate::hardware::camera::{CameraError, Frame};
+use crate::hardware::camera::{Camera, CameraError, CameraSettings, Frame, TriggerMode};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use tokio::sync::watch;
 
 /// A frame and when it was captured.
 pub(super) type Captured = (std::time::Instant, Arc<Frame>);
+
+/// Outside a triggered run the camera is never in hardware trigger. A run whose camera went
+/// away could not put its settings back and left it so (a camera's settings change only when
+/// it answers); the first use afterwards, under the camera's lock, puts back `intended`
+/// ([`Acquisition::settings_out_of_run`]) before anything else.
+pub(crate) fn out_of_run(c: &mut dyn Camera, intended: &CameraSettings) -> Result<(), CameraError> {
+    if c.settings().trigger == TriggerMode::Hardware {
+        c.configure(intended)?;
+    }
+    Ok(())
+}
 
 /// Where a viewer's frame came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,7 +41,7 @@ pub enum ConfigureError {
 
 impl Acquisition {
     /// Follows the newest captured frame.
-    pub fn latest_frame(&self) -> watch::Receiver<Option<Arc<crate::hardware::camera::Frame>>> {
+    pub fn latest_frame(&self) -> watch::Receiver<Option<Arc<Frame>>> {
         self.latest.subscribe()
     }
 
@@ -88,8 +99,8 @@ impl Acquisition {
     /// being applied (the check and the mark are made under the lock that registers sweeps).
     pub async fn configure_camera(
         &self,
-        settings: crate::hardware::camera::CameraSettings,
-    ) -> Result<crate::hardware::camera::CameraSettings, ConfigureError> {
+        settings: CameraSettings,
+    ) -> Result<CameraSettings, ConfigureError> {
         {
             let running = lock(&self.sweeps);
             if let Some(id) = running.keys().next() {
@@ -125,7 +136,7 @@ impl Acquisition {
 
     /// The settings the camera is to hold outside a triggered run: those last applied
     /// ([`Acquisition::configure_camera`] never applies a hardware trigger).
-    pub(crate) fn settings_out_of_run(&self) -> crate::hardware::camera::CameraSettings {
+    pub(crate) fn settings_out_of_run(&self) -> CameraSettings {
         lock(&self.camera_view).1
     }
 

@@ -20,7 +20,7 @@ pub mod sweep;
 mod triggered;
 
 use crate::calibration::profile::ActiveCalibration;
-use crate::hardware::camera::{Camera, CameraError};
+use crate::hardware::camera::Camera;
 use crate::hardware::stage::{Stage, StageError, StageStatus};
 use crate::optics::{Axis, Imaging, Lens, Pose, RigGeometry, RigOptics, SensorGrid};
 use event_body::{EventBody, LinkNews, StageNews, StageSummary, SweepNews};
@@ -133,20 +133,6 @@ pub struct Acquisition {
 pub struct Rig {
     pub optics: RigOptics,
     pub calibration: Option<Arc<ActiveCalibration>>,
-}
-
-/// Outside a triggered run the camera is never in hardware trigger. A run whose camera went
-/// away could not put its settings back and left it so (a camera's settings change only when
-/// it answers); the first use afterwards, under the camera's lock, puts back `intended`
-/// ([`Acquisition::settings_out_of_run`]) before anything else.
-pub(crate) fn out_of_run(
-    c: &mut dyn Camera,
-    intended: &crate::hardware::camera::CameraSettings,
-) -> Result<(), CameraError> {
-    if c.settings().trigger == crate::hardware::camera::TriggerMode::Hardware {
-        c.configure(intended)?;
-    }
-    Ok(())
 }
 
 /// What [`Acquisition::camera_view`] answers.

@@ -73,24 +73,16 @@ impl Acquisition {
             };
             ops.remove(&oldest);
         }
-        ops.insert(
-            id,
-            Operation {
-                id,
-                kind,
-                state: OperationState::Running,
-                error: None,
-                error_kind: None,
-            },
-        );
-        drop(ops);
-        self.events.publish(EventBody::Operation(Operation {
+        let op = Operation {
             id,
             kind,
             state: OperationState::Running,
             error: None,
             error_kind: None,
-        }));
+        };
+        ops.insert(id, op.clone());
+        drop(ops);
+        self.events.publish(EventBody::Operation(op));
         id
     }
 

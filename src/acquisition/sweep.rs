@@ -556,7 +556,7 @@ impl Acquisition {
             let cam = self.camera.clone();
             let r = tokio::task::spawn_blocking(move || {
                 let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
-                super::out_of_run(c.as_mut(), &intended)?;
+                super::camera_state::out_of_run(c.as_mut(), &intended)?;
                 let timeout = Duration::from_secs_f64(c.settings().exposure_us * 1e-6 + 2.0);
                 c.snap(timeout)
             })

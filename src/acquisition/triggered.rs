@@ -148,7 +148,7 @@ impl CameraRun {
             let mut c = cam.lock().unwrap_or_else(|e| e.into_inner());
             // What to put back: the camera's settings, once a run before this one that could
             // not put back its own has had them put back (`out_of_run`).
-            let armed = super::out_of_run(c.as_mut(), &intended);
+            let armed = super::camera_state::out_of_run(c.as_mut(), &intended);
             let before: CameraSettings = c.settings();
             let armed = armed
                 .and_then(|_| {
