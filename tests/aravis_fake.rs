@@ -316,9 +316,18 @@ fn ours_fps(size: u32) -> (f64, u64, u64, u64, Option<u32>) {
     )
 }
 
-/// arv-camera-test's median frame rate, with the camera's packet size or `packet` bytes, and
-/// the frame errors it reported in the seconds the median is over.
-fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
+/// What [`arv_camera_test`] reports: its median frame rate, the frame errors in the seconds
+/// the median is over, and its stream's missing packets and frames (from the statistics it
+/// prints when interrupted; `None` if it printed none).
+struct Reference {
+    fps: f64,
+    errors: u64,
+    missing_packets: Option<u64>,
+    missing_frames: Option<u64>,
+}
+
+/// arv-camera-test's figures ([`Reference`]), with the camera's packet size or `packet` bytes.
+fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<Reference> {
     let packet = packet.map(|p| vec!["-i".to_string(), p.to_string()]);
     let mut child = Command::new("stdbuf")
         .args(["-oL", "arv-camera-test-0.8", "-n", "127.0.0.1"])
@@ -337,6 +346,7 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
     let out = child.stdout.take()?;
     let start = Instant::now();
     let mut rates = Vec::new();
+    let (mut missing_packets, mut missing_frames, mut interrupted) = (None, None, false);
     for line in BufReader::new(out).lines() {
         let Ok(line) = line else { break };
         if let Some(v) = line
@@ -344,7 +354,7 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
             .next()
             .and_then(|w| w.parse::<f64>().ok())
         {
-            if line.contains("frames/s") {
+            if line.contains("frames/s") && !interrupted {
                 // "%3d frames/s - %7.3g MiB/s[ - %d error(s)]"
                 let errors = line
                     .split(" - ")
@@ -354,7 +364,27 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
                 rates.push((v, errors));
             }
         }
-        if start.elapsed().as_secs_f64() > SECONDS + 1.0 {
+        // Its stream's statistics, printed when it is interrupted: "n_missing_packets = N".
+        let stat = |name: &str| {
+            line.strip_prefix(name)
+                .and_then(|rest| rest.trim_start().strip_prefix('='))
+                .and_then(|v| v.trim().parse::<u64>().ok())
+        };
+        if let Some(n) = stat("n_missing_packets") {
+            missing_packets = Some(n);
+        }
+        if let Some(n) = stat("n_missing_frames") {
+            missing_frames = Some(n);
+        }
+        if start.elapsed().as_secs_f64() > SECONDS + 1.0 && !interrupted {
+            // SIGINT, as a user's ^C: it stops and prints its statistics, read to the end.
+            // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
+            unsafe {
+                libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+            }
+            interrupted = true;
+        }
+        if start.elapsed().as_secs_f64() > SECONDS + 5.0 {
             break;
         }
     }
@@ -365,7 +395,12 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<(f64, u64)> {
     let errors = kept.iter().map(|r| r.1).sum();
     let mut r: Vec<f64> = kept.iter().map(|r| r.0).collect();
     r.sort_by(f64::total_cmp);
-    r.get(r.len() / 2).map(|&m| (m, errors))
+    r.get(r.len() / 2).map(|&fps| Reference {
+        fps,
+        errors,
+        missing_packets,
+        missing_frames,
+    })
 }
 
 #[test]
@@ -383,6 +418,8 @@ fn frame_rate_figures_next_to_arv_camera_test() {
     for size in [512u32, 1024] {
         let (mut ours, mut reference, mut same_packets) = (vec![], vec![], vec![]);
         let mut reference_errors = [0u64; 2];
+        // Summed over the rounds; None while any round printed no statistics.
+        let mut reference_missing = [Some((0u64, 0u64)); 2];
         let (mut errors, mut underruns, mut missing, mut packet) = (0, 0, 0, None);
         for _ in 0..ROUNDS {
             // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
@@ -391,15 +428,22 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             (errors, underruns, missing, packet) = (errors + e, underruns + u, missing + m, p);
             ours.push(fps);
             std::thread::sleep(Duration::from_millis(3500));
-            if let Some((fps, e)) = arv_camera_test(size, None) {
-                reference.push(fps);
-                reference_errors[0] += e;
+            let tally = |m: &mut Option<(u64, u64)>, r: &Reference| {
+                *m = m
+                    .zip(r.missing_packets.zip(r.missing_frames))
+                    .map(|((p, f), (rp, rf))| (p + rp, f + rf));
+            };
+            if let Some(r) = arv_camera_test(size, None) {
+                reference.push(r.fps);
+                reference_errors[0] += r.errors;
+                tally(&mut reference_missing[0], &r);
             }
             std::thread::sleep(Duration::from_millis(3500));
             // The same packet size as ours: what is left is the frame loop's own cost.
-            if let Some((fps, e)) = arv_camera_test(size, packet) {
-                same_packets.push(fps);
-                reference_errors[1] += e;
+            if let Some(r) = arv_camera_test(size, packet) {
+                same_packets.push(r.fps);
+                reference_errors[1] += r.errors;
+                tally(&mut reference_missing[1], &r);
             }
         }
         let (fps, reference, same_packets) = (
@@ -417,9 +461,13 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             "scheimd_missing_packets": missing,
             "arv_camera_test_fps": reference,
             "arv_camera_test_frame_errors": reference_errors[0],
+            "arv_camera_test_missing_packets": reference_missing[0].map(|m| m.0),
+            "arv_camera_test_missing_frames": reference_missing[0].map(|m| m.1),
             "scheimd_over_arv_camera_test": fps.zip(reference).map(|(a, b)| a / b),
             "arv_camera_test_same_packet_size_fps": same_packets,
             "arv_camera_test_same_packet_size_frame_errors": reference_errors[1],
+            "arv_camera_test_same_packet_size_missing_packets": reference_missing[1].map(|m| m.0),
+            "arv_camera_test_same_packet_size_missing_frames": reference_missing[1].map(|m| m.1),
             "scheimd_over_arv_camera_test_same_packet_size":
                 fps.zip(same_packets).map(|(a, b)| a / b),
         }));
