@@ -113,7 +113,14 @@ try {
   await step('drag-volume', async () => {
     const centreBefore = await page.getAttribute('#coverage', 'data-center');
     const textBefore = await page.textContent('#coverage');
-    const box = await page.locator('#view-yz rect.volume').boundingBox();
+    // The page redraws its views on every status poll (500 ms), replacing the rect; a
+    // locator's boundingBox() can resolve the old one just before it is detached and answer
+    // null. The box is read in one evaluation in the page instead, retried until it is drawn.
+    const box = await (await page.waitForFunction(() => {
+      const e = document.querySelector('#view-yz rect.volume');
+      const r = e && e.getBoundingClientRect();
+      return r && r.width > 0 && r.height > 0 ? { x: r.x, y: r.y, width: r.width, height: r.height } : null;
+    }, null, { timeout: 5000 })).jsonValue();
     const x = box.x + box.width / 2;
     const y = box.y + box.height / 2;
     await page.mouse.move(x, y);
