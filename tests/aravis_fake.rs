@@ -266,13 +266,26 @@ const SECONDS: f64 = 4.0;
 /// Rounds of each frame-rate figure, taken in turn.
 const ROUNDS: usize = 3;
 
+/// What [`ours_fps`] measures.
+struct Ours {
+    /// Frames per second, the median of the seconds after the first.
+    fps: f64,
+    /// Frame errors (dropped or incomplete) in those seconds.
+    errors: u64,
+    /// Frame errors in the first second (start-up), not in the median's seconds.
+    first_second_errors: u64,
+    /// The stream's underruns and missing packets, from the start.
+    underruns: u64,
+    missing_packets: u64,
+    packet_size: Option<u32>,
+}
+
 /// Our frame loop's frame rate, as arv-camera-test states its own: frames counted in each
 /// second from the start of acquisition, the first second dropped (start-up), the median of
-/// the rest. Also the frame errors in those seconds, the stream's underruns and missing packets
-/// (from the start), and the packet size.
-fn ours_fps(size: u32) -> (f64, u64, u64, u64, Option<u32>) {
+/// the rest; and its losses ([`Ours`]).
+fn ours_fps(size: u32) -> Ours {
     let mut cam = AravisCamera::open(Some("127.0.0.1")).expect("fake camera");
-    let packet = cam.packet_size();
+    let packet_size = cam.packet_size();
     cam.configure(&CameraSettings {
         exposure_us: EXPOSURE_US,
         gain_db: 0.0,
@@ -290,7 +303,7 @@ fn ours_fps(size: u32) -> (f64, u64, u64, u64, Option<u32>) {
     cam.start().unwrap();
     let t0 = Instant::now();
     let mut per_second = vec![0u64; SECONDS as usize + 1];
-    let mut errors = 0u64;
+    let mut errors_per_second = vec![0u64; SECONDS as usize + 1];
     loop {
         let got = cam.next_frame(Duration::from_secs(1));
         let second = t0.elapsed().as_secs() as usize;
@@ -299,21 +312,21 @@ fn ours_fps(size: u32) -> (f64, u64, u64, u64, Option<u32>) {
         }
         match got {
             Ok(_) => per_second[second] += 1,
-            Err(_) if second > 0 => errors += 1,
-            Err(_) => {}
+            Err(_) => errors_per_second[second] += 1,
         }
     }
-    let (underruns, missing) = cam.stream_statistics().map_or((0, 0), |s| (s.2, s.3));
+    let (underruns, missing_packets) = cam.stream_statistics().map_or((0, 0), |s| (s.2, s.3));
     cam.stop().unwrap();
     let mut rates: Vec<u64> = per_second.into_iter().skip(1).collect();
     rates.sort_unstable();
-    (
-        rates[rates.len() / 2] as f64,
-        errors,
+    Ours {
+        fps: rates[rates.len() / 2] as f64,
+        errors: errors_per_second[1..].iter().sum(),
+        first_second_errors: errors_per_second[0],
         underruns,
-        missing,
-        packet,
-    )
+        missing_packets,
+        packet_size,
+    }
 }
 
 /// What [`arv_camera_test`] reports: its median frame rate, the frame errors in the seconds
@@ -420,13 +433,18 @@ fn frame_rate_figures_next_to_arv_camera_test() {
         let mut reference_errors = [0u64; 2];
         // Summed over the rounds; None while any round printed no statistics.
         let mut reference_missing = [Some((0u64, 0u64)); 2];
-        let (mut errors, mut underruns, mut missing, mut packet) = (0, 0, 0, None);
+        let (mut errors, mut first_second_errors, mut underruns, mut missing) = (0, 0, 0, 0);
+        let mut packet = None;
         for _ in 0..ROUNDS {
             // Let the previous controller's heartbeat (3 s on the fake camera) lapse.
             std::thread::sleep(Duration::from_millis(3500));
-            let (fps, e, u, m, p) = ours_fps(size);
-            (errors, underruns, missing, packet) = (errors + e, underruns + u, missing + m, p);
-            ours.push(fps);
+            let o = ours_fps(size);
+            errors += o.errors;
+            first_second_errors += o.first_second_errors;
+            underruns += o.underruns;
+            missing += o.missing_packets;
+            packet = o.packet_size;
+            ours.push(o.fps);
             std::thread::sleep(Duration::from_millis(3500));
             let tally = |m: &mut Option<(u64, u64)>, r: &Reference| {
                 *m = m
@@ -457,6 +475,7 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             "scheimd_fps": fps,
             "scheimd_packet_size": packet,
             "scheimd_frame_errors": errors,
+            "scheimd_first_second_frame_errors": first_second_errors,
             "scheimd_underruns": underruns,
             "scheimd_missing_packets": missing,
             "arv_camera_test_fps": reference,

@@ -8,6 +8,7 @@ use super::camera::{
     validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
     PixelFormat, Roi, TriggerInput, TriggerMode,
 };
+use aravis::glib::prelude::Cast;
 use aravis::prelude::*;
 use aravis::{AcquisitionMode, Buffer, BufferStatus, Stream};
 use std::time::Duration;
@@ -304,6 +305,17 @@ impl Camera for AravisCamera {
         }
         let payload = self.camera.payload().map_err(backend)? as usize;
         let stream = self.camera.create_stream().map_err(backend)?;
+        // GigE Vision: the kernel's receive buffer for the stream socket sized to a whole
+        // frame (Aravis's "auto" policy) instead of the system default (212 992 bytes on
+        // Debian: 1.7 ms of a saturated gigabit link, 0.2 ms of the fake camera's 1 GB/s on
+        // loopback). Packets that arrive while the stream thread is descheduled wait there
+        // instead of being dropped; Aravis's guide to Ethernet cameras recommends it under CPU
+        // load, which is where the daemon is during a sweep. The kernel caps it at
+        // net.core.rmem_max.
+        if let Some(gv) = stream.downcast_ref::<aravis::GvStream>() {
+            gv.set_socket_buffer(aravis::GvStreamSocketBuffer::Auto);
+            gv.set_socket_buffer_size(0);
+        }
         for _ in 0..POOL {
             stream.push_buffer(Buffer::new_allocate(payload));
         }
