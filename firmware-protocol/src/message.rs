@@ -7,6 +7,23 @@ pub const ALL_AXES: u8 = 0xFF;
 /// Most axes one [`Request::QueueStep`] can move (its axis mask is one byte).
 pub const STEP_AXES: usize = 8;
 
+/// The trigger output's configuration, as `TriggerSetup` (0x15) carries it and a device holds
+/// it until the next one or a reset: which line, its polarity and pulse width, how long the
+/// axes of a step stand still before it fires, and how long after it fires the next step may
+/// start moving (the camera's exposure, and its readout on a rolling shutter).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TriggerConfig {
+    pub line: u8,
+    /// 0: the pulse is high (rising edge), 1: low (falling edge).
+    pub polarity: u8,
+    pub pulse_us: u16,
+    /// Every axis of a step has stood still this long before the pulse (counted from its last
+    /// motion: an axis the step did not move has stood still since its last move).
+    pub settle_us: u32,
+    /// The pose is held this long after the edge before the next step moves.
+    pub dwell_us: u32,
+}
+
 /// Steps a device holds queued for its trigger output (PROTOCOL.md, "Triggered runs"): a host
 /// keeps at most this many queued and not yet fired.
 pub const STEP_QUEUE: usize = 16;
@@ -38,17 +55,8 @@ pub enum Request {
     EmergencyStop,
     /// 0x14: clear latched faults.
     ClearFaults,
-    /// 0x15: configure the trigger output: which line, its polarity and pulse width, how long
-    /// the axes of a step stand still before it fires, and how long after it fires the next
-    /// step may start moving (the camera's exposure, and its readout on a rolling shutter).
-    TriggerSetup {
-        line: u8,
-        /// 0: the pulse is high (rising edge), 1: low (falling edge).
-        polarity: u8,
-        pulse_us: u16,
-        settle_us: u32,
-        dwell_us: u32,
-    },
+    /// 0x15: configure the trigger output ([`TriggerConfig`]).
+    TriggerSetup(TriggerConfig),
     /// 0x16: append one step to the trigger queue: move the axes whose bit is set in `axes` to
     /// `targets[axis]` (absolute steps), together; when all stand still and `settle_us` has
     /// passed, fire the trigger; `dwell_us` later, start the next queued step. Its `step` id
@@ -344,13 +352,13 @@ impl Request {
             Request::Stop { axis } => w.u8(0x12).u8(axis),
             Request::EmergencyStop => w.u8(0x13),
             Request::ClearFaults => w.u8(0x14),
-            Request::TriggerSetup {
+            Request::TriggerSetup(TriggerConfig {
                 line,
                 polarity,
                 pulse_us,
                 settle_us,
                 dwell_us,
-            } => w
+            }) => w
                 .u8(0x15)
                 .u8(line)
                 .u8(polarity)
@@ -394,7 +402,7 @@ impl Request {
             0x12 => Request::Stop { axis: r.u8()? },
             0x13 => Request::EmergencyStop,
             0x14 => Request::ClearFaults,
-            0x15 => Request::TriggerSetup {
+            0x15 => Request::TriggerSetup(TriggerConfig {
                 line: r.u8()?,
                 polarity: match r.u8()? {
                     p @ (0 | 1) => p,
@@ -403,7 +411,7 @@ impl Request {
                 pulse_us: r.u16()?,
                 settle_us: r.u32()?,
                 dwell_us: r.u32()?,
-            },
+            }),
             0x16 => {
                 let step = r.u16()?;
                 let axes = r.u8()?;

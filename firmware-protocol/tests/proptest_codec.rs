@@ -2,7 +2,7 @@
 //! panics on arbitrary bytes and never accepts a frame whose bytes were altered.
 
 use firmware_protocol::frame::{encode_frame, FrameDecoder, Header};
-use firmware_protocol::message::{DeviceMessage, Event, EventKind, Request, Status};
+use firmware_protocol::message::{DeviceMessage, Event, EventKind, Request, Status, TriggerConfig};
 use proptest::prelude::*;
 
 fn request() -> impl Strategy<Value = Request> {
@@ -31,13 +31,13 @@ fn request() -> impl Strategy<Value = Request> {
             any::<u32>()
         )
             .prop_map(|(line, polarity, pulse_us, settle_us, dwell_us)| {
-                Request::TriggerSetup {
+                Request::TriggerSetup(TriggerConfig {
                     line,
                     polarity,
                     pulse_us,
                     settle_us,
                     dwell_us,
-                }
+                })
             }),
         // Entries off the mask are not on the wire, so they decode as 0.
         (any::<u16>(), any::<u8>(), any::<[i32; 8]>()).prop_map(|(step, axes, mut targets)| {

@@ -1,7 +1,7 @@
 //! The simulated stage firmware: the axes behind the protocol's [`Firmware`] trait.
 
 use super::axis::{AxisEvent, AxisSpec, StepperAxis};
-use super::trigger::{RunnerAction, Step, TriggerConfig, TriggerOutput};
+use super::trigger::{RunnerAction, Step, TriggerOutput};
 use firmware_protocol::device::{EventSink, Firmware};
 use firmware_protocol::message::{
     axis_kind, fault, flag, DeviceMessage, EventKind, Request, Status, ALL_AXES, NO_AXIS,
@@ -404,25 +404,13 @@ impl Firmware for SimFirmware {
                 self.faults = 0;
                 ack(Status::Ok)
             }
-            Request::TriggerSetup {
-                line,
-                polarity,
-                pulse_us,
-                settle_us,
-                dwell_us,
-            } => {
-                if line >= TRIGGER_LINES {
+            Request::TriggerSetup(config) => {
+                if config.line >= TRIGGER_LINES {
                     ack(Status::NoTrigger)
                 } else if self.trigger.busy() {
                     ack(Status::Busy)
                 } else {
-                    self.trigger.setup(TriggerConfig {
-                        line,
-                        polarity,
-                        pulse_us,
-                        settle_us,
-                        dwell_us,
-                    });
+                    self.trigger.setup(config);
                     ack(Status::Ok)
                 }
             }
@@ -447,6 +435,7 @@ impl Firmware for SimFirmware {
 mod tests {
     use super::*;
     use crate::stage::axis::move_time;
+    use firmware_protocol::message::TriggerConfig;
 
     /// A firmware with every axis homed at 0.
     fn homed() -> SimFirmware {
@@ -463,13 +452,13 @@ mod tests {
 
     /// A `TriggerSetup` on line 0, high pulses of 100 us.
     fn setup(settle_us: u32, dwell_us: u32) -> Request {
-        Request::TriggerSetup {
+        Request::TriggerSetup(TriggerConfig {
             line: 0,
             polarity: 0,
             pulse_us: 100,
             settle_us,
             dwell_us,
-        }
+        })
     }
 
     fn step(step: u16, axis: usize, target: i32) -> Request {
@@ -651,20 +640,20 @@ mod tests {
     #[test]
     fn a_stop_empties_the_queue_and_bad_steps_are_refused() {
         let mut fw = homed();
-        let setup = Request::TriggerSetup {
+        let setup = Request::TriggerSetup(TriggerConfig {
             line: 0,
             polarity: 1,
             pulse_us: 10,
             settle_us: 0,
             dwell_us: 0,
-        };
-        let other_line = Request::TriggerSetup {
+        });
+        let other_line = Request::TriggerSetup(TriggerConfig {
             line: 1,
             polarity: 1,
             pulse_us: 10,
             settle_us: 0,
             dwell_us: 0,
-        };
+        });
         assert_eq!(ok(run(&mut fw, 0, other_line)), Status::NoTrigger);
         assert_eq!(ok(run(&mut fw, 1, setup)), Status::Ok);
         assert_eq!(ok(run(&mut fw, 2, step(1, 4, 90_000))), Status::OutOfTravel);

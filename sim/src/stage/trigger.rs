@@ -2,21 +2,8 @@
 //! moves through the queued steps by itself and pulses the line when each has settled, so no
 //! round trip to the host sits between two frames.
 
+use firmware_protocol::message::TriggerConfig;
 use std::collections::VecDeque;
-
-/// The configuration `TriggerSetup` gives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct TriggerConfig {
-    pub line: u8,
-    /// 0: a high pulse, 1: a low one.
-    pub polarity: u8,
-    pub pulse_us: u16,
-    /// Every axis of a step has stood still this long before the pulse (counted from its last
-    /// motion: an axis the step did not move has stood still since its last move).
-    pub settle_us: u32,
-    /// The pose is held this long after the edge before the next step moves.
-    pub dwell_us: u32,
-}
 
 /// One queued step: absolute targets (steps) of the axes it moves.
 #[derive(Debug, Clone, PartialEq, Eq)]

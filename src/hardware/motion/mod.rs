@@ -31,7 +31,7 @@ use super::stage::{
     AxisConfig, AxisStatus, MoveReport, MoveState, StageError, StageStatus, TriggerTiming,
 };
 use firmware_protocol::host::{Host, HostConfig, HostEvent, RequestId};
-use firmware_protocol::message::Request;
+use firmware_protocol::message::{Request, TriggerConfig};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
@@ -206,7 +206,7 @@ pub struct MotionCore {
     /// last run that fired all its pulses, until the link goes down. A run with the same
     /// timing does not send it again, so its first steps have the link's window to
     /// themselves (at 16 ms a way, four requests per 32 ms round trip).
-    trigger_setup: Option<Request>,
+    trigger_setup: Option<TriggerConfig>,
     /// Pulses of the runs, in order, not yet taken.
     pulses: VecDeque<Pulse>,
     completions: VecDeque<Completion>,

@@ -13,7 +13,7 @@
 
 use super::{MotionCore, Ticket, MOVE_DEADLINE_SLACK};
 use crate::hardware::stage::{MoveReport, MoveState, StageError, TriggerTiming};
-use firmware_protocol::message::{Event, Request, STEP_AXES, STEP_QUEUE};
+use firmware_protocol::message::{Event, Request, TriggerConfig, STEP_AXES, STEP_QUEUE};
 use std::time::{Duration, Instant};
 
 /// Steps the core keeps queued in the device ahead of the next pulse: half the device's
@@ -41,7 +41,7 @@ pub(super) struct Run {
     fired: usize,
     timing: TriggerTiming,
     /// The `TriggerSetup` it runs under.
-    setup: Request,
+    setup: TriggerConfig,
     /// When the next pulse must have come.
     deadline: Instant,
 }
@@ -82,7 +82,7 @@ impl MotionCore {
             // The run's own deadline (per pulse) stands for the axes'.
             self.axes[i].take(ticket, now, None, None);
         }
-        let setup = Request::TriggerSetup {
+        let setup = TriggerConfig {
             line: 0,
             polarity: 0,
             pulse_us: micros_u16(timing.pulse),
@@ -104,7 +104,13 @@ impl MotionCore {
         // (PROTOCOL.md 5a): the same one again would only take a place in the window.
         if self.trigger_setup != Some(setup) {
             self.trigger_setup = None;
-            self.send(setup, Some(ticket), axes.first().copied().unwrap_or(0), now);
+            let request = Request::TriggerSetup(setup);
+            self.send(
+                request,
+                Some(ticket),
+                axes.first().copied().unwrap_or(0),
+                now,
+            );
         }
         self.pump_run(ticket, now);
         Ok(())
