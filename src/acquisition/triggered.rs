@@ -15,19 +15,21 @@
 //! missed one.
 
 mod matcher;
+mod run_state;
 mod timing;
 
 use super::event_body::{CameraNews, EventBody};
 use super::metrics::Metrics;
-use super::storage::{FrameRecord, Manifest, TriggerSource};
+use super::storage::{Manifest, TriggerSource};
 use super::sweep::{FrameSink, SweepPlan, SweepTrigger};
 use super::{lock, Acquisition, StopReason};
 use crate::hardware::camera::{CameraError, CameraSettings, Frame, TriggerMode};
 use crate::hardware::host_time_ms;
 use crate::hardware::stage::{StageError, TriggerTiming};
 use crate::optics::Axis;
-use matcher::{clock_gap_is_distinct, Matcher, Paired};
-use std::collections::{BTreeMap, VecDeque};
+use matcher::{clock_gap_is_distinct, Matcher};
+use run_state::RunState;
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -427,7 +429,7 @@ impl Acquisition {
     ) -> RunEnd {
         let (tx, mut pulses) = mpsc::unbounded_channel();
         // Run steps: the clock step's pulse is step 0, frame k's step k + lead.
-        let (steps, lead, mut matcher) = match clock {
+        let (steps, lead, matcher) = match clock {
             ClockStep::InRun => {
                 let mut steps = Vec::with_capacity(plan.frames.len() + 1);
                 steps.push(Vec::new());
@@ -438,68 +440,29 @@ impl Acquisition {
         };
         let run = self.stage.run_triggered(timing, &steps, tx);
         tokio::pin!(run);
-        // Where every axis stands, updated by each step's report.
-        let mut measured = self.measured_now();
-        let mut writes: VecDeque<tokio::task::JoinHandle<Result<FrameRecord, String>>> =
-            VecDeque::new();
-        let mut problems: Vec<String> = Vec::new();
-        let mut missed: Vec<usize> = Vec::new();
-        let mut unlabelled: Vec<u64> = Vec::new();
-        let mut stopped = None;
-        let mut run_result: Option<Result<(), StageError>> = None;
-        let mut last_pulse_ms = host_time_ms();
-        // After the run's end, how long the camera may go quiet before the pulses still
-        // without a frame count as missed (a camera may deliver behind the stage).
-        let tail = timing.dwell + Duration::from_secs(2);
-        // How long the clock step's pulse may wait for the camera's first frame: one that
-        // never comes is a missing cable (the run is stopped, the sweep may go on in software).
-        let clock_wait = clock_wait(settings);
-        let mut clock_fired: Option<Instant> = None;
-        let mut silent: Option<String> = None;
-        let mut ended_at: Option<Instant> = None;
-        let mut last_frame = Instant::now();
+        let mut state = RunState::new(
+            matcher,
+            lead,
+            self.measured_now(),
+            &timing,
+            clock_wait(settings),
+        );
         let mut paired = Vec::new();
-        let mut stop_sent = false;
-        // Why the camera stopped delivering, when it did: the run is stopped, the sweep fails.
-        let mut camera_gone: Option<String> = None;
         loop {
-            // Done when the run has ended and every pulse has its frame, or the last frames
-            // are overdue.
-            let done = ended_at.is_some_and(|t| {
-                // Stopped: the frames already exposed are stored if they come at once; a
-                // shutdown waits for none (its budget is the whole daemon's).
-                let patience = match stopped {
-                    _ if camera_gone.is_some() || silent.is_some() => Duration::ZERO,
-                    Some(StopReason::Shutdown) => Duration::ZERO,
-                    Some(_) => Duration::from_secs(1).min(tail),
-                    None => tail,
-                };
-                let quiet = match (stopped, &camera_gone) {
-                    (None, None) => t.max(last_frame).elapsed(),
-                    _ => t.elapsed(),
-                };
-                !matcher.pulses_pending() || quiet >= patience
-            });
+            let done = state.done();
             if !done {
                 tokio::select! {
-                    r = &mut run, if run_result.is_none() => {
-                        run_result = Some(r.map(|_| ()));
-                        ended_at = Some(Instant::now());
+                    r = &mut run, if !state.run_over() => {
+                        state.run_ended(r.map(|_| ()));
                         camera.closing();
                         // Every pulse is sent before the run's end.
                         while let Ok(p) = pulses.try_recv() {
-                            matcher.push_pulse(p, host_time_ms());
+                            state.pulse_after_end(p);
                         }
                     }
-                    Some(p) = pulses.recv() => {
-                        if lead == 1 && p.step == 0 {
-                            clock_fired = Some(Instant::now());
-                        }
-                        matcher.push_pulse(p, host_time_ms());
-                    }
+                    Some(p) = pulses.recv() => state.pulse(p),
                     Some(f) = frames.recv() => match f {
                         Ok(f) => {
-                            last_frame = Instant::now();
                             if self.camera_failing.swap(false, Ordering::SeqCst) {
                                 self.events.publish(EventBody::Camera(CameraNews::Delivering {
                                     delivering: true,
@@ -507,11 +470,11 @@ impl Acquisition {
                             }
                             let f = Arc::new(f);
                             self.show(&f);
-                            matcher.push_frame(f);
+                            state.frame(f);
                         }
                         Err(e @ CameraError::Disconnected(_)) => {
                             self.camera_failed(&e);
-                            camera_gone = Some(e.to_string());
+                            state.camera_gone(e.to_string());
                         }
                         Err(e) => {
                             // Taken again after the run (its pulse goes unmatched).
@@ -522,81 +485,22 @@ impl Acquisition {
                             }));
                         }
                     },
-                    r = stop.wait_for(|s| s.is_some()), if stopped.is_none() => {
-                        stopped = r.ok().and_then(|s| *s).or(Some(StopReason::Shutdown));
+                    r = stop.wait_for(|s| s.is_some()), if !state.stop_taken() => {
+                        state.stop_requested(r.ok().and_then(|s| *s));
                     }
                     _ = tokio::time::sleep(Duration::from_millis(50)) => {}
                 }
-                // A stop fails the run it cuts short, and the select may take the run's end
-                // first: the stop, sent before the device was told, is the reason.
-                if run_result.is_some() && stopped.is_none() {
-                    stopped = *stop.borrow();
-                }
-                if silent.is_none()
-                    && matcher.no_frame_yet()
-                    && clock_fired.is_some_and(|t| t.elapsed() >= clock_wait)
-                {
-                    silent = Some(no_clock_frame(clock_wait));
-                }
-                if (stopped.is_some() || camera_gone.is_some() || silent.is_some())
-                    && run_result.is_none()
-                    && !stop_sent
-                {
+                if state.must_stop_stage(stop) {
                     // The run fails with the stop; the frames already exposed are still stored.
-                    stop_sent = true;
                     let _ = self.stage.stop().await;
                 }
-                matcher.pair(run_result.is_some(), &mut paired);
-            } else {
-                matcher.finish(&mut paired);
             }
-            for p in paired.drain(..) {
-                match p {
-                    Paired::Clock(pulse, at) => {
-                        for &(axis, v) in &pulse.measured {
-                            measured.insert(axis, v);
-                        }
-                        last_pulse_ms = at;
-                    }
-                    Paired::Frame(pulse, at, frame) => {
-                        for &(axis, v) in &pulse.measured {
-                            measured.insert(axis, v);
-                        }
-                        let Some(k) = pulse.step.checked_sub(lead) else {
-                            continue;
-                        };
-                        let setpoints = plan.frames[k].iter().copied().collect();
-                        writes.push_back(sink.write(
-                            k,
-                            setpoints,
-                            measured.clone(),
-                            frame,
-                            last_pulse_ms,
-                            at,
-                        ));
-                        last_pulse_ms = at;
-                    }
-                    Paired::Missed(pulse) => {
-                        for &(axis, v) in &pulse.measured {
-                            measured.insert(axis, v);
-                        }
-                        // After a stop, the frames not come by the end were not waited for.
-                        if !(done && stopped.is_some()) {
-                            missed.extend(pulse.step.checked_sub(lead));
-                        }
-                    }
-                    Paired::Unexplained(f) => problems.push(format!(
-                        "camera frame {}: an exposure no trigger pulse explains",
-                        f.sequence
-                    )),
-                    Paired::Unlabelled(f) => unlabelled.push(f.sequence),
-                }
-            }
+            state.pair(done, &mut paired);
+            state.take(&mut paired, done, plan, sink);
             // Stored in order, a few writes behind the run at most.
-            while writes.len() > 2 || writes.front().is_some_and(|w| w.is_finished()) {
-                let Some(w) = writes.pop_front() else { break };
+            while let Some(w) = state.next_ready_write() {
                 if let Err(e) = self.record(manifest, w).await {
-                    problems.push(e);
+                    state.problem(e);
                 }
             }
             if done {
@@ -604,35 +508,12 @@ impl Acquisition {
                 break;
             }
         }
-        if !unlabelled.is_empty() {
-            tracing::warn!(sweep = %manifest.id, camera_frames = ?unlabelled, "triggered run: the clock step's frame could not be told; no frame of the run is labelled");
-        }
-        if let Some(e) = camera_gone {
-            // No frame comes any more: the run's missing frames are the camera's loss.
-            missed.clear();
-            let k = manifest.frames.len();
-            problems.insert(0, format!("frame {k}: {e}"));
-        }
-        for w in writes {
+        for w in state.close(&manifest.id, manifest.frames.len()) {
             if let Err(e) = self.record(manifest, w).await {
-                problems.push(e);
+                state.problem(e);
             }
         }
-        let run_ok = matches!(run_result, Some(Ok(())));
-        if let Some(Err(e)) = run_result {
-            if stopped.is_none() && silent.is_none() && problems.is_empty() {
-                let k = manifest.frames.len();
-                problems.insert(0, format!("the triggered run failed after {k} frames: {e}"));
-            }
-        }
-        RunEnd {
-            problems,
-            missed,
-            stopped,
-            run_ok,
-            silent,
-            offset_us: matcher.offset_us(),
-        }
+        state.end(manifest.frames.len())
     }
 
     /// Every axis's measured position now (degrees or mm).
