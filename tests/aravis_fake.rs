@@ -433,6 +433,11 @@ fn frame_rate_figures_next_to_arv_camera_test() {
         let mut reference_errors = [0u64; 2];
         // Summed over the rounds; None while any round printed no statistics.
         let mut reference_missing = [Some((0u64, 0u64)); 2];
+        let tally = |m: &mut Option<(u64, u64)>, r: &Reference| {
+            *m = m
+                .zip(r.missing_packets.zip(r.missing_frames))
+                .map(|((p, f), (rp, rf))| (p + rp, f + rf));
+        };
         let (mut errors, mut first_second_errors, mut underruns, mut missing) = (0, 0, 0, 0);
         let mut packet = None;
         for _ in 0..ROUNDS {
@@ -446,11 +451,6 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             packet = o.packet_size;
             ours.push(o.fps);
             std::thread::sleep(Duration::from_millis(3500));
-            let tally = |m: &mut Option<(u64, u64)>, r: &Reference| {
-                *m = m
-                    .zip(r.missing_packets.zip(r.missing_frames))
-                    .map(|((p, f), (rp, rf))| (p + rp, f + rf));
-            };
             if let Some(r) = arv_camera_test(size, None) {
                 reference.push(r.fps);
                 reference_errors[0] += r.errors;

@@ -59,10 +59,9 @@ impl Acquisition {
     }
 
     pub(crate) fn show(&self, shared: &Arc<Frame>) {
-        let shared = shared.clone();
         *lock(&self.last_frame) = Some((std::time::Instant::now(), shared.clone()));
         if self.latest.receiver_count() > 0 {
-            self.latest.send_replace(Some(shared));
+            self.latest.send_replace(Some(shared.clone()));
         }
     }
 
@@ -76,10 +75,17 @@ impl Acquisition {
                 .as_ref()
                 .map(|(at, f)| (*at, f.clone()))
         };
-        if !self.running_sweeps().is_empty() {
-            return newest()
-                .map(|(_, f)| (f, FrameSource::Sweep))
-                .ok_or(CameraError::NotStarted);
+        // A sweep's newest frame while one runs (looked at again after the gate: a sweep may
+        // have started while this viewer waited).
+        let of_sweep = || {
+            (!self.running_sweeps().is_empty()).then(|| {
+                newest()
+                    .map(|(_, f)| (f, FrameSource::Sweep))
+                    .ok_or(CameraError::NotStarted)
+            })
+        };
+        if let Some(r) = of_sweep() {
+            return r;
         }
         let _one_at_a_time = self.viewer_gate.lock().await;
         if let Some((at, f)) = newest() {
@@ -87,10 +93,8 @@ impl Acquisition {
                 return Ok((f, FrameSource::Fresh));
             }
         }
-        if !self.running_sweeps().is_empty() {
-            return newest()
-                .map(|(_, f)| (f, FrameSource::Sweep))
-                .ok_or(CameraError::NotStarted);
+        if let Some(r) = of_sweep() {
+            return r;
         }
         Ok((self.capture().await?, FrameSource::Fresh))
     }

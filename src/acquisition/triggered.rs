@@ -457,7 +457,7 @@ impl Acquisition {
                         camera.closing();
                         // Every pulse is sent before the run's end.
                         while let Ok(p) = pulses.try_recv() {
-                            state.pulse_after_end(p);
+                            state.pulse(p);
                         }
                     }
                     Some(p) = pulses.recv() => state.pulse(p),

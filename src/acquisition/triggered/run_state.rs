@@ -122,17 +122,12 @@ impl RunState {
         self.ended_at = Some(Instant::now());
     }
 
-    /// A pulse reported while the run goes on: the clock step's starts the wait for the
-    /// camera's first frame.
+    /// A pulse the stage reported. The clock step's, while the run goes on, starts the wait
+    /// for the camera's first frame (one drained from the channel at the run's end does not).
     pub(super) fn pulse(&mut self, p: TriggerFired) {
-        if self.lead == 1 && p.step == 0 {
+        if self.lead == 1 && p.step == 0 && self.run_result.is_none() {
             self.clock_fired = Some(Instant::now());
         }
-        self.matcher.push_pulse(p, host_time_ms());
-    }
-
-    /// A pulse taken from the channel once the run has ended (every pulse is sent before it).
-    pub(super) fn pulse_after_end(&mut self, p: TriggerFired) {
         self.matcher.push_pulse(p, host_time_ms());
     }
 

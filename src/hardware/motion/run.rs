@@ -104,13 +104,8 @@ impl MotionCore {
         // (PROTOCOL.md 5a): the same one again would only take a place in the window.
         if self.trigger_setup != Some(setup) {
             self.trigger_setup = None;
-            let request = Request::TriggerSetup(setup);
-            self.send(
-                request,
-                Some(ticket),
-                axes.first().copied().unwrap_or(0),
-                now,
-            );
+            let axis = axes.first().copied().unwrap_or(0);
+            self.send(Request::TriggerSetup(setup), Some(ticket), axis, now);
         }
         self.pump_run(ticket, now);
         Ok(())
