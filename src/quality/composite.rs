@@ -1,6 +1,6 @@
 //! The all-in-focus composite of a sweep, and the per-pixel focus peak depth from focus starts
 //! from: the frames registered to a reference frame by the model (`register`), each pixel's
-//! focus measured (`stack::focus_map`), the sharpest frame per pixel chosen, and the frames
+//! focus measured (`focus_rows`), the sharpest frame per pixel chosen, and the frames
 //! blended over a Laplacian pyramid with those choices as weights (`pyramid`).
 //!
 //! Halo control: each pixel takes its detail from one frame only (a hard mask, as enfuse's
@@ -19,11 +19,11 @@
 //! level's samples (so each sample's sums stay in sweep order, and the result is the same on
 //! any number of threads).
 
+use super::focus_rows::{FocusRows, FOCUS_SUPPORT_ROWS};
 use super::pyramid::{depth_for, Level, MaskedBlend};
-use super::stack::{
-    focus_map_into, warp, warp_rows, FocusScratch, Peak, PeakTracker, FOCUS_SUPPORT_ROWS, NO_FRAME,
-};
+use super::stack::{warp, Peak, PeakTracker, WarpedRows, NO_FRAME};
 use nalgebra::Matrix3;
+use std::ops::Range;
 
 /// Most pyramid levels (a 1280 x 1024 frame gets 7: its coarsest band 20 x 16).
 pub const MAX_LEVELS: usize = 7;
@@ -199,6 +199,122 @@ fn despeckle_rows(
     }
 }
 
+/// `range` extended to the least and the greatest of `samples`: plain comparisons (no NaN rule
+/// to keep, unlike f32::min), eight lanes at a time, which vectorise.
+fn extend_range(range: &mut (f32, f32), samples: &[f32]) {
+    const LANES: usize = 8;
+    let (mut least, mut most) = ([range.0; LANES], [range.1; LANES]);
+    let chunks = samples.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for i in 0..LANES {
+            least[i] = if chunk[i] < least[i] {
+                chunk[i]
+            } else {
+                least[i]
+            };
+            most[i] = if chunk[i] > most[i] {
+                chunk[i]
+            } else {
+                most[i]
+            };
+        }
+    }
+    for &v in tail {
+        least[0] = if v < least[0] { v } else { least[0] };
+        most[0] = if v > most[0] { v } else { most[0] };
+    }
+    *range = (
+        least.into_iter().fold(range.0, f32::min),
+        most.into_iter().fold(range.1, f32::max),
+    );
+}
+
+/// Rows a band warps at a time in pass 1: few enough that they, the focus measure's rows and
+/// the tracker's rows stay in a core's cache together.
+const WARP_ROWS: usize = 16;
+
+/// One band's share of pass 1, kept by its thread from frame to frame: its rows' tracker and
+/// the range of their samples, and the buffers it warps and measures in. A frame goes through
+/// a few rows at a time: warped, measured ([`FocusRows`], [`FOCUS_SUPPORT_ROWS`] behind) and
+/// added to the tracker while its rows are still in the cache.
+struct BandPass {
+    rows: Range<usize>,
+    /// `rows` and the rows the focus measure reaches beyond them.
+    reach: Range<usize>,
+    width: usize,
+    tracker: PeakTracker,
+    /// The least and the greatest of the band's warped samples.
+    range: (f32, f32),
+    warped: WarpedRows,
+    focus: FocusRows,
+    /// The warp's coverage of the last [`FOCUS_SUPPORT_ROWS`] + 1 rows of the band, row `y` at
+    /// `y % (FOCUS_SUPPORT_ROWS + 1)`: what the tracker needs when the row's focus comes out.
+    inside: Vec<bool>,
+}
+
+impl BandPass {
+    fn new(rows: Range<usize>, width: usize, height: usize) -> BandPass {
+        let reach = rows.start.saturating_sub(FOCUS_SUPPORT_ROWS)
+            ..(rows.end + FOCUS_SUPPORT_ROWS).min(height);
+        BandPass {
+            tracker: PeakTracker::new(width, rows.len()),
+            focus: FocusRows::new(width, reach.len()),
+            rows,
+            reach,
+            width,
+            range: (f32::INFINITY, f32::NEG_INFINITY),
+            warped: WarpedRows::default(),
+            inside: vec![false; (FOCUS_SUPPORT_ROWS + 1) * width],
+        }
+    }
+
+    /// The next frame (`pixels`, `width x height`, registered by `homography`); its warped rows
+    /// of the band copied to `kept` when given.
+    fn add_frame(
+        &mut self,
+        pixels: &[f32],
+        height: usize,
+        homography: &Matrix3<f64>,
+        mut kept: Option<&mut [f32]>,
+    ) {
+        let Self {
+            rows,
+            reach,
+            width,
+            tracker,
+            range,
+            warped,
+            focus,
+            inside,
+        } = self;
+        let w = *width;
+        let slot = |y: usize| (y % (FOCUS_SUPPORT_ROWS + 1)) * w;
+        focus.restart();
+        for start in reach.clone().step_by(WARP_ROWS) {
+            let chunk = start..(start + WARP_ROWS).min(reach.end);
+            warped.warp(pixels, w, height, homography, chunk.clone());
+            for (j, y) in chunk.enumerate() {
+                let image = &warped.image[j * w..][..w];
+                if rows.contains(&y) {
+                    extend_range(range, image);
+                    inside[slot(y)..][..w].copy_from_slice(&warped.inside[j * w..][..w]);
+                    if let Some(kept) = kept.as_deref_mut() {
+                        kept[(y - rows.start) * w..][..w].copy_from_slice(image);
+                    }
+                }
+                focus.push(image, &mut |measured, map| {
+                    let y = reach.start + measured;
+                    if rows.contains(&y) {
+                        tracker.add_part((y - rows.start) * w, map, &inside[slot(y)..][..w]);
+                    }
+                });
+            }
+        }
+        tracker.end_frame();
+    }
+}
+
 /// Fuses the `homographies.len()` frames `load(k)` gives (`width x height`, row-major, any
 /// linear unit), frame `k` registered to the reference by `homographies[k]` (reference pixel
 /// to frame pixel, `register::Registration::matrix`).
@@ -234,12 +350,10 @@ fn fuse_on<E>(
     // warps and measures its rows and the rows its filters reach: exactly what the whole
     // image would give); the next frame is loaded while the bands work on this one.
     let bands = bands(height, threads);
-    let mut trackers: Vec<PeakTracker> = bands
+    let mut passes: Vec<BandPass> = bands
         .iter()
-        .map(|b| PeakTracker::new(width, b.len()))
+        .map(|b| BandPass::new(b.clone(), width, height))
         .collect();
-    let mut ranges = vec![(f32::INFINITY, f32::NEG_INFINITY); bands.len()];
-    let mut scratches: Vec<FocusScratch> = bands.iter().map(|_| FocusScratch::default()).collect();
     let mut next = Some(frame(0)?);
     for k in 0..n {
         let pixels = next.take().expect("loaded ahead");
@@ -259,29 +373,8 @@ fn fuse_on<E>(
                 bands.iter().map(|_| None).collect()
             };
             let pixels = &pixels;
-            for (((band, tracker), scratch), (range, rows)) in bands
-                .iter()
-                .zip(trackers.iter_mut())
-                .zip(scratches.iter_mut())
-                .zip(ranges.iter_mut().zip(rows_of.drain(..)))
-            {
-                s.spawn(move || {
-                    let reach = band.start.saturating_sub(FOCUS_SUPPORT_ROWS)
-                        ..(band.end + FOCUS_SUPPORT_ROWS).min(height);
-                    let (image, inside) =
-                        warp_rows(pixels, width, height, homography, reach.clone());
-                    let focus = focus_map_into(&image, width, reach.len(), scratch);
-                    let own = (band.start - reach.start) * width..(band.end - reach.start) * width;
-                    // Plain comparisons (no NaN rule to keep, unlike f32::min), which vectorise.
-                    for &v in &image[own.clone()] {
-                        range.0 = if v < range.0 { v } else { range.0 };
-                        range.1 = if v > range.1 { v } else { range.1 };
-                    }
-                    tracker.add(&focus[own.clone()], &inside[own.clone()]);
-                    if let Some(rows) = rows {
-                        rows.copy_from_slice(&image[own]);
-                    }
-                });
+            for (pass, rows) in passes.iter_mut().zip(rows_of.drain(..)) {
+                s.spawn(move || pass.add_frame(pixels, height, homography, rows));
             }
             (k + 1 < n).then(|| frame(k + 1)).transpose()
         })?;
@@ -290,6 +383,8 @@ fn fuse_on<E>(
             kept[k] = Some(warped);
         }
     }
+    let ranges: Vec<(f32, f32)> = passes.iter().map(|p| p.range).collect();
+    let trackers: Vec<PeakTracker> = passes.into_iter().map(|p| p.tracker).collect();
     let (lo, hi) = ranges
         .iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| {

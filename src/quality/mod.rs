@@ -5,8 +5,8 @@
 //! - [`iris`]: the pupil and the limbus as circles, ISO/IEC 19794-6's grade, the ring's focus.
 //! - [`register`]: each frame's homography to a reference frame, from the model.
 //! - [`align`]: the model's registration checked on the pixels, corrected where they disagree.
-//! - [`stack`]: a frame warped to the reference, the per-pixel focus measure, each pixel's
-//!   focus peak over the frames.
+//! - [`stack`]: a frame warped to the reference, each pixel's focus peak over the frames.
+//! - [`focus_rows`]: the per-pixel focus measure of a stack's frames, row by row.
 //! - [`pyramid`]: Gaussian and Laplacian pyramids and their blend.
 //! - [`composite`]: the all-in-focus composite and the index map.
 //! - [`depth`]: depth from focus, the peaks through the model.
@@ -16,6 +16,7 @@ pub mod align;
 pub mod composite;
 pub mod depth;
 pub mod focus;
+pub mod focus_rows;
 pub mod iris;
 pub mod pyramid;
 pub mod refine;
