@@ -1,12 +1,14 @@
 //! The all-in-focus composite of a sweep, and the per-pixel focus peak depth from focus starts
-//! from: the frames registered to a reference frame by the model (`register`), each pixel's
-//! focus measured (`focus_rows`), the sharpest frame per pixel chosen, and the frames
-//! blended over a Laplacian pyramid with those choices as weights (`pyramid`).
+//! from: the frames registered to a reference frame by the model (`register`), the focus
+//! measured on a grid of 2 x 2 blocks (`focus_rows`: the measure's window is some 5 px wide, so
+//! the grid loses nothing of it), the sharpest frame per block chosen and given to its four
+//! pixels, and the frames blended over a Laplacian pyramid with those choices as weights
+//! (`pyramid`).
 //!
 //! Halo control: each pixel takes its detail from one frame only (a hard mask, as enfuse's
 //! `--hard-mask` focus stacking): a soft weight would mix the blurred fringe of a near edge into
 //! the sharp far texture behind it, the halo of a focus stack. The pyramid blends the masks'
-//! seams band by band, so a seam leaves no step in the low frequencies; and a lone pixel whose
+//! seams band by band, so a seam leaves no step in the low frequencies; and a lone block whose
 //! choice disagrees with all its neighbours' (noise on a texture too weak to judge) takes the
 //! choice most of its 3 x 3 neighbourhood made.
 //!
@@ -19,7 +21,7 @@
 //! level's samples (so each sample's sums stay in sweep order, and the result is the same on
 //! any number of threads).
 
-use super::focus_rows::{FocusRows, FOCUS_SUPPORT_ROWS};
+use super::focus_rows::{focus_grid, FocusRows, FOCUS_STEP, FOCUS_SUPPORT_ROWS};
 use super::pyramid::{depth_for, Level, MaskedBlend};
 use super::stack::{warp, Peak, PeakTracker, WarpedRows, NO_FRAME};
 use nalgebra::Matrix3;
@@ -71,6 +73,31 @@ pub(crate) fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> 
         .collect()
 }
 
+/// [`bands`], each starting on an even row (pass 1's bands, whose blocks of the focus grid
+/// must be the whole image's).
+fn even_bands(height: usize, parts: usize) -> Vec<Range<usize>> {
+    let per = height
+        .div_ceil(parts.max(1))
+        .next_multiple_of(FOCUS_STEP)
+        .max(FOCUS_STEP);
+    (0..height)
+        .step_by(per)
+        .map(|y| y..(y + per).min(height))
+        .collect()
+}
+
+/// A value per block of the focus grid as a value per pixel of the `width x height` image:
+/// each pixel its block's.
+fn to_pixels<T: Copy>(grid: &[T], width: usize, height: usize) -> Vec<T> {
+    let gw = focus_grid(width, height).0;
+    let mut out = Vec::with_capacity(width * height);
+    for y in 0..height {
+        let row = &grid[(y / FOCUS_STEP) * gw..][..gw];
+        out.extend((0..width).map(|x| row[x / FOCUS_STEP]));
+    }
+    out
+}
+
 /// `data`, `per_row` values per image row, cut into one slice per band of `bands` (in order,
 /// covering the rows), to hand each band's thread its own rows.
 pub(crate) fn band_slices<'a, T>(
@@ -116,9 +143,10 @@ pub struct FocusStack {
     /// The composite, in the frames' units (clamped to the frames' range).
     pub composite: Vec<f32>,
     /// Per pixel, the stack position of the frame its detail came from ([`NO_FRAME`]: none
-    /// covered it).
+    /// covered it): its block's choice (module doc).
     pub index: Vec<u16>,
-    /// Per pixel, the focus curve's fitted peak (`None` where no frame covered it).
+    /// Per pixel, the focus curve's fitted peak (`None` where no frame covered it): its
+    /// block's.
     pub peaks: Vec<Option<Peak>>,
 }
 
@@ -234,39 +262,58 @@ fn extend_range(range: &mut (f32, f32), samples: &[f32]) {
 /// the tracker's rows stay in a core's cache together.
 const WARP_ROWS: usize = 16;
 
-/// One band's share of pass 1, kept by its thread from frame to frame: its rows' tracker and
-/// the range of their samples, and the buffers it warps and measures in. A frame goes through
-/// a few rows at a time: warped, measured ([`FocusRows`], [`FOCUS_SUPPORT_ROWS`] behind) and
-/// added to the tracker while its rows are still in the cache.
+/// Rows of the inside ring of a [`BandPass`]: a block's focus comes out once the image row
+/// [`FOCUS_SUPPORT_ROWS`] below it is in, and its two rows' coverage is needed then.
+const INSIDE_RING: usize = FOCUS_SUPPORT_ROWS + 2;
+
+/// One band's share of pass 1, kept by its thread from frame to frame: its rows' tracker (on
+/// the focus grid) and the range of their samples, and the buffers it warps and measures in.
+/// A frame goes through a few rows at a time: warped, measured ([`FocusRows`],
+/// [`FOCUS_SUPPORT_ROWS`] behind) and added to the tracker while its rows are still in the
+/// cache.
 struct BandPass {
+    /// The band's image rows; they start on an even row, so its blocks are the image's.
     rows: Range<usize>,
     /// `rows` and the rows the focus measure reaches beyond them.
     reach: Range<usize>,
     width: usize,
+    height: usize,
+    /// Each of the band's blocks' focus curve.
     tracker: PeakTracker,
     /// The least and the greatest of the band's warped samples.
     range: (f32, f32),
     warped: WarpedRows,
     focus: FocusRows,
-    /// The warp's coverage of the last [`FOCUS_SUPPORT_ROWS`] + 1 rows of the band, row `y` at
-    /// `y % (FOCUS_SUPPORT_ROWS + 1)`: what the tracker needs when the row's focus comes out.
+    /// The warp's coverage of the band's last [`INSIDE_RING`] rows, row `y` at
+    /// `y % INSIDE_RING`: what the tracker needs when a block's focus comes out.
     inside: Vec<bool>,
+    /// A block row's coverage: every pixel of the block inside the frame.
+    block_inside: Vec<bool>,
 }
 
 impl BandPass {
     fn new(rows: Range<usize>, width: usize, height: usize) -> BandPass {
+        debug_assert!(rows.start % FOCUS_STEP == 0);
         let reach = rows.start.saturating_sub(FOCUS_SUPPORT_ROWS)
             ..(rows.end + FOCUS_SUPPORT_ROWS).min(height);
+        let grid_width = focus_grid(width, height).0;
         BandPass {
-            tracker: PeakTracker::new(width, rows.len()),
+            tracker: PeakTracker::new(grid_width, rows.len().div_ceil(FOCUS_STEP)),
             focus: FocusRows::new(width, reach.len()),
             rows,
             reach,
             width,
+            height,
             range: (f32::INFINITY, f32::NEG_INFINITY),
             warped: WarpedRows::default(),
-            inside: vec![false; (FOCUS_SUPPORT_ROWS + 1) * width],
+            inside: vec![false; INSIDE_RING * width],
+            block_inside: vec![false; grid_width],
         }
+    }
+
+    /// The band's rows of the focus grid.
+    fn grid_rows(&self) -> Range<usize> {
+        self.rows.start / FOCUS_STEP..self.rows.end.div_ceil(FOCUS_STEP)
     }
 
     /// The next frame (`pixels`, `width x height`, registered by `homography`); its warped rows
@@ -274,40 +321,51 @@ impl BandPass {
     fn add_frame(
         &mut self,
         pixels: &[f32],
-        height: usize,
         homography: &Matrix3<f64>,
         mut kept: Option<&mut [f32]>,
     ) {
+        let grid_rows = self.grid_rows();
         let Self {
             rows,
             reach,
             width,
+            height,
             tracker,
             range,
             warped,
             focus,
             inside,
+            block_inside,
         } = self;
-        let w = *width;
-        let slot = |y: usize| (y % (FOCUS_SUPPORT_ROWS + 1)) * w;
+        let (w, h) = (*width, *height);
         focus.restart();
         for start in reach.clone().step_by(WARP_ROWS) {
             let chunk = start..(start + WARP_ROWS).min(reach.end);
-            warped.warp(pixels, w, height, homography, chunk.clone());
+            warped.warp(pixels, w, h, homography, chunk.clone());
             for (j, y) in chunk.enumerate() {
                 let image = &warped.image[j * w..][..w];
                 if rows.contains(&y) {
                     extend_range(range, image);
-                    inside[slot(y)..][..w].copy_from_slice(&warped.inside[j * w..][..w]);
+                    inside[(y % INSIDE_RING) * w..][..w]
+                        .copy_from_slice(&warped.inside[j * w..][..w]);
                     if let Some(kept) = kept.as_deref_mut() {
                         kept[(y - rows.start) * w..][..w].copy_from_slice(image);
                     }
                 }
                 focus.push(image, &mut |measured, map| {
-                    let y = reach.start + measured;
-                    if rows.contains(&y) {
-                        tracker.add_part((y - rows.start) * w, map, &inside[slot(y)..][..w]);
+                    let block_row = reach.start / FOCUS_STEP + measured;
+                    if !grid_rows.contains(&block_row) {
+                        return;
                     }
+                    let top = FOCUS_STEP * block_row;
+                    let slot = |y: usize| &inside[(y % INSIDE_RING) * w..][..w];
+                    let (upper, lower) = (slot(top), slot((top + 1).min(h - 1)));
+                    for (x, b) in block_inside.iter_mut().enumerate() {
+                        let (left, right) = (2 * x, (2 * x + 1).min(w - 1));
+                        *b = upper[left] && upper[right] && lower[left] && lower[right];
+                    }
+                    let first = (block_row - grid_rows.start) * map.len();
+                    tracker.add_part(first, map, block_inside);
                 });
             }
         }
@@ -349,64 +407,64 @@ fn fuse_on<E>(
     // band per thread, each with its own tracker, fed every frame in sweep order (a band
     // warps and measures its rows and the rows its filters reach: exactly what the whole
     // image would give); the next frame is loaded while the bands work on this one.
-    let bands = bands(height, threads);
+    let bands = even_bands(height, threads);
     let mut passes: Vec<BandPass> = bands
         .iter()
         .map(|b| BandPass::new(b.clone(), width, height))
         .collect();
-    let mut next = Some(frame(0)?);
+    // The next frame and the buffer its warp is kept in (when kept) are made while the bands
+    // work on this one.
+    let kept_buffer = || keep.then(|| vec![0.0f32; width * height]);
+    let (mut next, mut next_warped) = (Some(frame(0)?), kept_buffer());
     for k in 0..n {
         let pixels = next.take().expect("loaded ahead");
-        let mut warped = if keep {
-            vec![0.0f32; width * height]
-        } else {
-            vec![]
-        };
+        let mut warped = next_warped.take();
         let homography = &homographies[k];
         let loaded = std::thread::scope(|s| {
-            let mut rows_of = if keep {
-                warped
-                    .chunks_mut(width * bands[0].len())
-                    .map(Some)
-                    .collect::<Vec<_>>()
-            } else {
-                bands.iter().map(|_| None).collect()
+            let mut rows_of: Vec<Option<&mut [f32]>> = match &mut warped {
+                Some(w) => w.chunks_mut(width * bands[0].len()).map(Some).collect(),
+                None => bands.iter().map(|_| None).collect(),
             };
             let pixels = &pixels;
             for (pass, rows) in passes.iter_mut().zip(rows_of.drain(..)) {
-                s.spawn(move || pass.add_frame(pixels, height, homography, rows));
+                s.spawn(move || pass.add_frame(pixels, homography, rows));
             }
-            (k + 1 < n).then(|| frame(k + 1)).transpose()
+            let loaded = (k + 1 < n).then(|| frame(k + 1)).transpose();
+            next_warped = if k + 1 < n { kept_buffer() } else { None };
+            loaded
         })?;
         next = loaded;
-        if keep {
-            kept[k] = Some(warped);
-        }
+        kept[k] = warped;
     }
     let ranges: Vec<(f32, f32)> = passes.iter().map(|p| p.range).collect();
+    let grid_bands: Vec<Range<usize>> = passes.iter().map(BandPass::grid_rows).collect();
     let trackers: Vec<PeakTracker> = passes.into_iter().map(|p| p.tracker).collect();
     let (lo, hi) = ranges
         .iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| {
             (l.min(r.0), h.max(r.1))
         });
-    // Each band's peaks on a thread of its own, then the choices despeckled alike.
-    let starts: Vec<usize> = bands.iter().map(|b| b.start).collect();
-    let mut peaks: Vec<Option<Peak>> = vec![None; width * height];
+    // Each band's peaks on a thread of its own, then the choices despeckled alike, on the
+    // focus grid; then each pixel takes its block's.
+    let (gw, gh) = focus_grid(width, height);
+    let starts: Vec<usize> = grid_bands.iter().map(|b| b.start).collect();
+    let mut grid_peaks: Vec<Option<Peak>> = vec![None; gw * gh];
     let parts: Vec<_> = trackers
         .iter()
-        .zip(band_slices(&mut peaks, &bands, width))
+        .zip(band_slices(&mut grid_peaks, &grid_bands, gw))
         .collect();
     on_threads(parts, &starts, |(t, out), _| {
         for (i, p) in out.iter_mut().enumerate() {
             *p = t.peak(i);
         }
     });
-    let mut index: Vec<u16> = trackers
+    let mut grid_index: Vec<u16> = trackers
         .iter()
         .flat_map(|t| t.index().iter().copied())
         .collect();
-    despeckle(&mut index, width, height, &bands);
+    despeckle(&mut grid_index, gw, gh, &grid_bands);
+    let index = to_pixels(&grid_index, width, height);
+    let peaks = to_pixels(&grid_peaks, width, height);
     // Pass 2: every frame that won a pixel, blended by its mask (the pyramids a batch at a
     // time, one per thread; the sums in sweep order). A mask is the list of pixels its frame
     // won: the finest band is evaluated there alone (`MaskedBlend`).
@@ -448,6 +506,34 @@ fn fuse_on<E>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_block_half_outside_a_frame_is_not_that_frames() {
+        // Frame 1 is far sharper, but shifted by 3.5 px each way: its pixel centre reaches
+        // past the frame from column 61 and row 29 on, halfway through the blocks of columns
+        // 60-61 and rows 28-29. Those blocks (and all beyond) are frame 0's.
+        let (w, h) = (64, 32);
+        let texture = |amplitude: f32| -> Vec<f32> {
+            (0..w * h)
+                .map(|i| 50.0 + amplitude * (((i % w) * 7 + (i / w) * 13) % 5) as f32)
+                .collect()
+        };
+        let frames = [texture(1.0), texture(20.0)];
+        let maps = [
+            Matrix3::identity(),
+            Matrix3::new(1.0, 0.0, 3.5, 0.0, 1.0, 3.5, 0.0, 0.0, 1.0),
+        ];
+        let out = fuse(w, h, &maps, |k| Ok::<_, ()>(frames[k].clone())).unwrap();
+        let at = |x: usize, y: usize| out.index[y * w + x];
+        for y in [4, 10, 20, 26, 27] {
+            assert_eq!((at(58, y), at(59, y)), (1, 1), "row {y}");
+            assert_eq!((at(60, y), at(61, y)), (0, 0), "row {y}");
+        }
+        for x in [4, 20, 40, 59] {
+            assert_eq!((at(x, 26), at(x, 27)), (1, 1), "column {x}");
+            assert_eq!((at(x, 28), at(x, 29)), (0, 0), "column {x}");
+        }
+    }
 
     #[test]
     fn each_half_comes_from_the_frame_sharp_there() {

@@ -3,31 +3,47 @@
 //! Per-pixel focus is the energy of the Laplacian (Pertuz et al. 2013's LAPE; the
 //! Laplacian-based measures are among the most accurate for shape from focus) of the frame
 //! after a 3 x 3 box (pixel noise adds energy at every focus alike), summed over a window of
-//! about [`WINDOW_SIGMA_PX`] (two passes of a box: the window in which one pixel's curve is
-//! judged; wider is steadier on weak texture, narrower keeps depth edges).
+//! about [`WINDOW_SIGMA_PX`] (a 2 x 2 block and two passes of a box: the window in which one
+//! pixel's curve is judged; wider is steadier on weak texture, narrower keeps depth edges).
+//!
+//! The measure is kept on a grid of [`FOCUS_STEP`] px, one sample per 2 x 2 block (the
+//! block's mean energy, windowed). A window that wide passes almost nothing at the grid's
+//! Nyquist frequency (the two boxes' response at a quarter cycle per pixel is under 1e-3), so
+//! the samples lose nothing of the measure, and everything after the Laplacian (the window,
+//! each pixel's focus curve over the frames, its peak's fit) is done a quarter as many times.
 //!
 //! Why row by row: the measure is three box filters and a Laplacian, each a pass over the
 //! image. Run on whole images, every pass streams a band-sized image (megabytes) through
 //! memory for every frame of the stack, and the passes are bound by that traffic, not by
-//! their arithmetic. [`FocusRows`] takes the image's rows in order and gives the map's rows in
-//! order, [`FOCUS_SUPPORT_ROWS`] behind; each filter keeps only the rows its window spans
-//! (about 35 rows of the image in all), which stay in the core's cache. The sums are the same
+//! their arithmetic. [`FocusRows`] takes the image's rows in order and gives the grid's rows
+//! in order, [`FOCUS_SUPPORT_ROWS`] behind; each filter keeps only the rows its window spans
+//! (some 20 rows of the image in all), which stay in the core's cache. The sums are the same
 //! sums in the same order as a pass over the whole image would make (`focus_map` is this, fed
 //! the whole image).
 
-/// The per-pixel measure's window, as the standard deviation (px) of the two box passes.
-pub const WINDOW_SIGMA_PX: f32 = 5.3;
-/// The box passes' half-width: two boxes of 2r + 1 have the variance 2 r (r + 1) / 3. At 6
-/// (sigma 5.3 px) depth from focus on the built-in 1280 x 1024 sensor is 1.3 mm RMS where at 3
-/// it was 6.2 mm (benches/composite.rs; the window must span the texture's features), for 0.6
-/// dB of the composite's PSNR.
-const WINDOW_RADIUS: usize = 6;
+/// The focus grid's spacing (px): its sample `(X, Y)` is the block of pixels `2 X, 2 X + 1`
+/// by `2 Y, 2 Y + 1` (the last block of an odd size one pixel wide or high).
+pub const FOCUS_STEP: usize = 2;
 
-/// Rows above and below a pixel that its focus value depends on (the 3 x 3 box, the
-/// Laplacian, the two window passes): a band of the image extended by this many rows each way
-/// gives its rows' values exactly, and [`FocusRows`] gives a row once this many rows after it
-/// have arrived.
-pub const FOCUS_SUPPORT_ROWS: usize = 2 + 2 * WINDOW_RADIUS;
+/// The focus grid of a `w x h` image: `(w / 2, h / 2)`, rounded up.
+pub fn focus_grid(w: usize, h: usize) -> (usize, usize) {
+    (w.div_ceil(FOCUS_STEP), h.div_ceil(FOCUS_STEP))
+}
+
+/// The per-pixel measure's window, as the standard deviation (px) of the block and the two
+/// box passes: 2 px (variance 1/4) and twice 14 px (16 each).
+pub const WINDOW_SIGMA_PX: f32 = 5.7;
+/// The box passes' half-width in grid samples: two boxes of 2r + 1 samples, 2 px each. Half
+/// as wide (sigma 2.9 px) depth from focus on the built-in 1280 x 1024 sensor was 6.2 mm RMS
+/// where at this width it is 1.3 mm (benches/composite.rs; the window must span the texture's
+/// features), for 0.6 dB of the composite's PSNR.
+const WINDOW_RADIUS: usize = 3;
+
+/// Rows above and below a block that its focus value depends on (the 3 x 3 box, the
+/// Laplacian, the two window passes of `2 r` rows each): a band of the image, starting on an
+/// even row, extended by this many rows each way gives its blocks' values exactly, and
+/// [`FocusRows`] gives a grid row once this many image rows after its block have arrived.
+pub const FOCUS_SUPPORT_ROWS: usize = 2 + 2 * FOCUS_STEP * WINDOW_RADIUS;
 
 /// Independent running sums [`box_row`] carries along a row's interior at once (one sum is a
 /// chain of dependent f64 additions; four in step keep the adder busy). Written out four times
@@ -204,9 +220,21 @@ fn squared_laplacian_row(up: &[f32], mid: &[f32], down: &[f32], dst: &mut [f32])
     }
 }
 
-/// The focus measure of a `w x h` image, row by row (module doc): rows pushed in order, the
-/// map's rows handed to a sink in order as they are ready. Reused from frame to frame through
-/// [`FocusRows::restart`]. An image under 3 x 3 has the measure 0 everywhere.
+/// The sum of each pair of samples of `lap` (the last alone when it is odd), into `pairs`.
+fn pair_sums(lap: &[f32], pairs: &mut [f32]) {
+    let whole = lap.len() / 2;
+    for (p, two) in pairs.iter_mut().zip(lap.chunks_exact(2)) {
+        *p = two[0] + two[1];
+    }
+    if let Some(last) = lap.get(2 * whole) {
+        pairs[whole] = *last;
+    }
+}
+
+/// The focus measure of a `w x h` image, row by row, on its focus grid (module doc): image
+/// rows pushed in order, the grid's rows handed to a sink in order as they are ready. Reused
+/// from frame to frame through [`FocusRows::restart`]. An image under 3 x 3 has the measure 0
+/// everywhere.
 #[derive(Debug, Clone)]
 pub struct FocusRows {
     w: usize,
@@ -218,14 +246,20 @@ pub struct FocusRows {
     /// The box's output rows in `smoothed`, and the next Laplacian row.
     smoothed_rows: usize,
     next_laplacian: usize,
-    /// The window's two boxes.
+    /// The current block row's pair sums so far (the Laplacian's even row), and the
+    /// reciprocal of each block's pixel count for a block row of two rows.
+    block: Vec<f32>,
+    per_block: Vec<f32>,
+    /// The window's two boxes, on the grid.
     window: [ColumnBox; 2],
     row: Vec<f32>,
+    grid_row: Vec<f32>,
     pushed: usize,
 }
 
 impl FocusRows {
     pub fn new(w: usize, h: usize) -> FocusRows {
+        let (gw, gh) = focus_grid(w, h);
         FocusRows {
             w,
             h,
@@ -233,11 +267,16 @@ impl FocusRows {
             smoothed: vec![0.0; 3 * w],
             smoothed_rows: 0,
             next_laplacian: 0,
+            block: vec![0.0; gw],
+            per_block: (0..gw)
+                .map(|x| if 2 * x + 1 < w { 0.25 } else { 0.5 })
+                .collect(),
             window: [
-                ColumnBox::new(w, h, WINDOW_RADIUS),
-                ColumnBox::new(w, h, WINDOW_RADIUS),
+                ColumnBox::new(gw, gh, WINDOW_RADIUS),
+                ColumnBox::new(gw, gh, WINDOW_RADIUS),
             ],
             row: vec![0.0; w],
+            grid_row: vec![0.0; gw],
             pushed: 0,
         }
     }
@@ -251,16 +290,17 @@ impl FocusRows {
         (self.smoothed_rows, self.next_laplacian, self.pushed) = (0, 0, 0);
     }
 
-    /// The image's next row (`w` values; at most `h` rows). `sink(y, map_row)` gets every map
-    /// row this one made ready: all the rest after the image's last row.
+    /// The image's next row (`w` values; at most `h` rows). `sink(Y, grid_row)` gets every
+    /// row of the focus grid this one made ready (`focus_grid(w, h).0` values): all the rest
+    /// after the image's last row.
     pub fn push(&mut self, image_row: &[f32], sink: &mut impl FnMut(usize, &[f32])) {
         debug_assert!(image_row.len() == self.w && self.pushed < self.h);
         self.pushed += 1;
         let (w, h) = (self.w, self.h);
         if w < 3 || h < 3 {
             if self.pushed == h {
-                self.row.fill(0.0);
-                (0..h).for_each(|y| sink(y, &self.row));
+                self.grid_row.fill(0.0);
+                (0..focus_grid(w, h).1).for_each(|y| sink(y, &self.grid_row));
             }
             return;
         }
@@ -269,8 +309,11 @@ impl FocusRows {
             smoothed,
             smoothed_rows,
             next_laplacian,
+            block,
+            per_block,
             window: [first, second],
             row,
+            grid_row,
             ..
         } = self;
         smooth.push(image_row);
@@ -287,11 +330,27 @@ impl FocusRows {
                 let at = |i: usize| &smoothed[(i % 3) * w..][..w];
                 squared_laplacian_row(at(y.saturating_sub(1)), at(y), at((y + 1).min(h - 1)), row);
                 *next_laplacian += 1;
-                first.push(row);
-                while first.pop(row).is_some() {
-                    second.push(row);
-                    while let Some(y) = second.pop(row) {
-                        sink(y, row);
+                // Into the block row: an even row's pair sums wait for the odd row's.
+                if y % 2 == 0 {
+                    pair_sums(row, block);
+                    if y + 1 < h {
+                        continue;
+                    }
+                    // The last row of an odd height: a block row of one row.
+                    for (g, (b, p)) in grid_row.iter_mut().zip(block.iter().zip(per_block.iter())) {
+                        *g = b * (2.0 * p);
+                    }
+                } else {
+                    pair_sums(row, grid_row);
+                    for (g, (b, p)) in grid_row.iter_mut().zip(block.iter().zip(per_block.iter())) {
+                        *g = (*b + *g) * p;
+                    }
+                }
+                first.push(grid_row);
+                while first.pop(grid_row).is_some() {
+                    second.push(grid_row);
+                    while let Some(y) = second.pop(grid_row) {
+                        sink(y, grid_row);
                     }
                 }
             }
@@ -299,12 +358,13 @@ impl FocusRows {
     }
 }
 
-/// The per-pixel focus measure of a `w x h` image, whole (module doc).
+/// The focus measure of a `w x h` image, whole, on its focus grid (module doc).
 pub fn focus_map(image: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; w * h];
+    let (gw, gh) = focus_grid(w, h);
+    let mut out = vec![0.0f32; gw * gh];
     let mut rows = FocusRows::new(w, h);
     for row in image.chunks_exact(w.max(1)).take(h) {
-        rows.push(row, &mut |y, map| out[y * w..][..w].copy_from_slice(map));
+        rows.push(row, &mut |y, map| out[y * gw..][..gw].copy_from_slice(map));
     }
     out
 }
@@ -391,8 +451,27 @@ mod tests {
                     l * l
                 })
                 .collect();
-            let want = direct_box(&direct_box(&lap, w, h, WINDOW_RADIUS), w, h, WINDOW_RADIUS);
+            // Each block's mean, on the grid.
+            let (gw, gh) = focus_grid(w, h);
+            let blocks: Vec<f64> = (0..gw * gh)
+                .map(|i| {
+                    let (bx, by) = (i % gw, i / gw);
+                    let (xs, ys) = (2 * bx..(2 * bx + 2).min(w), 2 * by..(2 * by + 2).min(h));
+                    let n = (xs.len() * ys.len()) as f64;
+                    let lap = &lap;
+                    ys.flat_map(|y| xs.clone().map(move |x| lap[y * w + x]))
+                        .sum::<f64>()
+                        / n
+                })
+                .collect();
+            let want = direct_box(
+                &direct_box(&blocks, gw, gh, WINDOW_RADIUS),
+                gw,
+                gh,
+                WINDOW_RADIUS,
+            );
             let got = focus_map(&img, w, h);
+            assert_eq!(got.len(), gw * gh);
             let scale = want.iter().fold(0.0f64, |m, v| m.max(*v));
             assert!(scale > 1.0, "{w} x {h}: a textured image");
             for (i, (g, e)) in got.iter().zip(&want).enumerate() {
@@ -403,16 +482,17 @@ mod tests {
             }
         }
         // Under 3 x 3: zero.
-        assert_eq!(focus_map(&[1.0, 5.0, 2.0, 7.0], 2, 2), vec![0.0; 4]);
+        assert_eq!(focus_map(&[1.0, 5.0, 2.0, 7.0], 2, 2), vec![0.0; 1]);
     }
 
     #[test]
     fn restarted_rows_give_the_same_map() {
         let (w, h) = (19, 33);
+        let (gw, gh) = focus_grid(w, h);
         let img: Vec<f32> = (0..w * h).map(|i| ((i * 31) % 17) as f32).collect();
         let once = focus_map(&img, w, h);
         let mut rows = FocusRows::new(w, h);
-        let mut other = vec![0.0f32; w * h];
+        let mut other = vec![0.0f32; gw * gh];
         // Half an image of something else, then the restart, then the image.
         for row in img.chunks_exact(w).rev().take(h / 2) {
             rows.push(row, &mut |_, _| {});
@@ -422,10 +502,10 @@ mod tests {
         for row in img.chunks_exact(w) {
             rows.push(row, &mut |y, map| {
                 order.push(y);
-                other[y * w..][..w].copy_from_slice(map)
+                other[y * gw..][..gw].copy_from_slice(map)
             });
         }
-        assert_eq!(order, (0..h).collect::<Vec<_>>());
+        assert_eq!(order, (0..gh).collect::<Vec<_>>());
         assert_eq!(once, other);
     }
 
@@ -439,7 +519,8 @@ mod tests {
         };
         let sharp = focus_map(&edge(0.5), w, h);
         let soft = focus_map(&edge(3.0), w, h);
-        let i = 10 * w + 20;
+        // The block of pixels (20, 10).
+        let i = 5 * focus_grid(w, h).0 + 10;
         assert!(sharp[i] > 4.0 * soft[i], "{} vs {}", sharp[i], soft[i]);
     }
 }

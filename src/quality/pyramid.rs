@@ -142,6 +142,44 @@ pub fn reduce(l: &Level) -> Level {
     Level::new(nw, nh, out)
 }
 
+/// Per source sample of an axis of `n`, the outputs of [`reduce`] along that axis it reaches
+/// and its weight there in sixteenths (the kernel's taps, the border's clamp folded in).
+fn reduce_reach(n: usize) -> Vec<Vec<(usize, u32)>> {
+    const TAPS: [u32; 5] = [1, 4, 6, 4, 1];
+    let mut reach: Vec<Vec<(usize, u32)>> = vec![vec![]; n];
+    for out in 0..n.div_ceil(2) {
+        for (t, weight) in TAPS.iter().enumerate() {
+            let src = (2 * out as isize + t as isize - 2).clamp(0, n as isize - 1) as usize;
+            match reach[src].iter_mut().find(|(o, _)| *o == out) {
+                Some((_, w)) => *w += weight,
+                None => reach[src].push((out, *weight)),
+            }
+        }
+    }
+    reach
+}
+
+/// [`reduce`] of the mask that is 1 at the pixels `ones` (row-major indices into
+/// `width x height`, each once) and 0 elsewhere, bit for bit, from those pixels alone. Every
+/// value of `reduce` of a 0/1 mask is a multiple of 1/256 up to 1, which f32 holds exactly
+/// whatever the order of the sums: so scattering each pixel's weights gives the same bits as
+/// the dense passes, without a frame-sized mask per frame or the passes over its zeros.
+pub fn reduce_mask(ones: &[u32], width: usize, height: usize) -> Level {
+    let (nw, nh) = (width.div_ceil(2), height.div_ceil(2));
+    let (along, down) = (reduce_reach(width), reduce_reach(height));
+    let mut out = vec![0.0f32; nw * nh];
+    for &p in ones {
+        let (x, y) = (p as usize % width, p as usize / width);
+        for &(oy, wy) in &down[y] {
+            let row = &mut out[oy * nw..][..nw];
+            for &(ox, wx) in &along[x] {
+                row[ox] += (wy * wx) as f32 / 256.0;
+            }
+        }
+    }
+    Level::new(nw, nh, out)
+}
+
 /// The inverse of [`reduce`]'s subsampling: back to `width x height` by the same kernel (on the
 /// even samples 1 6 1 / 8, between them 1 1 / 2).
 pub fn expand(l: &Level, width: usize, height: usize) -> Level {
@@ -399,11 +437,7 @@ impl MaskedBlend {
                 image.data[p] - expand_at(&g1, p % w, p / w)
             })
             .collect();
-        let mut mask = vec![0.0f32; image.data.len()];
-        for &p in won {
-            mask[p as usize] = 1.0;
-        }
-        let m1 = reduce(&Level::new(self.width, self.height, mask));
+        let m1 = reduce_mask(won, self.width, self.height);
         MaskedPyramids {
             won,
             fine,
@@ -543,6 +577,25 @@ mod tests {
                     "expand {w} x {h} to {ow} x {oh}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn a_masks_reduce_from_its_ones_is_the_dense_one_bit_for_bit() {
+        for (w, h) in [(1, 1), (2, 3), (5, 4), (9, 7), (16, 11)] {
+            // Scattered ones, the borders' included.
+            let ones: Vec<u32> = (0..(w * h) as u32)
+                .filter(|i| (i * 7 + i / 3) % 5 < 2)
+                .collect();
+            let mut dense = vec![0.0f32; w * h];
+            for &p in &ones {
+                dense[p as usize] = 1.0;
+            }
+            assert_eq!(
+                reduce_mask(&ones, w, h),
+                reduce(&Level::new(w, h, dense)),
+                "{w} x {h}"
+            );
         }
     }
 
