@@ -19,7 +19,8 @@
 //! in order, [`FOCUS_SUPPORT_ROWS`] behind; each filter keeps only the rows its window spans
 //! (some 20 rows of the image in all), which stay in the core's cache. The sums are the same
 //! sums in the same order as a pass over the whole image would make (`focus_map` is this, fed
-//! the whole image).
+//! the whole image): the window's in f64 (energies span many decades across an image), the
+//! 3 x 3 box's in f32 (nine samples of the image).
 
 /// The focus grid's spacing (px): its sample `(X, Y)` is the block of pixels `2 X, 2 X + 1`
 /// by `2 Y, 2 Y + 1` (the last block of an odd size one pixel wide or high).
@@ -201,6 +202,71 @@ impl ColumnBox {
     }
 }
 
+/// The 3 x 3 box (the border clamped) of an image of `h` rows of `w`, row by row: each row's
+/// three-sample sums as it is pushed, output row `y` the sum of rows `y - 1 ..= y + 1` over 9,
+/// ready once row `min(y + 1, h - 1)` is in. Plain f32 sums: nine samples of an image, not
+/// energies spanning decades, and they vectorise.
+#[derive(Debug, Clone)]
+struct Box3 {
+    w: usize,
+    h: usize,
+    /// The last three rows' sums along the row.
+    ring: Vec<f32>,
+    pushed: usize,
+    next: usize,
+}
+
+impl Box3 {
+    fn new(w: usize, h: usize) -> Box3 {
+        Box3 {
+            w,
+            h,
+            ring: vec![0.0; 3 * w],
+            pushed: 0,
+            next: 0,
+        }
+    }
+
+    /// The next input row; each push followed by popping what it made ready.
+    fn push(&mut self, src: &[f32]) {
+        debug_assert!(self.pushed < self.h && src.len() == self.w);
+        let w = self.w;
+        let dst = &mut self.ring[(self.pushed % 3) * w..][..w];
+        self.pushed += 1;
+        if w < 2 {
+            dst.copy_from_slice(&[3.0 * src[0]]);
+            return;
+        }
+        dst[0] = src[0] + src[0] + src[1];
+        dst[w - 1] = src[w - 2] + src[w - 1] + src[w - 1];
+        let n = w - 2;
+        let (left, centre, right, out) = (
+            &src[..n],
+            &src[1..][..n],
+            &src[2..][..n],
+            &mut dst[1..][..n],
+        );
+        for i in 0..n {
+            out[i] = left[i] + centre[i] + right[i];
+        }
+    }
+
+    /// The next output row into `out` when its inputs are in: its index.
+    fn pop(&mut self, out: &mut [f32]) -> Option<usize> {
+        let (y, h, w) = (self.next, self.h, self.w);
+        if y >= h || self.pushed < (y + 1).min(h - 1) + 1 {
+            return None;
+        }
+        let row = |i: usize| &self.ring[(i % 3) * w..][..w];
+        let (up, mid, down) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(h - 1)));
+        for (o, ((u, m), d)) in out[..w].iter_mut().zip(up.iter().zip(mid).zip(down)) {
+            *o = (u + m + d) * (1.0 / 9.0);
+        }
+        self.next += 1;
+        Some(y)
+    }
+}
+
 /// The squared 4-neighbour Laplacian of row `mid` (its neighbours `up` and `down`, the border
 /// clamped), into `dst`; rows of at least 2.
 fn squared_laplacian_row(up: &[f32], mid: &[f32], down: &[f32], dst: &mut [f32]) {
@@ -240,7 +306,7 @@ pub struct FocusRows {
     w: usize,
     h: usize,
     /// The 3 x 3 box.
-    smooth: ColumnBox,
+    smooth: Box3,
     /// The last three rows of the box's output, for the Laplacian.
     smoothed: Vec<f32>,
     /// The box's output rows in `smoothed`, and the next Laplacian row.
@@ -263,7 +329,7 @@ impl FocusRows {
         FocusRows {
             w,
             h,
-            smooth: ColumnBox::new(w, h, 1),
+            smooth: Box3::new(w, h),
             smoothed: vec![0.0; 3 * w],
             smoothed_rows: 0,
             next_laplacian: 0,
@@ -283,8 +349,8 @@ impl FocusRows {
 
     /// Ready for the next image of the same size.
     pub fn restart(&mut self) {
-        let [first, second] = &mut self.window;
-        for b in [&mut self.smooth, first, second] {
+        (self.smooth.pushed, self.smooth.next) = (0, 0);
+        for b in &mut self.window {
             (b.pushed, b.next) = (0, 0);
         }
         (self.smoothed_rows, self.next_laplacian, self.pushed) = (0, 0, 0);

@@ -62,8 +62,10 @@ fn taps2(a: f32, b: f32) -> f32 {
 }
 
 /// One row of [`reduce`]: `src` blurred and every other sample kept, into `dst`
-/// (`src.len().div_ceil(2)` long). The border clamps; the interior indexes directly.
-fn reduce_row(src: &[f32], dst: &mut [f32]) {
+/// (`src.len().div_ceil(2)` long), through `even` and `odd` (the row's samples split by
+/// parity, so that the interior's five taps are five contiguous runs, which vectorise). The
+/// border clamps.
+fn reduce_row(src: &[f32], dst: &mut [f32], even: &mut Vec<f32>, odd: &mut Vec<f32>) {
     let w = src.len();
     let at = |i: isize| src[i.clamp(0, w as isize - 1) as usize];
     let clamped = |x: usize| {
@@ -78,10 +80,29 @@ fn reduce_row(src: &[f32], dst: &mut [f32]) {
         }
         return;
     }
+    // Split by parity (an indexed loop over pairs, which vectorises; the odd last sample
+    // read only by the clamped border).
+    let pairs = w / 2;
+    even.resize(w.div_ceil(2), 0.0);
+    odd.resize(pairs, 0.0);
+    for (i, pair) in src.chunks_exact(2).enumerate().take(pairs) {
+        (even[i], odd[i]) = (pair[0], pair[1]);
+    }
+    if w % 2 == 1 {
+        even[pairs] = src[w - 1];
+    }
     dst[0] = clamped(0);
-    for (x, d) in dst[first..=last].iter_mut().enumerate() {
-        let s = &src[2 * x..2 * x + 5];
-        *d = taps5(s[0], s[1], s[2], s[3], s[4]);
+    // Output x reads 2x - 2 .. 2x + 2: even x - 1, odd x - 1, even x, odd x, even x + 1.
+    let n = last - first + 1;
+    let (e0, o0, e1, o1, e2) = (
+        &even[..n],
+        &odd[..n],
+        &even[1..][..n],
+        &odd[1..][..n],
+        &even[2..][..n],
+    );
+    for (i, d) in dst[first..=last].iter_mut().enumerate() {
+        *d = taps5(e0[i], o0[i], e1[i], o1[i], e2[i]);
     }
     for (x, d) in dst.iter_mut().enumerate().skip(last + 1) {
         *d = clamped(x);
@@ -124,36 +145,38 @@ fn expand_row(src: &[f32], dst: &mut [f32]) {
 pub fn reduce(l: &Level) -> Level {
     let (w, h) = (l.width, l.height);
     let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
-    // Rows first (every other column), then columns (every other row).
-    let mut rows = vec![0.0f32; nw * h];
-    for (src, dst) in l.data.chunks_exact(w).zip(rows.chunks_exact_mut(nw)) {
-        reduce_row(src, dst);
-    }
+    // Columns first (every other row, the five rows in step, which vectorises), then along
+    // that row (every other column): the strided pass runs on half the rows.
     let at = |i: isize| i.clamp(0, h as isize - 1) as usize;
-    let row = |i: isize| &rows[at(i) * nw..at(i) * nw + nw];
+    let row = |i: isize| &l.data[at(i) * w..][..w];
+    let (mut column, mut even, mut odd) = (vec![0.0f32; w], vec![], vec![]);
     let mut out = vec![0.0f32; nw * nh];
     for (y, dst) in out.chunks_exact_mut(nw).enumerate() {
         let c = 2 * y as isize;
         let (a, b, m, d, e) = (row(c - 2), row(c - 1), row(c), row(c + 1), row(c + 2));
-        for (x, o) in dst.iter_mut().enumerate() {
+        for (x, o) in column.iter_mut().enumerate() {
             *o = taps5(a[x], b[x], m[x], d[x], e[x]);
         }
+        reduce_row(&column, dst, &mut even, &mut odd);
     }
     Level::new(nw, nh, out)
 }
 
 /// Per source sample of an axis of `n`, the outputs of [`reduce`] along that axis it reaches
-/// and its weight there in sixteenths (the kernel's taps, the border's clamp folded in).
-fn reduce_reach(n: usize) -> Vec<Vec<(usize, u32)>> {
-    const TAPS: [u32; 5] = [1, 4, 6, 4, 1];
-    let mut reach: Vec<Vec<(usize, u32)>> = vec![vec![]; n];
+/// and its weight there in sixteenths (the kernel's taps, the border's clamp folded in): at
+/// most three (a sample is within two of at most three even positions), the rest weight 0.
+fn reduce_reach(n: usize) -> Vec<[(usize, f32); 3]> {
+    const TAPS: [f32; 5] = [1.0, 4.0, 6.0, 4.0, 1.0];
+    let mut reach = vec![[(0, 0.0f32); 3]; n];
     for out in 0..n.div_ceil(2) {
         for (t, weight) in TAPS.iter().enumerate() {
             let src = (2 * out as isize + t as isize - 2).clamp(0, n as isize - 1) as usize;
-            match reach[src].iter_mut().find(|(o, _)| *o == out) {
-                Some((_, w)) => *w += weight,
-                None => reach[src].push((out, *weight)),
-            }
+            let slots = &mut reach[src];
+            let slot = slots
+                .iter()
+                .position(|(o, w)| *o == out || *w == 0.0)
+                .expect("at most three outputs per sample");
+            slots[slot] = (out, slots[slot].1 + weight);
         }
     }
     reach
@@ -162,18 +185,20 @@ fn reduce_reach(n: usize) -> Vec<Vec<(usize, u32)>> {
 /// [`reduce`] of the mask that is 1 at the pixels `ones` (row-major indices into
 /// `width x height`, each once) and 0 elsewhere, bit for bit, from those pixels alone. Every
 /// value of `reduce` of a 0/1 mask is a multiple of 1/256 up to 1, which f32 holds exactly
-/// whatever the order of the sums: so scattering each pixel's weights gives the same bits as
-/// the dense passes, without a frame-sized mask per frame or the passes over its zeros.
+/// whatever the order of the sums (and a weight of 0 adds nothing): so scattering each
+/// pixel's weights gives the same bits as the dense passes, without a frame-sized mask per
+/// frame or the passes over its zeros.
 pub fn reduce_mask(ones: &[u32], width: usize, height: usize) -> Level {
     let (nw, nh) = (width.div_ceil(2), height.div_ceil(2));
     let (along, down) = (reduce_reach(width), reduce_reach(height));
     let mut out = vec![0.0f32; nw * nh];
     for &p in ones {
         let (x, y) = (p as usize % width, p as usize / width);
+        let across = &along[x];
         for &(oy, wy) in &down[y] {
             let row = &mut out[oy * nw..][..nw];
-            for &(ox, wx) in &along[x] {
-                row[ox] += (wy * wx) as f32 / 256.0;
+            for &(ox, wx) in across {
+                row[ox] += wy * wx / 256.0;
             }
         }
     }
@@ -494,13 +519,22 @@ mod tests {
         let (w, h) = (l.width, l.height);
         let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
         let at = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-        // Rows first (every other column), then columns (every other row).
-        let mut rows = vec![0.0f32; nw * h];
-        for y in 0..h {
-            let src = &l.data[y * w..(y + 1) * w];
+        // Columns first (every other row), then rows (every other column).
+        let mut columns = vec![0.0f32; w * nh];
+        for y in 0..nh {
+            let c = 2 * y as isize;
+            let r = |d: isize| &l.data[at(c + d, h) * w..at(c + d, h) * w + w];
+            let (a, b, m, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
+            for x in 0..w {
+                columns[y * w + x] = (a[x] + 4.0 * b[x] + 6.0 * m[x] + 4.0 * d[x] + e[x]) / 16.0;
+            }
+        }
+        let mut out = vec![0.0f32; nw * nh];
+        for y in 0..nh {
+            let src = &columns[y * w..(y + 1) * w];
             for x in 0..nw {
                 let c = 2 * x as isize;
-                rows[y * nw + x] = (src[at(c - 2, w)]
+                out[y * nw + x] = (src[at(c - 2, w)]
                     + 4.0 * src[at(c - 1, w)]
                     + 6.0 * src[at(c, w)]
                     + 4.0 * src[at(c + 1, w)]
@@ -508,20 +542,9 @@ mod tests {
                     / 16.0;
             }
         }
-        let mut out = vec![0.0f32; nw * nh];
-        for y in 0..nh {
-            let c = 2 * y as isize;
-            let r = |d: isize| &rows[at(c + d, h) * nw..at(c + d, h) * nw + nw];
-            let (a, b, m, d, e) = (r(-2), r(-1), r(0), r(1), r(2));
-            for x in 0..nw {
-                out[y * nw + x] = (a[x] + 4.0 * b[x] + 6.0 * m[x] + 4.0 * d[x] + e[x]) / 16.0;
-            }
-        }
         Level::new(nw, nh, out)
     }
 
-    /// The inverse of [`reduce`]'s subsampling: back to `width x height` by the same kernel (on the
-    /// even samples 1 6 1 / 8, between them 1 1 / 2).
     fn expand_reference(l: &Level, width: usize, height: usize) -> Level {
         let (w, h) = (l.width, l.height);
         let at = |i: usize, n: usize| i.min(n - 1);

@@ -154,7 +154,7 @@ impl WarpedRows {
                 }
             }
         };
-        let (xs, wx, in_x) = (&taps.x.first, &taps.x.weights, &taps.x.inside);
+        let in_x = &taps.x.inside;
         let (ys, wy, in_y) = (&taps.y.first, &taps.y.weights, &taps.y.inside);
         // Per output row: its four source rows resampled down the column into one row (four
         // rows of the frame in step, which vectorises), then that row resampled along x.
@@ -168,11 +168,7 @@ impl WarpedRows {
             for x in 0..width {
                 column[x] = r0[x] * w[0] + r1[x] * w[1] + r2[x] * w[2] + r3[x] * w[3];
             }
-            let dst = &mut out[o * width..][..width];
-            for ((d, &first), w) in dst.iter_mut().zip(xs).zip(wx) {
-                let s = &column[first..first + 4];
-                *d = s[0] * w[0] + s[1] * w[1] + s[2] * w[2] + s[3] * w[3];
-            }
+            taps.x.resample(column, &mut out[o * width..][..width]);
             let covered = &mut inside[o * width..][..width];
             if in_y[y] {
                 covered.copy_from_slice(in_x);
@@ -217,6 +213,12 @@ struct AxisTaps {
     first: Vec<usize>,
     weights: Vec<[f32; 4]>,
     inside: Vec<bool>,
+    /// The weights again by tap, `by_tap[t][i] = weights[i][t]`.
+    by_tap: [Vec<f32>; 4],
+    /// The outputs cut into runs whose first source sample steps by one with the output
+    /// (`first[i] = first[start] + i - start`): over a run the four taps are four contiguous
+    /// runs of the source, which vectorises. A scale near 1 (a focal sweep's) makes few runs.
+    runs: Vec<Range<usize>>,
 }
 
 impl AxisTaps {
@@ -247,10 +249,45 @@ impl AxisTaps {
             first.push(start as usize);
             weights.push(w);
         }
+        let by_tap = std::array::from_fn(|t| weights.iter().map(|w| w[t]).collect());
+        let mut runs: Vec<Range<usize>> = vec![];
+        for i in 0..n {
+            match runs.last_mut() {
+                Some(run) if first[i] == first[run.start] + (i - run.start) => run.end = i + 1,
+                _ => runs.push(i..i + 1),
+            }
+        }
         AxisTaps {
             first,
             weights,
             inside,
+            by_tap,
+            runs,
+        }
+    }
+
+    /// Resamples `src` (this axis's `n` samples) into `dst`: output `i` is the four taps
+    /// from `first[i]` weighted by `weights[i]`, summed in tap order, run by run.
+    fn resample(&self, src: &[f32], dst: &mut [f32]) {
+        let [w0, w1, w2, w3] = &self.by_tap;
+        for run in &self.runs {
+            let (n, s) = (run.len(), self.first[run.start]);
+            let (s0, s1, s2, s3) = (
+                &src[s..][..n],
+                &src[s + 1..][..n],
+                &src[s + 2..][..n],
+                &src[s + 3..][..n],
+            );
+            let (t0, t1, t2, t3) = (
+                &w0[run.clone()],
+                &w1[run.clone()],
+                &w2[run.clone()],
+                &w3[run.clone()],
+            );
+            let d = &mut dst[run.clone()];
+            for i in 0..n {
+                d[i] = s0[i] * t0[i] + s1[i] * t1[i] + s2[i] * t2[i] + s3[i] * t3[i];
+            }
         }
     }
 }
