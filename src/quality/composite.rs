@@ -66,20 +66,16 @@ pub(crate) fn on_threads<T: Send, R: Send>(
 /// `height` rows cut into `parts` bands of equal height (the last takes what is left), none
 /// empty.
 pub(crate) fn bands(height: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
-    let per = height.div_ceil(parts.max(1)).max(1);
-    (0..height)
-        .step_by(per)
-        .map(|y| y..(y + per).min(height))
-        .collect()
+    aligned_bands(height, parts, 1)
 }
 
-/// [`bands`], each starting on an even row (pass 1's bands, whose blocks of the focus grid
-/// must be the whole image's).
-fn even_bands(height: usize, parts: usize) -> Vec<Range<usize>> {
+/// [`bands`], each starting on a multiple of `align` rows (pass 1's, on an even row: their
+/// blocks of the focus grid must be the whole image's).
+fn aligned_bands(height: usize, parts: usize, align: usize) -> Vec<Range<usize>> {
     let per = height
         .div_ceil(parts.max(1))
-        .next_multiple_of(FOCUS_STEP)
-        .max(FOCUS_STEP);
+        .next_multiple_of(align)
+        .max(align);
     (0..height)
         .step_by(per)
         .map(|y| y..(y + per).min(height))
@@ -407,7 +403,7 @@ fn fuse_on<E>(
     // band per thread, each with its own tracker, fed every frame in sweep order (a band
     // warps and measures its rows and the rows its filters reach: exactly what the whole
     // image would give); the next frame is loaded while the bands work on this one.
-    let bands = even_bands(height, threads);
+    let bands = aligned_bands(height, threads, FOCUS_STEP);
     let mut passes: Vec<BandPass> = bands
         .iter()
         .map(|b| BandPass::new(b.clone(), width, height))

@@ -155,14 +155,14 @@ impl WarpedRows {
             }
         };
         let in_x = &taps.x.inside;
-        let (ys, wy, in_y) = (&taps.y.first, &taps.y.weights, &taps.y.inside);
+        let (ys, [wy0, wy1, wy2, wy3], in_y) = (&taps.y.first, &taps.y.by_tap, &taps.y.inside);
         // Per output row: its four source rows resampled down the column into one row (four
         // rows of the frame in step, which vectorises), then that row resampled along x.
         let column = &mut self.along;
         column.resize(width, 0.0);
         let (out, inside) = (&mut self.image, &mut self.inside);
         for (o, y) in rows.enumerate() {
-            let w = wy[y];
+            let w = [wy0[y], wy1[y], wy2[y], wy3[y]];
             let r = |t: usize| &frame[(ys[y] + t) * width..][..width];
             let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
             for x in 0..width {
@@ -207,14 +207,13 @@ fn axis_aligned(h: &Matrix3<f64>, width: usize, height: usize) -> Option<[f64; 4
 
 /// Cubic convolution along one axis of `n` samples, for output samples `0..n` at
 /// `a (i + 0.5) + c`: per output sample the first of its four source samples and their
-/// weights, and whether the point falls inside.
+/// weights (by tap: `by_tap[t][i]` is tap `t`'s of output `i`), and whether the point falls
+/// inside.
 #[derive(Debug, Clone, PartialEq)]
 struct AxisTaps {
     first: Vec<usize>,
-    weights: Vec<[f32; 4]>,
-    inside: Vec<bool>,
-    /// The weights again by tap, `by_tap[t][i] = weights[i][t]`.
     by_tap: [Vec<f32>; 4],
+    inside: Vec<bool>,
     /// The outputs cut into runs whose first source sample steps by one with the output
     /// (`first[i] = first[start] + i - start`): over a run the four taps are four contiguous
     /// runs of the source, which vectorises. A scale near 1 (a focal sweep's) makes few runs.
@@ -225,7 +224,7 @@ impl AxisTaps {
     fn new(n: usize, a: f64, c: f64) -> AxisTaps {
         let nf = n as f64;
         let mut first = Vec::with_capacity(n);
-        let mut weights = Vec::with_capacity(n);
+        let mut by_tap: [Vec<f32>; 4] = std::array::from_fn(|_| Vec::with_capacity(n));
         let mut inside = Vec::with_capacity(n);
         for i in 0..n {
             let q = a * (i as f64 + 0.5) + c;
@@ -247,9 +246,10 @@ impl AxisTaps {
                 start = lo;
             }
             first.push(start as usize);
-            weights.push(w);
+            for (taps, wt) in by_tap.iter_mut().zip(w) {
+                taps.push(wt);
+            }
         }
-        let by_tap = std::array::from_fn(|t| weights.iter().map(|w| w[t]).collect());
         let mut runs: Vec<Range<usize>> = vec![];
         for i in 0..n {
             match runs.last_mut() {
@@ -259,15 +259,14 @@ impl AxisTaps {
         }
         AxisTaps {
             first,
-            weights,
-            inside,
             by_tap,
+            inside,
             runs,
         }
     }
 
     /// Resamples `src` (this axis's `n` samples) into `dst`: output `i` is the four taps
-    /// from `first[i]` weighted by `weights[i]`, summed in tap order, run by run.
+    /// from `first[i]` weighted by its taps' weights, summed in tap order, run by run.
     fn resample(&self, src: &[f32], dst: &mut [f32]) {
         let [w0, w1, w2, w3] = &self.by_tap;
         for run in &self.runs {
