@@ -356,9 +356,15 @@ impl SweepStore {
             Err(e) if e.kind() == io::ErrorKind::NotFound && !dir.exists() => return Ok(None),
             Err(e) => return Err(e),
         };
-        serde_json::from_slice(&text)
-            .map(Some)
-            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{MANIFEST}: {e}")))
+        let mut manifest: Manifest = serde_json::from_slice(&text)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{MANIFEST}: {e}")))?;
+        // A sweep is the directory it is in: a sweep's directory copied or renamed (taken off
+        // the rig to fuse elsewhere, say) still holds the manifest naming the sweep it was
+        // copied from, and [`SweepStore::save`] writes where the id says. Without this, the
+        // products made from the copy would be recorded in the original's manifest (or fail
+        // where the original is not).
+        manifest.id = id.to_owned();
+        Ok(Some(manifest))
     }
 
     /// Every sweep directory, oldest first: its manifest, or why it cannot be read.
@@ -518,6 +524,36 @@ mod tests {
         assert!(!root.join("a").join("frame-00000.png").exists());
         assert!(!root.join("a").join(RESERVE).exists());
         assert!(store.dir("../etc").is_none());
+        let _ = fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_copied_sweep_is_the_sweep_its_directory_names() {
+        let root = std::env::temp_dir().join(format!("scheimd-store-copy-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&root);
+        let store = SweepStore::open(&root).unwrap();
+        let mut original = manifest("a");
+        original.state = SweepState::Completed;
+        store.create(&original).unwrap();
+        fs::create_dir(root.join("copy")).unwrap();
+        fs::copy(
+            root.join("a").join(MANIFEST),
+            root.join("copy").join(MANIFEST),
+        )
+        .unwrap();
+        let mut copy = store.load("copy").unwrap().unwrap();
+        assert_eq!(copy.id, "copy");
+        copy.state = SweepState::Failed;
+        store.save(&copy).unwrap();
+        assert_eq!(
+            store.load("copy").unwrap().unwrap().state,
+            SweepState::Failed
+        );
+        // The sweep it was copied from is untouched.
+        assert_eq!(
+            store.load("a").unwrap().unwrap().state,
+            SweepState::Completed
+        );
         let _ = fs::remove_dir_all(&root);
     }
 }
