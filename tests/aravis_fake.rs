@@ -104,6 +104,76 @@ fn gige_fake_camera_configure_free_run_and_software_trigger() {
     cam.stop().unwrap();
 }
 
+/// The value Aravis's fake camera puts at `(x, y)` of frame `frame_id`, at 10 000 us and gain
+/// 0 (where its scale, 1 + gain + log10(exposure_us / 10 000), is exactly 1): a transcription
+/// of `arv_fake_camera_diagonal_ramp` in Aravis 0.8, written from its source, not from ours.
+fn fake_ramp(format: PixelFormat, x: u64, y: u64, frame_id: u64) -> u16 {
+    match format {
+        PixelFormat::Mono8 => ((x + y + frame_id) % 255) as u16,
+        PixelFormat::Mono16 => ((256 * (x + y + frame_id)) % 65535) as u16,
+    }
+}
+
+/// Frames are the camera's pixels, every one, in both formats and across more frames than the
+/// pool holds (so through buffers lent afresh as well as the first ones): the stream writes
+/// into memory of ours that becomes the image without a copy, and a wrong offset, length or
+/// byte order, a stale buffer or one never written would each show here.
+#[test]
+fn frames_are_the_pixels_the_gige_fake_camera_sent() {
+    let _one = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+    let _fake = FakeGv::start();
+    let mut cam = open_with_retry("127.0.0.1");
+    for format in [PixelFormat::Mono8, PixelFormat::Mono16] {
+        assert!(
+            cam.info().pixel_formats.contains(&format),
+            "the fake camera offers {format:?}: {:?}",
+            cam.info()
+        );
+        let settings = CameraSettings {
+            exposure_us: 10_000.0,
+            gain_db: 0.0,
+            roi: Roi {
+                x: 0,
+                y: 0,
+                width: 200,
+                height: 60,
+            },
+            pixel_format: format,
+            trigger: TriggerMode::FreeRun,
+        };
+        cam.configure(&settings).expect("configure");
+        cam.set_frame_rate(50.0).unwrap();
+        cam.start().unwrap();
+        let mut ids = Vec::new();
+        for _ in 0..20 {
+            let f = cam.next_frame(T).expect("frame");
+            assert_eq!((f.image.width(), f.image.height()), (200, 60));
+            let wrong = (0..60u32)
+                .flat_map(|y| (0..200u32).map(move |x| (x, y)))
+                .filter(|&(x, y)| {
+                    let got = match &f.image {
+                        FrameImage::Mono8(i) if format == PixelFormat::Mono8 => {
+                            u16::from(i.get_pixel(x, y)[0])
+                        }
+                        FrameImage::Mono16(i) if format == PixelFormat::Mono16 => {
+                            i.get_pixel(x, y)[0]
+                        }
+                        _ => panic!("a {format:?} stream gave another format"),
+                    };
+                    got != fake_ramp(format, x.into(), y.into(), f.sequence)
+                })
+                .count();
+            assert_eq!(wrong, 0, "{format:?} frame {}: pixels not sent", f.sequence);
+            ids.push(f.sequence);
+        }
+        // The camera's frame ids are 16 bits (1 to 65 535) and the fake camera's first was
+        // 65 401 on Aravis 0.8.26: these 40 frames stay short of the wrap, which the ramp's
+        // `frame_id` would see and our sequence might not.
+        assert!(ids.windows(2).all(|w| w[1] > w[0]), "{ids:?}");
+        cam.stop().unwrap();
+    }
+}
+
 /// `[camera] trigger_line`: a camera whose line is said to be wired offers a trigger input
 /// (its shutter and readout as configured) and a hardware trigger listens on that line; a
 /// line its TriggerSource does not offer is refused naming the ones it does, and leaves the

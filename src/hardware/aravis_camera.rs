@@ -1,28 +1,35 @@
 //! GigE Vision and USB3 Vision cameras through Aravis (feature `aravis`; Debian's
 //! libaravis-dev 0.8.26). Exposure and gain go through Aravis's camera API, which picks
 //! ExposureTime or ExposureTimeAbs and Gain or GainRaw by what the device offers; streaming uses a
-//! pool of buffers that are pushed back after every frame. A buffer that did not arrive whole is
-//! reported (dropped or incomplete, with the missing-packet count), never returned as a frame.
+//! pool of buffers over memory of ours ([`super::aravis_buffers`]): a complete frame's memory
+//! becomes its image without a copy and a fresh buffer takes its place, any other buffer goes
+//! back as it is. A buffer that did not arrive whole is reported (dropped or incomplete, with
+//! the missing-packet count), never returned as a frame.
 
+use super::aravis_buffers;
 use super::camera::{
-    validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, FrameImage,
-    PixelFormat, Roi, TriggerInput, TriggerMode,
+    validate_settings, Camera, CameraError, CameraInfo, CameraSettings, Frame, PixelFormat, Roi,
+    TriggerInput, TriggerMode,
 };
 use aravis::glib::prelude::Cast;
 use aravis::prelude::*;
-use aravis::{AcquisitionMode, Buffer, BufferStatus, Stream};
+use aravis::{AcquisitionMode, BufferStatus, Stream};
 use std::time::Duration;
 
 /// Buffers in the streaming pool. Few, so that the frames the stream writes into are still in
 /// the cache when they are read: with 50 (arv-camera-test's pool) the fake camera's 1024 x 1024
 /// stream ran at 0.63x of arv-camera-test where 8 ran at 0.94x, in one run of the
-/// frame-rate figures (tests/aravis_fake.rs), and neither pool had an underrun.
+/// frame-rate figures (tests/aravis_fake.rs), and neither pool had an underrun. (Measured when
+/// the loop still copied each frame out of the buffer; lent buffers have not been compared.)
 const POOL: usize = 8;
 
 pub struct AravisCamera {
     id: Option<String>,
     camera: aravis::Camera,
     stream: Option<Stream>,
+    /// What the stream's buffers are lent as (bytes, pixel format), fixed when it starts: the
+    /// payload and format the camera then had.
+    lent: (usize, PixelFormat),
     settings: CameraSettings,
     info: CameraInfo,
     /// The input a hardware trigger listens on (SFNC `TriggerSource`): Line0 unless the
@@ -107,6 +114,7 @@ impl AravisCamera {
             id: id.map(str::to_owned),
             camera,
             stream: None,
+            lent: (0, format),
             settings,
             info,
             trigger_line: "Line0".into(),
@@ -199,33 +207,6 @@ impl AravisCamera {
     fn alive(&self) -> bool {
         self.camera.exposure_time().is_ok()
     }
-
-    fn to_image(&self, buffer: &Buffer) -> Result<FrameImage, CameraError> {
-        let (w, h) = (
-            buffer.image_width().max(0) as u32,
-            buffer.image_height().max(0) as u32,
-        );
-        let data = buffer.image_data();
-        let format = buffer.image_pixel_format();
-        if format == aravis::PixelFormat::MONO_16 {
-            let px: Vec<u16> = data
-                .chunks_exact(2)
-                .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                .collect();
-            image::ImageBuffer::from_raw(w, h, px)
-                .map(FrameImage::Mono16)
-                .ok_or_else(|| backend("a Mono16 buffer of the wrong size"))
-        } else if format == aravis::PixelFormat::MONO_8 {
-            image::GrayImage::from_raw(w, h, data)
-                .map(FrameImage::Mono8)
-                .ok_or_else(|| backend("a Mono8 buffer of the wrong size"))
-        } else {
-            Err(backend(format!(
-                "unsupported pixel format 0x{:08x}",
-                format.raw()
-            )))
-        }
-    }
 }
 
 impl Camera for AravisCamera {
@@ -316,8 +297,9 @@ impl Camera for AravisCamera {
             gv.set_socket_buffer(aravis::GvStreamSocketBuffer::Auto);
             gv.set_socket_buffer_size(0);
         }
+        self.lent = (payload, self.settings.pixel_format);
         for _ in 0..POOL {
-            stream.push_buffer(Buffer::new_allocate(payload));
+            stream.push_buffer(aravis_buffers::lend(payload, self.settings.pixel_format));
         }
         self.camera.start_acquisition().map_err(|e| {
             if self.alive() {
@@ -366,7 +348,7 @@ impl Camera for AravisCamera {
         let sequence = buffer.frame_id();
         let status = buffer.status();
         let result = match status {
-            BufferStatus::Success => self.to_image(&buffer).map(|image| Frame {
+            BufferStatus::Success => aravis_buffers::take_image(&buffer).map(|image| Frame {
                 sequence,
                 camera_timestamp_ns: buffer.timestamp(),
                 host_time_ms: super::host_time_ms(),
@@ -381,8 +363,14 @@ impl Camera for AravisCamera {
             }),
             _ => Err(CameraError::Dropped { sequence }),
         };
-        // The buffer goes back to the pool whatever it held.
-        stream.push_buffer(buffer);
+        // The pool stays full: a buffer whose memory became a frame is replaced by a fresh
+        // one, any other (a failed frame) goes back as it is.
+        if aravis_buffers::still_lent(&buffer) {
+            stream.push_buffer(buffer);
+        } else {
+            let (payload, format) = self.lent;
+            stream.push_buffer(aravis_buffers::lend(payload, format));
+        }
         result
     }
 }

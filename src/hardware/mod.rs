@@ -2,6 +2,8 @@
 //! The simulator is one more implementation, reached through the same serial path as a real rig.
 
 #[cfg(feature = "aravis")]
+pub mod aravis_buffers;
+#[cfg(feature = "aravis")]
 pub mod aravis_camera;
 pub mod camera;
 pub mod motion;
