@@ -336,6 +336,18 @@ const SECONDS: f64 = 4.0;
 /// Rounds of each frame-rate figure, taken in turn.
 const ROUNDS: usize = 3;
 
+/// CPU time (ns) every thread of process `pid` has run, from the scheduler's own count
+/// (`/proc/PID/task/*/schedstat`); `None` where it cannot be read.
+fn cpu_ns(pid: u32) -> Option<u64> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).ok()?;
+    let mut total = 0;
+    for t in tasks.flatten() {
+        let stat = std::fs::read_to_string(t.path().join("schedstat")).ok()?;
+        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
 /// What [`ours_fps`] measures.
 struct Ours {
     /// Frames per second, the median of the seconds after the first.
@@ -348,6 +360,13 @@ struct Ours {
     underruns: u64,
     missing_packets: u64,
     packet_size: Option<u32>,
+    /// CPU time of the whole process (every thread: Aravis's stream threads and the loop) per
+    /// frame, over the seconds after the first. Stable where the frame rate is not: the fake
+    /// camera's rate swings by a third from run to run with what else the machine does.
+    cpu_us_per_frame: Option<f64>,
+    /// Frames the camera sent that the loop never saw, from the gaps in the frame ids after
+    /// the first second.
+    frame_id_gaps: u64,
 }
 
 /// Our frame loop's frame rate, as arv-camera-test states its own: frames counted in each
@@ -374,17 +393,32 @@ fn ours_fps(size: u32) -> Ours {
     let t0 = Instant::now();
     let mut per_second = vec![0u64; SECONDS as usize + 1];
     let mut errors_per_second = vec![0u64; SECONDS as usize + 1];
+    let (mut cpu0, mut last, mut frame_id_gaps) = (None, None::<u64>, 0u64);
     loop {
         let got = cam.next_frame(Duration::from_secs(1));
         let second = t0.elapsed().as_secs() as usize;
         if second >= per_second.len() {
             break;
         }
+        if second >= 1 && cpu0.is_none() {
+            cpu0 = cpu_ns(std::process::id());
+        }
         match got {
-            Ok(_) => per_second[second] += 1,
+            Ok(frame) => {
+                if let Some(previous) = last.filter(|_| second >= 1) {
+                    frame_id_gaps += frame.sequence.saturating_sub(previous + 1);
+                }
+                last = Some(frame.sequence);
+                per_second[second] += 1
+            }
             Err(_) => errors_per_second[second] += 1,
         }
     }
+    let cpu1 = cpu_ns(std::process::id());
+    let counted: u64 = per_second[1..].iter().sum();
+    let cpu_us_per_frame = cpu0
+        .zip(cpu1)
+        .map(|(a, b)| b.saturating_sub(a) as f64 / 1e3 / counted.max(1) as f64);
     let (underruns, missing_packets) = cam.stream_statistics().map_or((0, 0), |s| (s.2, s.3));
     cam.stop().unwrap();
     let mut rates: Vec<u64> = per_second.into_iter().skip(1).collect();
@@ -396,6 +430,8 @@ fn ours_fps(size: u32) -> Ours {
         underruns,
         missing_packets,
         packet_size,
+        cpu_us_per_frame,
+        frame_id_gaps,
     }
 }
 
@@ -407,6 +443,9 @@ struct Reference {
     errors: u64,
     missing_packets: Option<u64>,
     missing_frames: Option<u64>,
+    /// Its CPU time per frame, from its second rate line to its end: the frames of the rate
+    /// lines after the first over the CPU it used meanwhile, as [`Ours`] counts its own.
+    cpu_us_per_frame: Option<f64>,
 }
 
 /// arv-camera-test's figures ([`Reference`]), with the camera's packet size or `packet` bytes.
@@ -430,6 +469,7 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<Reference> {
     let start = Instant::now();
     let mut rates = Vec::new();
     let (mut missing_packets, mut missing_frames, mut interrupted) = (None, None, false);
+    let (mut cpu0, mut cpu1, mut counted) = (None, None, 0.0);
     for line in BufReader::new(out).lines() {
         let Ok(line) = line else { break };
         if let Some(v) = line
@@ -444,6 +484,14 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<Reference> {
                     .find(|p| p.contains("error"))
                     .and_then(|p| p.split_whitespace().next()?.parse::<u64>().ok())
                     .unwrap_or(0);
+                // Each line states the frames of the second it closes: the CPU read at the
+                // first line and at the last one spans the frames of the lines after the first.
+                if rates.is_empty() {
+                    cpu0 = cpu_ns(child.id());
+                } else {
+                    cpu1 = cpu_ns(child.id());
+                    counted += v;
+                }
                 rates.push((v, errors));
             }
         }
@@ -483,6 +531,10 @@ fn arv_camera_test(size: u32, packet: Option<u32>) -> Option<Reference> {
         errors,
         missing_packets,
         missing_frames,
+        cpu_us_per_frame: cpu0
+            .zip(cpu1)
+            .filter(|_| counted > 0.0)
+            .map(|(a, b)| b.saturating_sub(a) as f64 / 1e3 / counted),
     })
 }
 
@@ -500,6 +552,9 @@ fn frame_rate_figures_next_to_arv_camera_test() {
     };
     for size in [512u32, 1024] {
         let (mut ours, mut reference, mut same_packets) = (vec![], vec![], vec![]);
+        // CPU time per frame, ours and arv-camera-test's at our packet size.
+        let (mut our_cpu, mut same_packets_cpu) = (vec![], vec![]);
+        let mut frame_id_gaps = 0;
         let mut reference_errors = [0u64; 2];
         // Summed over the rounds; None while any round printed no statistics.
         let mut reference_missing = [Some((0u64, 0u64)); 2];
@@ -519,7 +574,9 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             underruns += o.underruns;
             missing += o.missing_packets;
             packet = o.packet_size;
+            frame_id_gaps += o.frame_id_gaps;
             ours.push(o.fps);
+            our_cpu.extend(o.cpu_us_per_frame);
             std::thread::sleep(Duration::from_millis(3500));
             if let Some(r) = arv_camera_test(size, None) {
                 reference.push(r.fps);
@@ -530,6 +587,7 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             // The same packet size as ours: what is left is the frame loop's own cost.
             if let Some(r) = arv_camera_test(size, packet) {
                 same_packets.push(r.fps);
+                same_packets_cpu.extend(r.cpu_us_per_frame);
                 reference_errors[1] += r.errors;
                 tally(&mut reference_missing[1], &r);
             }
@@ -539,6 +597,7 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             median(reference.clone()),
             median(same_packets.clone()),
         );
+        let (our_cpu, same_packets_cpu) = (median(our_cpu), median(same_packets_cpu));
         rows.push(serde_json::json!({
             "size": format!("{size}x{size} Mono8"),
             "rounds": ROUNDS,
@@ -548,6 +607,8 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             "scheimd_first_second_frame_errors": first_second_errors,
             "scheimd_underruns": underruns,
             "scheimd_missing_packets": missing,
+            "scheimd_frame_id_gaps": frame_id_gaps,
+            "scheimd_cpu_us_per_frame": our_cpu,
             "arv_camera_test_fps": reference,
             "arv_camera_test_frame_errors": reference_errors[0],
             "arv_camera_test_missing_packets": reference_missing[0].map(|m| m.0),
@@ -559,6 +620,11 @@ fn frame_rate_figures_next_to_arv_camera_test() {
             "arv_camera_test_same_packet_size_missing_frames": reference_missing[1].map(|m| m.1),
             "scheimd_over_arv_camera_test_same_packet_size":
                 fps.zip(same_packets).map(|(a, b)| a / b),
+            "arv_camera_test_same_packet_size_cpu_us_per_frame": same_packets_cpu,
+            // Our loop hands every frame on as an image; arv-camera-test only counts them: 1
+            // is a frame loop that costs nothing beyond receiving the frame.
+            "scheimd_cpu_over_arv_camera_test_same_packet_size":
+                our_cpu.zip(same_packets_cpu).map(|(a, b)| a / b),
         }));
     }
     println!(
