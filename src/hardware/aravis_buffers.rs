@@ -3,7 +3,7 @@
 //!
 //! Aravis's own buffers (`arv_buffer_new_allocate`) can only be read out by copying
 //! (`arv_buffer_get_image_data` through the bindings), and that copy was the frame loop's main
-//! cost beyond receiving: in the frame-rate figures of tests/aravis_fake.rs (two runs against
+//! cost beyond receiving: in the frame-rate figures of tests/aravis_frame_rate.rs (two runs against
 //! three, one machine, 2026-12-24) the receiving process spent 555-570 us of CPU per 1024 x 1024
 //! frame copying and 283-403 us lending, 158-169 us and 112-142 us per 512 x 512 frame. Here each
 //! buffer is built over a `Vec` of ours (`arv_buffer_new_full` with preallocated memory); when
@@ -28,6 +28,16 @@ enum Pixels {
     Mono16(Vec<u16>),
 }
 
+impl Pixels {
+    /// Where the memory starts, and the bytes of one pixel.
+    fn base(&mut self) -> (*mut u8, usize) {
+        match self {
+            Pixels::Mono8(v) => (v.as_mut_ptr(), 1),
+            Pixels::Mono16(v) => (v.as_mut_ptr().cast(), 2),
+        }
+    }
+}
+
 /// A buffer's user data: the memory, until the frame is taken.
 type Lent = Option<Pixels>;
 
@@ -44,10 +54,7 @@ pub fn lend(payload: usize, format: PixelFormat) -> Buffer {
         PixelFormat::Mono8 => Pixels::Mono8(Vec::with_capacity(payload)),
         PixelFormat::Mono16 => Pixels::Mono16(Vec::with_capacity(payload.div_ceil(2))),
     };
-    let data: *mut c_void = match &mut pixels {
-        Pixels::Mono8(v) => v.as_mut_ptr().cast(),
-        Pixels::Mono16(v) => v.as_mut_ptr().cast(),
-    };
+    let data: *mut c_void = pixels.base().0.cast();
     // The heap memory stays where it is when the `Vec` moves into the box.
     let user_data = Box::into_raw(Box::new(Some(pixels))).cast::<c_void>();
     // SAFETY: `data` is valid for `payload` bytes (the capacity above) for as long as the box
@@ -76,36 +83,21 @@ pub fn take_image(buffer: &Buffer) -> Result<FrameImage, CameraError> {
         buffer.image_height().max(0) as usize,
     );
     let format = buffer.image_pixel_format();
-    let raw = buffer.as_ptr();
     let mut received = 0usize;
-    // SAFETY: `raw` is a live buffer (we hold a reference); both calls only read its fields.
-    let (image, lent) = unsafe {
-        (
-            aravis_sys::arv_buffer_get_image_data(raw, &mut received),
-            aravis_sys::arv_buffer_get_user_data(raw).cast::<Lent>(),
-        )
-    };
-    if lent.is_null() {
+    // SAFETY: a live buffer (we hold a reference); the call only reads its fields.
+    let image = unsafe { aravis_sys::arv_buffer_get_image_data(buffer.as_ptr(), &mut received) };
+    // SAFETY: see `lent_memory`: a buffer Aravis returned is the caller's alone.
+    let Some(lent) = (unsafe { lent_memory(buffer).as_mut() }) else {
         return Err(fail("a stream buffer that is not one of ours".into()));
-    }
-    // SAFETY: the user data of our buffers is the `Box<Lent>` of `lend`, alive until the
-    // buffer is finalized (we hold a reference), and no one else touches it: Aravis is done
-    // with a buffer it returned.
-    let Some(pixels) = (unsafe { &mut *lent }).take() else {
-        return Err(fail("a stream buffer whose frame was already taken".into()));
     };
-    let base = match &pixels {
-        Pixels::Mono8(v) => v.as_ptr().cast::<u8>(),
-        Pixels::Mono16(v) => v.as_ptr().cast::<u8>(),
+    let Some(mut pixels) = lent.take() else {
+        return Err(fail("a stream buffer whose frame was already taken".into()));
     };
     // The image must start at the memory's start (a single-part payload: GigE Vision's and
     // USB3 Vision's image payloads) and lie within what Aravis wrote.
-    let bytes_per_px = match &pixels {
-        Pixels::Mono8(_) => 1,
-        Pixels::Mono16(_) => 2,
-    };
+    let (base, bytes_per_px) = pixels.base();
     let len = w * h;
-    if !std::ptr::eq(image.cast_const(), base) || len * bytes_per_px > received {
+    if !std::ptr::eq(image.cast_const(), base.cast_const()) || len * bytes_per_px > received {
         return Err(fail(format!(
             "a {w} x {h} image that is not the whole of its buffer ({received} bytes received)"
         )));
@@ -141,7 +133,14 @@ pub fn take_image(buffer: &Buffer) -> Result<FrameImage, CameraError> {
 /// Whether the buffer still holds its lent memory (its frame was not taken), so that it can be
 /// pushed back to the stream as it is.
 pub fn still_lent(buffer: &Buffer) -> bool {
-    // SAFETY: as in `take_image`: our buffers' user data is a live `Box<Lent>`.
-    let lent = unsafe { aravis_sys::arv_buffer_get_user_data(buffer.as_ptr()) }.cast::<Lent>();
-    !lent.is_null() && unsafe { &*lent }.is_some()
+    // SAFETY: see `lent_memory`: a buffer the camera popped is the camera's alone.
+    unsafe { lent_memory(buffer).as_ref() }.is_some_and(|lent| lent.is_some())
+}
+
+/// A buffer's lent memory (its user data): the `Box<Lent>` of [`lend`], alive until the buffer
+/// is finalized; null for a buffer not made there. Reading it through the pointer is sound
+/// while the caller is the buffer's only user (a buffer Aravis returned, not one queued).
+fn lent_memory(buffer: &Buffer) -> *mut Lent {
+    // SAFETY: a live buffer (the caller holds a reference); the call only reads its field.
+    unsafe { aravis_sys::arv_buffer_get_user_data(buffer.as_ptr()) }.cast::<Lent>()
 }

@@ -19,7 +19,7 @@ use std::time::Duration;
 /// Buffers in the streaming pool. Few, so that the frames the stream writes into are still in
 /// the cache when they are read: with 50 (arv-camera-test's pool) the fake camera's 1024 x 1024
 /// stream ran at 0.63x of arv-camera-test where 8 ran at 0.94x, in one run of the
-/// frame-rate figures (tests/aravis_fake.rs), and neither pool had an underrun. (Measured when
+/// frame-rate figures (tests/aravis_frame_rate.rs), and neither pool had an underrun. (Measured when
 /// the loop still copied each frame out of the buffer; lent buffers have not been compared.)
 const POOL: usize = 8;
 

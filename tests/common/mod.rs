@@ -1,6 +1,8 @@
 //! HTTP/1.1 over a real loopback socket, and the built-in rig served on an ephemeral port.
 #![allow(dead_code)]
 
+#[cfg(feature = "aravis")]
+pub mod fake_gv;
 pub mod images;
 
 use scheimd::rig::{SimRig, SimRigOptions};
