@@ -10,6 +10,15 @@
 //! request head within [`ServeLimits::header_read_timeout`] (hyper starts that clock whenever it
 //! waits for a head, so it also ends idle keep-alive connections) is dropped. A request's body
 //! and handler are bounded by the request timeout layer ([`crate::api::guard::timeout`]).
+//!
+//! The stops always get through ([`stop_lane`]): a connection over the limit is not refused
+//! before its head is read, but goes to a small lane of its own that serves the two stop
+//! routes and refuses everything else, and a client that holds a lane connection without
+//! sending a head loses it to the next one to arrive. A full table (of event streams, or of
+//! clients that never finish their heads and reconnect when they are closed) keeps no one from
+//! stopping the rig.
+
+mod stop_lane;
 
 use crate::api::{router, AppState};
 use crate::service;
@@ -19,7 +28,6 @@ use hyper_util::service::TowerToHyperService;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::io::AsyncWriteExt;
 use tokio::sync::Semaphore;
 
 /// Connections served at once by default: far below the unit's `LimitNOFILE`, so that a full
@@ -64,8 +72,8 @@ async fn shutdown_signal() {
     }
 }
 
-/// The answer to a connection over the limit, written without reading its request.
-fn refusal() -> Vec<u8> {
+/// The answer to a connection over the limit that is not a stop.
+pub(crate) fn refusal() -> Vec<u8> {
     let body = r#"{"type":"https://scheimd.dev/problems/too-many-connections","title":"Too many connections","status":503,"detail":"the connection limit is reached"}"#;
     format!(
         "HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/problem+json\r\n\
@@ -103,6 +111,7 @@ pub async fn serve(
     let metrics = acq.metrics().clone();
     let app = router(state);
     let slots = Arc::new(Semaphore::new(limits.max_connections));
+    let lane = stop_lane::StopLane::new(app.clone());
     let graceful = GracefulShutdown::new();
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new())
@@ -116,14 +125,7 @@ pub async fn serve(
                 Ok((stream, _peer)) => {
                     let Ok(slot) = slots.clone().try_acquire_owned() else {
                         crate::acquisition::metrics::Metrics::inc(&metrics.connections_refused);
-                        tokio::spawn(async move {
-                            let mut stream = stream;
-                            let _ = tokio::time::timeout(Duration::from_secs(1), async {
-                                let _ = stream.write_all(&refusal()).await;
-                                let _ = stream.shutdown().await;
-                            })
-                            .await;
-                        });
+                        lane.admit(stream);
                         continue;
                     };
                     let _ = stream.set_nodelay(true);

@@ -267,7 +267,7 @@ fn an_operator_calibrates_the_rig_over_the_api_and_its_focus_lands() {
         // from there: the view at the sharpest, marked in_focus.
         move_to(addr, &first.expect("a first view"));
         if placement == 0 {
-            // An emergency stop ends a focal search: the operation fails, nothing is kept,
+            // An emergency stop ends a focal search: the operation is stopped, nothing is kept,
             // and after clearing the fault and homing the session goes on.
             let body = json!({"placement": number}).to_string();
             let r = http(addr, "POST", &at("/focus"), &body);
@@ -288,7 +288,8 @@ fn an_operator_calibrates_the_rig_over_the_api_and_its_focus_lands() {
                 200
             );
             let op = wait_op_for(addr, r.json()["url"].as_str().expect("url"), 60);
-            assert_eq!(op["state"], "failed", "{op}");
+            assert_eq!(op["state"], "stopped", "{op}");
+            assert_eq!(op["stopped_by"], "emergency_stop", "{op}");
             assert_eq!(
                 http(addr, "GET", &at(""), "").json()["coverage"]["views"],
                 captured

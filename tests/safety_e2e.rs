@@ -60,7 +60,8 @@ fn an_emergency_stop_latches_until_cleared_then_the_rig_homes_and_moves() {
         200
     );
     let op = wait_op(addr, r.json()["url"].as_str().unwrap());
-    assert_eq!(op["state"], "failed", "{op}");
+    assert_eq!(op["state"], "stopped", "{op}");
+    assert_eq!(op["stopped_by"], "emergency_stop", "{op}");
     wait_for("the latched fault", || faults(addr) & 1 == 1);
     // Latched: homing fails, as it did for ever before ClearFaults was sent.
     let r = http(addr, "POST", "/v1/stage/home", "");
@@ -445,7 +446,8 @@ fn idle_and_half_sent_connections_are_closed_and_the_number_of_them_is_bounded()
     half.write_all(b"GET /v1/status HTTP/1.1\r\nHost: ")
         .unwrap();
     wait_for(6);
-    // The seventh is answered at once: 503, a problem document.
+    // The seventh, which sends no head either, is answered 503 (a problem document) once the
+    // stop lane's head timeout has passed: only a stop would have been served.
     let mut extra = TcpStream::connect(addr).unwrap();
     extra
         .set_read_timeout(Some(Duration::from_secs(2)))

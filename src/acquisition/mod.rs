@@ -13,6 +13,7 @@ pub mod events;
 pub mod frame_file;
 pub mod lease;
 pub mod metrics;
+mod motion_gate;
 mod operations;
 pub mod products;
 pub mod storage;
@@ -35,6 +36,7 @@ use tokio::sync::watch;
 
 use camera_state::Captured;
 pub use camera_state::{ConfigureError, FrameSource};
+pub use motion_gate::{Motion, MotionError};
 pub use operations::{Operation, OperationKind, OperationState};
 
 /// Locks a mutex whether or not a panic poisoned it. Every critical section on the
@@ -48,9 +50,9 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// How often the link's retransmissions and damaged frames are reported ("link" events).
 const LINK_REPORT_PERIOD: std::time::Duration = std::time::Duration::from_secs(1);
 
-/// Why a running sweep is told to stop: `DELETE /v1/sweeps/{id}`, a stop or an emergency stop
-/// end it as cancelled, the daemon stopping (SIGTERM) as interrupted; the manifest's
-/// `stopped_by` names which.
+/// Why a running sweep or operation is told to stop: `POST /v1/sweeps/{id}/cancel`, a stop
+/// or an emergency stop end it as cancelled (an operation as stopped), the daemon stopping
+/// (SIGTERM) as interrupted; the manifest's and the operation's `stopped_by` names which.
 pub use storage::StoppedBy as StopReason;
 
 /// How long a shutdown waits for the stage to stop and for a sweep to write its final state,
@@ -87,8 +89,9 @@ impl Validated {
 pub enum MotionBusy {
     /// A sweep runs: it owns the motion until it ends; stop or emergency-stop it to move.
     Sweep(String),
-    /// A move or homing runs (a sweep waits for it).
-    Operation(u64),
+    /// An operation runs that this one may not run beside (a sweep waits for any move; an
+    /// autofocus or a focal search owns the motion).
+    Operation { id: u64, kind: OperationKind },
 }
 
 #[derive(Clone)]
@@ -107,6 +110,8 @@ pub struct Acquisition {
     metrics: Arc<Metrics>,
     ops: Arc<Mutex<BTreeMap<u64, Operation>>>,
     next_op: Arc<AtomicU64>,
+    /// Every stop and every command of a motion operation pass it (`motion_gate`).
+    gate: Arc<motion_gate::MotionGate>,
     sweeps: Arc<Mutex<HashMap<String, watch::Sender<Option<StopReason>>>>>,
     sweep_tasks: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>>,
     /// The newest frame captured (for the live view), sent only while someone listens.
@@ -179,6 +184,7 @@ impl Acquisition {
             next_op: Arc::new(AtomicU64::new(
                 events::id_base(crate::hardware::host_time_ms()) + 1,
             )),
+            gate: Arc::default(),
             sweeps: Arc::default(),
             sweep_tasks: Arc::default(),
             latest: Arc::new(watch::channel(None).0),
@@ -327,46 +333,30 @@ impl Acquisition {
         lock(&self.sweeps).keys().cloned().collect()
     }
 
-    /// Moves the rig (an operation); the targets were validated by the caller. Refused while a
-    /// sweep runs: it owns the motion (checked under the lock that registers sweeps, so a
-    /// sweep cannot start between the check and the move).
+    /// Moves the rig (an operation); the targets were validated by the caller. Refused while
+    /// a sweep or an operation that owns the motion runs (`operations`).
     pub fn start_move(&self, targets: Validated) -> Result<u64, MotionBusy> {
-        let running = lock(&self.sweeps);
-        if let Some(id) = running.keys().next() {
-            return Err(MotionBusy::Sweep(id.clone()));
-        }
-        let id = self.begin_operation(OperationKind::Move);
-        drop(running);
-        let acq = self.clone();
-        tokio::spawn(async move {
-            let r = acq.stage.move_to(targets.targets()).await.map(|_| ());
-            acq.finish_operation(id, r);
-        });
-        Ok(id)
+        self.start_stage_command(OperationKind::Move, move |motion| async move {
+            motion.move_to(targets.targets()).await.map(|_| ())
+        })
     }
 
-    /// Homes the axes (an operation); refused while a sweep runs, as a move is.
+    /// Homes the axes (an operation); refused as a move is.
     pub fn start_home(&self, axes: Vec<Axis>) -> Result<u64, MotionBusy> {
-        let running = lock(&self.sweeps);
-        if let Some(id) = running.keys().next() {
-            return Err(MotionBusy::Sweep(id.clone()));
-        }
-        let id = self.begin_operation(OperationKind::Home);
-        drop(running);
-        let acq = self.clone();
-        tokio::spawn(async move {
-            let r = acq.stage.home(&axes).await.map(|_| ());
-            acq.finish_operation(id, r);
-        });
-        Ok(id)
+        self.start_stage_command(OperationKind::Home, move |motion| async move {
+            motion.home(&axes).await.map(|_| ())
+        })
     }
 
-    /// The first move or homing still running.
-    pub(crate) fn running_operation(&self) -> Option<u64> {
+    /// The first operation still running that moves the rig.
+    pub(crate) fn running_operation(&self) -> Option<MotionBusy> {
         let ops = lock(&self.ops);
         ops.values()
             .find(|o| o.state == OperationState::Running && o.kind.moves())
-            .map(|o| o.id)
+            .map(|o| MotionBusy::Operation {
+                id: o.id,
+                kind: o.kind,
+            })
     }
 
     /// Tells the running sweep (if any) to end, for `reason`.
@@ -378,10 +368,13 @@ impl Acquisition {
     }
 
     /// A decelerated stop of every axis, which also ends a running sweep (`stopped_by:
-    /// stop`). Anyone may stop. Waits at most [`STOP_TIMEOUT`] for the device's answer.
+    /// stop`) and every operation that moves the rig (`stopped`). Anyone may stop. Waits at
+    /// most [`STOP_TIMEOUT`] for the device's answer.
     pub async fn stop(&self) -> Result<(), StageError> {
         self.end_sweeps(StopReason::Stop);
-        match tokio::time::timeout(STOP_TIMEOUT, self.stage.stop()).await {
+        let stopping = self.gate.stop(StopReason::Stop, || self.stage.stop());
+        self.stop_operations(StopReason::Stop);
+        match tokio::time::timeout(STOP_TIMEOUT, stopping.answer()).await {
             Ok(r) => r,
             Err(_) => Err(StageError::LinkDown),
         }
@@ -393,7 +386,11 @@ impl Acquisition {
         // The sweep is told first: the moves the stop cuts short fail, and a sweep that sees
         // its move fail looks for a stop before it calls that a failure (it must find this).
         self.end_sweeps(StopReason::EmergencyStop);
-        self.stage.emergency_stop();
+        self.gate.stop(StopReason::EmergencyStop, || {
+            self.stage.emergency_stop();
+            std::future::ready(())
+        });
+        self.stop_operations(StopReason::EmergencyStop);
         self.events
             .publish(EventBody::Fault(StageNews::EmergencyStop {
                 emergency_stop: true,
@@ -424,13 +421,16 @@ impl Acquisition {
         self.stage.status().axes.iter().map(|a| a.axis).collect()
     }
 
-    /// Stops everything for a shutdown: running sweeps end as interrupted, the stage stops.
+    /// Stops everything for a shutdown: running sweeps end as interrupted, operations as
+    /// stopped, the stage stops.
     /// Bounded by [`SHUTDOWN_BUDGET`] whatever the hardware does: a sweep whose final state is
     /// not written by then is left for recovery to mark interrupted at the next start.
     pub async fn shutdown(&self) {
         self.end_sweeps(StopReason::Shutdown);
         let deadline = tokio::time::Instant::now() + SHUTDOWN_BUDGET;
-        if tokio::time::timeout_at(deadline, self.stage.stop())
+        let stopping = self.gate.stop(StopReason::Shutdown, || self.stage.stop());
+        self.stop_operations(StopReason::Shutdown);
+        if tokio::time::timeout_at(deadline, stopping.answer())
             .await
             .is_err()
         {

@@ -1,11 +1,24 @@
-//! The controller's operations: what `POST /v1/stage/move`, `/home`, a calibration's solve, a
-//! focus search and a sweep's products run as, a registry of the last [`OPERATIONS_KEPT`]
-//! (`GET /v1/operations/{id}`), and their events. A motion job is refused while a sweep or
-//! another motion runs: checked under the sweeps lock, which every start of motion takes.
+//! The controller's operations: what `POST /v1/stage/move`, `/home`, an autofocus, a
+//! calibration's solve and focal search and a sweep's products run as, a registry of the last
+//! [`OPERATIONS_KEPT`] (`GET /v1/operations/{id}`), and their events.
+//!
+//! Every operation that moves the rig runs here, in [`Acquisition::start_motion`], under two
+//! rules kept in this one place rather than in each operation:
+//!
+//! - **Exclusivity**, declared per kind ([`OperationKind::moves`],
+//!   [`OperationKind::owns_motion`]) and checked under the sweeps lock, which every start of
+//!   motion takes: nothing moves under a sweep or under an operation that owns the motion (an
+//!   autofocus, a focal search), and those start only on a rig nothing else moves; the refusal
+//!   names the owner.
+//! - **Stop means stop**: a stop or an emergency stop ends every motion operation at once,
+//!   whatever phase it is in. The stop records it `stopped` (with `stopped_by`) before it
+//!   answers, the operation's future is dropped at its next poll, and the commands it would
+//!   still send are refused by the motion gate ([`super::motion_gate`]), so nothing it would
+//!   have done after the stop (a move back, its next step) is done.
 
 use super::event_body::EventBody;
-use super::{lock, stage_error_kind, Acquisition, MotionBusy};
-use crate::hardware::stage::StageError;
+use super::motion_gate::{Motion, MotionError};
+use super::{lock, stage_error_kind, Acquisition, MotionBusy, StopReason};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::Ordering;
 
@@ -29,25 +42,46 @@ pub enum OperationKind {
 }
 
 impl OperationKind {
-    /// A move, a homing or a focal search: a sweep waits for it.
+    /// It moves an axis: a stop ends it, and a sweep waits for it.
     pub fn moves(self) -> bool {
         !matches!(
             self,
             OperationKind::Calibrate | OperationKind::Composite | OperationKind::Depth
         )
     }
+
+    /// It owns the motion while it runs, as a sweep does: its steps assume that only it moves
+    /// the rig, so no other motion starts beside it, and it starts only when nothing moves.
+    pub fn owns_motion(self) -> bool {
+        matches!(self, OperationKind::Autofocus | OperationKind::Focus)
+    }
+
+    /// Its name in messages.
+    pub fn describe(self) -> &'static str {
+        match self {
+            OperationKind::Move => "a move",
+            OperationKind::Home => "a homing",
+            OperationKind::Calibrate => "a calibration solve",
+            OperationKind::Focus => "a calibration focal search",
+            OperationKind::Autofocus => "an autofocus",
+            OperationKind::Composite => "a composite",
+            OperationKind::Depth => "a depth map",
+        }
+    }
 }
 
-/// Where an operation is: running, then succeeded or failed (with the error).
+/// Where an operation is: running, then succeeded, failed (with the error), or stopped (by a
+/// stop, an emergency stop or the daemon's shutdown, named in `stopped_by`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum OperationState {
     Running,
     Succeeded,
     Failed,
+    Stopped,
 }
 
-/// A long operation (move or homing) and how it ended.
+/// A long operation and how it ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Operation {
     pub id: u64,
@@ -55,9 +89,13 @@ pub struct Operation {
     pub state: OperationState,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
-    /// The stage error's kind when it failed ("needs_home", "link_down", ...).
+    /// The error's kind when it failed ("needs_home", "link_down", ...), "stopped" when a stop
+    /// ended it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error_kind: Option<String>,
+    /// What ended it when it was stopped: `stop`, `emergency_stop` or `shutdown`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped_by: Option<StopReason>,
 }
 
 /// Operations kept for `GET /v1/operations/{id}`.
@@ -79,18 +117,12 @@ impl Acquisition {
             state: OperationState::Running,
             error: None,
             error_kind: None,
+            stopped_by: None,
         };
         ops.insert(id, op.clone());
         drop(ops);
         self.events.publish(EventBody::Operation(op));
         id
-    }
-
-    pub(super) fn finish_operation(&self, id: u64, result: Result<(), StageError>) {
-        self.end_operation(
-            id,
-            result.map_err(|e| (e.to_string(), stage_error_kind(&e).to_string())),
-        );
     }
 
     /// Starts an operation that moves nothing (a calibration's solve): `job` runs off the
@@ -111,47 +143,132 @@ impl Acquisition {
         id
     }
 
-    /// Starts an operation that moves the rig by steps of its own (a focal search): refused
-    /// while a sweep runs, as a move is, and while a move, homing or another such job runs;
-    /// `job` gets the controller and its error (a message
-    /// and a kind) is the operation's.
-    pub fn start_motion_job<F, Fut>(&self, kind: OperationKind, job: F) -> Result<u64, MotionBusy>
+    /// Starts an operation that moves the rig: `job` gets the controller and the [`Motion`]
+    /// its commands must go through, and its error (a message and a kind) is the operation's.
+    /// Refused, naming the owner, while a sweep runs or the kinds cannot run together
+    /// ([`OperationKind::owns_motion`]). A stop ends it (see the module doc).
+    pub fn start_motion<F, Fut>(&self, kind: OperationKind, job: F) -> Result<u64, MotionBusy>
     where
-        F: FnOnce(Acquisition) -> Fut + Send + 'static,
+        F: FnOnce(Acquisition, Motion) -> Fut + Send + 'static,
         Fut: std::future::Future<Output = Result<(), (String, String)>> + Send + 'static,
     {
-        // Under the sweeps lock, which every motion job also takes: two cannot both find the
+        // Under the sweeps lock, which every start of motion takes: two cannot both find the
         // rig free.
         let running = lock(&self.sweeps);
         if let Some(id) = running.keys().next() {
             return Err(MotionBusy::Sweep(id.clone()));
         }
-        if let Some(op) = self.running_operation() {
-            return Err(MotionBusy::Operation(op));
+        if let Some(owner) = self.conflicting_operation(kind) {
+            return Err(owner);
         }
+        let motion = self.gate.motion(self.stage.clone());
         let id = self.begin_operation(kind);
         drop(running);
         let acq = self.clone();
         tokio::spawn(async move {
-            let r = job(acq.clone()).await;
-            acq.end_operation(id, r);
+            let until_stopped = motion.until_stopped();
+            let job = job(acq.clone(), motion.clone());
+            // Biased: a stop that has come is seen before the job is polled again.
+            let r = tokio::select! {
+                biased;
+                reason = until_stopped => Err(reason),
+                r = job => Ok(r),
+            };
+            match r {
+                Err(reason) => acq.stop_operation(id, reason),
+                // A job that failed after a stop failed because of it.
+                Ok(Err(_)) if motion.stopped().is_some() => {
+                    acq.stop_operation(id, motion.stopped().unwrap_or(StopReason::Stop))
+                }
+                Ok(r) => acq.end_operation(id, r),
+            }
         });
         Ok(id)
     }
 
+    /// A move or a homing through the motion gate, as an operation.
+    pub(super) fn start_stage_command<F, Fut>(
+        &self,
+        kind: OperationKind,
+        command: F,
+    ) -> Result<u64, MotionBusy>
+    where
+        F: FnOnce(Motion) -> Fut + Send + 'static,
+        Fut: std::future::Future<Output = Result<(), MotionError>> + Send + 'static,
+    {
+        self.start_motion(kind, move |_, motion| async move {
+            command(motion).await.map_err(|e| match e {
+                MotionError::Stage(e) => (e.to_string(), stage_error_kind(&e).to_string()),
+                MotionError::Stopped(r) => (format!("stopped ({})", r.as_str()), "stopped".into()),
+            })
+        })
+    }
+
+    /// The running operation that `kind` may not run beside, as the refusal names it: an
+    /// operation that owns the motion refuses all motion, and is refused while anything moves.
+    fn conflicting_operation(&self, kind: OperationKind) -> Option<MotionBusy> {
+        if !kind.moves() {
+            return None;
+        }
+        let ops = lock(&self.ops);
+        ops.values()
+            .find(|o| {
+                o.state == OperationState::Running
+                    && o.kind.moves()
+                    && (o.kind.owns_motion() || kind.owns_motion())
+            })
+            .map(|o| MotionBusy::Operation {
+                id: o.id,
+                kind: o.kind,
+            })
+    }
+
+    /// Ends every running operation that moves the rig as stopped by `reason` (the stop has
+    /// been handed to the stage): what `GET /v1/operations/{id}` says once the stop has
+    /// answered. Their jobs are dropped at their next poll.
+    pub(super) fn stop_operations(&self, reason: StopReason) {
+        let running: Vec<u64> = lock(&self.ops)
+            .values()
+            .filter(|o| o.state == OperationState::Running && o.kind.moves())
+            .map(|o| o.id)
+            .collect();
+        for id in running {
+            self.stop_operation(id, reason);
+        }
+    }
+
+    /// Ends a running operation as stopped by `reason`.
+    fn stop_operation(&self, id: u64, reason: StopReason) {
+        self.settle_operation(id, |op| {
+            op.state = OperationState::Stopped;
+            op.error = Some(format!("stopped by {}", stop_route(reason)));
+            op.error_kind = Some("stopped".into());
+            op.stopped_by = Some(reason);
+        });
+    }
+
     pub(super) fn end_operation(&self, id: u64, result: Result<(), (String, String)>) {
-        let mut ops = lock(&self.ops);
-        let Some(op) = ops.get_mut(&id) else {
-            return;
-        };
-        match result {
+        self.settle_operation(id, |op| match result {
             Ok(()) => op.state = OperationState::Succeeded,
             Err((error, kind)) => {
                 op.state = OperationState::Failed;
                 op.error = Some(error);
                 op.error_kind = Some(kind);
             }
+        });
+    }
+
+    /// Gives a running operation its end, once: an operation a stop has ended stays stopped
+    /// whatever its job returns afterwards.
+    fn settle_operation(&self, id: u64, end: impl FnOnce(&mut Operation)) {
+        let mut ops = lock(&self.ops);
+        let Some(op) = ops.get_mut(&id) else {
+            return;
+        };
+        if op.state != OperationState::Running {
+            return;
         }
+        end(op);
         let event = EventBody::Operation(op.clone());
         drop(ops);
         self.events.publish(event);
@@ -167,5 +284,15 @@ impl Acquisition {
             .filter(|o| o.state == OperationState::Running)
             .count();
         moves + self.running_sweeps().len()
+    }
+}
+
+/// The request behind a stop, for messages.
+fn stop_route(reason: StopReason) -> &'static str {
+    match reason {
+        StopReason::Stop => "POST /v1/stage/stop",
+        StopReason::EmergencyStop => "POST /v1/stage/emergency-stop",
+        StopReason::Shutdown => "the daemon's shutdown",
+        StopReason::Cancel => "a cancel",
     }
 }

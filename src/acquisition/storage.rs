@@ -200,7 +200,7 @@ impl FrameFormat {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum StoppedBy {
-    /// `DELETE /v1/sweeps/{id}`.
+    /// `POST /v1/sweeps/{id}/cancel`.
     Cancel,
     /// `POST /v1/stage/stop`.
     Stop,
@@ -208,6 +208,18 @@ pub enum StoppedBy {
     EmergencyStop,
     /// The daemon was stopping (SIGTERM).
     Shutdown,
+}
+
+impl StoppedBy {
+    /// The wire name (as serde writes it).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StoppedBy::Cancel => "cancel",
+            StoppedBy::Stop => "stop",
+            StoppedBy::EmergencyStop => "emergency_stop",
+            StoppedBy::Shutdown => "shutdown",
+        }
+    }
 }
 
 /// The storage root.

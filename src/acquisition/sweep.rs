@@ -120,8 +120,9 @@ pub fn frame_quality(
 pub enum StartError {
     /// Another sweep is running: one at a time.
     Busy(String),
-    /// A move or homing is running: the sweep would find its axes busy.
-    Operation(u64),
+    /// An operation that moves the rig is running: the sweep would find its axes busy
+    /// (`MotionBusy::Operation`).
+    Operation(super::MotionBusy),
     /// The camera is being reconfigured.
     CameraBusy,
     /// The storage cannot hold the sweep: bytes it needs, bytes free.

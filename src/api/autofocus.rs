@@ -5,7 +5,8 @@
 //! fitted peak and a confirming frame there. An operation: it moves the axis (the lease rule
 //! applies). Its curve and fit are `GET /v1/autofocus/{operation}`. On a scene with nothing to
 //! focus on (a flat curve), or a peak outside the range, the operation fails with kind
-//! `no-focus-peak` and the axis goes back to where it stood.
+//! `no-focus-peak` and the axis goes back to where it stood. A stop ends it where it is, with
+//! nothing more moved (`acquisition::operations`); its result then says `stopped`.
 
 use super::calibration_session::{nothing_moving, standing_pose};
 use super::error::{motion_busy, ApiError};
@@ -68,6 +69,8 @@ pub enum AutofocusState {
     Running,
     Focused,
     Failed,
+    /// A stop ended it: the axis stays where the stop left it.
+    Stopped,
 }
 
 /// An autofocus and what it found.
@@ -116,12 +119,31 @@ impl AutofocusResults {
         }
     }
 
+    /// Marks a result still running as stopped: its job was dropped by a stop.
+    fn stopped(&self, id: u64) {
+        self.update(id, |r| {
+            if r.state == AutofocusState::Running {
+                r.state = AutofocusState::Stopped;
+                r.error = Some("a stop ended the autofocus".into());
+            }
+        });
+    }
+
     fn get(&self, id: u64) -> Option<AutofocusResult> {
         self.0
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .get(&id)
             .cloned()
+    }
+}
+
+/// Marks its result stopped if the job is dropped while the result still says running.
+struct StoppedOnDrop(AutofocusResults, u64);
+
+impl Drop for StoppedOnDrop {
+    fn drop(&mut self) {
+        self.0.stopped(self.1);
     }
 }
 
@@ -205,16 +227,23 @@ pub async fn autofocus(
     let (id_tx, id_rx) = tokio::sync::oneshot::channel::<u64>();
     let op = st
         .acq
-        .start_motion_job(OperationKind::Autofocus, move |acq| async move {
+        .start_motion(OperationKind::Autofocus, move |acq, motion| async move {
             let id = id_rx
                 .await
                 .map_err(|_| ("the request went away".to_string(), "internal".to_string()))?;
+            // A stop drops this job at its next poll: the result, still running, is stopped.
+            let _stopped = StoppedOnDrop(results.clone(), id);
             let record = |f: &dyn Fn(&mut AutofocusResult)| results.update(id, f);
-            let found = match sweep.search(&acq, win).await {
+            let found = match sweep.search(&acq, &motion, win).await {
                 Ok(found) => found,
+                // Ended by a stop: nothing more is done, and the result says stopped.
+                Err((e, _)) if motion.stopped().is_some() => {
+                    return Err((e.detail, "stopped".into()))
+                }
                 Err((e, coarse)) => {
-                    // Back to where it stood: a refused autofocus leaves the rig as it found it.
-                    let _ = acq.stage().move_to(&[(axis, start)]).await;
+                    // Back to where it stood: a refused autofocus leaves the rig as it found
+                    // it (unless a stop ended it: the gate then refuses the move).
+                    let _ = motion.move_to(&[(axis, start)]).await;
                     record(&|r| {
                         r.state = AutofocusState::Failed;
                         r.error = Some(e.detail.clone());
@@ -235,7 +264,7 @@ pub async fn autofocus(
                 r.peak = Some(found.peak);
                 r.best_coarse_sharpness = Some(best);
             });
-            match sweep.sample(&acq, found.peak, win).await {
+            match sweep.sample(&acq, &motion, found.peak, win).await {
                 Ok((confirm, _, _)) => {
                     record(&|r| {
                         r.state = AutofocusState::Focused;
@@ -244,6 +273,7 @@ pub async fn autofocus(
                     });
                     Ok(())
                 }
+                Err(e) if motion.stopped().is_some() => Err((e.detail, "stopped".into())),
                 Err(e) => {
                     record(&|r| {
                         r.state = AutofocusState::Failed;

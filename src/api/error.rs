@@ -64,7 +64,7 @@ impl ApiError {
             "A sweep is running",
             format!(
                 "{id} is running and owns the motion and the camera: wait for it, cancel it \
-                 (DELETE /v1/sweeps/{id}), or stop the stage"
+                 (POST /v1/sweeps/{id}/cancel), or stop the stage (POST /v1/stage/stop)"
             ),
         )
     }
@@ -165,11 +165,15 @@ pub fn stage_problem(e: &StageError) -> ApiError {
 pub fn motion_busy(e: &MotionBusy) -> ApiError {
     match e {
         MotionBusy::Sweep(id) => ApiError::sweep_running(id),
-        MotionBusy::Operation(op) => ApiError::problem(
+        MotionBusy::Operation { id, kind } => ApiError::problem(
             409,
             "operation-running",
-            "A move, homing or focal search is running",
-            format!("operation {op} is running: wait for it (GET /v1/operations/{op})"),
+            "Another operation moves the rig",
+            format!(
+                "{} (operation {id}) is running and owns the motion: wait for it (GET \
+                 /v1/operations/{id}) or stop it (POST /v1/stage/stop)",
+                kind.describe()
+            ),
         ),
     }
 }

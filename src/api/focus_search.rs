@@ -9,7 +9,7 @@
 use super::calibration_session::{gray, still_frame};
 use super::error::{stage_problem, ApiError};
 use super::state::blocking;
-use crate::acquisition::Acquisition;
+use crate::acquisition::{Acquisition, Motion, MotionError};
 use crate::calibration::best_focus::{self, PeakError, Sample};
 use crate::hardware::camera::Frame;
 use crate::optics::{Axis, Pose};
@@ -58,6 +58,20 @@ pub fn no_peak(e: PeakError) -> ApiError {
     )
 }
 
+/// The problem of a step the stage did not make: refused or failed, or a stop that ended the
+/// search.
+pub fn motion_problem(e: &MotionError) -> ApiError {
+    match e {
+        MotionError::Stage(e) => stage_problem(e),
+        MotionError::Stopped(reason) => ApiError::problem(
+            409,
+            "stopped",
+            "Stopped",
+            format!("a stop ({}) ended the search", reason.as_str()),
+        ),
+    }
+}
+
 impl FocusSweep {
     /// Coarse frames the search takes.
     pub fn coarse_frames(&self) -> i32 {
@@ -69,14 +83,15 @@ impl FocusSweep {
     pub async fn sample(
         &self,
         acq: &Acquisition,
+        motion: &Motion,
         at: f64,
         window: Window,
     ) -> Result<(Sample, Arc<Frame>, Pose), ApiError> {
         let target = at.clamp(self.limits.0, self.limits.1);
-        acq.stage()
+        motion
             .move_to(&[(self.axis, target)])
             .await
-            .map_err(|e| stage_problem(&e))?;
+            .map_err(|e| motion_problem(&e))?;
         let (frame, pose) = still_frame(acq).await?;
         let f = frame.clone();
         let sharpness = blocking("Measuring focus", move || {
@@ -107,6 +122,7 @@ impl FocusSweep {
     async fn pass(
         &self,
         acq: &Acquisition,
+        motion: &Motion,
         from: f64,
         step: f64,
         n: i32,
@@ -114,7 +130,9 @@ impl FocusSweep {
     ) -> Result<Vec<Sample>, ApiError> {
         let mut out: Vec<Sample> = Vec::new();
         for k in 0..n {
-            let (s, _, _) = self.sample(acq, from + step * f64::from(k), window).await?;
+            let (s, _, _) = self
+                .sample(acq, motion, from + step * f64::from(k), window)
+                .await?;
             // Clamped at a soft limit: the same position again adds nothing.
             if out
                 .last()
@@ -133,11 +151,13 @@ impl FocusSweep {
     pub async fn search(
         &self,
         acq: &Acquisition,
+        motion: &Motion,
         window: Window,
     ) -> Result<Found, (ApiError, Vec<Sample>)> {
         let coarse = self
             .pass(
                 acq,
+                motion,
                 self.center - self.range,
                 self.step,
                 self.coarse_frames(),
@@ -164,7 +184,14 @@ impl FocusSweep {
         };
         let fine_step = self.step / f64::from(FINE_STEPS);
         let fine = match self
-            .pass(acq, best - self.step, fine_step, 2 * FINE_STEPS + 1, window)
+            .pass(
+                acq,
+                motion,
+                best - self.step,
+                fine_step,
+                2 * FINE_STEPS + 1,
+                window,
+            )
             .await
         {
             Ok(fine) => fine,

@@ -418,9 +418,7 @@ pub async fn create(
     let frames = plan.frames.len();
     let id = st.acq.start_sweep(plan).map_err(|e| match e {
         StartError::Busy(other) => ApiError::sweep_running(&other),
-        StartError::Operation(op) => {
-            super::error::motion_busy(&crate::acquisition::MotionBusy::Operation(op))
-        }
+        StartError::Operation(op) => super::error::motion_busy(&op),
         StartError::CameraBusy => ApiError::problem(
             409,
             "camera-busy",

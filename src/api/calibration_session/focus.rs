@@ -6,7 +6,7 @@ use super::{
     add_view, board_of, find_board, nothing_moving, room_for_view, standing_pose, still_frame,
     NewView, RigFacts,
 };
-use crate::acquisition::{Acquisition, OperationKind};
+use crate::acquisition::{Acquisition, Motion, OperationKind};
 use crate::api::error::{motion_busy, ApiError};
 use crate::api::focus_search::FocusSweep;
 use crate::api::json::OptionalJsonBody;
@@ -115,7 +115,7 @@ pub async fn focus_view(
     let session = id.clone();
     let op = st
         .acq
-        .start_motion_job(OperationKind::Focus, move |acq| async move {
+        .start_motion(OperationKind::Focus, move |acq, motion| async move {
             let search = FocusPlan {
                 board: board_of(&target),
                 sweep: FocusSweep {
@@ -126,7 +126,7 @@ pub async fn focus_view(
                     limits: (lo, hi),
                 },
             };
-            let (frame, pose, corners, found) = search.run(&acq).await.map_err(|e| {
+            let (frame, pose, corners, found) = search.run(&acq, &motion).await.map_err(|e| {
                 let kind = e.kind.rsplit('/').next().unwrap_or("focus").to_string();
                 (e.detail, kind)
             })?;
@@ -155,6 +155,7 @@ impl FocusPlan {
     async fn run(
         &self,
         acq: &Acquisition,
+        motion: &Motion,
     ) -> Result<(Arc<Frame>, Pose, Vec<Option<[f64; 2]>>, FocusSearch), ApiError> {
         let (first, _) = still_frame(acq).await?;
         let corners = find_board(first, self.board).await?;
@@ -166,8 +167,12 @@ impl FocusPlan {
                 "no corner near the board's centre",
             )
         })?;
-        let found = self.sweep.search(acq, window).await.map_err(|(e, _)| e)?;
-        let (_, frame, pose) = self.sweep.sample(acq, found.peak, window).await?;
+        let found = self
+            .sweep
+            .search(acq, motion, window)
+            .await
+            .map_err(|(e, _)| e)?;
+        let (_, frame, pose) = self.sweep.sample(acq, motion, found.peak, window).await?;
         let corners = find_board(frame.clone(), self.board).await?;
         Ok((
             frame,

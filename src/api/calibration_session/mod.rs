@@ -357,7 +357,7 @@ pub(crate) fn nothing_moving(acq: &Acquisition) -> Result<(), ApiError> {
         return Err(motion_busy(&MotionBusy::Sweep(id)));
     }
     if let Some(op) = acq.running_operation() {
-        return Err(motion_busy(&MotionBusy::Operation(op)));
+        return Err(motion_busy(&op));
     }
     Ok(())
 }
