@@ -269,6 +269,15 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 /// profile: never a sweep.
 pub const CALIBRATIONS_DIR: &str = "calibrations";
 
+/// An id as the API documents them (`^[A-Za-z0-9_-]{1,64}$`): what may name a directory.
+pub fn is_plain_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 64
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
 impl SweepStore {
     pub fn open(root: impl Into<PathBuf>) -> io::Result<SweepStore> {
         let root = root.into();
@@ -288,14 +297,10 @@ impl SweepStore {
         &self.root
     }
 
-    /// The directory of sweep `id`; ids are checked to be plain names.
+    /// The directory of sweep `id`; ids are checked to be plain names, and the calibrations'
+    /// directory is never a sweep's.
     pub fn dir(&self, id: &str) -> Option<PathBuf> {
-        let plain = !id.is_empty()
-            && id.len() <= 64
-            && id
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        plain.then(|| self.root.join(id))
+        (is_plain_id(id) && id != CALIBRATIONS_DIR).then(|| self.root.join(id))
     }
 
     /// Creates the sweep's directory, its reserve (sized for `planned_frames`) and its first
@@ -365,7 +370,11 @@ impl SweepStore {
         };
         let text = match fs::read(dir.join(MANIFEST)) {
             Ok(t) => t,
-            Err(e) if e.kind() == io::ErrorKind::NotFound && !dir.exists() => return Ok(None),
+            // A directory is a sweep's from its creation, which writes the reserve before the
+            // first manifest: one with neither (or no directory) is not a sweep.
+            Err(e) if e.kind() == io::ErrorKind::NotFound && !dir.join(RESERVE).exists() => {
+                return Ok(None)
+            }
             Err(e) => return Err(e),
         };
         let mut manifest: Manifest = serde_json::from_slice(&text)
@@ -388,13 +397,9 @@ impl SweepStore {
             .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
             .filter_map(|e| {
                 let id = e.file_name().to_string_lossy().to_string();
-                if id == CALIBRATIONS_DIR {
-                    return None;
-                }
                 self.dir(&id)?;
-                let m = self.load(&id).and_then(|m| {
-                    m.ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, "no manifest"))
-                });
+                // Only sweeps: a directory that is not one (see `load`) is not listed.
+                let m = self.load(&id).transpose()?;
                 Some((id, m))
             })
             .collect();

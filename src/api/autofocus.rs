@@ -27,6 +27,16 @@ use std::sync::{Arc, Mutex};
 pub const MAX_COARSE_FRAMES: i32 = 81;
 /// Autofocus results kept (the oldest forgotten first).
 pub const RESULTS_KEPT: usize = 16;
+/// The least share of a window's area that must lie in the frame.
+pub const MIN_WINDOW_INSIDE: f64 = 0.5;
+
+/// The share of `window`'s area inside a `w` x `h` px frame.
+fn window_inside(window: WindowSpec, w: f64, h: f64) -> f64 {
+    let half = f64::from(window.half_px);
+    let span = |c: f64, size: f64| ((c + half).min(size) - (c - half).max(0.0)).max(0.0);
+    let [u, v] = window.center_px;
+    span(u, w) * span(v, h) / (4.0 * half * half)
+}
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -200,6 +210,19 @@ pub async fn autofocus(
         return Err(ApiError::invalid_field(
             "window.half_px",
             format!("{}: from 4 to 1024", window.half_px),
+        ));
+    }
+    // A window mostly off the frame measures a sliver at its edge: refused before anything
+    // moves, rather than "focused" on it.
+    let inside = window_inside(window, w, h);
+    if inside < MIN_WINDOW_INSIDE {
+        return Err(ApiError::invalid_field(
+            "window",
+            format!(
+                "{:.0} % of the window lies in the {w} x {h} px frame: at least {:.0} % must",
+                inside * 100.0,
+                MIN_WINDOW_INSIDE * 100.0
+            ),
         ));
     }
     nothing_moving(&st.acq)?;

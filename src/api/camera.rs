@@ -85,6 +85,25 @@ pub async fn frame(
         None if accept.contains("image/tiff") => FrameFormat::Tiff,
         None => FrameFormat::Png,
     };
+    let Ok(_held) = st.frames.in_flight.clone().try_acquire_owned() else {
+        return Err(ApiError::problem(
+            503,
+            "frames-busy",
+            "Too many frame requests",
+            format!(
+                "{} single frames are being served: retry, or follow GET /v1/camera/live",
+                super::state::FrameRequests::IN_FLIGHT
+            ),
+        ));
+    };
+    // The frame is taken once it can be encoded: a waiting request holds no pixels.
+    let _encoding = st
+        .frames
+        .encoding
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(|_| ApiError::internal("Encoding", "the encoders are closed"))?;
     let (frame, source) = st.acq.frame_for_viewer().await.map_err(|e| {
         match st.acq.running_sweeps().first() {
             // A sweep runs and has not captured yet: nothing to show, and the camera is its.

@@ -25,13 +25,24 @@ pub fn parse_json<T: DeserializeOwned>(body: &str) -> Result<T, ApiError> {
         let path = e.path().to_string();
         let inner = e.into_inner();
         // A syntax error is the body's, not a field's: serde's path there reads "?".
-        let field = (inner.is_data() && path != "." && !path.is_empty() && !path.contains('?'))
+        let at = (inner.is_data() && path != "." && !path.is_empty() && !path.contains('?'))
             .then_some(path);
-        ApiError::malformed(inner.to_string(), field)
+        ApiError::malformed(inner.to_string(), missing_field(at.clone(), &inner).or(at))
     })?;
     de.end()
         .map_err(|e| ApiError::malformed(e.to_string(), None))?;
     Ok(value)
+}
+
+/// The field a "missing field" error is about, under the path of the object that lacks it:
+/// the path alone names the object, not what it lacks.
+fn missing_field(at: Option<String>, e: &serde_json::Error) -> Option<String> {
+    let text = e.to_string();
+    let name = text.strip_prefix("missing field `")?.split('`').next()?;
+    Some(match at {
+        Some(object) => format!("{object}.{name}"),
+        None => name.to_string(),
+    })
 }
 
 /// A JSON body parsed into `T`, with its bytes kept. An empty body is refused as malformed;
@@ -198,5 +209,37 @@ mod tests {
         }
         // Trailing text after the value is refused too.
         assert!(parse_json::<Outer>(r#"{"x": 1} {"x": 2}"#).is_err());
+    }
+
+    /// A missing field is named, under the object that lacks it; so is a bad tag of an enum
+    /// the scene's textures are, and a value in a list.
+    #[test]
+    fn a_missing_field_and_an_unknown_kind_are_named() {
+        use scheim_sim::camera::scene::Scene;
+        let e = parse_json::<Scene>(r#"{"background": 0.1}"#).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("planes"), "{e}");
+        let e = parse_json::<Outer>(r#"{"inner": {}}"#).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("inner.a"), "{e}");
+        let e = parse_json::<Outer>(r#"{"list": [{"a": 1}, {}]}"#).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("list[1].a"), "{e}");
+        let plane = r#"{"center_mm": [0, 0, -2000], "normal": [0, 0, 1], "width_mm": 30,
+            "height_mm": 30, "rotation_deg": 0, "texture": {"kind": "nonesuch"}}"#;
+        let e = parse_json::<Scene>(&format!(r#"{{"background": 0.1, "planes": [{plane}]}}"#))
+            .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("planes[0].texture.kind"), "{e}");
+        for texture in [r#"{"square_mm": 2}"#, r#""checkerboard""#, r#"{"kind": 3}"#] {
+            let body = format!(
+                r#"{{"background": 0.1, "planes": [{}]}}"#,
+                plane.replace(r#"{"kind": "nonesuch"}"#, texture)
+            );
+            let e = parse_json::<Scene>(&body).unwrap_err();
+            assert!(
+                e.field
+                    .as_deref()
+                    .is_some_and(|f| f.starts_with("planes[0].texture")),
+                "{texture}: {e} names {:?}",
+                e.field
+            );
+        }
     }
 }

@@ -5,12 +5,14 @@
 //!
 //! One product operation runs at a time (it takes the cores for a second or so and up to
 //! `quality::composite::KEEP_BYTES` and some 100 MB more): a second is refused with 409, as is
-//! one on a sweep still running.
+//! one on a sweep still running or with too few frames to fuse. A sweep whose products are
+//! being made is not deleted (409): [`ProductJobs`] is the lock both take.
 
 use super::error::ApiError;
 use super::json::{OptionalJsonBody, QueryParams};
 use super::state::AppState;
 use super::sweeps::manifest;
+use crate::acquisition::lock;
 use crate::acquisition::products::{
     make_products, record_products, DepthMethod, ProductError, SweepProducts,
 };
@@ -21,12 +23,32 @@ use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
-/// Whether a product operation runs (one at a time).
+/// The sweep whose products are being made, if any (one at a time). Deleting a sweep holds
+/// the same lock through the removal, so a product is never started on a sweep being deleted,
+/// nor a sweep deleted under its product.
 #[derive(Debug, Clone, Default)]
-pub struct ProductJobs(Arc<AtomicBool>);
+pub struct ProductJobs(Arc<Mutex<Option<String>>>);
+
+impl ProductJobs {
+    /// Runs `remove` unless sweep `id`'s products are being made (`Err` with the refusal).
+    pub fn removing<T>(&self, id: &str, remove: impl FnOnce() -> T) -> Result<T, ApiError> {
+        let making = lock(&self.0);
+        if making.as_deref() == Some(id) {
+            return Err(ApiError::problem(
+                409,
+                "products-busy",
+                "The sweep's products are being made",
+                format!("sweep {id}'s composite and depth are being made from its frames: delete it once the operation has ended"),
+            ));
+        }
+        Ok(remove())
+    }
+}
+
+/// The fewest frames a sweep's products are made from (`make_products`'s own check).
+pub const MIN_FRAMES: usize = 3;
 
 /// What starting the products answers.
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
@@ -56,23 +78,59 @@ async fn start(
         .store()
         .dir(&id)
         .ok_or_else(|| ApiError::not_found(format!("sweep {id:?} does not exist")))?;
-    let jobs = st.products.0.clone();
-    if jobs.swap(true, Ordering::SeqCst) {
+    if m.frames.len() < MIN_FRAMES {
         return Err(ApiError::problem(
             409,
-            "products-busy",
-            "Products are being made",
-            "another sweep's composite or depth is being made; one at a time".to_string(),
+            "sweep-unusable",
+            "The sweep has too few frames to fuse",
+            format!(
+                "sweep {id} has {} frames: a composite needs at least {MIN_FRAMES}",
+                m.frames.len()
+            ),
         ));
+    }
+    let jobs = st.products.0.clone();
+    {
+        // Not waited for: a delete holds it while it removes the files.
+        let mut making = match jobs.try_lock() {
+            Ok(g) => g,
+            Err(std::sync::TryLockError::Poisoned(e)) => e.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => {
+                return Err(ApiError::problem(
+                    409,
+                    "products-busy",
+                    "A sweep is being deleted",
+                    "a sweep's files are being removed: retry in a moment",
+                ))
+            }
+        };
+        if let Some(other) = making.as_deref() {
+            let detail = if other == id {
+                format!("sweep {id}'s composite and depth are already being made (GET /v1/sweeps/{id} names them when done)")
+            } else {
+                format!("sweep {other}'s composite and depth are being made; one sweep at a time")
+            };
+            return Err(ApiError::problem(
+                409,
+                "products-busy",
+                "Products are being made",
+                detail,
+            ));
+        }
+        // Deleted between the manifest's read and now: it was not, while this lock is held.
+        if st.acq.store().load(&id).ok().flatten().is_none() {
+            return Err(ApiError::not_found(format!("sweep {id:?} does not exist")));
+        }
+        *making = Some(id.clone());
     }
     let optics = st.acq.rig_optics();
     let store = st.acq.store().clone();
     let sweep = id.clone();
     let op = st.acq.start_job(kind, move || {
-        struct Release(Arc<AtomicBool>);
+        struct Release(Arc<Mutex<Option<String>>>);
         impl Drop for Release {
             fn drop(&mut self) {
-                self.0.store(false, Ordering::SeqCst);
+                *lock(&self.0) = None;
             }
         }
         let _release = Release(jobs);

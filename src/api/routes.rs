@@ -55,6 +55,46 @@ pub enum Param {
     Id,
 }
 
+impl Param {
+    /// Why `value` is not of this parameter's form (never echoing it: it may hold anything).
+    fn refuse(self, value: &str) -> Option<String> {
+        match self {
+            Param::Id if crate::acquisition::storage::is_plain_id(value) => None,
+            Param::Id => Some("not an id: 1 to 64 letters, digits, '-' or '_'".into()),
+            Param::Integer(max) => match value.parse::<u64>() {
+                Ok(n) if n <= max && !value.starts_with('+') => None,
+                _ => Some(format!("not a whole number from 0 to {max}")),
+            },
+        }
+    }
+}
+
+/// The route's path parameters checked against their declared form before anything uses
+/// them: a 422 naming the parameter (axum's own extractor answers in plain text, naming
+/// nothing, and a handler would echo the value).
+async fn checked_params(
+    axum::extract::State(params): axum::extract::State<&'static [(&'static str, Param)]>,
+    raw: Result<axum::extract::RawPathParams, axum::extract::rejection::RawPathParamsRejection>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let Ok(raw) = raw else {
+        return ApiError::malformed("a path parameter is not UTF-8".to_string(), None)
+            .into_response();
+    };
+    for (key, value) in raw.iter() {
+        let refused = params
+            .iter()
+            .find(|(name, _)| *name == key)
+            .and_then(|(_, param)| param.refuse(value));
+        if let Some(why) = refused {
+            return ApiError::invalid_field(key, why).into_response();
+        }
+    }
+    next.run(req).await
+}
+
 /// Operation ids count up from 1 (2^53 - 1: the largest integer JSON carries exactly).
 const MAX_ID: u64 = (1 << 53) - 1;
 
@@ -559,6 +599,9 @@ pub fn routes() -> Vec<Route> {
 fn layered(r: &Route, st: &AppState) -> MethodRouter<AppState> {
     let mut mr = (r.handler)();
     // route_layer, not layer: a method the route lacks gets its 405 without passing these.
+    if !r.params.is_empty() {
+        mr = mr.route_layer(from_fn_with_state(r.params, checked_params));
+    }
     if !r.stream {
         mr = mr.route_layer(from_fn(guard::timeout));
     }

@@ -22,6 +22,32 @@ pub struct AppState {
     pub products: super::products::ProductJobs,
     /// The latest autofocus operations' curves and fits (`/v1/autofocus`).
     pub autofocus: super::autofocus::AutofocusResults,
+    /// The single frames being encoded (`GET /v1/camera/frame`), bounded.
+    pub frames: FrameRequests,
+}
+
+/// Single-frame requests in flight, bounded: each holds a frame, its encoding and, with
+/// `quality=1`, the detector's buffers (some 2 MB at 1280 x 1024), so a crowd of clients could
+/// otherwise hold the daemon's memory. At most [`FrameRequests::ENCODING`] are encoded at once
+/// and [`FrameRequests::IN_FLIGHT`] held in all; one more is answered 503 at once.
+#[derive(Debug, Clone)]
+pub struct FrameRequests {
+    pub in_flight: Arc<tokio::sync::Semaphore>,
+    pub encoding: Arc<tokio::sync::Semaphore>,
+}
+
+impl FrameRequests {
+    pub const IN_FLIGHT: usize = 32;
+    pub const ENCODING: usize = 2;
+}
+
+impl Default for FrameRequests {
+    fn default() -> Self {
+        FrameRequests {
+            in_flight: Arc::new(tokio::sync::Semaphore::new(Self::IN_FLIGHT)),
+            encoding: Arc::new(tokio::sync::Semaphore::new(Self::ENCODING)),
+        }
+    }
 }
 
 impl AppState {
@@ -35,6 +61,7 @@ impl AppState {
             sim_scene: None,
             products: Default::default(),
             autofocus: Default::default(),
+            frames: Default::default(),
         }
     }
 

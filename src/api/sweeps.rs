@@ -493,7 +493,12 @@ pub async fn delete(
     }
     let store = st.acq.store().clone();
     let key = id.clone();
-    match blocking("Removing a sweep", move || store.remove(&key)).await? {
+    let products = st.products.clone();
+    let removed = blocking("Removing a sweep", move || {
+        products.removing(&key, || store.remove(&key))
+    })
+    .await??;
+    match removed {
         Ok(true) => {
             st.acq
                 .events()
