@@ -19,6 +19,7 @@
 //! stopping the rig.
 
 mod stop_lane;
+mod uri_too_long;
 
 use crate::api::{router, AppState};
 use crate::service;
@@ -130,7 +131,7 @@ pub async fn serve(
                     };
                     let _ = stream.set_nodelay(true);
                     let conn = http.serve_connection(
-                        TokioIo::new(stream),
+                        TokioIo::new(uri_too_long::ProblemOn414::new(stream)),
                         TowerToHyperService::new(app.clone()),
                     );
                     let conn = graceful.watch(conn);

@@ -122,7 +122,7 @@ fn a_sweep_is_not_deleted_under_its_products_and_too_few_frames_are_refused() {
     assert_eq!(status["operations_running"], 0, "{status}");
 }
 
-/// Path parameters are checked against their documented form first: a 422 naming the
+/// Path parameters are checked against their documented form first: a 400 naming the
 /// parameter, never echoing what was sent.
 #[test]
 fn path_parameters_are_checked_and_named_and_never_echoed() {
@@ -143,7 +143,7 @@ fn path_parameters_are_checked_and_named_and_never_echoed() {
         ),
     ] {
         let r = http(addr, method, path, "");
-        let p = problem(&r, 422, "invalid-field");
+        let p = problem(&r, 400, "malformed-request");
         assert_eq!(p["field"], field, "{path}: {p}");
         assert!(
             !r.text().contains('\u{0}') && !r.text().contains("\\u0000"),
@@ -221,4 +221,17 @@ fn a_crowd_of_frame_requests_is_bounded() {
     assert!(served >= 2, "{answers:?}");
     assert!(refused >= 1, "no request was refused: nothing bounds them");
     assert_eq!(http(addr, "GET", "/v1/camera/frame", "").status, 200);
+}
+
+/// A request target too long for a request line (100 kB) is a problem document too, not
+/// hyper's empty 414.
+#[test]
+fn a_target_too_long_is_a_problem_document() {
+    let s = serve_rig(SimRigOptions::new(temp_storage("uri-too-long")));
+    let path = format!("/v1/sweeps/{}", "a".repeat(100_000));
+    let r = http(s.addr, "GET", &path, "");
+    let p = problem(&r, 414, "uri-too-long");
+    assert_eq!(p["status"], 414, "{p}");
+    // The daemon serves on.
+    assert_eq!(http(s.addr, "GET", "/v1/status", "").status, 200);
 }

@@ -70,8 +70,8 @@ impl Param {
 }
 
 /// The route's path parameters checked against their declared form before anything uses
-/// them: a 422 naming the parameter (axum's own extractor answers in plain text, naming
-/// nothing, and a handler would echo the value).
+/// them: a 400 naming the parameter, as a query parameter's is (axum's own extractor answers
+/// in plain text, naming nothing, and a handler would echo the value).
 async fn checked_params(
     axum::extract::State(params): axum::extract::State<&'static [(&'static str, Param)]>,
     raw: Result<axum::extract::RawPathParams, axum::extract::rejection::RawPathParamsRejection>,
@@ -89,7 +89,9 @@ async fn checked_params(
             .find(|(name, _)| *name == key)
             .and_then(|(_, param)| param.refuse(value));
         if let Some(why) = refused {
-            return ApiError::invalid_field(key, why).into_response();
+            let mut p = ApiError::malformed(why, Some(key.to_string()));
+            p.title = "A path parameter is not valid".into();
+            return p.into_response();
         }
     }
     next.run(req).await

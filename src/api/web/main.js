@@ -65,6 +65,7 @@ function setupEvents() {
       showSweep(state.shownSweep).catch(() => {});
     }
     if (op.state === 'failed') say(`operation ${op.id} failed: ${op.error || ''}`, true);
+    if (op.state === 'stopped') say(`operation ${op.id} (${op.kind}) ${op.error || 'stopped'}`, true);
   });
   // The stage's news (link, faults, resets, homing) reaches the banners at once; the status
   // poll would find it within half a second anyway.
