@@ -160,6 +160,15 @@ pub struct OpticsBenchReport {
     pub focus_general_4_axes_us: f64,
     /// All five axes with framing.
     pub focus_general_5_axes_us: f64,
+    /// The sensor distance alone, a frontal plane at 2 m from a start inside the focal length:
+    /// the closed form.
+    pub focus_distance_frontal_us: f64,
+    /// The sensor distance alone, the tilted plane (unreachable): the search over the travel.
+    pub focus_distance_tilted_us: f64,
+    /// Lens tilt, sensor tilt and distance (Gauss-Newton, reached).
+    pub focus_general_3_axes_us: f64,
+    /// Three angles, the distance fixed, a plane they cannot reach: every seed is tried.
+    pub focus_unreachable_3_angles_us: f64,
     /// 20 x 20 x 20 grid, best pose + focal sweep + tilt sweep, on a 300 x 200 x 400 mm box at
     /// 2 m (wider than the field of view, so planned where it is seen).
     pub volume_plan_20_ms: f64,
@@ -255,6 +264,24 @@ pub fn run_optics_bench(points: usize, budget: Duration) -> OpticsBenchReport {
             Axis::SensorDistance,
         ]),
         focus_general_5_axes_us: solve(&Axis::ALL),
+        focus_distance_frontal_us: {
+            let mut problem = focus_problem(&[Axis::SensorDistance]);
+            problem.current = Pose::fronto_parallel(140.0);
+            let plane = Plane::new(Vector3::z(), -2000.0).expect("plane");
+            problem.target = FocusTarget::on_plane(plane, &Vector3::new(0.0, 0.0, -2000.0));
+            time_per_call(budget, || {
+                black_box(solve_focus(black_box(&problem)));
+            }) * 1e6
+        },
+        focus_distance_tilted_us: solve(&[Axis::SensorDistance]),
+        focus_general_3_axes_us: solve(&[Axis::LensTilt, Axis::SensorTilt, Axis::SensorDistance]),
+        focus_unreachable_3_angles_us: {
+            let mut problem = focus_problem(&[Axis::LensTilt, Axis::LensSwing, Axis::SensorTilt]);
+            problem.current = Pose::fronto_parallel(140.0);
+            time_per_call(budget, || {
+                black_box(solve_focus(black_box(&problem)));
+            }) * 1e6
+        },
         volume_plan_20_ms: volume,
         volume_single_pose_20_ms: single_pose,
         volume_plan_example_ms: example,

@@ -80,6 +80,7 @@ fn focus_answer(rig: &RigContext) -> scheimd::api::optics::FocusResponse {
         sensor: None,
         framing_px: None,
         apply: false,
+        best_effort: false,
     };
     let resp = focus_on(&req, Some(rig)).expect("solves");
     assert!(resp.reachable, "{resp:?}");
@@ -312,6 +313,7 @@ fn without_a_rig_the_lens_is_required() {
         sensor: None,
         framing_px: None,
         apply: false,
+        best_effort: false,
     };
     let e = scheimd::api::optics::focus(&req).expect_err("no lens, no rig");
     assert_eq!(e.field.as_deref(), Some("lens"));

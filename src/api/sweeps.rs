@@ -259,6 +259,7 @@ pub fn volume_request(
         framing_px: None,
         overlap,
         apply: false,
+        best_effort: false,
         sweeps: Some(true),
         samples: false,
     };

@@ -69,15 +69,23 @@ fn answer_or_apply(
     headers: &HeaderMap,
     resp: &impl Serialize,
     pose: &Pose,
-    apply: bool,
+    apply: Apply<'_>,
 ) -> Result<Response, ApiError> {
     let mut v = serde_json::to_value(resp).map_err(|e| ApiError::internal("Encoding", e))?;
-    if !apply {
+    if !apply.asked {
         return Ok(Json(v).into_response());
     }
+    super::unreachable::may_apply(apply.unreachable, apply.best_effort)?;
     let (id, url) = apply_pose(st, headers, pose)?;
     v["applied"] = serde_json::json!({ "id": id, "url": url });
     Ok((StatusCode::ACCEPTED, [(header::LOCATION, url)], Json(v)).into_response())
+}
+
+/// What a request said of `apply`, and whether its answer reaches its plane.
+struct Apply<'a> {
+    asked: bool,
+    best_effort: bool,
+    unreachable: Option<&'a super::unreachable::UnreachableAnswer>,
 }
 
 pub async fn focus(
@@ -86,11 +94,16 @@ pub async fn focus(
     body: JsonBody<FocusRequest>,
 ) -> Result<Response, ApiError> {
     let req = body.value;
-    let apply = req.apply;
+    let (asked, best_effort) = (req.apply, req.best_effort);
     // Off the async workers, as every computation is: however long it runs, the request
     // timeout can answer and the other requests go on.
     let rig = req.lens.is_none().then(|| rig_context(&st.acq));
     let resp = blocking("Solving", move || super::focus_on(&req, rig.as_ref())).await??;
+    let apply = Apply {
+        asked,
+        best_effort,
+        unreachable: resp.unreachable.as_ref(),
+    };
     answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
 }
 
@@ -100,8 +113,13 @@ pub async fn volume(
     body: JsonBody<VolumeRequest>,
 ) -> Result<Response, ApiError> {
     let req = body.value;
-    let apply = req.apply;
+    let (asked, best_effort) = (req.apply, req.best_effort);
     let rig = req.lens.is_none().then(|| rig_context(&st.acq));
     let resp = blocking("The planner", move || super::volume_on(&req, rig.as_ref())).await??;
+    let apply = Apply {
+        asked,
+        best_effort,
+        unreachable: resp.unreachable.as_ref(),
+    };
     answer_or_apply(&st, &headers, &resp, &resp.pose, apply)
 }

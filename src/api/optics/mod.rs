@@ -6,6 +6,7 @@
 pub mod current;
 pub mod http;
 pub mod rig;
+pub mod unreachable;
 
 use super::error::ApiError;
 use crate::optics::dof::depth_of_field;
@@ -22,6 +23,7 @@ use nalgebra::{Vector2, Vector3};
 use rig::{RigAnswer, RigContext};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use unreachable::UnreachableAnswer;
 
 /// Most points one `project` request may carry.
 pub const MAX_PROJECT_POINTS: usize = 1_000_000;
@@ -32,11 +34,12 @@ pub const MAX_VOLUME_GRID_POINTS: usize = 64_000;
 pub const MAX_GRID_SIDE: usize = 40;
 /// Default grid across (x, y) a volume; along z the default follows the depth of field.
 pub const DEFAULT_VOLUME_GRID: [usize; 3] = [9, 9, 9];
-/// Most depth samples the default grid takes.
-pub const MAX_DEFAULT_DEPTH_SAMPLES: usize = 41;
+/// Most depth samples the default grid takes: what a request's grid may have, so that the
+/// default is never refused (41 was, naming a `grid` the user never sent).
+pub const MAX_DEFAULT_DEPTH_SAMPLES: usize = MAX_GRID_SIDE;
 
 /// The default grid: 9 x 9 across, and along z at least 9 samples and enough that neighbours are
-/// at most half the untilted depth of field apart (`2 N_w c / m_t^2` object side), up to 41. The
+/// at most half the untilted depth of field apart (`2 N_w c / m_t^2` object side), up to 40. The
 /// plans do not rest on it (coverage is measured on the continuous box); it samples the iris
 /// resolution and cross-checks the plans at points they were not made on.
 fn default_grid(
@@ -114,9 +117,14 @@ pub struct FocusRequest {
     #[serde(default)]
     #[schemars(inner(range(min = -1e6, max = 1e6)))]
     pub framing_px: Option<[f64; 2]>,
-    /// REST only: also move the rig to the pose (202, the move's operation in `applied`).
+    /// REST only: also move the rig to the pose (202, the move's operation in `applied`);
+    /// refused (409 `unreachable`, nothing moved) when the pose does not reach the plane,
+    /// unless `best_effort`.
     #[serde(default)]
     pub apply: bool,
+    /// With `apply`: move to the best pose even when it does not reach the plane.
+    #[serde(default)]
+    pub best_effort: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
@@ -126,6 +134,9 @@ pub struct FocusResponse {
     /// focus of `pose`; null when `pose` has no plane of sharp focus to measure against.
     pub residual_mm: Option<f64>,
     pub reachable: bool,
+    /// Why not, when `reachable` is false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unreachable: Option<UnreachableAnswer>,
     pub method: SolveMethod,
     pub at_limit: Vec<Axis>,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
@@ -193,9 +204,13 @@ pub struct VolumeRequest {
     #[schemars(range(min = 0.0, max = 0.95))]
     pub overlap: Option<f64>,
     /// REST only: also move the rig to the planned single pose (202, the move's operation in
-    /// `applied`).
+    /// `applied`); refused (409 `unreachable`) when that pose does not reach its plane, unless
+    /// `best_effort`.
     #[serde(default)]
     pub apply: bool,
+    /// With `apply`: move to the best pose even when it does not reach its plane.
+    #[serde(default)]
+    pub best_effort: bool,
     /// Plan the focal and tilt sweeps (default true). `false` answers the single pose and its
     /// coverage alone, in about a sixth of the time (`volume_single_pose_20_ms` against
     /// `volume_plan_20_ms` in `scheimd optics bench`): what a picture that follows a drag can
@@ -263,6 +278,9 @@ pub struct VolumeResponse {
     /// As in the focus answer; null when no candidate pose has a plane of sharp focus.
     pub residual_mm: Option<f64>,
     pub reachable: bool,
+    /// Why not, when `reachable` is false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unreachable: Option<UnreachableAnswer>,
     pub plane_of_sharp_focus: Option<PlaneSpec>,
     pub hinge_line: Option<Line>,
     pub depth_of_field: Option<DepthOfFieldResponse>,
@@ -506,6 +524,7 @@ fn focus_model(
         pose: sol.pose,
         residual_mm: finite_or_null(sol.residual_mm),
         reachable: sol.reachable,
+        unreachable: UnreachableAnswer::of(&sol.outcome),
         method: sol.method,
         at_limit: sol.at_limit,
         plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
@@ -642,6 +661,7 @@ fn volume_model(
         use crate::optics::wire::{within, MAX_COC_UM, MIN_COC_UM};
         within("coc_um", req.coc_um, MIN_COC_UM, MAX_COC_UM)?;
     }
+    // Only a grid the request sent is checked (and named): the default is within the caps.
     let grid = match req.grid {
         Some(g) => g,
         None => default_grid(lens, &center, &size, req.coc_um * 1e-3),
@@ -711,6 +731,7 @@ fn volume_model(
         target_plane: plane_spec(&plan.target_plane),
         residual_mm: finite_or_null(plan.focus.residual_mm),
         reachable: plan.focus.reachable,
+        unreachable: UnreachableAnswer::of(&plan.focus.outcome),
         plane_of_sharp_focus: im.plane_of_sharp_focus().as_ref().map(plane_spec),
         hinge_line: im.hinge_line(),
         depth_of_field: dof,

@@ -13,15 +13,24 @@
 //!   motion from the current pose. Soft limits are enforced by an active set: an axis at a
 //!   bound that the step would push past is fixed there and the step recomputed without it.
 //!
-//! `closed.rs` holds the closed forms, `least_squares.rs` the iterative solves.
+//! * The sensor distance alone is a class of its own ([`distance`]): in closed form where the
+//!   angles fit the plane, else a bracketed search over the whole travel among real conjugates.
+//!   Nothing in it depends on where the distance stands.
 //!
-//! A plane that the axes cannot reach is not an error: the best pose comes back with its residual
-//! and `reachable = false`.
+//! `closed.rs` holds the closed forms, `least_squares.rs` the iterative solves, `distance.rs`
+//! the distance-only class.
+//!
+//! A plane that the axes cannot reach is not an error: the best pose comes back with its
+//! residual, `reachable = false` and the reason ([`FocusOutcome`]). The iterative solves are
+//! seeded from the closed forms and from starts spread over the travel, never from the current
+//! pose alone, so that whether a plane is reached does not depend on where the axes stand.
 
 mod closed;
+mod distance;
 mod least_squares;
 
 pub use closed::{solve_lens, solve_sensor};
+pub use distance::centre_conjugate_distance;
 use least_squares::{gauss_newton, manifold_solve};
 
 use super::imaging::Imaging;
@@ -76,7 +85,9 @@ impl FocusTarget {
 /// every trial lens orientation, the spare lens angles chosen for framing, else least motion),
 /// `lens_follows_sensor` (Solve B for every trial sensor orientation, likewise),
 /// `least_squares` (the prioritized Gauss-Newton solve: plane, then framing, then motion, for
-/// axis sets without that structure), `unchanged` (nothing to move, or nothing needed moving).
+/// axis sets without that structure), `sensor_distance` (the distance alone: the centre's
+/// conjugate in closed form, else a search over the travel), `unchanged` (nothing to move, or
+/// nothing needed moving).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SolveMethod {
@@ -85,7 +96,28 @@ pub enum SolveMethod {
     SensorFollowsLens,
     LensFollowsSensor,
     LeastSquares,
+    SensorDistance,
     Unchanged,
+}
+
+/// Why a plane is not reached.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Unreachable {
+    /// Soft limits stop it: these axes end at a limit.
+    Limit { axes: Vec<Axis>, detail: String },
+    /// The free axes lack the freedom (a distance alone cannot tilt the plane of focus).
+    Axes(String),
+    /// No pose of this lens focuses the plane (nearer than its front focal plane).
+    Geometry(String),
+}
+
+/// How a solve ended: the plane reached exactly, not reachable (the best pose, and why), or
+/// undecided (a defect: the solver found no pose with a plane of sharp focus to measure).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FocusOutcome {
+    Reached,
+    Unreachable(Unreachable),
+    Failed(String),
 }
 
 #[derive(Debug, Clone)]
@@ -100,6 +132,8 @@ pub struct FocusSolution {
     /// Where the target centre images, minus the framing target ({I}, mm), if framing was asked.
     pub framing_error_mm: Option<Vector2<f64>>,
     pub iterations: usize,
+    /// Reached, or why not.
+    pub outcome: FocusOutcome,
 }
 
 /// A focus problem: lens, where the axes stand now, which may move and how far.
@@ -166,7 +200,7 @@ fn finish(
     let mut r = [0.0; 4];
     plane_residuals(&problem.lens, &pose, &problem.target, &mut r);
     let residual_mm = r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    let at_limit = problem
+    let at_limit: Vec<Axis> = problem
         .axes
         .iter()
         .filter(|&a| {
@@ -176,14 +210,35 @@ fn finish(
             })
         })
         .collect();
+    let reachable = residual_mm <= REACHABLE_TOLERANCE_MM;
+    let outcome = if reachable {
+        FocusOutcome::Reached
+    } else if !residual_mm.is_finite() {
+        FocusOutcome::Failed("no pose tried has a plane of sharp focus to measure".into())
+    } else if !at_limit.is_empty() {
+        let names: Vec<&str> = at_limit.iter().map(|a: &Axis| a.name()).collect();
+        FocusOutcome::Unreachable(Unreachable::Limit {
+            detail: format!(
+                "the best pose has {} at a limit, {residual_mm:.3} mm from the plane",
+                names.join(", ")
+            ),
+            axes: at_limit.clone(),
+        })
+    } else {
+        FocusOutcome::Unreachable(Unreachable::Axes(format!(
+            "the free axes cannot put the plane of sharp focus on this plane: the best is \
+             {residual_mm:.3} mm from it"
+        )))
+    };
     FocusSolution {
         pose,
         residual_mm,
-        reachable: residual_mm <= REACHABLE_TOLERANCE_MM,
+        reachable,
         method,
         at_limit,
         framing_error_mm: framing_residual(&problem.lens, &pose, &problem.target),
         iterations,
+        outcome,
     }
 }
 
@@ -203,6 +258,20 @@ pub fn solve_focus(problem: &FocusProblem) -> FocusSolution {
     }
     let wants_framing = problem.target.framing_mm.is_some();
     let exactly = |set: &[Axis]| axes.len() == set.len() && set.iter().all(|a| axes.contains(*a));
+    if exactly(&[Axis::SensorDistance]) {
+        let answer = distance::solve_distance(problem, &limits);
+        let mut sol = finish(
+            problem,
+            answer.pose,
+            SolveMethod::SensorDistance,
+            answer.iterations,
+            &limits,
+        );
+        if let (false, Some(why)) = (sol.reachable, answer.why_not) {
+            sol.outcome = FocusOutcome::Unreachable(why);
+        }
+        return sol;
+    }
     // Closed forms answer when they fit the axis set exactly (no spare freedom to spend on
     // framing) and stay inside the limits.
     let closed = if exactly(&SENSOR_AXES) {
@@ -230,8 +299,9 @@ pub fn solve_focus(problem: &FocusProblem) -> FocusSolution {
             }
         }
     }
-    // Seeds for the general solve: the current pose, and whatever the closed forms give for the
-    // axes that are free.
+    // Seeds for the general solve: the current pose, whatever the closed forms give for the
+    // axes that are free, and starts spread over the travel (each with the distance that
+    // focuses the target's centre at its angles, where that is a real image).
     let mut seeds = vec![problem.current];
     let lens_free = axes.contains(Axis::LensTilt) || axes.contains(Axis::LensSwing);
     let sensor_free = axes.contains(Axis::SensorTilt) || axes.contains(Axis::SensorSwing);
@@ -245,6 +315,7 @@ pub fn solve_focus(problem: &FocusProblem) -> FocusSolution {
             seeds.push(restrict(&problem.current, &p, axes, &limits));
         }
     }
+    seeds.extend(spread_starts(problem, &limits));
     let mut best: Option<FocusSolution> = None;
     for seed in seeds {
         let (pose, iterations) = gauss_newton(problem, &seed, &limits);
@@ -268,6 +339,49 @@ pub fn solve_focus(problem: &FocusProblem) -> FocusSolution {
         }
     }
     best.expect("at least one seed")
+}
+
+/// Fractions of each free axis's travel the spread starts stand at.
+const SPREAD: [f64; 3] = [0.5, 0.25, 0.75];
+/// The spread starts' angles stay within this of zero (rad): the model's own +-80 deg is no
+/// travel a rig has, and a start there only costs iterations.
+const SPREAD_ANGLE_RAD: f64 = 0.35;
+
+/// Starts for the iterative solve that do not depend on the current pose: each free angle at a
+/// fraction of its travel ([`SPREAD`]), the sensor distance (if free) at the real conjugate of
+/// the target's centre for those angles, else at the same fraction of its travel.
+fn spread_starts(problem: &FocusProblem, limits: &Limits) -> Vec<Pose> {
+    SPREAD
+        .iter()
+        .map(|&t| {
+            let mut p = problem.current;
+            for a in problem.axes.iter().filter(|a| a.is_angular()) {
+                let (lo, hi) = limits
+                    .get(a)
+                    .unwrap_or((-SPREAD_ANGLE_RAD, SPREAD_ANGLE_RAD));
+                let (lo, hi) = (lo.max(-SPREAD_ANGLE_RAD), hi.min(SPREAD_ANGLE_RAD));
+                p.set(
+                    a,
+                    if lo <= hi {
+                        lo + t * (hi - lo)
+                    } else {
+                        limits.clamp(a, 0.0)
+                    },
+                );
+            }
+            if problem.axes.contains(Axis::SensorDistance) {
+                let d = centre_conjugate_distance(problem, &p).or_else(|| {
+                    limits
+                        .get(Axis::SensorDistance)
+                        .map(|(lo, hi)| lo + t * (hi.min(lo * 4.0) - lo))
+                });
+                if let Some(d) = d {
+                    p.sensor_distance_mm = limits.clamp(Axis::SensorDistance, d);
+                }
+            }
+            p
+        })
+        .collect()
 }
 
 /// Lexicographic preference: the plane first, then framing, then motion.

@@ -397,6 +397,9 @@ fn single_pose_on(p: &VolumeProblem, points: &[Vector3<f64>]) -> VolumePlan {
             at_limit: Vec::new(),
             framing_error_mm: None,
             iterations: 0,
+            outcome: super::solve::FocusOutcome::Failed(
+                "no candidate plane through the volume gave a pose".into(),
+            ),
         };
         let cov = coverage(&p.lens, &p.sensor, &p.current, p.coc_mm, &p.volume, points);
         let plane = Plane::through(&p.volume.center, &Vector3::z()).expect("unit normal");
