@@ -42,8 +42,8 @@ fn lenses() -> Vec<(String, Lens)> {
             out.push((format!("config/examples/{example}.json"), lens));
         }
     }
-    // And a 75 mm lens with its pupils apart from its principal planes, as the issue that
-    // found the defect tried.
+    // And a 75 mm lens with its pupils off its principal planes (the solver's unit tests'
+    // lens), where the distance alone was lost from starts near f.
     out.push((
         "a 75 mm lens".into(),
         Lens {
