@@ -244,6 +244,11 @@ pub type StageFuture<'a, T> = Pin<Box<dyn Future<Output = Result<T, StageError>>
 
 /// The motor stages. Every call that moves returns when the motion is over: settled, or failed
 /// with the reason.
+///
+/// Ordering contract: a call's command is handed to the device's queue on the future's first
+/// poll, in the order of those polls (the serial stage posts it to its port loop there). The
+/// controller's stop gate (`acquisition::motion_gate`) relies on it: it polls a command once
+/// under the lock that every stop takes, so no operation's command can follow a stop.
 pub trait Stage: Send + Sync {
     /// The configured axes (their soft limits, units and speeds).
     fn axes(&self) -> &[AxisConfig];
