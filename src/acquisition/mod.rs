@@ -350,13 +350,7 @@ impl Acquisition {
 
     /// The first operation still running that moves the rig.
     pub(crate) fn running_operation(&self) -> Option<MotionBusy> {
-        let ops = lock(&self.ops);
-        ops.values()
-            .find(|o| o.state == OperationState::Running && o.kind.moves())
-            .map(|o| MotionBusy::Operation {
-                id: o.id,
-                kind: o.kind,
-            })
+        self.running_motion(|_| true).into_iter().next()
     }
 
     /// Tells the running sweep (if any) to end, for `reason`.

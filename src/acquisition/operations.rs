@@ -174,13 +174,14 @@ impl Acquisition {
                 reason = until_stopped => Err(reason),
                 r = job => Ok(r),
             };
-            match r {
+            // A job that failed after a stop failed because of it.
+            match r.map(|r| (r.is_err(), r)) {
                 Err(reason) => acq.stop_operation(id, reason),
-                // A job that failed after a stop failed because of it.
-                Ok(Err(_)) if motion.stopped().is_some() => {
-                    acq.stop_operation(id, motion.stopped().unwrap_or(StopReason::Stop))
-                }
-                Ok(r) => acq.end_operation(id, r),
+                Ok((true, r)) => match motion.stopped() {
+                    Some(reason) => acq.stop_operation(id, reason),
+                    None => acq.end_operation(id, r),
+                },
+                Ok((false, r)) => acq.end_operation(id, r),
             }
         });
         Ok(id)
@@ -197,9 +198,12 @@ impl Acquisition {
         Fut: std::future::Future<Output = Result<(), MotionError>> + Send + 'static,
     {
         self.start_motion(kind, move |_, motion| async move {
-            command(motion).await.map_err(|e| match e {
-                MotionError::Stage(e) => (e.to_string(), stage_error_kind(&e).to_string()),
-                MotionError::Stopped(r) => (format!("stopped ({})", r.as_str()), "stopped".into()),
+            command(motion).await.map_err(|e| {
+                let kind = match &e {
+                    MotionError::Stage(s) => stage_error_kind(s),
+                    MotionError::Stopped(_) => "stopped",
+                };
+                (e.to_string(), kind.to_string())
             })
         })
     }
@@ -210,30 +214,31 @@ impl Acquisition {
         if !kind.moves() {
             return None;
         }
-        let ops = lock(&self.ops);
-        ops.values()
-            .find(|o| {
-                o.state == OperationState::Running
-                    && o.kind.moves()
-                    && (o.kind.owns_motion() || kind.owns_motion())
-            })
+        self.running_motion(|o| o.owns_motion() || kind.owns_motion())
+            .into_iter()
+            .next()
+    }
+
+    /// The running operations that move the rig and whose kind `which` picks, oldest first.
+    pub(super) fn running_motion(&self, which: impl Fn(OperationKind) -> bool) -> Vec<MotionBusy> {
+        lock(&self.ops)
+            .values()
+            .filter(|o| o.state == OperationState::Running && o.kind.moves() && which(o.kind))
             .map(|o| MotionBusy::Operation {
                 id: o.id,
                 kind: o.kind,
             })
+            .collect()
     }
 
     /// Ends every running operation that moves the rig as stopped by `reason` (the stop has
     /// been handed to the stage): what `GET /v1/operations/{id}` says once the stop has
     /// answered. Their jobs are dropped at their next poll.
     pub(super) fn stop_operations(&self, reason: StopReason) {
-        let running: Vec<u64> = lock(&self.ops)
-            .values()
-            .filter(|o| o.state == OperationState::Running && o.kind.moves())
-            .map(|o| o.id)
-            .collect();
-        for id in running {
-            self.stop_operation(id, reason);
+        for op in self.running_motion(|_| true) {
+            if let MotionBusy::Operation { id, .. } = op {
+                self.stop_operation(id, reason);
+            }
         }
     }
 

@@ -117,8 +117,9 @@ async fn start(
                 detail,
             ));
         }
-        // Deleted between the manifest's read and now: it was not, while this lock is held.
-        if st.acq.store().load(&id).ok().flatten().is_none() {
+        // Deleted between the manifest's read and now? A delete holds this lock through the
+        // whole removal, so a manifest still there is a sweep that was not.
+        if !dir.join(crate::acquisition::storage::MANIFEST).exists() {
             return Err(ApiError::not_found(format!("sweep {id:?} does not exist")));
         }
         *making = Some(id.clone());

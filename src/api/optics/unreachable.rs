@@ -31,6 +31,18 @@ pub struct UnreachableAnswer {
     pub axes: Vec<Axis>,
 }
 
+impl UnreachableReason {
+    /// The wire name (as serde writes it).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            UnreachableReason::SoftLimit => "soft_limit",
+            UnreachableReason::Axes => "axes",
+            UnreachableReason::Geometry => "geometry",
+            UnreachableReason::Failed => "failed",
+        }
+    }
+}
+
 impl UnreachableAnswer {
     /// The answer's `unreachable`: `None` when the plane is reached.
     pub fn of(outcome: &FocusOutcome) -> Option<UnreachableAnswer> {
@@ -72,10 +84,7 @@ pub fn may_apply(
             format!(
                 "{} ({}); send \"best_effort\": true to move to the best pose anyway",
                 u.detail,
-                serde_json::to_value(u.reason)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default()
+                u.reason.as_str()
             ),
         )
         .with_field("apply")),

@@ -18,7 +18,7 @@
 //!    evenly in the logarithm of the distance, the closed form's distance (clamped) among them,
 //!    then a golden-section search between the neighbours of the best.
 
-use super::{plane_residuals, FocusProblem, Unreachable};
+use super::{FocusProblem, Unreachable};
 use crate::optics::imaging::Imaging;
 use crate::optics::pose::{Axis, Limits, Pose};
 
@@ -32,8 +32,7 @@ const GOLDEN_STEPS: usize = 80;
 pub(super) struct DistanceAnswer {
     pub pose: Pose,
     pub iterations: usize,
-    /// Why the plane cannot be reached, if it cannot (`None`: the closed form applies; the
-    /// residual then says whether the angles fit the plane).
+    /// Why the plane cannot be reached; `None` when the closed form reached it.
     pub why_not: Option<Unreachable>,
 }
 
@@ -55,26 +54,23 @@ pub fn centre_conjugate_distance(problem: &FocusProblem, pose: &Pose) -> Option<
     d.is_finite().then_some(d)
 }
 
-/// Whether the plane of sharp focus at `pose` is real: the object conjugate of the sensor's
-/// pivot lies in front of the lens (a real, inverted image of it, `m_t < 0`).
-fn real_focus(problem: &FocusProblem, pose: &Pose) -> bool {
-    let im = Imaging::new_unchecked(&problem.lens, pose);
-    im.inverse_conjugate(&im.sensor_pivot())
-        .is_some_and(|x| im.transverse_magnification(&x) < 0.0)
-        && im.plane_of_sharp_focus().is_some()
-}
-
 /// The squared distances of the target's patch from the plane of sharp focus at `d`, or
-/// `None` where that plane is not real.
+/// `None` where that plane is not real: the object conjugate of the sensor's pivot must lie in
+/// front of the lens (a real, inverted image of it, `m_t < 0`).
 fn cost(problem: &FocusProblem, d: f64) -> Option<f64> {
     let mut pose = problem.current;
     pose.sensor_distance_mm = d;
-    if !real_focus(problem, &pose) {
-        return None;
-    }
-    let mut r = [0.0; 4];
-    plane_residuals(&problem.lens, &pose, &problem.target, &mut r);
-    let c: f64 = r.iter().map(|v| v * v).sum();
+    let im = Imaging::new_unchecked(&problem.lens, &pose);
+    let real = im
+        .inverse_conjugate(&im.sensor_pivot())
+        .is_some_and(|x| im.transverse_magnification(&x) < 0.0);
+    let posf = im.plane_of_sharp_focus().filter(|_| real)?;
+    let c: f64 = problem
+        .target
+        .reference_points()
+        .iter()
+        .map(|p| posf.signed_distance(p).powi(2))
+        .sum();
     c.is_finite().then_some(c)
 }
 
